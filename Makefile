@@ -1,0 +1,30 @@
+# Every target creates .venv and installs the pinned set on first use.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+ARGS ?=
+
+.PHONY: install test train lint bench clean
+
+$(STAMP): pyproject.toml requirements.lock
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q -c requirements.lock -e ".[dev]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+train: $(STAMP)
+	$(PY) -m catsac_jax.train env=ant $(ARGS)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check catsac_jax tests experiments
+
+bench: $(STAMP)
+	$(PY) experiments/bench_update.py $(ARGS)
+
+clean:
+	rm -rf $(VENV) .pytest_cache

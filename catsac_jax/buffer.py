@@ -1,0 +1,93 @@
+"""A pure, device-resident circular replay buffer (a pytree; O(1) in capacity per add/sample).
+
+`add` writes a batch of N transitions at (ptr + arange(N)) % capacity, so the oldest slots are
+overwritten first (FIFO); `sample` draws uniformly among the filled slots. Each field keeps its
+own dtype: observations float32, flags bool.
+"""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class Transition:
+    """One transition, or a batch of them along leading axes.
+
+    `terminated` (the MDP ended: no bootstrap) and `truncated` (time limit: bootstrap from the
+    true `next_obs`) are kept apart all the way into the critic target.
+    """
+
+    obs: jnp.ndarray  # [..., obs_dim] float32
+    action: jnp.ndarray  # [..., act_dim] float32
+    reward: jnp.ndarray  # [...] float32
+    next_obs: jnp.ndarray  # [..., obs_dim] float32
+    terminated: jnp.ndarray  # [...] bool
+    truncated: jnp.ndarray  # [...] bool
+
+
+def example_transition(obs_dim: int, act_dim: int) -> Transition:
+    """An unbatched zero transition with the stored dtypes: the buffer's per-field layout."""
+    return Transition(
+        obs=jnp.zeros((obs_dim,), jnp.float32),
+        action=jnp.zeros((act_dim,), jnp.float32),
+        reward=jnp.zeros((), jnp.float32),
+        next_obs=jnp.zeros((obs_dim,), jnp.float32),
+        terminated=jnp.zeros((), jnp.bool_),
+        truncated=jnp.zeros((), jnp.bool_),
+    )
+
+
+@struct.dataclass
+class ReplayBuffer:
+    data: Transition  # every leaf [capacity, ...]
+    ptr: jnp.ndarray  # int32 scalar: the next slot to write
+    size: jnp.ndarray  # int32 scalar: filled slots, <= capacity
+
+    @property
+    def capacity(self) -> int:
+        return self.data.reward.shape[0]
+
+
+def init(example: Transition, capacity: int) -> ReplayBuffer:
+    """An empty buffer with `capacity` slots shaped and typed like the unbatched `example`."""
+    if capacity < 1:
+        raise ValueError(f"buffer capacity must be >= 1, got {capacity}")
+    data = jax.tree.map(lambda x: jnp.zeros((capacity,) + x.shape, x.dtype), example)
+    return ReplayBuffer(data=data, ptr=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32))
+
+
+def add(buffer: ReplayBuffer, batch: Transition) -> ReplayBuffer:
+    """Write the N transitions of `batch` (leading axis N <= capacity) in FIFO order."""
+    n = batch.reward.shape[0]
+    if n > buffer.capacity:
+        raise ValueError(f"cannot add {n} transitions to a buffer of capacity {buffer.capacity}")
+    chex.assert_trees_all_equal_dtypes(batch, buffer.data)
+    chex.assert_trees_all_equal_shapes(
+        jax.tree.map(lambda x: x[0], batch), jax.tree.map(lambda x: x[0], buffer.data)
+    )
+    idx = (buffer.ptr + jnp.arange(n, dtype=jnp.int32)) % buffer.capacity
+    data = jax.tree.map(lambda store, x: store.at[idx].set(x), buffer.data, batch)
+    return ReplayBuffer(
+        data=data,
+        ptr=(buffer.ptr + n) % buffer.capacity,
+        size=jnp.minimum(buffer.size + n, buffer.capacity).astype(jnp.int32),
+    )
+
+
+def can_sample(buffer: ReplayBuffer) -> jnp.ndarray:
+    return buffer.size > 0
+
+
+def sample_indices(buffer: ReplayBuffer, key: jax.Array, shape: tuple[int, ...]) -> jnp.ndarray:
+    """Slots drawn uniformly, with replacement, among the filled ones."""
+    return jax.random.randint(key, shape, 0, jnp.maximum(buffer.size, 1), dtype=jnp.int32)
+
+
+def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Transition:
+    """A uniform minibatch of filled slots; leaves shaped [batch_size, ...]."""
+    idx = sample_indices(buffer, key, (batch_size,))
+    return jax.tree.map(lambda store: store[idx], buffer.data)

@@ -1,0 +1,152 @@
+"""The typed run configuration: the one source of defaults (the paper's Table 2).
+
+Every field is a command-line key (`key=value`). Fields marked "auto" are filled in by
+`resolve` from `algo`, so `algo=catsac` and `algo=sac` differ only in the temperature and
+curiosity settings. The resolved config is what a run records; the learner never reads
+the config directly but a static `LearnerSpec` and traced `Hyper` values derived from it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Optional
+
+ALGOS = ("sac", "catsac")
+TEMPERATURES = ("global", "discrete", "real")
+CURIOSITIES = ("none", "rnd", "xrnd", "icm")
+BONUSES = ("none", "rnd", "icm")
+AUTO = "auto"
+
+
+class ConfigError(ValueError):
+    """A config value or combination that makes no sense; the message is one line."""
+
+
+def _doc(default, help_text: str):
+    return field(default=default, metadata={"help": help_text})
+
+
+@dataclass(frozen=True)
+class Config:
+    """A CAT-SAC / SAC training run. Defaults are the paper's Table 2 unless noted."""
+
+    # What to train.
+    env: str = _doc("ant", "Brax environment name (any registered by brax.envs)")
+    backend: str = _doc("mjx", "Brax physics backend: mjx, generalized, positional or spring")
+    algo: str = _doc("catsac", "sac (one global temperature) or catsac (curiosity-aware table)")
+    temperature: str = _doc(
+        AUTO, "auto, global, discrete or real (ablation: interpolated levels); auto follows algo"
+    )
+    curiosity: str = _doc(
+        AUTO, "auto, none, rnd, xrnd or icm: the curiosity model; auto follows algo and bonus"
+    )
+    rev: bool = _doc(False, "ablation: subtract the curiosity level from the target entropy")
+    bonus: str = _doc("none", "baseline: none, rnd or icm intrinsic reward added to SAC (algo=sac)")
+    # Seeds and budget.
+    seed: int = _doc(0, "first seed; a K-seed run trains seeds seed..seed+K-1")
+    seeds: int = _doc(1, "number of independent seeds trained in one vmapped program")
+    total_steps: int = _doc(200_000, "environment steps per seed (the paper reports 200K)")
+    num_envs: int = _doc(1, "vectorised environments per seed")
+    updates_per_step: int = _doc(1, "gradient updates per loop step (one loop step = num_envs env steps)")
+    episode_length: int = _doc(1000, "time limit of an episode (truncation, not termination)")
+    learning_starts: int = _doc(5000, "env steps of uniform random actions before any update")
+    # SAC (Table 2).
+    batch_size: int = _doc(256, "minibatch size of every update")
+    buffer_size: int = _doc(1_000_000, "replay buffer capacity in transitions, per seed")
+    lr: float = _doc(3e-4, "Adam learning rate of every network and the temperature table")
+    gamma: float = _doc(0.99, "discount factor")
+    tau: float = _doc(0.005, "Polyak factor of the target critics, applied every update")
+    hidden_size: int = _doc(256, "units per hidden layer of the actor and critics")
+    hidden_layers: int = _doc(2, "hidden layers of the actor and critics")
+    init_alpha: float = _doc(1.0, "initial temperature of every table entry")
+    target_entropy: Optional[float] = _doc(None, "base target entropy H~; empty means -|A|")
+    # Curiosity (Table 2).
+    beta: float = _doc(0.1, "X-RND importance weight of the hinge on synthesised states")
+    margin: float = _doc(10.0, "X-RND curiosity margin m")
+    curiosity_hidden_size: int = _doc(256, "units per hidden layer of the RND / ICM networks")
+    curiosity_layers: int = _doc(4, "hidden layers of the RND / ICM networks")
+    curiosity_features: int = _doc(128, "output features of the RND / ICM networks")
+    curiosity_batches: int = _doc(100, "minibatch updates of the curiosity model per refresh")
+    curiosity_update_every: int = _doc(1000, "env steps between curiosity updates (episode end)")
+    bonus_scale: float = _doc(0.1, "eta: weight of the normalised intrinsic bonus (choice)")
+    # Evaluation, outputs and resuming.
+    eval_every: int = _doc(1000, "env steps between evaluations")
+    eval_episodes: int = _doc(10, "deterministic-policy episodes per evaluation")
+    checkpoint_every: int = _doc(10_000, "env steps between checkpoints (and one at the end)")
+    run_dir: Optional[str] = _doc(None, "output directory; empty means runs/<env>-<algo>-<time>")
+    resume: Optional[str] = _doc(None, "run directory to continue from its latest checkpoint")
+
+
+def field_help() -> dict[str, tuple[object, str]]:
+    """Each key's default and one-line doc, in declaration order (for `--help`)."""
+    return {f.name: (f.default, f.metadata["help"]) for f in dataclasses.fields(Config)}
+
+
+def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ConfigError(f"{name}={value} is not one of: {', '.join(allowed)}")
+
+
+def resolve(cfg: Config) -> Config:
+    """Fill the `auto` fields from `algo` and `bonus` and check the combination.
+
+    Returns a new config; raises ConfigError naming the offending key(s).
+    """
+    _choice("algo", cfg.algo, ALGOS)
+    _choice("temperature", cfg.temperature, TEMPERATURES + (AUTO,))
+    _choice("curiosity", cfg.curiosity, CURIOSITIES + (AUTO,))
+    _choice("bonus", cfg.bonus, BONUSES)
+    if cfg.algo == "sac":
+        if cfg.temperature not in (AUTO, "global"):
+            raise ConfigError(
+                f"temperature={cfg.temperature} needs algo=catsac (algo=sac has one global temperature)"
+            )
+        if cfg.rev:
+            raise ConfigError("rev=true needs algo=catsac (algo=sac has no curiosity levels)")
+        wanted = "none" if cfg.bonus == "none" else cfg.bonus
+        if cfg.curiosity not in (AUTO, wanted):
+            why = "no bonus uses it" if cfg.bonus == "none" else f"bonus={cfg.bonus} uses {cfg.bonus}"
+            raise ConfigError(f"curiosity={cfg.curiosity} does not fit algo=sac: {why}")
+        temperature, curiosity = "global", wanted
+    else:
+        if cfg.bonus != "none":
+            raise ConfigError(f"bonus={cfg.bonus} needs algo=sac (the intrinsic-reward baselines)")
+        if cfg.temperature == "global":
+            raise ConfigError("temperature=global with algo=catsac is plain SAC: use algo=sac")
+        if cfg.curiosity == "none":
+            raise ConfigError("curiosity=none with algo=catsac leaves no curiosity levels: use algo=sac")
+        temperature = "discrete" if cfg.temperature == AUTO else cfg.temperature
+        curiosity = "xrnd" if cfg.curiosity == AUTO else cfg.curiosity
+    resolved = dataclasses.replace(cfg, temperature=temperature, curiosity=curiosity)
+    _check_ranges(resolved)
+    return resolved
+
+
+def _check_ranges(cfg: Config) -> None:
+    positive_ints = (
+        "seeds", "total_steps", "num_envs", "updates_per_step", "episode_length", "batch_size",
+        "buffer_size", "hidden_size", "hidden_layers", "curiosity_hidden_size",
+        "curiosity_layers", "curiosity_features", "curiosity_batches",
+        "curiosity_update_every", "eval_every", "eval_episodes", "checkpoint_every",
+    )
+    for name in positive_ints:
+        if getattr(cfg, name) < 1:
+            raise ConfigError(f"{name}={getattr(cfg, name)} must be a positive integer")
+    for name in ("lr", "margin", "init_alpha"):
+        if not getattr(cfg, name) > 0:
+            raise ConfigError(f"{name}={getattr(cfg, name)} must be > 0")
+    for name in ("beta", "bonus_scale"):
+        if not getattr(cfg, name) >= 0:
+            raise ConfigError(f"{name}={getattr(cfg, name)} must be >= 0")
+    if not 0 <= cfg.gamma < 1:
+        raise ConfigError(f"gamma={cfg.gamma} must be in [0, 1)")
+    if not 0 < cfg.tau <= 1:
+        raise ConfigError(f"tau={cfg.tau} must be in (0, 1]")
+    if cfg.learning_starts < 0:
+        raise ConfigError(f"learning_starts={cfg.learning_starts} must be >= 0")
+    if cfg.algo == "catsac" and cfg.target_entropy is not None and cfg.target_entropy == 0:
+        raise ConfigError(
+            f"target_entropy={cfg.target_entropy} leaves no curiosity levels with algo=catsac "
+            "(K = ceil(|H~|) = 0)"
+        )

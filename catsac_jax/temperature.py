@@ -1,0 +1,88 @@
+"""Entropy temperatures (algorithm.md sec. 3; paper Eq. 7-9, Fig. 6).
+
+A temperature scheme maps the normalised curiosity z = (c - mu) / sigma of each state to a
+log-temperature and a target entropy h(s). The parameters are a table `log_alpha` of 2K + 1
+scalars for levels k = -K..K (entry k + K), K = ceil(|H~|); `global` (plain SAC) has one entry.
+
+- global:   log alpha(s) = log_alpha[0];                 h(s) = H~
+- discrete: k = clip(round(z), -K, K); log alpha = log_alpha[k];    h(s) = H~ + k  (rev: H~ - k)
+- real:     z' = clip(z, -K, K), k0 = floor(z'), w = z' - k0 (at z' = K: k0 = K-1, w = 1);
+            log alpha = (1-w) log_alpha[k0] + w log_alpha[k0+1] [choice: interpolate in log
+            space];                                              h(s) = H~ + z' (rev: H~ - z')
+`round` is jnp.round (ties to even); ties have probability zero for real-valued curiosity.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+
+def num_levels(target_entropy: float) -> int:
+    """K = ceil(|H~|): levels run from -K to K."""
+    return int(math.ceil(abs(target_entropy)))
+
+
+def init_table(scheme: str, num_levels_k: int, init_alpha: float) -> jnp.ndarray:
+    """The log-temperature table: [1] for `global`, else [2K + 1], all log(init_alpha)."""
+    size = 1 if scheme == "global" else 2 * num_levels_k + 1
+    return jnp.full((size,), math.log(init_alpha), jnp.float32)
+
+
+def level_index(z: jnp.ndarray, num_levels_k: int) -> jnp.ndarray:
+    """The discrete level k = clip(round(z), -K, K) of each state, as int32 [...]."""
+    return jnp.clip(jnp.round(z), -num_levels_k, num_levels_k).astype(jnp.int32)
+
+
+def interpolation(z: jnp.ndarray, num_levels_k: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """For `real`: the lower level k0 (int32) and weight w with k0 + w = clip(z, -K, K)."""
+    zc = jnp.clip(z, -num_levels_k, num_levels_k)
+    k0 = jnp.minimum(jnp.floor(zc), num_levels_k - 1)
+    return k0.astype(jnp.int32), zc - k0
+
+
+def log_alpha(
+    table: jnp.ndarray, z: jnp.ndarray, scheme: str, num_levels_k: int
+) -> jnp.ndarray:
+    """Per-state log-temperature [...] for normalised curiosity z [...]."""
+    if scheme == "global":
+        return jnp.broadcast_to(table[0], z.shape)
+    if scheme == "discrete":
+        return table[level_index(z, num_levels_k) + num_levels_k]
+    if scheme == "real":
+        k0, w = interpolation(z, num_levels_k)
+        lower = table[k0 + num_levels_k]
+        upper = table[k0 + 1 + num_levels_k]
+        return (1.0 - w) * lower + w * upper
+    raise ValueError(f"unknown temperature scheme {scheme!r}")
+
+
+def target_entropy(
+    z: jnp.ndarray, base: float, scheme: str, num_levels_k: int, rev: bool
+) -> jnp.ndarray:
+    """The curiosity-augmented target entropy h(s) [...] (Eq. 7 with the scheme's offset)."""
+    if scheme == "global":
+        offset = jnp.zeros_like(z)
+    elif scheme == "discrete":
+        offset = level_index(z, num_levels_k).astype(z.dtype)
+    elif scheme == "real":
+        offset = jnp.clip(z, -num_levels_k, num_levels_k)
+    else:
+        raise ValueError(f"unknown temperature scheme {scheme!r}")
+    return base - offset if rev else base + offset
+
+
+def loss(
+    table: jnp.ndarray, z: jnp.ndarray, log_pi: jnp.ndarray, h: jnp.ndarray, scheme: str,
+    num_levels_k: int,
+) -> tuple[jnp.ndarray, dict]:
+    """Eq. 8 on log alpha (tianshou style): mean[-log alpha(s) * sg(log pi(a|s) + h(s))].
+
+    Entropy below h(s) (log pi + h > 0) raises alpha at that state's level; entries no state
+    hits get exactly zero gradient.
+    """
+    la = log_alpha(table, z, scheme, num_levels_k)
+    gap = jax.lax.stop_gradient(log_pi + h)
+    return jnp.mean(-la * gap), {"entropy_gap": jnp.mean(gap)}

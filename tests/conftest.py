@@ -1,0 +1,43 @@
+"""Shared test setup: tiny learner configs and a persistent compilation cache."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from catsac_jax.buffer import Transition
+from catsac_jax.config import Config
+
+jax.config.update(
+    "jax_compilation_cache_dir",
+    os.environ.get("CATSAC_JAX_CACHE", os.path.join(os.path.dirname(__file__), "..", ".jax_cache")),
+)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+OBS_DIM, ACT_DIM, BATCH = 5, 3, 32
+
+
+def tiny_config(**overrides) -> Config:
+    """Table 2 structure with tiny sizes so that tests compile and run in seconds."""
+    sizes = dict(hidden_size=16, hidden_layers=2, curiosity_hidden_size=16, curiosity_layers=2,
+                 curiosity_features=8, batch_size=BATCH)
+    sizes.update(overrides)
+    return Config(**sizes)
+
+
+def random_batch(key, batch=BATCH, obs_dim=OBS_DIM, act_dim=ACT_DIM) -> Transition:
+    k = jax.random.split(key, 5)
+    return Transition(
+        obs=jax.random.normal(k[0], (batch, obs_dim)),
+        action=jnp.tanh(jax.random.normal(k[1], (batch, act_dim))),
+        reward=jax.random.normal(k[2], (batch,)),
+        next_obs=jax.random.normal(k[3], (batch, obs_dim)),
+        terminated=jax.random.bernoulli(k[4], 0.2, (batch,)),
+        truncated=jnp.zeros((batch,), jnp.bool_),
+    )
+
+
+@pytest.fixture
+def batch():
+    return random_batch(jax.random.PRNGKey(42))
