@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Optional
 
 ALGOS = ("sac", "catsac")
 TEMPERATURES = ("global", "discrete", "real")
@@ -60,7 +59,7 @@ class Config:
     hidden_size: int = _doc(256, "units per hidden layer of the actor and critics")
     hidden_layers: int = _doc(2, "hidden layers of the actor and critics")
     init_alpha: float = _doc(1.0, "initial temperature of every table entry")
-    target_entropy: Optional[float] = _doc(None, "base target entropy H~; empty means -|A|")
+    target_entropy: float | None = _doc(None, "base target entropy H~; empty means -|A|")
     # Curiosity (Table 2).
     beta: float = _doc(0.1, "X-RND importance weight of the hinge on synthesised states")
     margin: float = _doc(10.0, "X-RND curiosity margin m")
@@ -74,8 +73,8 @@ class Config:
     eval_every: int = _doc(1000, "env steps between evaluations")
     eval_episodes: int = _doc(10, "deterministic-policy episodes per evaluation")
     checkpoint_every: int = _doc(10_000, "env steps between checkpoints (and one at the end)")
-    run_dir: Optional[str] = _doc(None, "output directory; empty means runs/<env>-<algo>-<time>")
-    resume: Optional[str] = _doc(None, "run directory to continue from its latest checkpoint")
+    run_dir: str | None = _doc(None, "output directory; empty means runs/<env>-<algo>-<time>")
+    resume: str | None = _doc(None, "run directory to continue from its latest checkpoint")
 
 
 def field_help() -> dict[str, tuple[object, str]]:

@@ -9,8 +9,9 @@ A new model is one more entry. `fixed` holds what no update may touch (the RND t
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -44,7 +45,7 @@ class CuriosityStats:
     ready: jnp.ndarray  # bool scalar: False until the first curiosity update
 
     @classmethod
-    def empty(cls) -> "CuriosityStats":
+    def empty(cls) -> CuriosityStats:
         return cls(mu=jnp.zeros((), jnp.float32), sigma=jnp.ones((), jnp.float32),
                    ready=jnp.zeros((), jnp.bool_))
 

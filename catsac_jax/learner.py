@@ -10,7 +10,7 @@ given the batch. The target critics then move by Polyak averaging.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Optional
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -35,12 +35,12 @@ class LearnerSpec:
     rev: bool
     target_entropy: float  # H~
     num_levels: int  # K
-    curiosity: Optional[cur.CuriositySpec]  # None: no curiosity model at all
+    curiosity: cur.CuriositySpec | None  # None: no curiosity model at all
     bonus: bool  # add the intrinsic reward (algo=sac bonus=rnd|icm)
     init_alpha: float
 
     @classmethod
-    def from_config(cls, cfg: Config, obs_dim: int, act_dim: int) -> "LearnerSpec":
+    def from_config(cls, cfg: Config, obs_dim: int, act_dim: int) -> LearnerSpec:
         cfg = resolve(cfg)
         base = -float(act_dim) if cfg.target_entropy is None else float(cfg.target_entropy)
         cspec = None
@@ -70,7 +70,7 @@ class Hyper:
     bonus_scale: jnp.ndarray
 
     @classmethod
-    def from_config(cls, cfg: Config) -> "Hyper":
+    def from_config(cls, cfg: Config) -> Hyper:
         f32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
         return cls(lr=f32(cfg.lr), gamma=f32(cfg.gamma), tau=f32(cfg.tau), beta=f32(cfg.beta),
                    margin=f32(cfg.margin), bonus_scale=f32(cfg.bonus_scale))
@@ -105,7 +105,7 @@ class LearnerState:
     actor: Trained = None
     critic: CriticState = None
     temperature: Trained = None  # params: the log-alpha table [1] or [2K + 1]
-    curiosity: Optional[CuriosityState] = None
+    curiosity: CuriosityState | None = None
     hp: Hyper = None
     key: jax.Array = None
     updates: jnp.ndarray = None  # int32: SAC updates done
@@ -279,7 +279,7 @@ def curiosity_update(state: LearnerState, batches: Transition) -> tuple[LearnerS
     return new_state, metrics
 
 
-def policy_action(state: LearnerState, obs: jnp.ndarray, key: Optional[jax.Array] = None):
+def policy_action(state: LearnerState, obs: jnp.ndarray, key: jax.Array | None = None):
     """The policy's action for obs [..., obs_dim]: sampled with `key`, else the deterministic
     mode (evaluation)."""
     mean, log_std = networks(state.spec).actor.apply(state.actor.params, obs)

@@ -6,7 +6,7 @@ full SAC update was 18% slower with the ensemble (4.96 vs 4.21 ms).
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax.numpy as jnp

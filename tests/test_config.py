@@ -1,0 +1,80 @@
+import dataclasses
+
+import pytest
+
+from catsac_jax import learner
+from catsac_jax.config import Config, ConfigError, field_help, resolve
+
+
+def test_defaults_are_table_2():
+    cfg = Config()
+    assert (cfg.batch_size, cfg.buffer_size, cfg.lr, cfg.gamma, cfg.tau) == (
+        256, 1_000_000, 3e-4, 0.99, 0.005)
+    assert (cfg.hidden_size, cfg.hidden_layers, cfg.init_alpha) == (256, 2, 1.0)
+    assert (cfg.curiosity_hidden_size, cfg.curiosity_layers, cfg.curiosity_features) == (256, 4, 128)
+    assert (cfg.beta, cfg.margin, cfg.curiosity_batches) == (0.1, 10.0, 100)
+    assert (cfg.eval_every, cfg.eval_episodes) == (1000, 10)
+
+
+def test_every_field_is_documented():
+    for name, (_, doc) in field_help().items():
+        assert doc and "\n" not in doc, name
+
+
+@pytest.mark.parametrize("overrides, temperature, curiosity", [
+    (dict(algo="catsac"), "discrete", "xrnd"),
+    (dict(algo="sac"), "global", "none"),
+    (dict(algo="catsac", temperature="real"), "real", "xrnd"),
+    (dict(algo="catsac", curiosity="rnd"), "discrete", "rnd"),
+    (dict(algo="catsac", curiosity="icm", rev=True), "discrete", "icm"),
+    (dict(algo="sac", bonus="rnd"), "global", "rnd"),
+    (dict(algo="sac", bonus="icm", curiosity="icm"), "global", "icm"),
+])
+def test_presets_resolve(overrides, temperature, curiosity):
+    cfg = resolve(Config(**overrides))
+    assert (cfg.temperature, cfg.curiosity) == (temperature, curiosity)
+    assert resolve(cfg) == cfg  # idempotent
+
+
+def test_sac_and_catsac_differ_only_in_temperature_and_curiosity():
+    sac, cat = resolve(Config(algo="sac")), resolve(Config(algo="catsac"))
+    differ = {f.name for f in dataclasses.fields(Config)
+              if getattr(sac, f.name) != getattr(cat, f.name)}
+    assert differ == {"algo", "temperature", "curiosity"}
+
+
+@pytest.mark.parametrize("overrides, key", [
+    (dict(algo="sac", rev=True), "rev"),
+    (dict(algo="sac", temperature="real"), "temperature"),
+    (dict(algo="sac", temperature="discrete"), "temperature"),
+    (dict(algo="sac", curiosity="xrnd"), "curiosity"),
+    (dict(algo="sac", bonus="rnd", curiosity="icm"), "curiosity"),
+    (dict(algo="catsac", bonus="rnd"), "bonus"),
+    (dict(algo="catsac", temperature="global"), "temperature"),
+    (dict(algo="catsac", curiosity="none"), "curiosity"),
+    (dict(algo="ppo"), "algo"),
+    (dict(curiosity="count"), "curiosity"),
+    (dict(temperature="cold"), "temperature"),
+    (dict(bonus="xrnd"), "bonus"),
+    (dict(gamma=1.0), "gamma"),
+    (dict(tau=0.0), "tau"),
+    (dict(lr=0.0), "lr"),
+    (dict(batch_size=0), "batch_size"),
+    (dict(margin=-1.0), "margin"),
+    (dict(beta=-0.1), "beta"),
+    (dict(seeds=0), "seeds"),
+    (dict(target_entropy=0.0), "target_entropy"),
+])
+def test_nonsense_is_a_one_line_error_naming_the_key(overrides, key):
+    with pytest.raises(ConfigError) as err:
+        resolve(Config(**overrides))
+    message = str(err.value)
+    assert key in message and "\n" not in message
+
+
+def test_spec_uses_minus_action_dim_by_default():
+    spec = learner.LearnerSpec.from_config(Config(), obs_dim=27, act_dim=8)
+    assert spec.target_entropy == -8.0 and spec.num_levels == 8
+    assert spec.curiosity.hidden == (256,) * 4 and spec.hidden == (256, 256)
+    spec = learner.LearnerSpec.from_config(Config(target_entropy=-2.5), obs_dim=27, act_dim=8)
+    assert spec.num_levels == 3

@@ -1,0 +1,183 @@
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from absl.testing import parameterized
+
+from catsac_jax import learner
+from catsac_jax.buffer import Transition
+from tests.conftest import ACT_DIM, BATCH, OBS_DIM, random_batch, tiny_config
+
+VARIANTS = {
+    "sac": dict(algo="sac"),
+    "catsac": dict(algo="catsac"),
+    "real": dict(algo="catsac", temperature="real"),
+    "rnd": dict(algo="catsac", curiosity="rnd"),
+    "icm": dict(algo="catsac", curiosity="icm"),
+    "rev": dict(algo="catsac", rev=True),
+    "bonus_rnd": dict(algo="sac", bonus="rnd"),
+    "bonus_icm": dict(algo="sac", bonus="icm"),
+}
+
+
+def _state(seed=0, **overrides):
+    return learner.init(tiny_config(**overrides), OBS_DIM, ACT_DIM, jax.random.PRNGKey(seed))
+
+
+def _batches(n, seed=100):
+    return jax.tree.map(lambda *xs: jnp.stack(xs),
+                        *[random_batch(jax.random.PRNGKey(seed + i)) for i in range(n)])
+
+
+update = jax.jit(learner.update)
+curiosity_update = jax.jit(learner.curiosity_update)
+
+
+class UpdateShapeTest(parameterized.TestCase):
+    @chex.variants(with_jit=True, without_jit=True)
+    @parameterized.named_parameters(*[(k, k) for k in VARIANTS])
+    def test_metrics_shapes_and_finiteness(self, variant):
+        state = _state(**VARIANTS[variant])
+        if state.curiosity is not None:
+            state, cmetrics = self.variant(learner.curiosity_update)(state, _batches(2))
+            chex.assert_tree_all_finite(cmetrics)
+            assert bool(state.curiosity.stats.ready)
+        new_state, metrics = self.variant(learner.update)(state, random_batch(jax.random.PRNGKey(1)))
+        k = state.spec.num_levels
+        assert k == ACT_DIM
+        chex.assert_shape(metrics["level_fraction"], (2 * k + 1,))
+        np.testing.assert_allclose(jnp.sum(metrics["level_fraction"]), 1.0, rtol=1e-6)
+        for name, value in metrics.items():
+            if name != "level_fraction":
+                chex.assert_shape(value, ())
+        chex.assert_tree_all_finite((new_state, metrics))
+        assert metrics["alpha_min"] <= metrics["alpha_mean"] <= metrics["alpha_max"]
+        chex.assert_trees_all_equal_shapes_and_dtypes(new_state, state)
+        assert int(new_state.updates) == int(state.updates) + 1
+
+
+def test_polyak_target_update():
+    state = _state(algo="sac", tau=0.25)
+    # Make target != online so the average is visible.
+    state = state.replace(critic=state.critic.replace(
+        target_params=jax.tree.map(lambda p: p + 1.0, state.critic.params)))
+    new, _ = update(state, random_batch(jax.random.PRNGKey(2)))
+    expected = jax.tree.map(lambda online, old: 0.25 * online + 0.75 * old,
+                            new.critic.params, state.critic.target_params)
+    chex.assert_trees_all_close(new.critic.target_params, expected, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("variant", ["catsac", "rnd", "bonus_rnd"])
+def test_rnd_target_network_never_changes(variant):
+    state = _state(**VARIANTS[variant])
+    fixed = state.curiosity.fixed
+    for i in range(3):
+        state, _ = curiosity_update(state, _batches(3, seed=10 * i))
+        state, _ = update(state, random_batch(jax.random.PRNGKey(i)))
+    chex.assert_trees_all_equal(state.curiosity.fixed, fixed)
+    assert not jax.tree.all(jax.tree.map(jnp.array_equal, state.curiosity.params,
+                                         _state(**VARIANTS[variant]).curiosity.params))
+
+
+def test_curiosity_update_refreshes_statistics_from_its_states():
+    state = _state(algo="catsac")
+    batches = _batches(3)
+    new, metrics = curiosity_update(state, batches)
+    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), batches)
+    c = np.asarray(learner.curiosity_of(new, flat)[0])
+    np.testing.assert_allclose(new.curiosity.stats.mu, c.mean(), rtol=1e-5)
+    np.testing.assert_allclose(new.curiosity.stats.sigma, c.std(), rtol=1e-4)
+    np.testing.assert_allclose(metrics["curiosity_mu"], c.mean(), rtol=1e-5)
+    assert int(new.curiosity_updates) == 1
+    # Before any curiosity update every state sits at level 0.
+    np.testing.assert_array_equal(learner.levels(state, flat), 0)
+    assert len(np.unique(learner.levels(new, flat))) > 1
+
+
+def test_first_update_moves_only_the_table_entries_of_hit_levels():
+    state, _ = curiosity_update(_state(algo="catsac"), _batches(3))
+    batch = random_batch(jax.random.PRNGKey(5))
+    hit = np.unique(np.asarray(learner.levels(state, batch))) + state.spec.num_levels
+    new, _ = update(state, batch)
+    moved = np.nonzero(np.asarray(new.temperature.params != state.temperature.params))[0]
+    np.testing.assert_array_equal(moved, hit)
+
+
+def test_bonus_adds_normalised_curiosity_of_next_state():
+    state, _ = curiosity_update(_state(algo="sac", bonus="rnd", bonus_scale=0.5), _batches(2))
+    batch = random_batch(jax.random.PRNGKey(6))
+    _, c_next = learner.curiosity_of(state, batch)
+    _, metrics = update(state, batch)
+    expected = np.mean(batch.reward) + 0.5 * np.mean(c_next / state.curiosity.stats.sigma)
+    np.testing.assert_allclose(metrics["reward_mean"], expected, rtol=1e-5)
+
+
+def test_rev_and_real_change_the_targets():
+    batch = random_batch(jax.random.PRNGKey(7))
+    metrics = {}
+    for name in ("catsac", "rev", "real"):
+        state, _ = curiosity_update(_state(**VARIANTS[name]), _batches(2))
+        metrics[name] = update(state, batch)[1]
+    base = -float(ACT_DIM)
+    gap = metrics["catsac"]["target_entropy"] - base
+    assert abs(gap) > 1e-3
+    np.testing.assert_allclose(metrics["rev"]["target_entropy"] - base, -gap, rtol=1e-5)
+    assert metrics["real"]["target_entropy"] != metrics["catsac"]["target_entropy"]
+
+
+def test_pure_and_one_trace_per_shape():
+    state = _state(algo="catsac")
+    state, _ = curiosity_update(state, _batches(2))
+    traced = jax.jit(chex.assert_max_traces(learner.update, n=2))
+    a = traced(state, random_batch(jax.random.PRNGKey(8)))
+    b = traced(state, random_batch(jax.random.PRNGKey(8)))
+    chex.assert_trees_all_equal(a, b)  # bitwise
+    traced(a[0], random_batch(jax.random.PRNGKey(9)))  # same shapes: no new trace
+    traced(state, random_batch(jax.random.PRNGKey(9), batch=2 * BATCH))  # new shape: one more
+    with pytest.raises(AssertionError):
+        traced(state, random_batch(jax.random.PRNGKey(9), batch=3 * BATCH))
+
+
+def test_different_keys_give_different_params():
+    a, b = _state(seed=0), _state(seed=1)
+    assert not np.array_equal(a.actor.params["params"]["MLP_0"]["Dense_0"]["kernel"],
+                              b.actor.params["params"]["MLP_0"]["Dense_0"]["kernel"])
+    chex.assert_trees_all_equal(_state(seed=0), a)
+
+
+@pytest.mark.parametrize("algo", ["sac", "catsac"])
+def test_learns_a_one_dimensional_bandit(algo):
+    """Reward -(a - 0.5)^2, every step terminal: the policy's mode must move near 0.5."""
+    cfg = tiny_config(algo=algo, hidden_size=32, lr=3e-3, batch_size=128)
+    state = learner.init(cfg, 1, 1, jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(1)
+    actions = jax.random.uniform(key, (4096, 1), minval=-1.0, maxval=1.0)
+    obs = jax.random.normal(jax.random.PRNGKey(2), (4096, 1))  # the state carries no signal
+    data = Transition(obs=obs, action=actions, reward=-((actions[:, 0] - 0.5) ** 2),
+                      next_obs=obs, terminated=jnp.ones((4096,), bool),
+                      truncated=jnp.zeros((4096,), bool))
+
+    def sample(k, n):
+        idx = jax.random.randint(k, (n,), 0, 4096)
+        return jax.tree.map(lambda x: x[idx], data)
+
+    @jax.jit
+    def train(state):
+        def block(state, k):
+            if state.curiosity is not None:
+                ks = jax.random.split(k, 4)
+                batches = jax.tree.map(lambda *xs: jnp.stack(xs), *[sample(x, 128) for x in ks])
+                state, _ = learner.curiosity_update(state, batches)
+
+            def step(state, k):
+                return learner.update(state, sample(k, 128))
+
+            return jax.lax.scan(step, state, jax.random.split(k, 100))
+
+        return jax.lax.scan(block, state, jax.random.split(key, 5))
+
+    state, metrics = train(state)
+    mode = learner.policy_action(state, jnp.linspace(-2, 2, 9)[:, None])
+    np.testing.assert_allclose(mode, 0.5, atol=0.1)
+    assert metrics["critic_loss"][-1, -1] < metrics["critic_loss"][0, 0]
