@@ -139,7 +139,9 @@ def init(cfg: Config, obs_dim: int, act_dim: int, key: jax.Array) -> LearnerStat
     return LearnerState(
         spec=spec,
         actor=Trained(actor_params, optim.init(actor_params)),
-        critic=CriticState(critic_params, critic_params, optim.init(critic_params)),
+        # A copy, not an alias: the state is donated, and one buffer cannot be donated twice.
+        critic=CriticState(critic_params, jax.tree.map(jnp.copy, critic_params),
+                           optim.init(critic_params)),
         temperature=Trained(table, optim.init(table)),
         curiosity=curiosity_state,
         hp=Hyper.from_config(cfg),

@@ -1,0 +1,122 @@
+"""Vectorised Brax environments with auto-reset that keep termination and truncation apart.
+
+Brax's own wrappers replace the observation of a finished episode with the reset one, so the
+true s' of a time-limit truncation is lost. Here `step` returns the transition with the true
+next observation first, then resets the finished environments (from a fresh `reset` draw).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import warnings
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+# MJX prints a notice about its optional warp backend on import; it is not ours to show.
+with contextlib.redirect_stdout(io.StringIO()):
+    from brax import envs as brax_envs
+
+from catsac_jax.buffer import Transition
+
+BACKENDS = ("mjx", "generalized", "positional", "spring")
+
+
+def names() -> list[str]:
+    """Every environment brax.envs registers."""
+    return sorted(brax_envs._envs)  # brax keeps its registry here; there is no public getter
+
+
+def make(name: str, backend: str) -> brax_envs.Env:
+    """A raw (unwrapped, unbatched) Brax environment."""
+    if name not in brax_envs._envs:
+        raise ValueError(f"env={name} is not a Brax environment; choose one of: {', '.join(names())}")
+    if backend not in BACKENDS:
+        raise ValueError(f"backend={backend} is not one of: {', '.join(BACKENDS)}")
+    with warnings.catch_warnings():  # brax warns on every load that it is unmaintained
+        warnings.filterwarnings("ignore", message="Brax System", category=UserWarning)
+        return brax_envs.get_environment(name, backend=backend)
+
+
+@struct.dataclass
+class EnvState:
+    """N environments of one seed."""
+
+    brax: brax_envs.State  # batched [N]
+    steps: jnp.ndarray  # int32 [N]: steps taken in the current episode
+    episode_return: jnp.ndarray  # float32 [N]: reward summed over the current episode
+
+
+def _strong(tree):
+    """Drop weak types (Brax resets return some) so the scan carry has one fixed type."""
+    return jax.tree.map(lambda x: jnp.asarray(x, x.dtype), tree)
+
+
+def _obs(state: brax_envs.State) -> jnp.ndarray:
+    return state.obs.astype(jnp.float32)
+
+
+def reset(env: brax_envs.Env, key: jax.Array, num_envs: int) -> EnvState:
+    brax_state = _strong(jax.vmap(env.reset)(jax.random.split(key, num_envs)))
+    brax_state = brax_state.replace(obs=_obs(brax_state))
+    return EnvState(brax=brax_state, steps=jnp.zeros((num_envs,), jnp.int32),
+                    episode_return=jnp.zeros((num_envs,), jnp.float32))
+
+
+def _select(mask: jnp.ndarray, on_true, on_false):
+    """Per-environment select over matching pytrees with leading axis N."""
+    def pick(a, b):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
+
+    return jax.tree.map(pick, on_true, on_false)
+
+
+def step(env: brax_envs.Env, state: EnvState, action: jnp.ndarray, key: jax.Array,
+         episode_length: int) -> tuple[EnvState, Transition, jnp.ndarray, jnp.ndarray]:
+    """Step N envs with action [N, act_dim].
+
+    Returns (next state, transitions [N], done [N], return of the episode that just ended [N]).
+    An episode ends by termination (the env's `done`) or by truncation at `episode_length`
+    steps; finished environments restart from a fresh reset drawn with `key`.
+    """
+    n = action.shape[0]
+    stepped = _strong(jax.vmap(env.step)(state.brax, action))
+    stepped = stepped.replace(obs=_obs(stepped))
+    steps = state.steps + 1
+    terminated = stepped.done > 0.5
+    truncated = (steps >= episode_length) & ~terminated
+    transition = Transition(
+        obs=state.brax.obs, action=action.astype(jnp.float32),
+        reward=stepped.reward.astype(jnp.float32), next_obs=stepped.obs,
+        terminated=terminated, truncated=truncated,
+    )
+    episode_return = state.episode_return + transition.reward
+    done = terminated | truncated
+    fresh = reset(env, key, n)
+    next_state = EnvState(
+        brax=_select(done, fresh.brax, stepped),
+        steps=jnp.where(done, 0, steps),
+        episode_return=jnp.where(done, 0.0, episode_return),
+    )
+    return next_state, transition, done, episode_return
+
+
+def evaluate(env: brax_envs.Env, policy, key: jax.Array, episodes: int,
+             episode_length: int) -> jnp.ndarray:
+    """Returns [episodes] of full episodes (up to `episode_length` steps, stopping at
+    termination) of the deterministic `policy(obs [E, obs_dim]) -> action [E, act_dim]`,
+    run in parallel."""
+    start = reset(env, key, episodes).brax
+
+    def one_step(carry, _):
+        brax_state, total, alive = carry
+        nxt = _strong(jax.vmap(env.step)(brax_state, policy(_obs(brax_state))))
+        total = total + jnp.where(alive, nxt.reward, 0.0)
+        alive = alive & (nxt.done < 0.5)
+        return (nxt, total, alive), None
+
+    init = (start, jnp.zeros((episodes,), jnp.float32), jnp.ones((episodes,), jnp.bool_))
+    (_, total, _), _ = jax.lax.scan(one_step, init, None, length=episode_length)
+    return total

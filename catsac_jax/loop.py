@@ -1,0 +1,175 @@
+"""The compiled training loop: `train_chunk` runs `eval_every` env steps of every seed in one
+`lax.scan`; `evaluate` runs the deterministic policy. Both are pure.
+
+Seeds are a leading vmap axis of `TrainState`. The global env-step counter `t` is the same
+for every seed, so it travels unbatched beside the state: the branches on it (random phase,
+learning, curiosity cadence) stay real `lax.cond`s rather than both-sides selects.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from catsac_jax import buffer, envs, learner
+from catsac_jax.buffer import ReplayBuffer
+from catsac_jax.config import Config
+
+
+@dataclass(frozen=True)
+class LoopSpec:
+    """Static shape of the loop."""
+
+    num_envs: int
+    updates_per_step: int
+    learning_starts: int
+    batch_size: int
+    curiosity_batches: int
+    curiosity_update_every: int
+    episode_length: int
+    chunk_steps: int  # loop steps per chunk = eval_every / num_envs
+    eval_episodes: int
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> LoopSpec:
+        return cls(cfg.num_envs, cfg.updates_per_step, cfg.learning_starts, cfg.batch_size,
+                   cfg.curiosity_batches, cfg.curiosity_update_every, cfg.episode_length,
+                   cfg.eval_every // cfg.num_envs, cfg.eval_episodes)
+
+
+@struct.dataclass
+class TrainState:
+    """Everything one seed's training needs; checkpointing it makes resuming exact."""
+
+    learner: learner.LearnerState
+    buffer: ReplayBuffer
+    env: envs.EnvState
+    key: jax.Array  # raw uint32 [2]
+    eval_key: jax.Array  # fixed per seed; folded with the step at each evaluation
+
+
+def seed_keys(seed: int, seeds: int) -> jax.Array:
+    """[seeds, 2] keys; seed i of a K-seed run gets the key of a 1-seed run with seed + i."""
+    return jnp.stack([jax.random.PRNGKey(seed + i) for i in range(seeds)])
+
+
+def init(cfg: Config, env, key: jax.Array) -> TrainState:
+    """One seed's fresh state (vmap it over `seed_keys`)."""
+    k_learner, k_env, k_loop, k_eval = jax.random.split(key, 4)
+    return TrainState(
+        learner=learner.init(cfg, env.observation_size, env.action_size, k_learner),
+        buffer=buffer.init(buffer.example_transition(env.observation_size, env.action_size),
+                           cfg.buffer_size),
+        env=envs.reset(env, k_env, cfg.num_envs),
+        key=k_loop,
+        eval_key=k_eval,
+    )
+
+
+def _zeros_like_output(fn, *args):
+    """Zeros shaped like the metrics `fn(*args)` would return, for the branch that skips it."""
+    shapes = jax.eval_shape(functools.partial(fn, *args[:1]), *args[1:])[1]
+    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+
+def _updates(spec: LoopSpec, ts: TrainState, key: jax.Array):
+    """`updates_per_step` SAC updates on fresh minibatches; metrics averaged over them."""
+    def one(state, k):
+        return learner.update(state, buffer.sample(ts.buffer, k, spec.batch_size))
+
+    state, metrics = jax.lax.scan(one, ts.learner, jax.random.split(key, spec.updates_per_step))
+    return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+
+
+def _curiosity(spec: LoopSpec, ts: TrainState, key: jax.Array):
+    idx = buffer.sample_indices(ts.buffer, key, (spec.curiosity_batches, spec.batch_size))
+    batches = jax.tree.map(lambda store: store[idx], ts.buffer.data)
+    return learner.curiosity_update(ts.learner, batches)
+
+
+def _seed_step(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
+    """One loop step of one seed at global env step t (unbatched): act, store, learn."""
+    key, k_act, k_env, k_update, k_curiosity = jax.random.split(ts.key, 5)
+    obs = ts.env.brax.obs
+    action = jax.lax.cond(
+        t < spec.learning_starts,
+        lambda: jax.random.uniform(k_act, (spec.num_envs, env.action_size), jnp.float32, -1.0, 1.0),
+        lambda: learner.policy_action(ts.learner, obs, k_act),
+    )
+    env_state, transition, done, episode_return = envs.step(env, ts.env, action, k_env,
+                                                            spec.episode_length)
+    ts = ts.replace(buffer=buffer.add(ts.buffer, transition), env=env_state, key=key)
+    t_next = t + spec.num_envs
+
+    update_zeros = _zeros_like_output(_updates, spec, ts, k_update)
+    learner_state, update_metrics = jax.lax.cond(
+        t_next >= spec.learning_starts,
+        lambda: _updates(spec, ts, k_update),
+        lambda: (ts.learner, update_zeros),
+    )
+    ts = ts.replace(learner=learner_state)
+
+    curiosity_metrics = {}
+    if ts.learner.spec.curiosity is not None:
+        due = (t_next // spec.curiosity_update_every > t // spec.curiosity_update_every) & (
+            t_next >= spec.batch_size)
+        curiosity_zeros = _zeros_like_output(_curiosity, spec, ts, k_curiosity)
+        learner_state, curiosity_metrics = jax.lax.cond(
+            due, lambda: _curiosity(spec, ts, k_curiosity),
+            lambda: (ts.learner, curiosity_zeros))
+        ts = ts.replace(learner=learner_state)
+    outputs = dict(update=update_metrics, curiosity=curiosity_metrics, done=done,
+                   episode_return=episode_return)
+    return ts, outputs
+
+
+def _masked_mean(values: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+    """Mean over axis 0 where mask [S] holds; NaN where it never does."""
+    m = mask.reshape(mask.shape + (1,) * (values.ndim - 1)).astype(values.dtype)
+    count = jnp.sum(m, axis=0)
+    return jnp.where(count > 0, jnp.sum(values * m, axis=0) / jnp.maximum(count, 1), jnp.nan)
+
+
+def train_chunk(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
+    """`spec.chunk_steps` loop steps of every seed (ts batched over seeds, t unbatched int32).
+
+    Returns (state, t + chunk env steps, summary): per-seed means over the chunk of the update
+    metrics (over steps that learned), the curiosity metrics (over curiosity updates) and
+    `train_return` (over episodes that ended); NaN where there were none.
+    """
+    seed_step = jax.vmap(lambda s, tt: _seed_step(spec, env, s, tt), in_axes=(0, None))
+
+    def body(carry, _):
+        ts, t = carry
+        ts, out = seed_step(ts, t)
+        t_next = t + spec.num_envs
+        out["learned"] = t_next >= spec.learning_starts
+        out["curiosity_due"] = (t_next // spec.curiosity_update_every
+                                > t // spec.curiosity_update_every) & (t_next >= spec.batch_size)
+        return (ts, t_next), out
+
+    (ts, t_end), out = jax.lax.scan(body, (ts, t), None, length=spec.chunk_steps)
+    summary = {name: _masked_mean(v, out["learned"]) for name, v in out["update"].items()}
+    summary.update({name: _masked_mean(v, out["curiosity_due"])
+                    for name, v in out["curiosity"].items()})
+    done = out["done"].astype(jnp.float32)  # [S, K, N]
+    finished = jnp.sum(done, axis=(0, 2))
+    summary["train_return"] = jnp.where(
+        finished > 0, jnp.sum(out["episode_return"] * done, axis=(0, 2)) / jnp.maximum(finished, 1),
+        jnp.nan)
+    summary["episodes"] = finished
+    return ts, t_end, summary
+
+
+def evaluate(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray) -> jnp.ndarray:
+    """Returns [seeds, eval_episodes] of the deterministic policy, all run in parallel."""
+    def one_seed(ts):
+        key = jax.random.fold_in(ts.eval_key, t)
+        return envs.evaluate(env, lambda obs: learner.policy_action(ts.learner, obs), key,
+                             spec.eval_episodes, spec.episode_length)
+
+    return jax.vmap(one_seed)(ts)

@@ -1,0 +1,385 @@
+"""`python -m catsac_jax.train key=value ...`: the thin host loop around the compiled chunks.
+
+Everything per env step runs on the device inside `loop.train_chunk`; this module only parses
+the config, owns the run directory (config.yaml, metrics.csv, TensorBoard events,
+checkpoints, summary.json), shows progress, and resumes. `run(cfg)` is the same from Python.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import datetime
+import difflib
+import functools
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from catsac_jax import envs, loop
+from catsac_jax.config import Config, ConfigError, field_help, resolve
+
+METRICS_FILE = "metrics.csv"
+CONFIG_FILE = "config.yaml"
+SUMMARY_FILE = "summary.json"
+CHECKPOINT_DIR = "checkpoints"
+CHECKPOINTS_KEPT = 3
+# Keys that may change when resuming: none of them changes a shape or the past.
+RESUME_OVERRIDABLE = ("total_steps", "checkpoint_every", "resume")
+# Columns every metrics.csv starts with, in this order (the public part of the format).
+BASE_COLUMNS = (
+    "step", "seed", "eval_return", "eval_return_std", "env_steps_per_s", "critic_loss",
+    "actor_loss", "alpha_loss", "alpha_mean", "alpha_min", "alpha_max", "entropy",
+    "target_entropy", "q_mean", "curiosity_mean", "curiosity_std", "curiosity_mu",
+    "curiosity_sigma", "reward_mean", "train_return", "episodes",
+)
+TIMING_COLUMNS = ("env_steps_per_s",)  # the only columns that differ between identical runs
+
+
+# ---------------------------------------------------------------- command line
+
+def usage() -> str:
+    lines = ["usage: python -m catsac_jax.train [key=value ...]", "",
+             "Trains CAT-SAC or SAC on a Brax environment. Keys (default: doc):"]
+    for name, (default, doc) in field_help().items():
+        shown = "" if default is None else default
+        lines.append(f"  {name}={shown}".ljust(34) + f" {doc}")
+    return "\n".join(lines)
+
+
+def parse_args(argv: list[str]) -> tuple[Config, set[str]]:
+    """`key=value` arguments -> (config, keys given). Raises ConfigError with one line."""
+    names = [f.name for f in dataclasses.fields(Config)]
+    int_fields = {f.name for f in dataclasses.fields(Config) if f.type in ("int", int)}
+    merged = OmegaConf.structured(Config)
+    given = set()
+    for arg in argv:
+        key, sep, value = arg.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"expected key=value, got {arg!r} (see --help)")
+        if key not in names:
+            close = difflib.get_close_matches(key, names, n=1)
+            hint = f" (did you mean {close[0]}?)" if close else " (see --help)"
+            raise ConfigError(f"unknown key {key!r}{hint}")
+        if key in given:
+            raise ConfigError(f"key {key!r} given twice")
+        if key in int_fields:  # accept 1e6 and 200_000 for integer keys
+            try:
+                as_float = float(value)
+                if as_float.is_integer():
+                    value = str(int(as_float))
+            except ValueError:
+                pass
+        given.add(key)
+        try:
+            merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([f"{key}={value}"]))
+        except OmegaConfBaseException:
+            kind = {"int": "an integer", "float": "a number", "bool": "true or false",
+                    "str": "a string"}
+            ftype = next(f.type for f in dataclasses.fields(Config) if f.name == key)
+            wanted = kind.get(str(ftype).replace("Optional[", "").rstrip("]"), "a valid value")
+            raise ConfigError(f"{key}={value} is not {wanted}") from None
+    return OmegaConf.to_object(merged), given
+
+
+def config_yaml(cfg: Config) -> str:
+    return OmegaConf.to_yaml(OmegaConf.structured(cfg))
+
+
+def load_config(path: str) -> Config:
+    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.load(path)))
+
+
+# ---------------------------------------------------------------- run directory
+
+def _default_run_dir(cfg: Config) -> str:
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return os.path.join("runs", f"{cfg.env}-{cfg.algo}-{stamp}")
+
+
+def check_config(cfg: Config) -> Config:
+    """Resolve and check everything that can be checked before allocating or writing."""
+    cfg = resolve(cfg)
+    if cfg.env not in envs.names():
+        raise ConfigError(f"env={cfg.env} is not a Brax environment; choose one of: "
+                          f"{', '.join(envs.names())}")
+    if cfg.backend not in envs.BACKENDS:
+        raise ConfigError(f"backend={cfg.backend} is not one of: {', '.join(envs.BACKENDS)}")
+    if cfg.eval_every % cfg.num_envs:
+        raise ConfigError(f"eval_every={cfg.eval_every} must be a multiple of num_envs={cfg.num_envs}")
+    if cfg.total_steps % cfg.eval_every:
+        raise ConfigError(f"total_steps={cfg.total_steps} must be a multiple of eval_every={cfg.eval_every}")
+    if cfg.checkpoint_every % cfg.eval_every:
+        raise ConfigError(f"checkpoint_every={cfg.checkpoint_every} must be a multiple of "
+                          f"eval_every={cfg.eval_every}")
+    if cfg.learning_starts < cfg.batch_size:
+        raise ConfigError(f"learning_starts={cfg.learning_starts} must be >= batch_size={cfg.batch_size}")
+    if cfg.batch_size > cfg.buffer_size:
+        raise ConfigError(f"batch_size={cfg.batch_size} exceeds buffer_size={cfg.buffer_size}")
+    if cfg.num_envs > cfg.buffer_size:
+        raise ConfigError(f"num_envs={cfg.num_envs} exceeds buffer_size={cfg.buffer_size}")
+    return cfg
+
+
+def _resume_config(cfg: Config, given: set[str]) -> Config:
+    run_dir = cfg.resume
+    path = os.path.join(run_dir, CONFIG_FILE)
+    if not os.path.isfile(path):
+        raise ConfigError(f"resume={run_dir} has no {CONFIG_FILE}: not a catsac_jax run directory")
+    saved = load_config(path)
+    for key in sorted(given):
+        if key not in RESUME_OVERRIDABLE and key != "run_dir" and getattr(cfg, key) != getattr(saved, key):
+            raise ConfigError(f"{key}={getattr(cfg, key)} differs from the resumed run's "
+                              f"{key}={getattr(saved, key)}; only {', '.join(RESUME_OVERRIDABLE[:2])} "
+                              "may change on resume")
+    if "run_dir" in given and os.path.abspath(cfg.run_dir) != os.path.abspath(run_dir):
+        raise ConfigError("run_dir and resume name different directories: a run resumes in place")
+    overrides = {k: getattr(cfg, k) for k in given if k in RESUME_OVERRIDABLE and k != "resume"}
+    return dataclasses.replace(saved, **overrides, resume=run_dir, run_dir=run_dir)
+
+
+# ---------------------------------------------------------------- the run
+
+@dataclass
+class RunResult:
+    state: loop.TrainState  # batched over seeds
+    step: int  # env steps per seed
+    rows: list[dict]  # metrics.csv rows, as written
+    run_dir: str
+    compile_s: float  # compilation time of the chunk and evaluation programs
+    wall_s: float
+
+
+class _Checkpoints:
+    """Orbax checkpoints of the whole TrainState plus the step; writes are atomic."""
+
+    def __init__(self, directory: str):
+        import orbax.checkpoint as ocp
+
+        self._ocp = ocp
+        self.manager = ocp.CheckpointManager(
+            os.path.abspath(directory),
+            options=ocp.CheckpointManagerOptions(max_to_keep=CHECKPOINTS_KEPT,
+                                                 enable_async_checkpointing=False),
+        )
+
+    def latest(self) -> int | None:
+        return self.manager.latest_step()
+
+    def save(self, step: int, state: loop.TrainState) -> None:
+        self.manager.save(step, args=self._ocp.args.StandardSave({"state": state}), force=True)
+        self.manager.wait_until_finished()
+
+    def restore(self, step: int, abstract_state) -> loop.TrainState:
+        restored = self.manager.restore(
+            step, args=self._ocp.args.StandardRestore({"state": abstract_state}))
+        return restored["state"]
+
+    def close(self) -> None:
+        self.manager.close()
+
+
+def _read_rows(path: str) -> list[dict]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _rows_for_chunk(step, summary, returns, table, stats, sps, columns, seed0, num_levels):
+    rows = []
+    for i in range(returns.shape[0]):
+        row = {"step": step, "seed": seed0 + i, "eval_return": float(np.mean(returns[i])),
+               "eval_return_std": float(np.std(returns[i])), "env_steps_per_s": sps}
+        for name, value in summary.items():
+            if name == "level_fraction":
+                for j, frac in enumerate(value[i]):
+                    row[f"level_{j - num_levels}"] = float(frac)
+            elif name in columns:
+                row[name] = float(value[i])
+        for j, la in enumerate(table[i]):
+            level = 0 if table.shape[1] == 1 else j - num_levels
+            row[f"alpha_level_{level}"] = float(np.exp(la))
+        if stats is not None:
+            row["curiosity_mu"], row["curiosity_sigma"] = float(stats[0][i]), float(stats[1][i])
+        rows.append({c: row.get(c, "") for c in columns})
+    return rows
+
+
+def _columns(summary_names, table_size: int, num_levels: int) -> list[str]:
+    extra = sorted(n for n in summary_names if n not in BASE_COLUMNS and n != "level_fraction")
+    levels = [f"level_{k}" for k in range(-num_levels, num_levels + 1)]
+    alphas = (["alpha_level_0"] if table_size == 1
+              else [f"alpha_level_{k}" for k in range(-num_levels, num_levels + 1)])
+    return list(BASE_COLUMNS) + extra + levels + alphas
+
+
+class _Progress:
+    """A tqdm bar on a terminal; one plain line per chunk otherwise (logs, CI)."""
+
+    def __init__(self, total: int, initial: int, enabled: bool):
+        self.enabled = enabled
+        self.bar = None
+        self.start = time.time()
+        self.initial = initial
+        self.total = total
+        if enabled and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True)
+
+    def update(self, step: int, steps: int, sps: float, eval_mean: float) -> None:
+        if self.bar is not None:
+            self.bar.update(steps)
+            self.bar.set_postfix(sps=f"{sps:.0f}", eval=f"{eval_mean:.1f}")
+        elif self.enabled:
+            done = step - self.initial
+            eta = (self.total - step) * (time.time() - self.start) / max(done, 1)
+            print(f"step {step}/{self.total}  eval_return {eval_mean:.2f}  env-steps/s {sps:.0f}  "
+                  f"ETA {datetime.timedelta(seconds=int(eta))}", flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> RunResult:
+    """Train (or resume) the run `cfg` describes; returns the final state and metrics rows.
+
+    `given` lists the keys set explicitly (for resume, which refuses changes to shape keys);
+    from Python it defaults to every key.
+    """
+    wall_start = time.time()
+    if cfg.resume:
+        cfg = _resume_config(cfg, set(dataclasses.asdict(cfg)) if given is None else given)
+    cfg = check_config(cfg)
+    run_dir = cfg.run_dir or _default_run_dir(cfg)
+    if not cfg.resume and os.path.exists(run_dir):
+        raise ConfigError(f"run_dir={run_dir} already exists: pick a new one, or resume={run_dir}")
+    cfg = dataclasses.replace(cfg, run_dir=run_dir)
+
+    env = envs.make(cfg.env, cfg.backend)
+    spec = loop.LoopSpec.from_config(cfg)
+    keys = loop.seed_keys(cfg.seed, cfg.seeds)
+    init_fn = jax.vmap(lambda k: loop.init(cfg, env, k))
+    chunk_fn = jax.jit(functools.partial(loop.train_chunk, spec, env), donate_argnums=0)
+    eval_fn = jax.jit(functools.partial(loop.evaluate, spec, env))
+
+    checkpoints = None
+    if cfg.resume:
+        checkpoints = _Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
+        step = checkpoints.latest()
+        if step is None:
+            raise ConfigError(f"resume={run_dir} has no complete checkpoint to continue from")
+        state = checkpoints.restore(step, jax.eval_shape(init_fn, keys))
+        metrics_path = os.path.join(run_dir, METRICS_FILE)
+        old_rows = _read_rows(metrics_path) if os.path.exists(metrics_path) else []
+        rows = [r for r in old_rows if int(r["step"]) <= step]
+    else:
+        os.makedirs(run_dir)
+        with open(os.path.join(run_dir, CONFIG_FILE), "w") as fh:
+            fh.write(config_yaml(cfg))
+        checkpoints = _Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
+        state = jax.jit(init_fn)(keys)
+        step, rows = 0, []
+
+    compile_start = time.time()
+    t = jnp.asarray(step, jnp.int32)
+    chunk = chunk_fn.lower(state, t).compile()
+    evaluate = eval_fn.lower(state, t).compile()
+    compile_s = time.time() - compile_start
+
+    num_levels = state.learner.spec.num_levels
+    summary_names = jax.eval_shape(chunk_fn, state, t)[2].keys()
+    columns = _columns(summary_names, state.learner.temperature.params.shape[1], num_levels)
+    metrics_path = os.path.join(run_dir, METRICS_FILE)
+    tmp_path = metrics_path + ".tmp"
+    with open(tmp_path, "w", newline="") as fh:  # rows past the checkpoint are dropped
+        writer = csv.DictWriter(fh, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp_path, metrics_path)
+
+    from tensorboardX import SummaryWriter
+
+    tb = SummaryWriter(os.path.join(run_dir, "tensorboard"))
+    bar = _Progress(cfg.total_steps, step, progress)
+    csv_file = open(metrics_path, "a", newline="")
+    writer = csv.DictWriter(csv_file, fieldnames=columns)
+    try:
+        while step < cfg.total_steps:
+            chunk_start = time.time()
+            state, t, summary = chunk(state, t)
+            jax.block_until_ready(t)
+            sps = cfg.eval_every / (time.time() - chunk_start)
+            returns = evaluate(state, t)
+            step = int(t)
+            stats = None
+            if state.learner.curiosity is not None:
+                stats = (state.learner.curiosity.stats.mu, state.learner.curiosity.stats.sigma)
+            summary, returns, table, stats = jax.device_get(
+                (summary, returns, state.learner.temperature.params, stats))
+            new_rows = _rows_for_chunk(step, summary, returns, table, stats, sps, columns,
+                                       cfg.seed, num_levels)
+            writer.writerows(new_rows)
+            csv_file.flush()
+            os.fsync(csv_file.fileno())
+            for row in new_rows:
+                for name in columns[2:]:
+                    if row[name] != "" and math.isfinite(row[name]):
+                        tb.add_scalar(f"{name}/seed{row['seed']}", row[name], step)
+            tb.flush()
+            rows.extend(new_rows)
+            bar.update(step, cfg.eval_every, sps, float(np.mean(returns)))
+            if step % cfg.checkpoint_every == 0 or step >= cfg.total_steps:
+                checkpoints.save(step, state)
+    finally:
+        bar.close()
+        csv_file.close()
+        tb.close()
+        checkpoints.close()
+
+    final = [float(r["eval_return"]) for r in rows if int(r["step"]) == step]
+    wall_s = time.time() - wall_start
+    with open(os.path.join(run_dir, SUMMARY_FILE), "w") as fh:
+        json.dump({"step": step, "seeds": cfg.seeds, "final_eval_return_mean": float(np.mean(final)),
+                   "final_eval_return_std": float(np.std(final)), "compile_s": compile_s,
+                   "wall_s": wall_s}, fh, indent=2)
+    return RunResult(state, step, rows, run_dir, compile_s, wall_s)
+
+
+def _enable_compilation_cache() -> None:
+    """Reuse compiled programs across runs (JAX's persistent cache) unless the user chose."""
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        cache = os.path.join(os.path.expanduser("~"), ".cache", "catsac_jax", "xla")
+        jax.config.update("jax_compilation_cache_dir", cache)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help", "help") for a in argv):
+        print(usage())
+        return 0
+    try:
+        cfg, given = parse_args(argv)
+        _enable_compilation_cache()
+        result = run(cfg, given)
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    final = [float(r["eval_return"]) for r in result.rows if int(r["step"]) == result.step]
+    print(f"done: step {result.step}, eval_return {np.mean(final):.2f} +- {np.std(final):.2f} "
+          f"over {len(final)} seed(s), compile {result.compile_s:.1f} s, wall {result.wall_s:.1f} s, "
+          f"run_dir {result.run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
