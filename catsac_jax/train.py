@@ -15,6 +15,7 @@ import functools
 import json
 import math
 import os
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -51,7 +52,7 @@ def usage() -> str:
     lines = ["usage: python -m catsac_jax.train [key=value ...]", "",
              "Trains CAT-SAC or SAC on a Brax environment. Keys (default: doc):"]
     for name, (default, doc) in field_help().items():
-        shown = "" if default is None else default
+        shown = "" if default is None else str(default).lower() if isinstance(default, bool) else default
         lines.append(f"  {name}={shown}".ljust(34) + f" {doc}")
     return "\n".join(lines)
 
@@ -86,7 +87,7 @@ def parse_args(argv: list[str]) -> tuple[Config, set[str]]:
             kind = {"int": "an integer", "float": "a number", "bool": "true or false",
                     "str": "a string"}
             ftype = next(f.type for f in dataclasses.fields(Config) if f.name == key)
-            wanted = kind.get(str(ftype).replace("Optional[", "").rstrip("]"), "a valid value")
+            wanted = kind.get(str(ftype).replace(" | None", ""), "a valid value")
             raise ConfigError(f"{key}={value} is not {wanted}") from None
     return OmegaConf.to_object(merged), given
 
@@ -160,7 +161,12 @@ class RunResult:
 
 
 class _Checkpoints:
-    """Orbax checkpoints of the whole TrainState plus the step; writes are atomic."""
+    """Orbax checkpoints of the whole TrainState; each write is atomic (orbax commits a
+    finished temporary directory by renaming it).
+
+    Orbax refuses zero-size arrays (MJX keeps some, e.g. `act` of models without
+    activations), so leaves are stored by path name and empty ones rebuilt from the shapes.
+    """
 
     def __init__(self, directory: str):
         import orbax.checkpoint as ocp
@@ -172,17 +178,33 @@ class _Checkpoints:
                                                  enable_async_checkpointing=False),
         )
 
+    @staticmethod
+    def _named_leaves(tree) -> dict:
+        leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+        named = {}
+        for path, leaf in leaves:
+            if math.prod(leaf.shape) > 0:
+                name = re.sub(r"[^A-Za-z0-9_]+", ".", jax.tree_util.keystr(path)).strip(".")
+                named[name] = leaf
+        return named
+
     def latest(self) -> int | None:
         return self.manager.latest_step()
 
     def save(self, step: int, state: loop.TrainState) -> None:
-        self.manager.save(step, args=self._ocp.args.StandardSave({"state": state}), force=True)
+        self.manager.save(step, args=self._ocp.args.StandardSave(self._named_leaves(state)),
+                          force=True)
         self.manager.wait_until_finished()
 
     def restore(self, step: int, abstract_state) -> loop.TrainState:
         restored = self.manager.restore(
-            step, args=self._ocp.args.StandardRestore({"state": abstract_state}))
-        return restored["state"]
+            step, args=self._ocp.args.StandardRestore(self._named_leaves(abstract_state)))
+        leaves, treedef = jax.tree_util.tree_flatten_with_path(abstract_state)
+        out = []
+        for path, leaf in leaves:
+            name = re.sub(r"[^A-Za-z0-9_]+", ".", jax.tree_util.keystr(path)).strip(".")
+            out.append(restored[name] if name in restored else jnp.zeros(leaf.shape, leaf.dtype))
+        return jax.tree_util.tree_unflatten(treedef, out)
 
     def close(self) -> None:
         self.manager.close()
@@ -253,12 +275,14 @@ class _Progress:
 def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> RunResult:
     """Train (or resume) the run `cfg` describes; returns the final state and metrics rows.
 
-    `given` lists the keys set explicitly (for resume, which refuses changes to shape keys);
-    from Python it defaults to every key.
+    `given` lists the keys set explicitly (resume refuses changes to most keys); by default,
+    the keys whose value differs from the Config default.
     """
     wall_start = time.time()
+    if given is None:
+        given = {f.name for f in dataclasses.fields(Config) if getattr(cfg, f.name) != f.default}
     if cfg.resume:
-        cfg = _resume_config(cfg, set(dataclasses.asdict(cfg)) if given is None else given)
+        cfg = _resume_config(cfg, given)
     cfg = check_config(cfg)
     run_dir = cfg.run_dir or _default_run_dir(cfg)
     if not cfg.resume and os.path.exists(run_dir):
@@ -290,14 +314,17 @@ def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> Ru
         state = jax.jit(init_fn)(keys)
         step, rows = 0, []
 
+    # Compiled ahead of time, once each: a later call with other shapes fails instead of
+    # silently recompiling.
     compile_start = time.time()
     t = jnp.asarray(step, jnp.int32)
-    chunk = chunk_fn.lower(state, t).compile()
+    lowered_chunk = chunk_fn.lower(state, t)
+    chunk = lowered_chunk.compile()
     evaluate = eval_fn.lower(state, t).compile()
     compile_s = time.time() - compile_start
 
     num_levels = state.learner.spec.num_levels
-    summary_names = jax.eval_shape(chunk_fn, state, t)[2].keys()
+    summary_names = lowered_chunk.out_info[2].keys()
     columns = _columns(summary_names, state.learner.temperature.params.shape[1], num_levels)
     metrics_path = os.path.join(run_dir, METRICS_FILE)
     tmp_path = metrics_path + ".tmp"

@@ -1,0 +1,90 @@
+"""The compiled loop: vmapped seeds, the random phase, update and curiosity cadences."""
+
+import functools
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from catsac_jax import envs, loop
+from catsac_jax.config import resolve
+from tests.conftest import tiny_config
+
+
+def _setup(**overrides):
+    base = dict(env="fast", buffer_size=1000, episode_length=50, learning_starts=100,
+                eval_every=100, curiosity_update_every=30, curiosity_batches=3, eval_episodes=2)
+    base.update(overrides)
+    cfg = resolve(tiny_config(**base))
+    env = envs.make(cfg.env, cfg.backend)
+    spec = loop.LoopSpec.from_config(cfg)
+    init = jax.jit(jax.vmap(lambda k: loop.init(cfg, env, k)))
+    chunk = jax.jit(functools.partial(loop.train_chunk, spec, env))
+    return cfg, init, chunk
+
+
+@pytest.fixture(scope="module")
+def seed_runs():
+    """Seeds 0..2 as one 3-seed program, and seed 1 alone; two chunks each."""
+    cfg, init, chunk = _setup(algo="catsac")
+    out = {}
+    for first, count in ((0, 3), (1, 1)):
+        keys = loop.seed_keys(first, count)
+        states = [init(keys)]
+        t = jnp.int32(0)
+        for _ in range(2):
+            state, t, _ = chunk(states[-1], t)
+            states.append(state)
+        out[count] = (keys, states)
+    return out
+
+
+def _seed(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def test_seed_i_of_a_vmapped_run_is_the_single_run(seed_runs):
+    keys3, states3 = seed_runs[3]
+    keys1, states1 = seed_runs[1]
+    np.testing.assert_array_equal(keys3[1], keys1[0])
+    # Initial state (params, optimizer states, env state, keys): bitwise.
+    chex.assert_trees_all_equal(_seed(states3[0], 1), _seed(states1[0], 0))
+    # The first chunk is all random phase (t < learning_starts): the data is bitwise equal.
+    chex.assert_trees_all_equal(_seed(states3[1].buffer, 1), _seed(states1[1].buffer, 0))
+    # After learning begins XLA may change last bits with the batch size: float tolerance.
+    chex.assert_trees_all_close(_seed(states3[2].learner.actor.params, 1),
+                                _seed(states1[2].learner.actor.params, 0), rtol=1e-4, atol=1e-5)
+    assert int(states3[2].learner.updates[1]) == int(states1[2].learner.updates[0]) > 0
+
+
+def test_different_seeds_differ(seed_runs):
+    _, states = seed_runs[3]
+    kernel = states[2].learner.actor.params["params"]["MLP_0"]["Dense_0"]["kernel"]
+    assert not np.array_equal(kernel[0], kernel[1])
+    assert not np.array_equal(states[1].buffer.data.action[0], states[1].buffer.data.action[1])
+
+
+def test_random_phase_actions_are_uniform_and_no_update_runs(seed_runs):
+    _, states = seed_runs[3]
+    first = states[1]
+    assert int(first.learner.updates[0]) == 1  # only the last step reached learning_starts
+    actions = np.asarray(first.buffer.data.action[0, :100])
+    assert actions.min() >= -1 and actions.max() <= 1 and actions.std() > 0.4
+
+
+@pytest.mark.parametrize("num_envs, updates_per_step", [(1, 1), (4, 2)])
+def test_update_and_curiosity_cadence(num_envs, updates_per_step):
+    cfg, init, chunk = _setup(algo="catsac", num_envs=num_envs, updates_per_step=updates_per_step)
+    state, t, summary = chunk(init(loop.seed_keys(0, 1)), jnp.int32(0))
+    state, t, summary = chunk(state, t)
+    assert int(t) == 200
+    # Loop steps whose end t_next reached learning_starts = 100, each with updates_per_step.
+    t_next = np.arange(1, 200 // num_envs + 1) * num_envs
+    assert int(state.learner.updates[0]) == np.sum(t_next >= 100) * updates_per_step
+    # Curiosity every 30 env steps once the buffer holds a batch (32): at 60, 90, ..., 180.
+    crossings = np.sum((t_next // 30 > (t_next - num_envs) // 30) & (t_next >= 32))
+    assert int(state.learner.curiosity_updates[0]) == crossings
+    assert np.isfinite(summary["critic_loss"]).all() and np.isfinite(summary["curiosity_loss"]).all()
+    assert int(state.buffer.size[0]) == 200

@@ -1,0 +1,143 @@
+"""The trainer end to end: command line, outputs, resume, compile-once."""
+
+import csv
+import dataclasses
+import glob
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from catsac_jax import loop, train
+from catsac_jax.config import Config
+from tests.conftest import tiny_config
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = dict(env="fast", buffer_size=1000, episode_length=50, learning_starts=100,
+            eval_every=100, checkpoint_every=200, curiosity_update_every=50,
+            curiosity_batches=3, eval_episodes=2)
+TINY_ARGS = [f"{k}={v}" for k, v in {**TINY, "hidden_size": 16, "curiosity_hidden_size": 16,
+                                     "curiosity_layers": 2, "curiosity_features": 8,
+                                     "batch_size": 32}.items()]
+
+
+def cli(*args, cwd=None):
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=os.path.join(REPO, ".jax_cache"))
+    return subprocess.run([sys.executable, "-m", "catsac_jax.train", *args], capture_output=True,
+                          text=True, cwd=cwd or REPO, env=env, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def cli_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("cli") / "run"
+    proc = cli(*TINY_ARGS, "algo=catsac", "seeds=2", "seed=3", "total_steps=400",
+               f"run_dir={run_dir}")
+    return proc, run_dir
+
+
+def test_cli_run_writes_every_output(cli_run):
+    proc, run_dir = cli_run
+    assert proc.returncode == 0, proc.stderr
+    assert "done: step 400" in proc.stdout
+    saved = train.load_config(run_dir / "config.yaml")
+    assert (saved.seeds, saved.seed, saved.temperature, saved.curiosity) == (2, 3, "discrete", "xrnd")
+    rows = list(csv.DictReader(open(run_dir / "metrics.csv")))
+    assert [(int(r["step"]), int(r["seed"])) for r in rows] == [
+        (s, seed) for s in (100, 200, 300, 400) for seed in (3, 4)]
+    for column in ("step", "seed", "eval_return", "eval_return_std", "env_steps_per_s",
+                   "critic_loss", "actor_loss", "alpha_mean", "entropy", "curiosity_mean",
+                   "level_0", "alpha_level_1"):
+        assert column in rows[0], column
+    assert all(float(r["env_steps_per_s"]) > 0 for r in rows)
+    assert glob.glob(str(run_dir / "tensorboard" / "events.out.tfevents.*"))
+    assert sorted(os.listdir(run_dir / "checkpoints")) == ["200", "400"]
+    summary = json.load(open(run_dir / "summary.json"))
+    assert summary["step"] == 400 and summary["seeds"] == 2
+
+
+def test_help_lists_every_key():
+    proc = cli("--help")
+    assert proc.returncode == 0
+    for f in dataclasses.fields(Config):
+        assert f"  {f.name}=" in proc.stdout, f.name
+
+
+@pytest.mark.parametrize("args, message", [
+    (["lrr=0.1"], "unknown key 'lrr' (did you mean lr?)"),
+    (["lr=abc"], "lr=abc is not a number"),
+    (["seeds=two"], "seeds=two is not an integer"),
+    (["algo=sac", "rev=true"], "rev=true needs algo=catsac"),
+    (["env=antt"], "env=antt is not a Brax environment"),
+    (["backend=bullet"], "backend=bullet is not one of"),
+    (["total_steps=150"], "total_steps=150 must be a multiple of eval_every=1000"),
+    (["batch_size=512", "learning_starts=100"], "learning_starts=100 must be >= batch_size=512"),
+    (["justaword"], "expected key=value"),
+])
+def test_bad_input_is_one_line_exit_2(args, message, tmp_path):
+    proc = cli(*args, f"run_dir={tmp_path / 'run'}")
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], proc.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_existing_run_dir_is_never_overwritten(cli_run):
+    proc, run_dir = cli_run
+    before = (run_dir / "metrics.csv").read_text()
+    again = cli(*TINY_ARGS, f"run_dir={run_dir}")
+    assert again.returncode == 2 and "already exists" in again.stderr
+    assert (run_dir / "metrics.csv").read_text() == before
+
+
+def test_resume_refuses_shape_changes(cli_run):
+    _, run_dir = cli_run
+    proc = cli(f"resume={run_dir}", "hidden_size=32")
+    assert proc.returncode == 2 and "hidden_size=32 differs" in proc.stderr
+
+
+def _comparable(rows):
+    return [{k: v for k, v in r.items() if k not in train.TIMING_COLUMNS} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def resumed_pair(tmp_path_factory):
+    """An uninterrupted 500-step run, and the same run stopped at 300 and resumed."""
+    base = tmp_path_factory.mktemp("resume")
+    cfg = tiny_config(algo="catsac", seeds=2, total_steps=500, **TINY)
+    traces = {"chunk": 0, "evaluate": 0}
+    real_chunk, real_eval = loop.train_chunk, loop.evaluate
+
+    def counting(name, fn):
+        def wrapped(*args):
+            traces[name] += 1
+            return fn(*args)
+        return wrapped
+
+    loop.train_chunk, loop.evaluate = counting("chunk", real_chunk), counting("evaluate", real_eval)
+    try:
+        full = train.run(dataclasses.replace(cfg, run_dir=str(base / "full")), progress=False)
+    finally:
+        loop.train_chunk, loop.evaluate = real_chunk, real_eval
+    part = train.run(dataclasses.replace(cfg, total_steps=300, run_dir=str(base / "part")),
+                     progress=False)
+    # A kill after the last checkpoint leaves rows past it; resume must replace them.
+    with open(base / "part" / "metrics.csv", "a") as fh:
+        fh.write("350,0,999,0,0\n")
+    resumed = train.run(Config(resume=str(base / "part"), total_steps=500), progress=False)
+    return full, part, resumed, traces
+
+
+def test_stop_and_resume_equals_uninterrupted(resumed_pair):
+    full, part, resumed, _ = resumed_pair
+    assert part.step == 300 and resumed.step == 500
+    on_disk = lambda r: _comparable(list(csv.DictReader(open(os.path.join(r.run_dir, "metrics.csv")))))  # noqa: E731
+    assert on_disk(resumed) == on_disk(full)  # bitwise: the CSV holds float reprs
+    assert len(on_disk(full)) == 10
+
+
+def test_chunk_and_evaluation_compile_once(resumed_pair):
+    full, _, _, traces = resumed_pair
+    assert full.step == 500  # five chunks, five evaluations
+    assert traces == {"chunk": 1, "evaluate": 1}
