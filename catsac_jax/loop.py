@@ -91,6 +91,17 @@ def _curiosity(spec: LoopSpec, ts: TrainState, key: jax.Array):
     return learner.curiosity_update(ts.learner, batches)
 
 
+def _learning(spec: LoopSpec, t_next: jnp.ndarray) -> jnp.ndarray:
+    """Whether the loop step ending at env step t_next runs SAC updates."""
+    return t_next >= spec.learning_starts
+
+
+def _curiosity_due(spec: LoopSpec, t: jnp.ndarray, t_next: jnp.ndarray) -> jnp.ndarray:
+    """Whether a multiple of curiosity_update_every falls in (t, t_next] with a batch stored."""
+    every = spec.curiosity_update_every
+    return (t_next // every > t // every) & (t_next >= spec.batch_size)
+
+
 def _seed_step(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
     """One loop step of one seed at global env step t (unbatched): act, store, learn."""
     key, k_act, k_env, k_update, k_curiosity = jax.random.split(ts.key, 5)
@@ -107,7 +118,7 @@ def _seed_step(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
 
     update_zeros = _zeros_like_output(_updates, spec, ts, k_update)
     learner_state, update_metrics = jax.lax.cond(
-        t_next >= spec.learning_starts,
+        _learning(spec, t_next),
         lambda: _updates(spec, ts, k_update),
         lambda: (ts.learner, update_zeros),
     )
@@ -115,11 +126,9 @@ def _seed_step(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
 
     curiosity_metrics = {}
     if ts.learner.spec.curiosity is not None:
-        due = (t_next // spec.curiosity_update_every > t // spec.curiosity_update_every) & (
-            t_next >= spec.batch_size)
         curiosity_zeros = _zeros_like_output(_curiosity, spec, ts, k_curiosity)
         learner_state, curiosity_metrics = jax.lax.cond(
-            due, lambda: _curiosity(spec, ts, k_curiosity),
+            _curiosity_due(spec, t, t_next), lambda: _curiosity(spec, ts, k_curiosity),
             lambda: (ts.learner, curiosity_zeros))
         ts = ts.replace(learner=learner_state)
     outputs = dict(update=update_metrics, curiosity=curiosity_metrics, done=done,
@@ -147,9 +156,8 @@ def train_chunk(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
         ts, t = carry
         ts, out = seed_step(ts, t)
         t_next = t + spec.num_envs
-        out["learned"] = t_next >= spec.learning_starts
-        out["curiosity_due"] = (t_next // spec.curiosity_update_every
-                                > t // spec.curiosity_update_every) & (t_next >= spec.batch_size)
+        out["learned"] = _learning(spec, t_next)
+        out["curiosity_due"] = _curiosity_due(spec, t, t_next)
         return (ts, t_next), out
 
     (ts, t_end), out = jax.lax.scan(body, (ts, t), None, length=spec.chunk_steps)
