@@ -60,6 +60,11 @@ def init(example: Transition, capacity: int) -> ReplayBuffer:
     return ReplayBuffer(data=data, ptr=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32))
 
 
+def write_indices(buffer: ReplayBuffer, n: int) -> jnp.ndarray:
+    """The slots the next `add` of n transitions writes: (ptr + arange(n)) % capacity."""
+    return (buffer.ptr + jnp.arange(n, dtype=jnp.int32)) % buffer.capacity
+
+
 def add(buffer: ReplayBuffer, batch: Transition) -> ReplayBuffer:
     """Write the N transitions of `batch` (leading axis N <= capacity) in FIFO order."""
     n = batch.reward.shape[0]
@@ -69,7 +74,7 @@ def add(buffer: ReplayBuffer, batch: Transition) -> ReplayBuffer:
     chex.assert_trees_all_equal_shapes(
         jax.tree.map(lambda x: x[0], batch), jax.tree.map(lambda x: x[0], buffer.data)
     )
-    idx = (buffer.ptr + jnp.arange(n, dtype=jnp.int32)) % buffer.capacity
+    idx = write_indices(buffer, n)
     data = jax.tree.map(lambda store, x: store.at[idx].set(x), buffer.data, batch)
     return ReplayBuffer(
         data=data,

@@ -15,6 +15,11 @@ ALGOS = ("sac", "catsac")
 TEMPERATURES = ("global", "discrete", "real")
 CURIOSITIES = ("none", "rnd", "xrnd", "icm")
 BONUSES = ("none", "rnd", "icm")
+CURIOSITY_CACHES = ("batch", "buffer")
+# `curiosity_cache=auto` picks `buffer` while the filled part of the buffer stays below this
+# many transitions: refreshing every stored state at a curiosity update then costs less than
+# scoring each update's batch (experiments/results/bench.md).
+CACHE_AUTO_MAX_FILL = 250_000
 AUTO = "auto"
 
 
@@ -69,6 +74,9 @@ class Config:
     curiosity_batches: int = _doc(100, "minibatch updates of the curiosity model per refresh")
     curiosity_update_every: int = _doc(1000, "env steps between curiosity updates (episode end)")
     bonus_scale: float = _doc(0.1, "eta: weight of the normalised intrinsic bonus (choice)")
+    curiosity_cache: str = _doc(
+        AUTO, "auto, batch (score each update batch) or buffer (store c per slot, refreshed at "
+        "curiosity updates); same results, different cost")
     # Evaluation, outputs and resuming.
     eval_every: int = _doc(1000, "env steps between evaluations")
     eval_episodes: int = _doc(10, "deterministic-policy episodes per evaluation")
@@ -96,6 +104,7 @@ def resolve(cfg: Config) -> Config:
     _choice("temperature", cfg.temperature, TEMPERATURES + (AUTO,))
     _choice("curiosity", cfg.curiosity, CURIOSITIES + (AUTO,))
     _choice("bonus", cfg.bonus, BONUSES)
+    _choice("curiosity_cache", cfg.curiosity_cache, CURIOSITY_CACHES + (AUTO,))
     if cfg.algo == "sac":
         if cfg.temperature not in (AUTO, "global"):
             raise ConfigError(
@@ -117,7 +126,11 @@ def resolve(cfg: Config) -> Config:
             raise ConfigError("curiosity=none with algo=catsac leaves no curiosity levels: use algo=sac")
         temperature = "discrete" if cfg.temperature == AUTO else cfg.temperature
         curiosity = "xrnd" if cfg.curiosity == AUTO else cfg.curiosity
-    resolved = dataclasses.replace(cfg, temperature=temperature, curiosity=curiosity)
+    cache = cfg.curiosity_cache
+    if cache == AUTO:
+        cache = "buffer" if min(cfg.buffer_size, cfg.total_steps) <= CACHE_AUTO_MAX_FILL else "batch"
+    resolved = dataclasses.replace(cfg, temperature=temperature, curiosity=curiosity,
+                                   curiosity_cache=cache)
     _check_ranges(resolved)
     return resolved
 

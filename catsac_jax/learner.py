@@ -175,14 +175,19 @@ def levels(state: LearnerState, batch: Transition) -> jnp.ndarray:
     return temperature.level_index(normalised_curiosity(state, c_s), state.spec.num_levels)
 
 
-def update(state: LearnerState, batch: Transition) -> tuple[LearnerState, dict]:
-    """One SAC / CAT-SAC gradient step on a batch [B]; returns (new state, metrics)."""
+def update(state: LearnerState, batch: Transition,
+           curiosity: tuple[jnp.ndarray, jnp.ndarray] | None = None) -> tuple[LearnerState, dict]:
+    """One SAC / CAT-SAC gradient step on a batch [B]; returns (new state, metrics).
+
+    `curiosity` optionally gives the raw (c(s), c(s')) [B] of the batch under the current
+    curiosity model (e.g. cached when the states were stored); by default it is computed.
+    """
     spec, hp = state.spec, state.hp
     nets = networks(spec)
     key, k_next, k_actor = jax.random.split(state.key, 3)
     table = state.temperature.params
 
-    c_s, c_next = curiosity_of(state, batch)
+    c_s, c_next = curiosity_of(state, batch) if curiosity is None else curiosity
     z_s = normalised_curiosity(state, c_s)
     z_next = normalised_curiosity(state, c_next)
     reward = batch.reward
@@ -248,9 +253,9 @@ def update(state: LearnerState, batch: Transition) -> tuple[LearnerState, dict]:
     return new_state, metrics
 
 
-def curiosity_update(state: LearnerState, batches: Transition) -> tuple[LearnerState, dict]:
-    """Train the curiosity model on minibatches [n, B] (Alg. 1 lines 10-11), then refresh
-    mu, sigma from the curiosity of all their states under the updated model (line 12)."""
+def train_curiosity(state: LearnerState, batches: Transition) -> tuple[LearnerState, dict]:
+    """Train the curiosity model on minibatches [n, B] (Alg. 1 lines 10-11); the statistics
+    are left as they were (see `refresh_statistics`)."""
     spec, hp = state.spec, state.hp
     if spec.curiosity is None:
         raise ValueError("this learner has no curiosity model (algo=sac without bonus)")
@@ -268,17 +273,28 @@ def curiosity_update(state: LearnerState, batches: Transition) -> tuple[LearnerS
 
     init_carry = (state.curiosity.params, state.curiosity.opt_state, k_loop)
     (params, opt_state, _), infos = jax.lax.scan(one_batch, init_carry, batches)
-    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), batches)
-    c_s, _ = model.score(params, fixed, flat, spec.curiosity)
-    stats = cur.compute_stats(c_s)
-    metrics = {name: jnp.mean(v) for name, v in infos.items()}
-    metrics.update(curiosity_mu=stats.mu, curiosity_sigma=stats.sigma)
     new_state = state.replace(
-        curiosity=CuriosityState(params, fixed, opt_state, stats),
+        curiosity=state.curiosity.replace(params=params, opt_state=opt_state),
         key=key,
         curiosity_updates=state.curiosity_updates + 1,
     )
-    return new_state, metrics
+    return new_state, {name: jnp.mean(v) for name, v in infos.items()}
+
+
+def refresh_statistics(state: LearnerState, c: jnp.ndarray) -> tuple[LearnerState, dict]:
+    """Set mu, sigma from the curiosity values c [...] of the last update's states (line 12)."""
+    stats = cur.compute_stats(c.reshape(-1))
+    new_state = state.replace(curiosity=state.curiosity.replace(stats=stats))
+    return new_state, {"curiosity_mu": stats.mu, "curiosity_sigma": stats.sigma}
+
+
+def curiosity_update(state: LearnerState, batches: Transition) -> tuple[LearnerState, dict]:
+    """Train the curiosity model on minibatches [n, B] (Alg. 1 lines 10-11), then refresh
+    mu, sigma from the curiosity of all their states under the updated model (line 12)."""
+    state, metrics = train_curiosity(state, batches)
+    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), batches)
+    state, stats_metrics = refresh_statistics(state, curiosity_of(state, flat)[0])
+    return state, {**metrics, **stats_metrics}
 
 
 def policy_action(state: LearnerState, obs: jnp.ndarray, key: jax.Array | None = None):

@@ -33,12 +33,29 @@ class LoopSpec:
     episode_length: int
     chunk_steps: int  # loop steps per chunk = eval_every / num_envs
     eval_episodes: int
+    cache_curiosity: bool  # keep c(s), c(s') of every stored transition (curiosity_cache=buffer)
 
     @classmethod
     def from_config(cls, cfg: Config) -> LoopSpec:
         return cls(cfg.num_envs, cfg.updates_per_step, cfg.learning_starts, cfg.batch_size,
                    cfg.curiosity_batches, cfg.curiosity_update_every, cfg.episode_length,
-                   cfg.eval_every // cfg.num_envs, cfg.eval_episodes)
+                   cfg.eval_every // cfg.num_envs, cfg.eval_episodes,
+                   cfg.curiosity != "none" and cfg.curiosity_cache == "buffer")
+
+
+REFRESH_BLOCK = 4096  # stored states scored per block when the curiosity cache is refreshed
+
+
+@struct.dataclass
+class CuriosityCache:
+    """Raw curiosity of every stored transition under the current curiosity model.
+
+    Exact, not approximate: the model changes only at curiosity updates, after which every
+    filled slot is rescored; transitions stored in between are scored when stored.
+    """
+
+    c_obs: jnp.ndarray  # float32 [capacity]: c(s)
+    c_next: jnp.ndarray  # float32 [capacity]: c(s')
 
 
 @struct.dataclass
@@ -50,6 +67,7 @@ class TrainState:
     env: envs.EnvState
     key: jax.Array  # raw uint32 [2]
     eval_key: jax.Array  # fixed per seed; folded with the step at each evaluation
+    cache: CuriosityCache | None = None  # with curiosity_cache=buffer
 
 
 def seed_keys(seed: int, seeds: int) -> jax.Array:
@@ -60,6 +78,10 @@ def seed_keys(seed: int, seeds: int) -> jax.Array:
 def init(cfg: Config, env, key: jax.Array) -> TrainState:
     """One seed's fresh state (vmap it over `seed_keys`)."""
     k_learner, k_env, k_loop, k_eval = jax.random.split(key, 4)
+    cache = None
+    if LoopSpec.from_config(cfg).cache_curiosity:
+        cache = CuriosityCache(jnp.zeros((cfg.buffer_size,), jnp.float32),
+                               jnp.zeros((cfg.buffer_size,), jnp.float32))
     return TrainState(
         learner=learner.init(cfg, env.observation_size, env.action_size, k_learner),
         buffer=buffer.init(buffer.example_transition(env.observation_size, env.action_size),
@@ -67,6 +89,7 @@ def init(cfg: Config, env, key: jax.Array) -> TrainState:
         env=envs.reset(env, k_env, cfg.num_envs),
         key=k_loop,
         eval_key=k_eval,
+        cache=cache,
     )
 
 
@@ -79,16 +102,41 @@ def _zeros_like_output(fn, *args):
 def _updates(spec: LoopSpec, ts: TrainState, key: jax.Array):
     """`updates_per_step` SAC updates on fresh minibatches; metrics averaged over them."""
     def one(state, k):
-        return learner.update(state, buffer.sample(ts.buffer, k, spec.batch_size))
+        idx = buffer.sample_indices(ts.buffer, k, (spec.batch_size,))
+        batch = jax.tree.map(lambda store: store[idx], ts.buffer.data)
+        cached = None if ts.cache is None else (ts.cache.c_obs[idx], ts.cache.c_next[idx])
+        return learner.update(state, batch, cached)
 
     state, metrics = jax.lax.scan(one, ts.learner, jax.random.split(key, spec.updates_per_step))
     return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
 
 
+def refresh_cache(learner_state: learner.LearnerState, buf: ReplayBuffer,
+                  cache: CuriosityCache) -> CuriosityCache:
+    """Rescore the filled slots [0, size) in blocks (only as many blocks as are filled)."""
+    block = min(REFRESH_BLOCK, buf.capacity)
+
+    def one_block(i, cache):
+        start = jnp.minimum(i * block, buf.capacity - block)  # the last block may overlap
+        rows = jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, start, block), buf.data)
+        c_obs, c_next = learner.curiosity_of(learner_state, rows)
+        return CuriosityCache(jax.lax.dynamic_update_slice_in_dim(cache.c_obs, c_obs, start, 0),
+                              jax.lax.dynamic_update_slice_in_dim(cache.c_next, c_next, start, 0))
+
+    return jax.lax.fori_loop(0, (buf.size + block - 1) // block, one_block, cache)
+
+
 def _curiosity(spec: LoopSpec, ts: TrainState, key: jax.Array):
     idx = buffer.sample_indices(ts.buffer, key, (spec.curiosity_batches, spec.batch_size))
     batches = jax.tree.map(lambda store: store[idx], ts.buffer.data)
-    return learner.curiosity_update(ts.learner, batches)
+    if ts.cache is None:
+        learner_state, metrics = learner.curiosity_update(ts.learner, batches)
+        return (learner_state, None), metrics
+    # With the cache, the statistics' states are scored by the refresh anyway: gather them.
+    learner_state, metrics = learner.train_curiosity(ts.learner, batches)
+    cache = refresh_cache(learner_state, ts.buffer, ts.cache)
+    learner_state, stats_metrics = learner.refresh_statistics(learner_state, cache.c_obs[idx])
+    return (learner_state, cache), {**metrics, **stats_metrics}
 
 
 def _learning(spec: LoopSpec, t_next: jnp.ndarray) -> jnp.ndarray:
@@ -113,7 +161,12 @@ def _seed_step(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
     )
     env_state, transition, done, episode_return = envs.step(env, ts.env, action, k_env,
                                                             spec.episode_length)
-    ts = ts.replace(buffer=buffer.add(ts.buffer, transition), env=env_state, key=key)
+    cache = ts.cache
+    if cache is not None:  # score the new transitions with the current curiosity model
+        idx = buffer.write_indices(ts.buffer, spec.num_envs)
+        c_obs, c_next = learner.curiosity_of(ts.learner, transition)
+        cache = CuriosityCache(cache.c_obs.at[idx].set(c_obs), cache.c_next.at[idx].set(c_next))
+    ts = ts.replace(buffer=buffer.add(ts.buffer, transition), env=env_state, key=key, cache=cache)
     t_next = t + spec.num_envs
 
     update_zeros = _zeros_like_output(_updates, spec, ts, k_update)
@@ -127,10 +180,10 @@ def _seed_step(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
     curiosity_metrics = {}
     if ts.learner.spec.curiosity is not None:
         curiosity_zeros = _zeros_like_output(_curiosity, spec, ts, k_curiosity)
-        learner_state, curiosity_metrics = jax.lax.cond(
+        (learner_state, cache), curiosity_metrics = jax.lax.cond(
             _curiosity_due(spec, t, t_next), lambda: _curiosity(spec, ts, k_curiosity),
-            lambda: (ts.learner, curiosity_zeros))
-        ts = ts.replace(learner=learner_state)
+            lambda: ((ts.learner, ts.cache), curiosity_zeros))
+        ts = ts.replace(learner=learner_state, cache=cache)
     outputs = dict(update=update_metrics, curiosity=curiosity_metrics, done=done,
                    episode_return=episode_return)
     return ts, outputs

@@ -26,16 +26,22 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[1, 4])
     parser.add_argument("--total-steps", type=int, default=8000)
     parser.add_argument("--learning-starts", type=int, default=5000)
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="more config keys, as on the training command line")
     args = parser.parse_args()
+    extra, given = train.parse_args(args.set)
+    extra = {k: getattr(extra, k) for k in given}
     train._enable_compilation_cache()
+    print(f"extra keys: {' '.join(args.set) or '(none)'}")
     print("| env | algo | seeds | env-steps/s per seed | aggregate | compile s |")
     print("|---|---|---|---|---|---|")
     for algo in args.algos:
         for seeds in args.seeds:
             with tempfile.TemporaryDirectory() as tmp:
                 cfg = dataclasses.replace(
-                    Config(env=args.env, algo=algo, seeds=seeds, total_steps=args.total_steps,
-                           learning_starts=args.learning_starts),
+                    Config(**{**extra, "env": args.env, "algo": algo, "seeds": seeds,
+                              "total_steps": args.total_steps,
+                              "learning_starts": args.learning_starts}),
                     run_dir=f"{tmp}/run", checkpoint_every=args.total_steps)
                 result = train.run(cfg, progress=False)
             steady = [float(r["env_steps_per_s"]) for r in result.rows

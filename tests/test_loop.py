@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from catsac_jax import envs, loop
+from catsac_jax import envs, learner, loop
 from catsac_jax.config import resolve
 from tests.conftest import tiny_config
 
@@ -88,3 +88,27 @@ def test_update_and_curiosity_cadence(num_envs, updates_per_step):
     assert int(state.learner.curiosity_updates[0]) == crossings
     assert np.isfinite(summary["critic_loss"]).all() and np.isfinite(summary["curiosity_loss"]).all()
     assert int(state.buffer.size[0]) == 200
+
+
+@pytest.mark.parametrize("curiosity", ["xrnd", "icm"])
+def test_curiosity_cache_equals_scoring_the_stored_states(curiosity):
+    """With curiosity_cache=buffer the stored c(s), c(s') are what the current model gives."""
+    cfg, init, chunk = _setup(algo="catsac", curiosity=curiosity, curiosity_cache="buffer",
+                              buffer_size=150)  # wraps around within the two chunks
+    state, t, _ = chunk(init(loop.seed_keys(0, 1)), jnp.int32(0))
+    state, t, summary = chunk(state, t)
+    assert int(state.learner.curiosity_updates[0]) > 0 and int(state.buffer.size[0]) == 150
+    seed0 = jax.tree.map(lambda x: x[0], state)
+    c_obs, c_next = jax.jit(learner.curiosity_of)(seed0.learner, seed0.buffer.data)
+    np.testing.assert_allclose(seed0.cache.c_obs, c_obs, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(seed0.cache.c_next, c_next, rtol=1e-5, atol=1e-6)
+
+
+def test_curiosity_cache_modes_train_alike():
+    runs = {}
+    for mode in ("batch", "buffer"):
+        cfg, init, chunk = _setup(algo="catsac", curiosity_cache=mode)
+        state, t, _ = chunk(init(loop.seed_keys(0, 1)), jnp.int32(0))
+        runs[mode] = chunk(state, t)
+    assert runs["buffer"][0].cache is not None and runs["batch"][0].cache is None
+    chex.assert_trees_all_close(runs["batch"][2], runs["buffer"][2], rtol=1e-3, atol=1e-4)

@@ -1,0 +1,286 @@
+"""Side-by-side speed benchmark: Brax's SAC trainer vs our `algo=sac` and `algo=catsac`.
+
+Every trainer run is its own subprocess (so compile time and peak RSS are its own), and the
+runs alternate A B C A B C ... so that the machine's drift hits all alike. All runs: env=ant
+backend=mjx, 1 env, one gradient update per env step, batch 256, 2x256 MLPs, lr 3e-4, buffer
+1e6, the same learning_starts and an evaluation (10 episodes) every 1000 env steps.
+
+Steady-state env-steps/s is the median over the 1000-step training epochs (chunks) that lie
+entirely past learning_starts; it excludes compilation and evaluation on both sides (Brax
+reports it as `training/sps`). Compile time: ours is the ahead-of-time compilation of the
+chunk and evaluation programs; Brax's is the excess of its first epoch over a steady one.
+
+    python experiments/bench.py                      # everything, writes experiments/results/bench.md
+    python experiments/bench.py --sections trainers flops --repeats 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+OUT = os.path.join(REPO, "experiments", "results", "bench.md")
+
+
+# ---------------------------------------------------------------- workers (one run each)
+
+def _peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def worker_brax(args) -> dict:
+    import jax
+    import jax._src.api as jax_api
+
+    if not hasattr(jax, "device_put_replicated"):  # removed from jax; brax 0.14 still calls it
+        jax.device_put_replicated = jax_api.device_put_replicated
+    import functools
+
+    from brax.training.agents.sac import networks as sac_networks
+    from brax.training.agents.sac import train as sac
+
+    from catsac_jax import envs
+
+    env = envs.make("ant", "mjx")
+    epochs = args.learning_chunks
+    sps, walltime = [], []
+
+    def progress(step, metrics):
+        if "training/sps" in metrics:
+            sps.append(float(metrics["training/sps"]))
+            walltime.append(float(metrics["training/walltime"]))
+
+    start = time.time()
+    sac.train(
+        environment=env, num_timesteps=args.learning_starts + 1000 * epochs, episode_length=1000,
+        num_envs=1, num_eval_envs=10, learning_rate=3e-4, discounting=0.99, batch_size=256,
+        num_evals=epochs + 1, min_replay_size=args.learning_starts, max_replay_size=1_000_000,
+        grad_updates_per_step=1, deterministic_eval=True, seed=0,
+        network_factory=functools.partial(sac_networks.make_sac_networks,
+                                          hidden_layer_sizes=(256, 256)),
+        progress_fn=progress,
+    )
+    steady = statistics.median(sps[1:]) if len(sps) > 1 else sps[0]
+    first_epoch_s = 1000.0 / sps[0]
+    return {"sps": steady, "compile_s": max(first_epoch_s - 1000.0 / steady, 0.0),
+            "peak_rss_mib": _peak_rss_mib(), "wall_s": time.time() - start, "epochs_sps": sps}
+
+
+def worker_ours(args) -> dict:
+    from catsac_jax import train
+    from catsac_jax.config import Config
+
+    extra, given = train.parse_args(args.set)
+    overrides = {k: getattr(extra, k) for k in given}
+    total = args.learning_starts + 1000 * args.learning_chunks
+    start = time.time()
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = Config(**{**overrides, "env": "ant", "backend": "mjx", "algo": args.algo,
+                        "seeds": args.seeds, "total_steps": total,
+                        "learning_starts": args.learning_starts, "eval_every": 1000,
+                        "checkpoint_every": total, "run_dir": os.path.join(tmp, "run")})
+        result = train.run(cfg, progress=False)
+    seed0 = [r for r in result.rows if int(r["seed"]) == cfg.seed]
+    steady = [float(r["env_steps_per_s"]) for r in seed0
+              if int(r["step"]) - 1000 >= args.learning_starts]
+    return {"sps": statistics.median(steady), "compile_s": result.compile_s,
+            "peak_rss_mib": _peak_rss_mib(), "wall_s": time.time() - start,
+            "epochs_sps": [float(r["env_steps_per_s"]) for r in seed0]}
+
+
+def worker_flops(args) -> dict:
+    """FLOPs of one update (XLA's cost analysis) and this CPU's matmul GFLOP/s."""
+    import jax
+    import jax.numpy as jnp
+
+    from catsac_jax import learner
+    from catsac_jax.buffer import Transition
+    from catsac_jax.config import Config
+
+    obs_dim, act_dim, batch = 27, 8, 256
+
+    def transitions(key, shape):
+        k = jax.random.split(key, 4)
+        return Transition(jax.random.normal(k[0], shape + (obs_dim,)),
+                          jnp.tanh(jax.random.normal(k[1], shape + (act_dim,))),
+                          jax.random.normal(k[2], shape), jax.random.normal(k[3], shape + (obs_dim,)),
+                          jnp.zeros(shape, bool), jnp.zeros(shape, bool))
+
+    out = {}
+    for algo in ("sac", "catsac"):
+        for cache in ("batch", "buffer"):
+            if algo == "sac" and cache == "buffer":
+                continue
+            state = learner.init(Config(algo=algo), obs_dim, act_dim, jax.random.PRNGKey(0))
+            b = transitions(jax.random.PRNGKey(1), (batch,))
+            cached = None
+            if algo == "catsac" and cache == "buffer":
+                cached = (jnp.zeros((batch,)), jnp.zeros((batch,)))
+            compiled = jax.jit(learner.update).lower(state, b, cached).compile()
+            analysis = compiled.cost_analysis()
+            analysis = analysis[0] if isinstance(analysis, list) else analysis
+            out[f"{algo}_{cache}_update_gflop"] = float(analysis["flops"]) / 1e9
+        if algo == "catsac":
+            batches = transitions(jax.random.PRNGKey(2), (100, batch))
+            compiled = jax.jit(learner.curiosity_update).lower(state, batches).compile()
+            analysis = compiled.cost_analysis()
+            analysis = analysis[0] if isinstance(analysis, list) else analysis
+            out["catsac_curiosity_update_gflop"] = float(analysis["flops"]) / 1e9
+
+    # Attainable matmul throughput at the update's shapes (rows x in -> out).
+    shapes = [(256, 256, 256), (512, 256, 256), (256, 35, 256), (256, 256, 16)]
+    rates, reps = {}, 200
+    for m, k, n in shapes:
+        a = jax.random.normal(jax.random.PRNGKey(3), (m, k))
+        w = jax.random.normal(jax.random.PRNGKey(4), (k, n)) * 0.01
+
+        @jax.jit
+        def run(a, w):
+            def body(x, _):
+                y = x @ w
+                return x + 1e-3 * y[:, :1], None
+
+            return jax.lax.scan(body, a, None, length=reps)[0]
+
+        jax.block_until_ready(run(a, w))
+        times = []
+        for _ in range(5):
+            t = time.perf_counter()
+            jax.block_until_ready(run(a, w))
+            times.append(time.perf_counter() - t)
+        rates[f"{m}x{k}x{n}"] = 2 * m * k * n * reps / statistics.median(times) / 1e9
+    out["matmul_gflops"] = rates
+    return out
+
+
+WORKERS = {"brax": worker_brax, "sac": worker_ours, "catsac": worker_ours, "flops": worker_flops}
+
+
+# ---------------------------------------------------------------- driver
+
+def _spawn(kind: str, args, **extra) -> dict:
+    cmd = [sys.executable, os.path.abspath(__file__), "--worker", kind,
+           "--learning-starts", str(args.learning_starts),
+           "--learning-chunks", str(args.learning_chunks)]
+    for key, value in extra.items():
+        if key == "set":
+            cmd += ["--set", *value] if value else []
+        else:
+            cmd += [f"--{key}", str(value)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"{kind} worker failed:\n{proc.stderr[-3000:]}")
+    return json.loads(lines[-1][len("RESULT "):])
+
+
+def _median(runs, key):
+    return statistics.median(r[key] for r in runs)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--worker", choices=sorted(WORKERS))
+    parser.add_argument("--algo", default="sac")
+    parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--set", nargs="*", default=[])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--learning-starts", type=int, default=5000)
+    parser.add_argument("--learning-chunks", type=int, default=3)
+    parser.add_argument("--sections", nargs="+", default=["trainers", "seeds", "flops"],
+                        choices=["trainers", "seeds", "flops"])
+    parser.add_argument("--seed-counts", nargs="+", type=int, default=[1, 2, 4, 8])
+    parser.add_argument("--out", default=OUT)
+    args = parser.parse_args()
+
+    if args.worker:
+        args.algo = args.worker if args.worker in ("sac", "catsac") else args.algo
+        print("RESULT " + json.dumps(WORKERS[args.worker](args)), flush=True)
+        return
+
+    lines = ["# Benchmark: Brax SAC vs catsac_jax (`make bench`)", ""]
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True, cwd=REPO).stdout.strip()
+    lines.append(f"Date {datetime.date.today()}, commit {commit}, {platform.machine()}, "
+                 f"{os.cpu_count()} CPUs, no GPU; env=ant backend=mjx, 1 env, 1 update per env "
+                 f"step, batch 256, 2x256 MLPs, learning_starts {args.learning_starts}, "
+                 f"{args.learning_chunks} timed 1000-step epochs per run, medians of "
+                 f"{args.repeats} alternating repeats.")
+    print("\n".join(lines), flush=True)
+    results = {}
+
+    if "trainers" in args.sections:
+        runs = {"brax": [], "sac": [], "catsac": []}
+        for rep in range(args.repeats):
+            for kind in runs:
+                extra = {} if kind == "brax" else {"algo": kind}
+                runs[kind].append(_spawn(kind, args, **extra))
+                print(f"  repeat {rep} {kind}: {runs[kind][-1]['sps']:.1f} env-steps/s", flush=True)
+        brax_sps = _median(runs["brax"], "sps")
+        table = ["", "## Trainers side by side", "",
+                 "| trainer | env-steps/s | ratio to Brax | compile s | peak RSS MiB | runs (env-steps/s) |",
+                 "|---|---|---|---|---|---|"]
+        for kind, rs in runs.items():
+            each = ", ".join(f"{r['sps']:.0f}" for r in rs)
+            table.append(f"| {kind} | {_median(rs, 'sps'):.1f} | {_median(rs, 'sps') / brax_sps:.2f}x "
+                         f"| {_median(rs, 'compile_s'):.1f} | {_median(rs, 'peak_rss_mib'):.0f} | "
+                         f"{each} |")
+        table.append("")
+        table.append(f"CAT-SAC overhead over our SAC: "
+                     f"{_median(runs['sac'], 'sps') / _median(runs['catsac'], 'sps') - 1:+.0%} "
+                     "per env step.")
+        lines += table
+        print("\n".join(table), flush=True)
+        results["trainers"] = runs
+
+    if "seeds" in args.sections:
+        table = ["", "## Vmapped seeds (ours)", "",
+                 "| algo | seeds | env-steps/s per seed | aggregate | aggregate / 1 seed |",
+                 "|---|---|---|---|---|"]
+        for algo in ("sac", "catsac"):
+            base = None
+            for k in args.seed_counts:
+                r = _spawn(algo, args, algo=algo, seeds=k)
+                base = base or r["sps"] * k
+                table.append(f"| {algo} | {k} | {r['sps']:.1f} | {r['sps'] * k:.1f} | "
+                             f"{r['sps'] * k / base:.2f}x |")
+                print(table[-1], flush=True)
+        lines += table
+
+    if "flops" in args.sections:
+        f = _spawn("flops", args)
+        best = max(f["matmul_gflops"].values())
+        table = ["", "## FLOP bound", "",
+                 "| quantity | value |", "|---|---|"]
+        for key, value in f.items():
+            if key != "matmul_gflops":
+                table.append(f"| {key} (XLA cost analysis) | {value:.3f} |")
+        for shape, rate in f["matmul_gflops"].items():
+            table.append(f"| matmul {shape} GFLOP/s | {rate:.0f} |")
+        if "trainers" in results:
+            for kind in ("sac", "catsac"):
+                per_step = f["sac_batch_update_gflop"] if kind == "sac" else (
+                    f["catsac_buffer_update_gflop"] + f["catsac_curiosity_update_gflop"] / 1000)
+                sps = _median(results["trainers"][kind], "sps")
+                table.append(f"| {kind}: GFLOP/s achieved (update FLOPs x env-steps/s) | "
+                             f"{per_step * sps:.0f} ({per_step * sps / best:.0%} of best matmul) |")
+        lines += table
+        print("\n".join(table), flush=True)
+
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    with open(args.out, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
