@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 ARGS ?=
 
-.PHONY: install test train lint bench clean
+.PHONY: install test train lint bench bench-update clean
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -24,6 +24,9 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check catsac_jax tests experiments
 
 bench: $(STAMP)
+	$(PY) experiments/bench.py $(ARGS)
+
+bench-update: $(STAMP)
 	$(PY) experiments/bench_update.py $(ARGS)
 
 clean:

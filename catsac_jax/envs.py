@@ -58,10 +58,14 @@ def _obs(state: brax_envs.State) -> jnp.ndarray:
     return state.obs.astype(jnp.float32)
 
 
+def _reset_brax(env: brax_envs.Env, keys: jax.Array) -> brax_envs.State:
+    brax_state = _strong(jax.vmap(env.reset)(keys))
+    return brax_state.replace(obs=_obs(brax_state))
+
+
 def reset(env: brax_envs.Env, key: jax.Array, num_envs: int) -> EnvState:
-    brax_state = _strong(jax.vmap(env.reset)(jax.random.split(key, num_envs)))
-    brax_state = brax_state.replace(obs=_obs(brax_state))
-    return EnvState(brax=brax_state, steps=jnp.zeros((num_envs,), jnp.int32),
+    return EnvState(brax=_reset_brax(env, jax.random.split(key, num_envs)),
+                    steps=jnp.zeros((num_envs,), jnp.int32),
                     episode_return=jnp.zeros((num_envs,), jnp.float32))
 
 
@@ -73,15 +77,16 @@ def _select(mask: jnp.ndarray, on_true, on_false):
     return jax.tree.map(pick, on_true, on_false)
 
 
-def step(env: brax_envs.Env, state: EnvState, action: jnp.ndarray, key: jax.Array,
+def step(env: brax_envs.Env, state: EnvState, action: jnp.ndarray, reset_keys: jax.Array,
          episode_length: int) -> tuple[EnvState, Transition, jnp.ndarray, jnp.ndarray]:
     """Step N envs with action [N, act_dim].
 
     Returns (next state, transitions [N], done [N], return of the episode that just ended [N]).
     An episode ends by termination (the env's `done`) or by truncation at `episode_length`
-    steps; finished environments restart from a fresh reset drawn with `key`.
+    steps; finished environment j restarts from a fresh reset drawn with `reset_keys[j]`.
+    The resets are computed only on steps where some episode ended (call this outside any
+    vmap, over all environments at once, so that the branch stays a real `lax.cond`).
     """
-    n = action.shape[0]
     stepped = _strong(jax.vmap(env.step)(state.brax, action))
     stepped = stepped.replace(obs=_obs(stepped))
     steps = state.steps + 1
@@ -94,9 +99,11 @@ def step(env: brax_envs.Env, state: EnvState, action: jnp.ndarray, key: jax.Arra
     )
     episode_return = state.episode_return + transition.reward
     done = terminated | truncated
-    fresh = reset(env, key, n)
+    brax_next = jax.lax.cond(jnp.any(done),
+                             lambda: _select(done, _reset_brax(env, reset_keys), stepped),
+                             lambda: stepped)
     next_state = EnvState(
-        brax=_select(done, fresh.brax, stepped),
+        brax=brax_next,
         steps=jnp.where(done, 0, steps),
         episode_return=jnp.where(done, 0.0, episode_return),
     )

@@ -150,8 +150,8 @@ def _curiosity_due(spec: LoopSpec, t: jnp.ndarray, t_next: jnp.ndarray) -> jnp.n
     return (t_next // every > t // every) & (t_next >= spec.batch_size)
 
 
-def _seed_step(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
-    """One loop step of one seed at global env step t (unbatched): act, store, learn."""
+def _act(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
+    """One seed's actions [N, act_dim] at global env step t (unbatched), and the step's keys."""
     key, k_act, k_env, k_update, k_curiosity = jax.random.split(ts.key, 5)
     obs = ts.env.brax.obs
     action = jax.lax.cond(
@@ -159,14 +159,18 @@ def _seed_step(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
         lambda: jax.random.uniform(k_act, (spec.num_envs, env.action_size), jnp.float32, -1.0, 1.0),
         lambda: learner.policy_action(ts.learner, obs, k_act),
     )
-    env_state, transition, done, episode_return = envs.step(env, ts.env, action, k_env,
-                                                            spec.episode_length)
+    reset_keys = jax.random.split(k_env, spec.num_envs)
+    return ts.replace(key=key), action, reset_keys, k_update, k_curiosity
+
+
+def _store_and_learn(spec: LoopSpec, ts: TrainState, transition, k_update, k_curiosity, t):
+    """One seed: store the step's transitions [N], then its updates and curiosity update."""
     cache = ts.cache
     if cache is not None:  # score the new transitions with the current curiosity model
         idx = buffer.write_indices(ts.buffer, spec.num_envs)
         c_obs, c_next = learner.curiosity_of(ts.learner, transition)
         cache = CuriosityCache(cache.c_obs.at[idx].set(c_obs), cache.c_next.at[idx].set(c_next))
-    ts = ts.replace(buffer=buffer.add(ts.buffer, transition), env=env_state, key=key, cache=cache)
+    ts = ts.replace(buffer=buffer.add(ts.buffer, transition), cache=cache)
     t_next = t + spec.num_envs
 
     update_zeros = _zeros_like_output(_updates, spec, ts, k_update)
@@ -184,9 +188,24 @@ def _seed_step(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
             _curiosity_due(spec, t, t_next), lambda: _curiosity(spec, ts, k_curiosity),
             lambda: ((ts.learner, ts.cache), curiosity_zeros))
         ts = ts.replace(learner=learner_state, cache=cache)
-    outputs = dict(update=update_metrics, curiosity=curiosity_metrics, done=done,
-                   episode_return=episode_return)
-    return ts, outputs
+    return ts, dict(update=update_metrics, curiosity=curiosity_metrics)
+
+
+def _loop_step(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
+    """Every seed acts (vmapped), all seeds' envs step as one flat batch (so that resets run
+    only on steps where an episode ended), then every seed stores and learns (vmapped)."""
+    seeds, n = ts.key.shape[0], spec.num_envs
+    ts, action, reset_keys, k_update, k_curiosity = jax.vmap(
+        lambda s: _act(spec, env, s, t))(ts)
+    flat = lambda x: x.reshape((seeds * n,) + x.shape[2:])  # noqa: E731
+    per_seed = lambda x: x.reshape((seeds, n) + x.shape[1:])  # noqa: E731
+    env_state, transition, done, episode_return = envs.step(
+        env, jax.tree.map(flat, ts.env), flat(action), flat(reset_keys), spec.episode_length)
+    ts = ts.replace(env=jax.tree.map(per_seed, env_state))
+    ts, out = jax.vmap(lambda s, tr, ku, kc: _store_and_learn(spec, s, tr, ku, kc, t))(
+        ts, jax.tree.map(per_seed, transition), k_update, k_curiosity)
+    out.update(done=per_seed(done), episode_return=per_seed(episode_return))
+    return ts, out
 
 
 def _masked_mean(values: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
@@ -203,11 +222,9 @@ def train_chunk(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
     metrics (over steps that learned), the curiosity metrics (over curiosity updates) and
     `train_return` (over episodes that ended); NaN where there were none.
     """
-    seed_step = jax.vmap(lambda s, tt: _seed_step(spec, env, s, tt), in_axes=(0, None))
-
     def body(carry, _):
         ts, t = carry
-        ts, out = seed_step(ts, t)
+        ts, out = _loop_step(spec, env, ts, t)
         t_next = t + spec.num_envs
         out["learned"] = _learning(spec, t_next)
         out["curiosity_due"] = _curiosity_due(spec, t, t_next)
