@@ -7,6 +7,7 @@ checkpoints, summary.json), shows progress, and resumes. `run(cfg)` is the same 
 
 from __future__ import annotations
 
+import concurrent.futures
 import csv
 import dataclasses
 import datetime
@@ -316,11 +317,15 @@ def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> Ru
 
     # Compiled ahead of time, once each: a later call with other shapes fails instead of
     # silently recompiling.
+    # The two compile in parallel threads: XLA compiles each mostly on one core.
     compile_start = time.time()
     t = jnp.asarray(step, jnp.int32)
     lowered_chunk = chunk_fn.lower(state, t)
-    chunk = lowered_chunk.compile()
-    evaluate = eval_fn.lower(state, t).compile()
+    lowered_eval = eval_fn.lower(state, t)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
+        chunk_job = pool.submit(lowered_chunk.compile)
+        eval_job = pool.submit(lowered_eval.compile)
+        chunk, evaluate = chunk_job.result(), eval_job.result()
     compile_s = time.time() - compile_start
 
     num_levels = state.learner.spec.num_levels
