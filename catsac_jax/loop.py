@@ -3,7 +3,9 @@
 
 Seeds are a leading vmap axis of `TrainState`. The global env-step counter `t` is the same
 for every seed, so it travels unbatched beside the state: the branches on it (random phase,
-learning, curiosity cadence) stay real `lax.cond`s rather than both-sides selects.
+learning, curiosity cadence) stay real `lax.cond`s rather than both-sides selects. For the
+same reason the environments of all seeds step as one flat batch outside the seed vmap, so
+that resets run only on steps where some episode ended.
 """
 
 from __future__ import annotations

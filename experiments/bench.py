@@ -82,17 +82,18 @@ def worker_ours(args) -> dict:
 
     extra, given = train.parse_args(args.set)
     overrides = {k: getattr(extra, k) for k in given}
-    total = args.learning_starts + 1000 * args.learning_chunks
+    every = args.eval_every
+    total = (-(-args.learning_starts // every) + args.learning_chunks) * every
     start = time.time()
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Config(**{**overrides, "env": "ant", "backend": "mjx", "algo": args.algo,
                         "seeds": args.seeds, "total_steps": total,
-                        "learning_starts": args.learning_starts, "eval_every": 1000,
+                        "learning_starts": args.learning_starts, "eval_every": every,
                         "checkpoint_every": total, "run_dir": os.path.join(tmp, "run")})
         result = train.run(cfg, progress=False)
     seed0 = [r for r in result.rows if int(r["seed"]) == cfg.seed]
     steady = [float(r["env_steps_per_s"]) for r in seed0
-              if int(r["step"]) - 1000 >= args.learning_starts]
+              if int(r["step"]) - every >= args.learning_starts]
     return {"sps": statistics.median(steady), "compile_s": result.compile_s,
             "peak_rss_mib": _peak_rss_mib(), "wall_s": time.time() - start,
             "epochs_sps": [float(r["env_steps_per_s"]) for r in seed0]}
@@ -172,6 +173,7 @@ def _spawn(kind: str, args, **extra) -> dict:
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", kind,
            "--learning-starts", str(args.learning_starts),
            "--learning-chunks", str(args.learning_chunks)]
+    extra.setdefault("eval-every", 1000)
     for key, value in extra.items():
         if key == "set":
             cmd += ["--set", *value] if value else []
@@ -197,8 +199,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--learning-starts", type=int, default=5000)
     parser.add_argument("--learning-chunks", type=int, default=3)
-    parser.add_argument("--sections", nargs="+", default=["trainers", "seeds", "flops"],
-                        choices=["trainers", "seeds", "flops"])
+    parser.add_argument("--eval-every", type=int, default=1000)
+    parser.add_argument("--sections", nargs="+", default=["trainers", "seeds", "envs", "flops"],
+                        choices=["trainers", "seeds", "envs", "flops"])
     parser.add_argument("--seed-counts", nargs="+", type=int, default=[1, 2, 4, 8])
     parser.add_argument("--out", default=OUT)
     args = parser.parse_args()
@@ -255,6 +258,21 @@ def main() -> None:
                 table.append(f"| {algo} | {k} | {r['sps']:.1f} | {r['sps'] * k:.1f} | "
                              f"{r['sps'] * k / base:.2f}x |")
                 print(table[-1], flush=True)
+        lines += table
+
+    if "envs" in args.sections:
+        # eval_every = 1024 so that every num_envs divides a chunk.
+        table = ["", "## Vectorised envs (ours, 1 seed, eval_every 1024)", "",
+                 "| algo | num_envs | updates_per_step | env-steps/s | updates/s |",
+                 "|---|---|---|---|---|"]
+        for algo in ("sac", "catsac"):
+            for n in (1, 16, 128):
+                for ups in sorted({n, 1}):
+                    r = _spawn(algo, args, algo=algo, **{"eval-every": 1024},
+                               set=[f"num_envs={n}", f"updates_per_step={ups}"])
+                    table.append(f"| {algo} | {n} | {ups} | {r['sps']:.1f} | "
+                                 f"{r['sps'] * ups / n:.1f} |")
+                    print(table[-1], flush=True)
         lines += table
 
     if "flops" in args.sections:
