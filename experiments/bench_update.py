@@ -1,6 +1,7 @@
 """Micro-benchmark of the learner's pure steps at Table 2 sizes (ant: obs 27, action 8).
 
-Times one jitted `update` for SAC and CAT-SAC, and one `curiosity_update` (100 minibatches)
+Times one jitted `update` for SAC and CAT-SAC (scoring the batch's curiosity, and with it
+given as the buffer cache gives it), and one `curiosity_update` (100 minibatches)
 amortised over the 1000 env steps it covers, alternating the variants in rounds so that machine
 drift hits all alike. Reports medians over rounds and the CAT-SAC / SAC ratio.
 
@@ -65,18 +66,29 @@ def main() -> None:
               for algo in ("sac", "catsac")}
     states["catsac"], _ = cur_update(states["catsac"], cur_batches)
 
-    times = {"sac update": [], "catsac update": [], "catsac curiosity_update": []}
+    # Curiosity as the buffer cache hands it to the update (curiosity_cache=buffer).
+    cached = (jax.random.uniform(jax.random.PRNGKey(3), (args.iters, cfg.batch_size)),
+              jax.random.uniform(jax.random.PRNGKey(4), (args.iters, cfg.batch_size)))
+    scan_cached = jax.jit(lambda s, b: jax.lax.scan(
+        lambda st, x: learner.update(st, x[0], x[1]), s, (b, cached)))
+    states["catsac cached"] = states["catsac"]
+
+    times = {"sac update": [], "catsac update": [], "catsac update (cached curiosity)": [],
+             "catsac curiosity_update": []}
     for _ in range(args.rounds):
         for algo in ("sac", "catsac"):
             dt, states[algo] = _timed_updates(scan_update, states[algo], batches)
             times[f"{algo} update"].append(dt)
+        dt, states["catsac cached"] = _timed_updates(scan_cached, states["catsac cached"], batches)
+        times["catsac update (cached curiosity)"].append(dt)
         jax.block_until_ready(cur_update(states["catsac"], cur_batches))
         start = time.perf_counter()
         jax.block_until_ready(cur_update(states["catsac"], cur_batches))
         times["catsac curiosity_update"].append(time.perf_counter() - start)
 
     med = {name: statistics.median(v) for name, v in times.items()}
-    per_env_step = med["catsac update"] + med["catsac curiosity_update"] / cfg.curiosity_update_every
+    per_env_step = (med["catsac update (cached curiosity)"]
+                    + med["catsac curiosity_update"] / cfg.curiosity_update_every)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
     lines = [
@@ -90,7 +102,7 @@ def main() -> None:
         "| step | median ms |",
         "|---|---|",
         *[f"| {name} | {1e3 * t:.2f} |" for name, t in med.items()],
-        f"| catsac per env step (update + curiosity_update / {cfg.curiosity_update_every}) "
+        f"| catsac per env step (cached update + curiosity_update / {cfg.curiosity_update_every}) "
         f"| {1e3 * per_env_step:.2f} |",
         "",
         f"CAT-SAC / SAC per env step: {per_env_step / med['sac update']:.2f}x",
