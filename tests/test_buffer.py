@@ -34,6 +34,8 @@ class BufferTest(parameterized.TestCase):
         assert buf.data.terminated.dtype == jnp.bool_ and buf.data.truncated.dtype == jnp.bool_
         assert buf.data.reward.dtype == jnp.float32
         assert int(buf.size) == 0 and int(buf.ptr) == 0
+        assert not buffer.can_sample(buf)
+        assert buffer.can_sample(buffer.add(buf, _transitions(0, 1)))
 
     @chex.variants(with_jit=True, without_jit=True)
     def test_wraparound_and_fifo_overwrite(self):
