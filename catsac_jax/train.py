@@ -161,6 +161,11 @@ class RunResult:
     wall_s: float
 
 
+def _leaf_name(path) -> str:
+    """A checkpoint-safe name for a pytree leaf path, e.g. learner.actor.params...kernel."""
+    return re.sub(r"[^A-Za-z0-9_]+", ".", jax.tree_util.keystr(path)).strip(".")
+
+
 class _Checkpoints:
     """Orbax checkpoints of the whole TrainState; each write is atomic (orbax commits a
     finished temporary directory by renaming it).
@@ -185,7 +190,7 @@ class _Checkpoints:
         named = {}
         for path, leaf in leaves:
             if math.prod(leaf.shape) > 0:
-                name = re.sub(r"[^A-Za-z0-9_]+", ".", jax.tree_util.keystr(path)).strip(".")
+                name = _leaf_name(path)
                 named[name] = leaf
         return named
 
@@ -203,7 +208,7 @@ class _Checkpoints:
         leaves, treedef = jax.tree_util.tree_flatten_with_path(abstract_state)
         out = []
         for path, leaf in leaves:
-            name = re.sub(r"[^A-Za-z0-9_]+", ".", jax.tree_util.keystr(path)).strip(".")
+            name = _leaf_name(path)
             out.append(restored[name] if name in restored else jnp.zeros(leaf.shape, leaf.dtype))
         return jax.tree_util.tree_unflatten(treedef, out)
 
