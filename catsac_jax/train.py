@@ -7,8 +7,8 @@ checkpoints, summary.json), shows progress, and resumes. `run(cfg)` is the same 
 
 from __future__ import annotations
 
-import concurrent.futures
 import csv
+import ctypes
 import dataclasses
 import datetime
 import difflib
@@ -27,7 +27,7 @@ import numpy as np
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from catsac_jax import envs, loop
+from catsac_jax import envs, loop, sharding
 from catsac_jax.config import Config, ConfigError, field_help, resolve
 
 METRICS_FILE = "metrics.csv"
@@ -36,7 +36,7 @@ SUMMARY_FILE = "summary.json"
 CHECKPOINT_DIR = "checkpoints"
 CHECKPOINTS_KEPT = 3
 # Keys that may change when resuming: none of them changes a shape or the past.
-RESUME_OVERRIDABLE = ("total_steps", "checkpoint_every", "resume")
+RESUME_OVERRIDABLE = ("total_steps", "checkpoint_every", "devices", "resume")
 # Columns every metrics.csv starts with, in this order (the public part of the format).
 BASE_COLUMNS = (
     "step", "seed", "eval_return", "eval_return_std", "env_steps_per_s", "critic_loss",
@@ -129,6 +129,7 @@ def check_config(cfg: Config) -> Config:
         raise ConfigError(f"batch_size={cfg.batch_size} exceeds buffer_size={cfg.buffer_size}")
     if cfg.num_envs > cfg.buffer_size:
         raise ConfigError(f"num_envs={cfg.num_envs} exceeds buffer_size={cfg.buffer_size}")
+    sharding.device_count(cfg.devices, cfg.seeds)
     return cfg
 
 
@@ -141,7 +142,7 @@ def _resume_config(cfg: Config, given: set[str]) -> Config:
     for key in sorted(given):
         if key not in RESUME_OVERRIDABLE and key != "run_dir" and getattr(cfg, key) != getattr(saved, key):
             raise ConfigError(f"{key}={getattr(cfg, key)} differs from the resumed run's "
-                              f"{key}={getattr(saved, key)}; only {', '.join(RESUME_OVERRIDABLE[:2])} "
+                              f"{key}={getattr(saved, key)}; only {', '.join(RESUME_OVERRIDABLE[:-1])} "
                               "may change on resume")
     if "run_dir" in given and os.path.abspath(cfg.run_dir) != os.path.abspath(run_dir):
         raise ConfigError("run_dir and resume name different directories: a run resumes in place")
@@ -203,22 +204,34 @@ class _Checkpoints:
         self.manager.wait_until_finished()
 
     def restore(self, step: int, abstract_state) -> loop.TrainState:
+        """The checkpoint at `step`, each leaf placed as its abstract leaf's sharding says (the
+        run's devices, which may differ from those of the run that wrote it)."""
         restored = self.manager.restore(
             step, args=self._ocp.args.StandardRestore(self._named_leaves(abstract_state)))
         leaves, treedef = jax.tree_util.tree_flatten_with_path(abstract_state)
         out = []
         for path, leaf in leaves:
             name = _leaf_name(path)
-            out.append(restored[name] if name in restored else jnp.zeros(leaf.shape, leaf.dtype))
+            out.append(restored[name] if name in restored
+                       else jax.device_put(jnp.zeros(leaf.shape, leaf.dtype), leaf.sharding))
         return jax.tree_util.tree_unflatten(treedef, out)
 
     def close(self) -> None:
         self.manager.close()
 
 
-def _read_rows(path: str) -> list[dict]:
+def _read_rows(path: str, last_step: int) -> list[dict]:
+    """metrics.csv rows up to `last_step`, typed as `run` writes them: int step and seed,
+    float or "" elsewhere (floats are written as repr, so the round trip is exact). Rows
+    past it, possibly cut short by a kill, are dropped: they are trained again."""
+    def typed(name, value):
+        if name in ("step", "seed"):
+            return int(value)
+        return "" if value in ("", None) else float(value)
+
     with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
+        rows = [r for r in csv.DictReader(fh) if r["step"].isdigit() and int(r["step"]) <= last_step]
+    return [{k: typed(k, v) for k, v in row.items()} for row in rows]
 
 
 def _rows_for_chunk(step, summary, returns, table, stats, sps, columns, seed0, num_levels):
@@ -278,6 +291,57 @@ class _Progress:
             self.bar.close()
 
 
+@dataclass(frozen=True)
+class Programs:
+    """A run's three programs, each device running its block of seeds (`sharding`)."""
+
+    devices: int
+    per_seed: jax.sharding.NamedSharding  # of every state leaf and summary entry
+    shared: jax.sharding.NamedSharding  # of the env-step counter
+    init: object  # keys [seeds, 2] -> TrainState (vmapped, not jitted: eval_shape uses it)
+    chunk: object  # jitted (state, t) -> (state, t, summary); donates the state
+    evaluate: object  # jitted (state, t) -> returns [seeds, eval_episodes]
+
+
+def programs(cfg: Config, env) -> Programs:
+    spec = loop.LoopSpec.from_config(cfg)
+    devices = sharding.device_count(cfg.devices, cfg.seeds)
+    mesh = sharding.seed_mesh(devices)
+    per_seed, shared = sharding.per_seed(mesh), sharding.shared(mesh)
+    seed_fn = functools.partial(sharding.over_seeds, mesh=mesh)
+    state_and_t = (sharding.PER_SEED, sharding.SHARED)
+    init = seed_fn(jax.vmap(lambda k: loop.init(cfg, env, k)),
+                   in_specs=sharding.PER_SEED, out_specs=sharding.PER_SEED)
+    chunk = jax.jit(
+        seed_fn(functools.partial(loop.train_chunk, spec, env), in_specs=state_and_t,
+                out_specs=(sharding.PER_SEED, sharding.SHARED, sharding.PER_SEED)),
+        in_shardings=(per_seed, shared), out_shardings=(per_seed, shared, per_seed),
+        donate_argnums=0)
+    evaluate = jax.jit(
+        seed_fn(functools.partial(loop.evaluate, spec, env), in_specs=state_and_t,
+                out_specs=sharding.PER_SEED),
+        in_shardings=(per_seed, shared), out_shardings=per_seed)
+    return Programs(devices, per_seed, shared, init, chunk, evaluate)
+
+
+def abstract_state(progs: Programs, keys: jax.Array):
+    """Shapes, dtypes and placement of the TrainState `progs.init(keys)` would build."""
+    return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=progs.per_seed),
+                        jax.eval_shape(progs.init, keys))
+
+
+def compile_programs(progs: Programs, state_shapes):
+    """The chunk and evaluation compiled for `state_shapes`, one after the other: compiling
+    them in parallel threads saved ~1 s of ~29 s here but added ~560 MiB to the run's peak
+    memory (experiments/memory.py). The heap compilation freed then goes back to the OS."""
+    t_shape = jax.ShapeDtypeStruct((), jnp.int32, sharding=progs.shared)
+    evaluate = progs.evaluate.lower(state_shapes, t_shape).compile()
+    _release_freed_memory()
+    chunk = progs.chunk.lower(state_shapes, t_shape).compile()
+    _release_freed_memory()
+    return chunk, evaluate
+
+
 def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> RunResult:
     """Train (or resume) the run `cfg` describes; returns the final state and metrics rows.
 
@@ -296,45 +360,41 @@ def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> Ru
     cfg = dataclasses.replace(cfg, run_dir=run_dir)
 
     env = envs.make(cfg.env, cfg.backend)
-    spec = loop.LoopSpec.from_config(cfg)
-    keys = loop.seed_keys(cfg.seed, cfg.seeds)
-    init_fn = jax.vmap(lambda k: loop.init(cfg, env, k))
-    chunk_fn = jax.jit(functools.partial(loop.train_chunk, spec, env), donate_argnums=0)
-    eval_fn = jax.jit(functools.partial(loop.evaluate, spec, env))
+    progs = programs(cfg, env)
+    keys = jax.device_put(loop.seed_keys(cfg.seed, cfg.seeds), progs.per_seed)
+    state_shapes = abstract_state(progs, keys)
 
-    checkpoints = None
     if cfg.resume:
         checkpoints = _Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
         step = checkpoints.latest()
         if step is None:
             raise ConfigError(f"resume={run_dir} has no complete checkpoint to continue from")
-        state = checkpoints.restore(step, jax.eval_shape(init_fn, keys))
-        metrics_path = os.path.join(run_dir, METRICS_FILE)
-        old_rows = _read_rows(metrics_path) if os.path.exists(metrics_path) else []
-        rows = [r for r in old_rows if int(r["step"]) <= step]
     else:
         os.makedirs(run_dir)
         with open(os.path.join(run_dir, CONFIG_FILE), "w") as fh:
             fh.write(config_yaml(cfg))
         checkpoints = _Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
-        state = jax.jit(init_fn)(keys)
-        step, rows = 0, []
+        step = 0
 
     # Compiled ahead of time, once each: a later call with other shapes fails instead of
-    # silently recompiling.
-    # The two compile in parallel threads: XLA compiles each mostly on one core.
+    # silently recompiling. Compiled before the state exists: compilation is the run's memory
+    # peak, which then does not stack on the replay buffer.
     compile_start = time.time()
-    t = jnp.asarray(step, jnp.int32)
-    lowered_chunk = chunk_fn.lower(state, t)
-    lowered_eval = eval_fn.lower(state, t)
-    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
-        chunk_job = pool.submit(lowered_chunk.compile)
-        eval_job = pool.submit(lowered_eval.compile)
-        chunk, evaluate = chunk_job.result(), eval_job.result()
+    chunk, evaluate = compile_programs(progs, state_shapes)
     compile_s = time.time() - compile_start
 
+    if cfg.resume:
+        state = checkpoints.restore(step, state_shapes)
+        metrics_path = os.path.join(run_dir, METRICS_FILE)
+        rows = _read_rows(metrics_path, step) if os.path.exists(metrics_path) else []
+    else:
+        state = jax.jit(progs.init, out_shardings=progs.per_seed)(keys)
+        _release_freed_memory()
+        rows = []
+    t = jax.device_put(jnp.asarray(step, jnp.int32), progs.shared)
+
     num_levels = state.learner.spec.num_levels
-    summary_names = lowered_chunk.out_info[2].keys()
+    summary_names = chunk.out_info[2].keys()
     columns = _columns(summary_names, state.learner.temperature.params.shape[1], num_levels)
     metrics_path = os.path.join(run_dir, METRICS_FILE)
     tmp_path = metrics_path + ".tmp"
@@ -386,10 +446,20 @@ def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> Ru
     final = [float(r["eval_return"]) for r in rows if int(r["step"]) == step]
     wall_s = time.time() - wall_start
     with open(os.path.join(run_dir, SUMMARY_FILE), "w") as fh:
-        json.dump({"step": step, "seeds": cfg.seeds, "final_eval_return_mean": float(np.mean(final)),
+        json.dump({"step": step, "seeds": cfg.seeds, "devices": progs.devices,
+                   "final_eval_return_mean": float(np.mean(final)),
                    "final_eval_return_std": float(np.std(final)), "compile_s": compile_s,
                    "wall_s": wall_s}, fh, indent=2)
     return RunResult(state, step, rows, run_dir, compile_s, wall_s)
+
+
+def _release_freed_memory() -> None:
+    """Hand the heap that compilation freed back to the OS (glibc keeps it otherwise, and the
+    resident size stays at the compile peak for the whole run); a no-op without glibc."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def _enable_compilation_cache() -> None:

@@ -66,6 +66,7 @@ def worker_brax(args) -> dict:
         num_envs=1, num_eval_envs=10, learning_rate=3e-4, discounting=0.99, batch_size=256,
         num_evals=epochs + 1, min_replay_size=args.learning_starts, max_replay_size=1_000_000,
         grad_updates_per_step=1, deterministic_eval=True, seed=0,
+        max_devices_per_host=1,  # what a Brax user gets here: one CPU device
         network_factory=functools.partial(sac_networks.make_sac_networks,
                                           hidden_layer_sizes=(256, 256)),
         progress_fn=progress,

@@ -1,13 +1,19 @@
-"""Shared test setup: tiny learner configs and a persistent compilation cache."""
+"""Shared test setup: two host devices, tiny learner configs and a persistent compilation cache."""
 
 import os
 
-import jax
-import jax.numpy as jnp
-import pytest
+# Two CPU devices on any machine, so that the seed-axis sharding is tested everywhere; must
+# precede the first import of jax.
+if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_force_host_platform_device_count=2").strip()
 
-from catsac_jax.buffer import Transition
-from catsac_jax.config import Config
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import pytest  # noqa: E402
+
+from catsac_jax.buffer import Transition  # noqa: E402
+from catsac_jax.config import Config  # noqa: E402
 
 jax.config.update(
     "jax_compilation_cache_dir",

@@ -1,0 +1,55 @@
+"""The seed axis split over devices: every seed's state (buffer included) lives on one device,
+and each device runs the training program on its own seeds with no communication.
+
+`shard_map` rather than automatic partitioning: the per-step branches (`any(done)` resets,
+the learning and curiosity cadences) then stay local to a device instead of turning into a
+cross-device reduction on every env step.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from catsac_jax.config import ConfigError
+
+SEED_AXIS = "seed"
+PER_SEED = P(SEED_AXIS)  # leading axis of every state leaf and summary entry
+SHARED = P()  # the global env-step counter
+
+
+def device_count(requested: int, seeds: int) -> int:
+    """Devices to split `seeds` over: `requested`, or with 0 the most that divide `seeds`."""
+    available = jax.device_count()
+    if requested == 0:
+        return max(d for d in range(1, min(available, seeds) + 1) if seeds % d == 0)
+    if requested > available:
+        raise ConfigError(f"devices={requested} but only {available} {jax.default_backend()} "
+                          "device(s) are available")
+    if seeds % requested:
+        raise ConfigError(f"seeds={seeds} must be a multiple of devices={requested}")
+    return requested
+
+
+def seed_mesh(devices: int) -> Mesh:
+    return Mesh(np.array(jax.devices()[:devices]), (SEED_AXIS,))
+
+
+def per_seed(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, PER_SEED)
+
+
+def shared(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, SHARED)
+
+
+def over_seeds(fn, mesh: Mesh, in_specs, out_specs):
+    """`fn` (batched over seeds) run by each device on its block of seeds.
+
+    Varying-axis checks are off: the loop's `lax.cond` branches mix per-seed values with
+    constants (zero metrics of a skipped update), which the check would reject although
+    nothing is exchanged between devices.
+    """
+    return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)
