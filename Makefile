@@ -5,9 +5,10 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 ARGS ?=
 
-.PHONY: install test train lint bench bench-update clean
+.PHONY: install test train lint bench bench-update bench-memory clean
 
-$(STAMP): pyproject.toml requirements.lock
+# catsac_jax/__init__.py too: an editable install made before it existed would not run it.
+$(STAMP): pyproject.toml requirements.lock catsac_jax/__init__.py
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q -c requirements.lock -e ".[dev]"
 	touch $(STAMP)
@@ -28,6 +29,9 @@ bench: $(STAMP)
 
 bench-update: $(STAMP)
 	$(PY) experiments/bench_update.py $(ARGS)
+
+bench-memory: $(STAMP)
+	$(PY) experiments/memory.py $(ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -158,6 +158,7 @@ class RunResult:
     step: int  # env steps per seed
     rows: list[dict]  # metrics.csv rows, as written
     run_dir: str
+    devices: int  # the seed axis was split over this many devices
     compile_s: float  # compilation time of the chunk and evaluation programs
     wall_s: float
 
@@ -450,7 +451,7 @@ def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> Ru
                    "final_eval_return_mean": float(np.mean(final)),
                    "final_eval_return_std": float(np.std(final)), "compile_s": compile_s,
                    "wall_s": wall_s}, fh, indent=2)
-    return RunResult(state, step, rows, run_dir, compile_s, wall_s)
+    return RunResult(state, step, rows, run_dir, progs.devices, compile_s, wall_s)
 
 
 def _release_freed_memory() -> None:

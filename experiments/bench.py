@@ -95,7 +95,7 @@ def worker_ours(args) -> dict:
     seed0 = [r for r in result.rows if int(r["seed"]) == cfg.seed]
     steady = [float(r["env_steps_per_s"]) for r in seed0
               if int(r["step"]) - every >= args.learning_starts]
-    return {"sps": statistics.median(steady), "compile_s": result.compile_s,
+    return {"sps": statistics.median(steady), "compile_s": result.compile_s, "devices": result.devices,
             "peak_rss_mib": _peak_rss_mib(), "wall_s": time.time() - start,
             "epochs_sps": [float(r["env_steps_per_s"]) for r in seed0]}
 
@@ -150,7 +150,8 @@ def worker_flops(args) -> dict:
         def run(a, w):
             def body(x, _):
                 y = x @ w
-                return x + 1e-3 * y[:, :1], None
+                # Every entry of y feeds the next step (a slice would let XLA shrink the dot).
+                return x + 1e-3 * jnp.mean(y, axis=1, keepdims=True), None
 
             return jax.lax.scan(body, a, None, length=reps)[0]
 
@@ -162,6 +163,36 @@ def worker_flops(args) -> dict:
             times.append(time.perf_counter() - t)
         rates[f"{m}x{k}x{n}"] = 2 * m * k * n * reps / statistics.median(times) / 1e9
     out["matmul_gflops"] = rates
+
+    # The same 256-row matmul on every device at once (one per device, as sharded seeds run):
+    # the attainable rate of a multi-device seed sweep.
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    devices = jax.device_count()
+    mesh = jax.sharding.Mesh(jax.devices(), ("d",))
+    m = k = n = 256
+    a = jax.device_put(jax.random.normal(jax.random.PRNGKey(3), (devices, m, k)),
+                       NamedSharding(mesh, P("d")))
+    w = jax.device_put(jax.random.normal(jax.random.PRNGKey(4), (devices, k, n)) * 0.01,
+                       NamedSharding(mesh, P("d")))
+
+    @jax.jit
+    def run_all(a, w):
+        def body(x, _):
+            y = jnp.einsum("dmk,dkn->dmn", x, w)
+            return x + 1e-3 * jnp.mean(y, axis=2, keepdims=True), None
+
+        return jax.lax.scan(body, a, None, length=reps)[0]
+
+    jax.block_until_ready(run_all(a, w))
+    times = []
+    for _ in range(5):
+        t = time.perf_counter()
+        jax.block_until_ready(run_all(a, w))
+        times.append(time.perf_counter() - t)
+    out["devices"] = devices
+    out["matmul_all_devices_gflops"] = devices * 2 * m * k * n * reps / statistics.median(times) / 1e9
     return out
 
 
@@ -187,6 +218,14 @@ def _spawn(kind: str, args, **extra) -> dict:
     return json.loads(lines[-1][len("RESULT "):])
 
 
+def _flops_per_step(f: dict, algo: str) -> float:
+    """GFLOP of one env step at one update per step (CAT-SAC: cached-curiosity update plus
+    the curiosity update amortised over its 1000-step period)."""
+    if algo == "sac":
+        return f["sac_batch_update_gflop"]
+    return f["catsac_buffer_update_gflop"] + f["catsac_curiosity_update_gflop"] / 1000
+
+
 def _median(runs, key):
     return statistics.median(r[key] for r in runs)
 
@@ -201,8 +240,8 @@ def main() -> None:
     parser.add_argument("--learning-starts", type=int, default=5000)
     parser.add_argument("--learning-chunks", type=int, default=3)
     parser.add_argument("--eval-every", type=int, default=1000)
-    parser.add_argument("--sections", nargs="+", default=["trainers", "seeds", "envs", "flops"],
-                        choices=["trainers", "seeds", "envs", "flops"])
+    parser.add_argument("--sections", nargs="+", default=["trainers", "flops", "seeds", "envs"],
+                        choices=["trainers", "flops", "seeds", "envs"])
     parser.add_argument("--seed-counts", nargs="+", type=int, default=[1, 2, 4, 8])
     parser.add_argument("--out", default=OUT)
     args = parser.parse_args()
@@ -247,17 +286,48 @@ def main() -> None:
         print("\n".join(table), flush=True)
         results["trainers"] = runs
 
+    if "flops" in args.sections:
+        f = _spawn("flops", args)
+        best = max(f["matmul_gflops"].values())
+        table = ["", "## FLOP bound", "",
+                 "| quantity | value |", "|---|---|"]
+        for key, value in f.items():
+            if key.endswith("_gflop"):
+                table.append(f"| {key} (XLA cost analysis) | {value:.3f} |")
+        for shape, rate in f["matmul_gflops"].items():
+            table.append(f"| matmul {shape} GFLOP/s | {rate:.0f} |")
+        table.append(f"| matmul 256x256x256 on each of {f['devices']} devices at once, total GFLOP/s "
+                     f"| {f['matmul_all_devices_gflops']:.0f} |")
+        if "trainers" in results:
+            for kind in ("sac", "catsac"):
+                per_step = _flops_per_step(f, kind)
+                sps = _median(results["trainers"][kind], "sps")
+                table.append(f"| {kind}: GFLOP/s achieved (update FLOPs x env-steps/s) | "
+                             f"{per_step * sps:.0f} ({per_step * sps / best:.0%} of best matmul) |")
+        lines += table
+        print("\n".join(table), flush=True)
+        results["flops"] = f
+
     if "seeds" in args.sections:
+        # Default devices (one per core, as many as divide seeds) and, for contrast, the largest
+        # seed count on one device.
         table = ["", "## Vmapped seeds (ours)", "",
-                 "| algo | seeds | env-steps/s per seed | aggregate | aggregate / 1 seed |",
-                 "|---|---|---|---|---|"]
+                 "| algo | seeds | devices | env-steps/s per seed | aggregate | aggregate / 1 seed "
+                 "| GFLOP/s (share of all-device matmul) |",
+                 "|---|---|---|---|---|---|---|"]
+        f = results.get("flops")
         for algo in ("sac", "catsac"):
             base = None
-            for k in args.seed_counts:
-                r = _spawn(algo, args, algo=algo, seeds=k)
+            plan = [(k, 0) for k in args.seed_counts] + [(max(args.seed_counts), 1)]
+            for k, devices in plan:
+                r = _spawn(algo, args, algo=algo, seeds=k, set=[f"devices={devices}"])
                 base = base or r["sps"] * k
-                table.append(f"| {algo} | {k} | {r['sps']:.1f} | {r['sps'] * k:.1f} | "
-                             f"{r['sps'] * k / base:.2f}x |")
+                efficiency = ""
+                if f:
+                    rate = _flops_per_step(f, algo) * r["sps"] * k
+                    efficiency = f"{rate:.0f} ({rate / f['matmul_all_devices_gflops']:.0%})"
+                table.append(f"| {algo} | {k} | {r['devices']} | {r['sps']:.1f} | "
+                             f"{r['sps'] * k:.1f} | {r['sps'] * k / base:.2f}x | {efficiency} |")
                 print(table[-1], flush=True)
         lines += table
 
@@ -275,26 +345,6 @@ def main() -> None:
                                  f"{r['sps'] * ups / n:.1f} |")
                     print(table[-1], flush=True)
         lines += table
-
-    if "flops" in args.sections:
-        f = _spawn("flops", args)
-        best = max(f["matmul_gflops"].values())
-        table = ["", "## FLOP bound", "",
-                 "| quantity | value |", "|---|---|"]
-        for key, value in f.items():
-            if key != "matmul_gflops":
-                table.append(f"| {key} (XLA cost analysis) | {value:.3f} |")
-        for shape, rate in f["matmul_gflops"].items():
-            table.append(f"| matmul {shape} GFLOP/s | {rate:.0f} |")
-        if "trainers" in results:
-            for kind in ("sac", "catsac"):
-                per_step = f["sac_batch_update_gflop"] if kind == "sac" else (
-                    f["catsac_buffer_update_gflop"] + f["catsac_curiosity_update_gflop"] / 1000)
-                sps = _median(results["trainers"][kind], "sps")
-                table.append(f"| {kind}: GFLOP/s achieved (update FLOPs x env-steps/s) | "
-                             f"{per_step * sps:.0f} ({per_step * sps / best:.0%} of best matmul) |")
-        lines += table
-        print("\n".join(table), flush=True)
 
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as fh:
