@@ -85,6 +85,8 @@ class Config:
     checkpoint_every: int = _doc(10_000, "env steps between checkpoints (and one at the end)")
     run_dir: str | None = _doc(None, "output directory; empty means runs/<env>-<algo>-<time>")
     resume: str | None = _doc(None, "run directory to continue from its latest checkpoint")
+    memory_check: bool = _doc(True, "refuse to start a run whose estimated memory exceeds what is "
+                              "available")
 
 
 def field_help() -> dict[str, tuple[object, str]]:

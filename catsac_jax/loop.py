@@ -45,6 +45,7 @@ class LoopSpec:
                    cfg.curiosity != "none" and cfg.curiosity_cache == "buffer")
 
 
+NONFINITE = "nonfinite"  # summary entry of the divergence check (see train_chunk)
 REFRESH_BLOCK = 4096  # stored states scored per block when the curiosity cache is refreshed
 
 
@@ -204,10 +205,30 @@ def _loop_step(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
     env_state, transition, done, episode_return = envs.step(
         env, jax.tree.map(flat, ts.env), flat(action), flat(reset_keys), spec.episode_length)
     ts = ts.replace(env=jax.tree.map(per_seed, env_state))
+    transition = jax.tree.map(per_seed, transition)
     ts, out = jax.vmap(lambda s, tr, ku, kc: _store_and_learn(spec, s, tr, ku, kc, t))(
-        ts, jax.tree.map(per_seed, transition), k_update, k_curiosity)
-    out.update(done=per_seed(done), episode_return=per_seed(episode_return))
+        ts, transition, k_update, k_curiosity)
+    out.update(done=per_seed(done), episode_return=per_seed(episode_return),
+               transition_finite=jax.vmap(_all_finite)(transition))
     return ts, out
+
+
+def _all_finite(tree) -> jnp.ndarray:
+    """Whether every floating-point value in `tree` is finite (a scalar bool)."""
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)
+              if jnp.issubdtype(x.dtype, jnp.floating)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
+
+
+NO_STEP = -1  # in the `nonfinite` summary: no non-finite value in the chunk
+
+
+def _first_nonfinite(values: jnp.ndarray, active: jnp.ndarray, steps: jnp.ndarray) -> jnp.ndarray:
+    """values [K, S, ...] per loop step and seed, counted where active [K]: the env step
+    (from steps [K]) of each seed's first non-finite value, or NO_STEP. [S] int32."""
+    finite = values if values.dtype == jnp.bool_ else jnp.isfinite(values)
+    bad = ~jnp.all(finite.reshape(finite.shape[:2] + (-1,)), axis=2) & active[:, None]
+    return jnp.where(jnp.any(bad, axis=0), steps[jnp.argmax(bad, axis=0)], NO_STEP).astype(jnp.int32)
 
 
 def _masked_mean(values: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
@@ -222,7 +243,9 @@ def train_chunk(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
 
     Returns (state, t + chunk env steps, summary): per-seed means over the chunk of the update
     metrics (over steps that learned), the curiosity metrics (over curiosity updates) and
-    `train_return` (over episodes that ended); NaN where there were none.
+    `train_return` (over episodes that ended); NaN where there were none. `summary[NONFINITE]`
+    maps each checked quantity (the env's transitions, every metric, the parameters at the
+    end) to the env step of its first non-finite value per seed, NO_STEP if none.
     """
     def body(carry, _):
         ts, t = carry
@@ -230,12 +253,23 @@ def train_chunk(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
         t_next = t + spec.num_envs
         out["learned"] = _learning(spec, t_next)
         out["curiosity_due"] = _curiosity_due(spec, t, t_next)
+        out["t_next"] = t_next
         return (ts, t_next), out
 
     (ts, t_end), out = jax.lax.scan(body, (ts, t), None, length=spec.chunk_steps)
+    # Divergence is detected here, on device, and reported once per chunk: no host sync.
+    steps, always = out["t_next"], jnp.ones_like(out["learned"])
+    nonfinite = {"transition": _first_nonfinite(out["transition_finite"], always, steps)}
+    nonfinite.update({name: _first_nonfinite(v, out["learned"], steps)
+                      for name, v in out["update"].items()})
+    nonfinite.update({name: _first_nonfinite(v, out["curiosity_due"], steps)
+                      for name, v in out["curiosity"].items()})
+    nonfinite["parameters"] = jnp.where(jax.vmap(_all_finite)(ts.learner), NO_STEP,
+                                        t_end).astype(jnp.int32)
     summary = {name: _masked_mean(v, out["learned"]) for name, v in out["update"].items()}
     summary.update({name: _masked_mean(v, out["curiosity_due"])
                     for name, v in out["curiosity"].items()})
+    summary[NONFINITE] = nonfinite
     done = out["done"].astype(jnp.float32)  # [S, K, N]
     finished = jnp.sum(done, axis=(0, 2))
     summary["train_return"] = jnp.where(

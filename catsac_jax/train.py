@@ -17,7 +17,10 @@ import json
 import math
 import os
 import re
+import shutil
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 
@@ -27,7 +30,7 @@ import numpy as np
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from catsac_jax import envs, loop, sharding
+from catsac_jax import envs, loop, resources, sharding
 from catsac_jax.config import Config, ConfigError, field_help, resolve
 
 METRICS_FILE = "metrics.csv"
@@ -36,7 +39,7 @@ SUMMARY_FILE = "summary.json"
 CHECKPOINT_DIR = "checkpoints"
 CHECKPOINTS_KEPT = 3
 # Keys that may change when resuming: none of them changes a shape or the past.
-RESUME_OVERRIDABLE = ("total_steps", "checkpoint_every", "devices", "resume")
+RESUME_OVERRIDABLE = ("total_steps", "checkpoint_every", "devices", "memory_check", "resume")
 # Columns every metrics.csv starts with, in this order (the public part of the format).
 BASE_COLUMNS = (
     "step", "seed", "eval_return", "eval_return_std", "env_steps_per_s", "critic_loss",
@@ -168,6 +171,13 @@ def _leaf_name(path) -> str:
     return re.sub(r"[^A-Za-z0-9_]+", ".", jax.tree_util.keystr(path)).strip(".")
 
 
+def _latest_on_disk(directory: str) -> int | None:
+    """The newest finished checkpoint step in `directory`, read without opening it (orbax
+    writes each into a temporary name and renames it to the step number when complete)."""
+    steps = [int(n) for n in os.listdir(directory) if n.isdigit()] if os.path.isdir(directory) else []
+    return max(steps) if steps else None
+
+
 class _Checkpoints:
     """Orbax checkpoints of the whole TrainState; each write is atomic (orbax commits a
     finished temporary directory by renaming it).
@@ -180,6 +190,7 @@ class _Checkpoints:
         import orbax.checkpoint as ocp
 
         self._ocp = ocp
+        self.directory = os.path.abspath(directory)
         self.manager = ocp.CheckpointManager(
             os.path.abspath(directory),
             options=ocp.CheckpointManagerOptions(max_to_keep=CHECKPOINTS_KEPT,
@@ -198,6 +209,9 @@ class _Checkpoints:
 
     def latest(self) -> int | None:
         return self.manager.latest_step()
+
+    def latest_complete(self) -> int | None:
+        return _latest_on_disk(self.directory)
 
     def save(self, step: int, state: loop.TrainState) -> None:
         self.manager.save(step, args=self._ocp.args.StandardSave(self._named_leaves(state)),
@@ -256,7 +270,8 @@ def _rows_for_chunk(step, summary, returns, table, stats, sps, columns, seed0, n
 
 
 def _columns(summary_names, table_size: int, num_levels: int) -> list[str]:
-    extra = sorted(n for n in summary_names if n not in BASE_COLUMNS and n != "level_fraction")
+    extra = sorted(n for n in summary_names
+                   if n not in BASE_COLUMNS and n not in ("level_fraction", loop.NONFINITE))
     levels = [f"level_{k}" for k in range(-num_levels, num_levels + 1)]
     alphas = (["alpha_level_0"] if table_size == 1
               else [f"alpha_level_{k}" for k in range(-num_levels, num_levels + 1)])
@@ -343,12 +358,99 @@ def compile_programs(progs: Programs, state_shapes):
     return chunk, evaluate
 
 
+class RunStopped(Exception):
+    """The run stopped before `total_steps` with everything up to its last checkpoint kept.
+    `exit_code` is the command line's: 1 for divergence or a failed write, 128 + the signal
+    number for an interrupt."""
+
+    def __init__(self, message: str, exit_code: int):
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+class _StopSignals:
+    """While active, SIGINT and SIGTERM ask the host loop to stop after the current chunk
+    (then it checkpoints); a second one of the same signal acts as usual, i.e. kills."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.received: int | None = None
+        self._previous = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():  # only it may set handlers
+            self._previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
+        return self
+
+    def _handle(self, signum, frame):
+        self.received = signum
+        signal.signal(signum, signal.SIG_DFL)
+        print(f"{signal.Signals(signum).name}: stopping after the current chunk with a checkpoint "
+              "(send it again to kill at once)", file=sys.stderr, flush=True)
+
+    def __exit__(self, *exc_info):
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0] if text else ''}"
+
+
+def _save(checkpoints: _Checkpoints, step: int, state, run_dir: str) -> None:
+    try:
+        checkpoints.save(step, state)
+    except Exception as err:  # orbax and tensorstore wrap the OSError in their own types
+        raise RunStopped(
+            f"the checkpoint at step {step} could not be written ({_first_line(err)}); the "
+            f"previous one (step {checkpoints.latest_complete()}) is intact: free space or fix "
+            f"permissions, then resume={run_dir}", 1) from err
+
+
+def _create_run_dir(run_dir: str, cfg: Config, state) -> _Checkpoints:
+    """The run directory appears resumable or not at all: config.yaml and the step-0
+    checkpoint are written into `<run_dir>.incomplete`, which is then renamed. A staging
+    directory left by a start that was killed holds nothing else and is replaced."""
+    staging = run_dir.rstrip(os.sep) + ".incomplete"
+    shutil.rmtree(staging, ignore_errors=True)
+    os.makedirs(staging)
+    with open(os.path.join(staging, CONFIG_FILE), "w") as fh:
+        fh.write(config_yaml(cfg))
+    checkpoints = _Checkpoints(os.path.join(staging, CHECKPOINT_DIR))
+    _save(checkpoints, 0, state, staging)
+    checkpoints.close()
+    os.rename(staging, run_dir)
+    return _Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
+
+
+def _divergence(nonfinite: dict, seed0: int, step: int, last_checkpoint, run_dir: str) -> str | None:
+    """The message for the non-finite quantities of a chunk, or None if all were finite."""
+    first = {name: int(steps[steps >= 0].min()) for name, steps in nonfinite.items() if np.any(steps >= 0)}
+    if not first:
+        return None
+    seeds = sorted({seed0 + int(i) for steps in nonfinite.values() for i in np.flatnonzero(steps >= 0)})
+    what = ", ".join(f"{name} (step {s})" for name, s in sorted(first.items(), key=lambda kv: kv[1]))
+    return (f"non-finite values in seed(s) {', '.join(map(str, seeds))} from env step "
+            f"{min(first.values())}: {what}; the chunk ending at step {step} was not saved; "
+            f"metrics.csv and the checkpoint at step {last_checkpoint} are intact (resume={run_dir} "
+            "continues from there)")
+
+
 def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> RunResult:
     """Train (or resume) the run `cfg` describes; returns the final state and metrics rows.
 
     `given` lists the keys set explicitly (resume refuses changes to most keys); by default,
-    the keys whose value differs from the Config default.
+    the keys whose value differs from the Config default. Raises ConfigError before anything
+    is allocated or written, and RunStopped when the run stops early (divergence, a failed
+    write, SIGINT / SIGTERM) with its last checkpoint and the metrics up to it intact.
     """
+    with _StopSignals() as stop:
+        return _run(cfg, given, progress, stop)
+
+
+def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals) -> RunResult:
     wall_start = time.time()
     if given is None:
         given = {f.name for f in dataclasses.fields(Config) if getattr(cfg, f.name) != f.default}
@@ -359,23 +461,23 @@ def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> Ru
     if not cfg.resume and os.path.exists(run_dir):
         raise ConfigError(f"run_dir={run_dir} already exists: pick a new one, or resume={run_dir}")
     cfg = dataclasses.replace(cfg, run_dir=run_dir)
+    checkpoints, step = None, 0
+    if cfg.resume:
+        step = _latest_on_disk(os.path.join(run_dir, CHECKPOINT_DIR))
+        if step is None:
+            raise ConfigError(f"resume={run_dir} has no complete checkpoint to continue from")
 
     env = envs.make(cfg.env, cfg.backend)
     progs = programs(cfg, env)
     keys = jax.device_put(loop.seed_keys(cfg.seed, cfg.seeds), progs.per_seed)
     state_shapes = abstract_state(progs, keys)
-
-    if cfg.resume:
-        checkpoints = _Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
-        step = checkpoints.latest()
-        if step is None:
-            raise ConfigError(f"resume={run_dir} has no complete checkpoint to continue from")
-    else:
-        os.makedirs(run_dir)
-        with open(os.path.join(run_dir, CONFIG_FILE), "w") as fh:
-            fh.write(config_yaml(cfg))
-        checkpoints = _Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
-        step = 0
+    memory = resources.estimate(state_shapes, progs.devices)
+    if cfg.memory_check:
+        resources.check_fits(memory)
+    if progress:
+        print(f"{'resuming' if cfg.resume else 'starting'} {run_dir} at step {step}: {cfg.env} "
+              f"{cfg.algo}, {cfg.seeds} seed(s) on {progs.devices} {jax.default_backend()} "
+              f"device(s); memory: {memory.line()}", flush=True)
 
     # Compiled ahead of time, once each: a later call with other shapes fails instead of
     # silently recompiling. Compiled before the state exists: compilation is the run's memory
@@ -384,20 +486,21 @@ def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> Ru
     chunk, evaluate = compile_programs(progs, state_shapes)
     compile_s = time.time() - compile_start
 
+    metrics_path = os.path.join(run_dir, METRICS_FILE)
     if cfg.resume:
+        checkpoints = _Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
         state = checkpoints.restore(step, state_shapes)
-        metrics_path = os.path.join(run_dir, METRICS_FILE)
         rows = _read_rows(metrics_path, step) if os.path.exists(metrics_path) else []
     else:
         state = jax.jit(progs.init, out_shardings=progs.per_seed)(keys)
         _release_freed_memory()
+        checkpoints = _create_run_dir(run_dir, cfg, state)
         rows = []
     t = jax.device_put(jnp.asarray(step, jnp.int32), progs.shared)
 
     num_levels = state.learner.spec.num_levels
     summary_names = chunk.out_info[2].keys()
     columns = _columns(summary_names, state.learner.temperature.params.shape[1], num_levels)
-    metrics_path = os.path.join(run_dir, METRICS_FILE)
     tmp_path = metrics_path + ".tmp"
     with open(tmp_path, "w", newline="") as fh:  # rows past the checkpoint are dropped
         writer = csv.DictWriter(fh, fieldnames=columns)
@@ -412,23 +515,32 @@ def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> Ru
     csv_file = open(metrics_path, "a", newline="")
     writer = csv.DictWriter(csv_file, fieldnames=columns)
     try:
-        while step < cfg.total_steps:
+        while step < cfg.total_steps and stop.received is None:
             chunk_start = time.time()
             state, t, summary = chunk(state, t)
             jax.block_until_ready(t)
             sps = cfg.eval_every / (time.time() - chunk_start)
             returns = evaluate(state, t)
-            step = int(t)
             stats = None
             if state.learner.curiosity is not None:
                 stats = (state.learner.curiosity.stats.mu, state.learner.curiosity.stats.sigma)
             summary, returns, table, stats = jax.device_get(
                 (summary, returns, state.learner.temperature.params, stats))
+            diverged = _divergence(summary.pop(loop.NONFINITE), cfg.seed, int(t),
+                                   checkpoints.latest(), run_dir)
+            if diverged:
+                raise RunStopped(diverged, 1)
+            step = int(t)
             new_rows = _rows_for_chunk(step, summary, returns, table, stats, sps, columns,
                                        cfg.seed, num_levels)
-            writer.writerows(new_rows)
-            csv_file.flush()
-            os.fsync(csv_file.fileno())
+            try:
+                writer.writerows(new_rows)
+                csv_file.flush()
+                os.fsync(csv_file.fileno())
+            except OSError as err:
+                raise RunStopped(f"metrics.csv could not be written ({_first_line(err)}); the "
+                                 f"checkpoint at step {checkpoints.latest()} and the rows up to it "
+                                 f"are intact: free space, then resume={run_dir}", 1) from err
             for row in new_rows:
                 for name in columns[2:]:
                     if row[name] != "" and math.isfinite(row[name]):
@@ -437,7 +549,13 @@ def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> Ru
             rows.extend(new_rows)
             bar.update(step, cfg.eval_every, sps, float(np.mean(returns)))
             if step % cfg.checkpoint_every == 0 or step >= cfg.total_steps:
-                checkpoints.save(step, state)
+                _save(checkpoints, step, state, run_dir)
+        if step < cfg.total_steps:  # stopped by a signal
+            if checkpoints.latest() != step:
+                _save(checkpoints, step, state, run_dir)
+            name = signal.Signals(stop.received).name
+            raise RunStopped(f"{name} at step {step}: checkpoint saved; continue with "
+                             f"python -m catsac_jax.train resume={run_dir}", 128 + stop.received)
     finally:
         bar.close()
         csv_file.close()
@@ -482,6 +600,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except RunStopped as err:
+        print(f"{'error' if err.exit_code == 1 else 'stopped'}: {err}", file=sys.stderr)
+        return err.exit_code
     final = [float(r["eval_return"]) for r in result.rows if int(r["step"]) == result.step]
     print(f"done: step {result.step}, eval_return {np.mean(final):.2f} +- {np.std(final):.2f} "
           f"over {len(final)} seed(s), compile {result.compile_s:.1f} s, wall {result.wall_s:.1f} s, "
