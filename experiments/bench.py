@@ -102,6 +102,7 @@ def worker_ours(args) -> dict:
 
 def worker_flops(args) -> dict:
     """FLOPs of one update (XLA's cost analysis) and this CPU's matmul GFLOP/s."""
+    import catsac_jax  # noqa: F401, I001  (before jax: the devices a run gets, one per core)
     import jax
     import jax.numpy as jnp
 

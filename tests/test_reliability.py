@@ -235,6 +235,8 @@ def _wait_for_line(proc, prefix):
 def test_a_signal_checkpoints_and_says_how_to_resume(tmp_path, sig):
     run_dir = tmp_path / "run"
     proc = _start(tiny_args(algo="sac", total_steps=100000, run_dir=run_dir), REPO)
+    first = _wait_for_line(proc, "starting ")
+    assert "memory: needs ~" in first and "available: " in first  # the estimate, at start
     _wait_for_line(proc, "step 200/")
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=120)
@@ -282,6 +284,9 @@ def test_kill_9_anywhere_then_resume_equals_the_uninterrupted_run(tmp_path, refe
         time.sleep(delay)
         proc.kill()
         proc.communicate()
-        print(f"killed while {what}: {delay:.3f} s after {line.strip()[:40]!r}")
+        ckpt_dir = run_dir / "checkpoints"
+        partial = [n for n in os.listdir(ckpt_dir) if not n.isdigit()] if ckpt_dir.exists() else []
+        print(f"kill -9 {what}: {delay:.3f} s after {line.strip()[:30]!r}; checkpoints "
+              f"{on_disk_checkpoints(run_dir) if ckpt_dir.exists() else 'none'}, partial {partial}")
     assert (run_dir / "summary.json").exists()
     assert metrics(run_dir) == reference_runs[0]
