@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import math
 import os
 import platform
 import resource
@@ -140,60 +141,40 @@ def worker_flops(args) -> dict:
             analysis = analysis[0] if isinstance(analysis, list) else analysis
             out["catsac_curiosity_update_gflop"] = float(analysis["flops"]) / 1e9
 
-    # Attainable matmul throughput at the update's shapes (rows x in -> out).
-    shapes = [(256, 256, 256), (512, 256, 256), (256, 35, 256), (256, 256, 16)]
-    rates, reps = {}, 200
-    for m, k, n in shapes:
-        a = jax.random.normal(jax.random.PRNGKey(3), (m, k))
-        w = jax.random.normal(jax.random.PRNGKey(4), (k, n)) * 0.01
+    # Attainable matmul throughput at the update's shapes (rows x in -> out), and of the
+    # 256-row one on every device at once (a leading device axis, as sharded seeds run).
+    reps = 200
 
-        @jax.jit
-        def run(a, w):
-            def body(x, _):
-                y = x @ w
-                # Every entry of y feeds the next step (a slice would let XLA shrink the dot).
-                return x + 1e-3 * jnp.mean(y, axis=1, keepdims=True), None
+    @jax.jit
+    def chained_matmuls(a, w):
+        def body(x, _):
+            y = x @ w
+            # Every entry of y feeds the next step (a slice would let XLA shrink the dot).
+            return x + 1e-3 * jnp.mean(y, axis=-1, keepdims=True), None
 
-            return jax.lax.scan(body, a, None, length=reps)[0]
+        return jax.lax.scan(body, a, None, length=reps)[0]
 
-        jax.block_until_ready(run(a, w))
+    def gflops(lead, m, k, n, place=lambda x: x):
+        a = place(jax.random.normal(jax.random.PRNGKey(3), lead + (m, k)))
+        w = place(jax.random.normal(jax.random.PRNGKey(4), lead + (k, n)) * 0.01)
+        jax.block_until_ready(chained_matmuls(a, w))
         times = []
         for _ in range(5):
             t = time.perf_counter()
-            jax.block_until_ready(run(a, w))
+            jax.block_until_ready(chained_matmuls(a, w))
             times.append(time.perf_counter() - t)
-        rates[f"{m}x{k}x{n}"] = 2 * m * k * n * reps / statistics.median(times) / 1e9
-    out["matmul_gflops"] = rates
+        return math.prod(lead) * 2 * m * k * n * reps / statistics.median(times) / 1e9
 
-    # The same 256-row matmul on every device at once (one per device, as sharded seeds run):
-    # the attainable rate of a multi-device seed sweep.
+    shapes = [(256, 256, 256), (512, 256, 256), (256, 35, 256), (256, 256, 16)]
+    out["matmul_gflops"] = {f"{m}x{k}x{n}": gflops((), m, k, n) for m, k, n in shapes}
     from jax.sharding import NamedSharding
     from jax.sharding import PartitionSpec as P
 
     devices = jax.device_count()
-    mesh = jax.sharding.Mesh(jax.devices(), ("d",))
-    m = k = n = 256
-    a = jax.device_put(jax.random.normal(jax.random.PRNGKey(3), (devices, m, k)),
-                       NamedSharding(mesh, P("d")))
-    w = jax.device_put(jax.random.normal(jax.random.PRNGKey(4), (devices, k, n)) * 0.01,
-                       NamedSharding(mesh, P("d")))
-
-    @jax.jit
-    def run_all(a, w):
-        def body(x, _):
-            y = jnp.einsum("dmk,dkn->dmn", x, w)
-            return x + 1e-3 * jnp.mean(y, axis=2, keepdims=True), None
-
-        return jax.lax.scan(body, a, None, length=reps)[0]
-
-    jax.block_until_ready(run_all(a, w))
-    times = []
-    for _ in range(5):
-        t = time.perf_counter()
-        jax.block_until_ready(run_all(a, w))
-        times.append(time.perf_counter() - t)
+    over_devices = NamedSharding(jax.sharding.Mesh(jax.devices(), ("d",)), P("d"))
     out["devices"] = devices
-    out["matmul_all_devices_gflops"] = devices * 2 * m * k * n * reps / statistics.median(times) / 1e9
+    out["matmul_all_devices_gflops"] = gflops(
+        (devices,), 256, 256, 256, lambda x: jax.device_put(x, over_devices))
     return out
 
 
