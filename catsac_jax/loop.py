@@ -232,7 +232,7 @@ def _first_nonfinite(values: jnp.ndarray, active: jnp.ndarray, steps: jnp.ndarra
 
 
 def _masked_mean(values: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
-    """Mean over axis 0 where mask [S] holds; NaN where it never does."""
+    """Mean over axis 0 (the K steps) where mask [K] holds; NaN where it never does."""
     m = mask.reshape(mask.shape + (1,) * (values.ndim - 1)).astype(values.dtype)
     count = jnp.sum(m, axis=0)
     return jnp.where(count > 0, jnp.sum(values * m, axis=0) / jnp.maximum(count, 1), jnp.nan)
@@ -270,7 +270,7 @@ def train_chunk(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
     summary.update({name: _masked_mean(v, out["curiosity_due"])
                     for name, v in out["curiosity"].items()})
     summary[NONFINITE] = nonfinite
-    done = out["done"].astype(jnp.float32)  # [S, K, N]
+    done = out["done"].astype(jnp.float32)  # [K steps, S seeds, N envs]
     finished = jnp.sum(done, axis=(0, 2))
     summary["train_return"] = jnp.where(
         finished > 0, jnp.sum(out["episode_return"] * done, axis=(0, 2)) / jnp.maximum(finished, 1),
