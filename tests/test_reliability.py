@@ -75,7 +75,7 @@ BAD_INPUTS = [
     (["algo=catsac", "bonus=rnd"], "bonus=rnd needs algo=sac"),
     (["seeds=3", "devices=2"], "seeds=3 must be a multiple of devices=2"),
     (["seeds=4", "devices=64"], "devices=64 but only"),
-    (["buffer_size=5e8"], "the run does not fit: it needs ~"),  # ant: ~118 GiB
+    (["buffer_size=5e8"], "the run does not fit: it needs ~"),  # ant: over 100 GiB
     (["run_dir={run}"], "already exists: pick a new one, or resume="),
     (["resume={tmp}/nowhere"], "has no config.yaml: not a catsac_jax run directory"),
     (["resume={bare}"], "has no complete checkpoint to continue from"),
