@@ -192,7 +192,7 @@ class _Checkpoints:
         self._ocp = ocp
         self.directory = os.path.abspath(directory)
         self.manager = ocp.CheckpointManager(
-            os.path.abspath(directory),
+            self.directory,
             options=ocp.CheckpointManagerOptions(max_to_keep=CHECKPOINTS_KEPT,
                                                  enable_async_checkpointing=False),
         )
@@ -208,9 +208,7 @@ class _Checkpoints:
         return named
 
     def latest(self) -> int | None:
-        return self.manager.latest_step()
-
-    def latest_complete(self) -> int | None:
+        """Read from disk, so it stays right after a failed write."""
         return _latest_on_disk(self.directory)
 
     def save(self, step: int, state: loop.TrainState) -> None:
@@ -405,7 +403,7 @@ def _save(checkpoints: _Checkpoints, step: int, state, run_dir: str) -> None:
     except Exception as err:  # orbax and tensorstore wrap the OSError in their own types
         raise RunStopped(
             f"the checkpoint at step {step} could not be written ({_first_line(err)}); the "
-            f"previous one (step {checkpoints.latest_complete()}) is intact: free space or fix "
+            f"previous one (step {checkpoints.latest()}) is intact: free space or fix "
             f"permissions, then resume={run_dir}", 1) from err
 
 
