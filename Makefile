@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 ARGS ?=
 
-.PHONY: install test train lint bench bench-update bench-memory clean
+.PHONY: install test train lint bench bench-update bench-memory swiss-roll clean
 
 # catsac_jax/__init__.py too: an editable install made before it existed would not run it.
 $(STAMP): pyproject.toml requirements.lock catsac_jax/__init__.py
@@ -32,6 +32,9 @@ bench-update: $(STAMP)
 
 bench-memory: $(STAMP)
 	$(PY) experiments/memory.py $(ARGS)
+
+swiss-roll: $(STAMP)
+	$(PY) experiments/swiss_roll.py $(ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache
