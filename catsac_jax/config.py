@@ -9,6 +9,7 @@ the config directly but a static `LearnerSpec` and traced `Hyper` values derived
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from dataclasses import dataclass, field
 
 ALGOS = ("sac", "catsac")
@@ -21,6 +22,9 @@ CURIOSITY_CACHES = ("batch", "buffer")
 # scoring each update's batch (experiments/results/bench.md).
 CACHE_AUTO_MAX_FILL = 250_000
 AUTO = "auto"
+# Keys a sweep may grid over in one program: the learner's traced `Hyper` leaves. Every other
+# key sets a shape, a branch or the env, so a grid over it needs separate runs.
+SWEEPABLE = ("lr", "gamma", "tau", "beta", "margin", "bonus_scale")
 
 
 class ConfigError(ValueError):
@@ -87,11 +91,32 @@ class Config:
     resume: str | None = _doc(None, "run directory to continue from its latest checkpoint")
     memory_check: bool = _doc(True, "refuse to start a run whose estimated memory exceeds what is "
                               "available")
+    # Hyperparameter grids.
+    sweep: dict[str, list[float]] = field(
+        default_factory=dict, metadata={"help": "grid as sweep.<key>=v1,v2,... over "
+                                        f"{', '.join(SWEEPABLE)}: grid x seeds run as one program"})
 
 
 def field_help() -> dict[str, tuple[object, str]]:
     """Each key's default and one-line doc, in declaration order (for `--help`)."""
-    return {f.name: (f.default, f.metadata["help"]) for f in dataclasses.fields(Config)}
+    return {f.name: (f.default_factory() if f.default is dataclasses.MISSING else f.default,
+                     f.metadata["help"]) for f in dataclasses.fields(Config)}
+
+
+def grid(cfg: Config) -> list[dict[str, float]]:
+    """The sweep's grid points in order (the last key varies fastest); [{}] without a sweep."""
+    return [dict(zip(cfg.sweep, values, strict=True))
+            for values in itertools.product(*cfg.sweep.values())]
+
+
+def runs(cfg: Config) -> int:
+    """Independent trainings in the program: grid points x seeds."""
+    return len(grid(cfg)) * cfg.seeds
+
+
+def at_point(cfg: Config, point: dict[str, float]) -> Config:
+    """The config of one grid point: the swept keys set to its values, no sweep."""
+    return dataclasses.replace(cfg, **point, sweep={})
 
 
 def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
@@ -136,7 +161,30 @@ def resolve(cfg: Config) -> Config:
     resolved = dataclasses.replace(cfg, temperature=temperature, curiosity=curiosity,
                                    curiosity_cache=cache)
     _check_ranges(resolved)
+    _check_sweep(resolved)
     return resolved
+
+
+def _check_sweep(cfg: Config) -> None:
+    uses = {"beta": (cfg.curiosity == "xrnd", "only X-RND (curiosity=xrnd) uses it"),
+            "margin": (cfg.curiosity == "xrnd", "only X-RND (curiosity=xrnd) uses it"),
+            "bonus_scale": (cfg.bonus != "none", "only the intrinsic bonus (bonus=rnd/icm) uses it")}
+    for key, values in cfg.sweep.items():
+        if key not in SWEEPABLE:
+            raise ConfigError(f"sweep.{key} is not sweepable: {key} sets a shape, a branch or the "
+                              f"env (separate runs needed); sweepable: {', '.join(SWEEPABLE)}")
+        if not values:
+            raise ConfigError(f"sweep.{key} has no values")
+        if len(set(values)) != len(values):
+            raise ConfigError(f"sweep.{key}={','.join(map(str, values))} repeats a value")
+        used, why = uses.get(key, (True, ""))
+        if not used:
+            raise ConfigError(f"sweep.{key} has no effect in this run: {why}")
+        for value in values:
+            try:
+                _check_ranges(dataclasses.replace(cfg, **{key: value}))
+            except ConfigError as err:
+                raise ConfigError(f"sweep.{key}: {err}") from None
 
 
 def _check_ranges(cfg: Config) -> None:

@@ -78,15 +78,19 @@ def seed_keys(seed: int, seeds: int) -> jax.Array:
     return jnp.stack([jax.random.PRNGKey(seed + i) for i in range(seeds)])
 
 
-def init(cfg: Config, env, key: jax.Array) -> TrainState:
-    """One seed's fresh state (vmap it over `seed_keys`)."""
+def init(cfg: Config, env, key: jax.Array, hp: learner.Hyper | None = None) -> TrainState:
+    """One seed's fresh state (vmap it over `seed_keys`); `hp` replaces the config's
+    hyperparameters (one grid point of a sweep)."""
     k_learner, k_env, k_loop, k_eval = jax.random.split(key, 4)
+    learner_state = learner.init(cfg, env.observation_size, env.action_size, k_learner)
+    if hp is not None:
+        learner_state = learner_state.replace(hp=hp)
     cache = None
     if LoopSpec.from_config(cfg).cache_curiosity:
         cache = CuriosityCache(jnp.zeros((cfg.buffer_size,), jnp.float32),
                                jnp.zeros((cfg.buffer_size,), jnp.float32))
     return TrainState(
-        learner=learner.init(cfg, env.observation_size, env.action_size, k_learner),
+        learner=learner_state,
         buffer=buffer.init(buffer.example_transition(env.observation_size, env.action_size),
                            cfg.buffer_size),
         env=envs.reset(env, k_env, cfg.num_envs),

@@ -20,8 +20,9 @@ PER_SEED = P(SEED_AXIS)  # leading axis of every state leaf and summary entry
 SHARED = P()  # the global env-step counter
 
 
-def device_count(requested: int, seeds: int) -> int:
-    """Devices to split `seeds` over: `requested`, or with 0 the most that divide `seeds`."""
+def device_count(requested: int, seeds: int, what: str | None = None) -> int:
+    """Devices to split `seeds` runs over: `requested`, or with 0 the most that divide `seeds`.
+    `what` names the runs in the error (default `seeds=<seeds>`)."""
     available = jax.device_count()
     if requested == 0:
         return max(d for d in range(1, min(available, seeds) + 1) if seeds % d == 0)
@@ -29,7 +30,7 @@ def device_count(requested: int, seeds: int) -> int:
         raise ConfigError(f"devices={requested} but only {available} {jax.default_backend()} "
                           "device(s) are available")
     if seeds % requested:
-        raise ConfigError(f"seeds={seeds} must be a multiple of devices={requested}")
+        raise ConfigError(f"{what or f'seeds={seeds}'} must be a multiple of devices={requested}")
     return requested
 
 

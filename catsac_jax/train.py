@@ -30,13 +30,10 @@ import numpy as np
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from catsac_jax import envs, loop, resources, sharding
-from catsac_jax.config import Config, ConfigError, field_help, resolve
+from catsac_jax import envs, learner, loop, resources, rundir, sharding
+from catsac_jax.config import SWEEPABLE, Config, ConfigError, at_point, field_help, grid, resolve, runs
+from catsac_jax.rundir import CHECKPOINT_DIR, CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
 
-METRICS_FILE = "metrics.csv"
-CONFIG_FILE = "config.yaml"
-SUMMARY_FILE = "summary.json"
-CHECKPOINT_DIR = "checkpoints"
 CHECKPOINTS_KEPT = 3
 # Keys that may change when resuming: none of them changes a shape or the past.
 RESUME_OVERRIDABLE = ("total_steps", "checkpoint_every", "devices", "memory_check", "resume")
@@ -57,6 +54,9 @@ def usage() -> str:
              "Trains CAT-SAC or SAC on a Brax environment. Keys (default: doc):"]
     for name, (default, doc) in field_help().items():
         shown = "" if default is None else str(default).lower() if isinstance(default, bool) else default
+        if name == "sweep":
+            lines.append("  sweep.<key>=v1,v2,...".ljust(34) + f" {doc}")
+            continue
         lines.append(f"  {name}={shown}".ljust(34) + f" {doc}")
     return "\n".join(lines)
 
@@ -67,10 +67,15 @@ def parse_args(argv: list[str]) -> tuple[Config, set[str]]:
     int_fields = {f.name for f in dataclasses.fields(Config) if f.type in ("int", int)}
     merged = OmegaConf.structured(Config)
     given = set()
+    sweep: dict[str, list[float]] = {}
     for arg in argv:
         key, sep, value = arg.partition("=")
         if not sep or not key:
             raise ConfigError(f"expected key=value, got {arg!r} (see --help)")
+        if key.startswith("sweep."):
+            _parse_sweep(key.removeprefix("sweep."), value, names, sweep)
+            given.add("sweep")
+            continue
         if key not in names:
             close = difflib.get_close_matches(key, names, n=1)
             hint = f" (did you mean {close[0]}?)" if close else " (see --help)"
@@ -93,7 +98,26 @@ def parse_args(argv: list[str]) -> tuple[Config, set[str]]:
             ftype = next(f.type for f in dataclasses.fields(Config) if f.name == key)
             wanted = kind.get(str(ftype).replace(" | None", ""), "a valid value")
             raise ConfigError(f"{key}={value} is not {wanted}") from None
-    return OmegaConf.to_object(merged), given
+    both = sorted(set(sweep) & given)
+    if both:
+        raise ConfigError(f"{both[0]} is both set and swept: give {both[0]}=... or sweep.{both[0]}=...")
+    cfg = OmegaConf.to_object(merged)
+    return (dataclasses.replace(cfg, sweep=sweep) if sweep else cfg), given
+
+
+def _parse_sweep(key: str, values: str, names: list[str], sweep: dict) -> None:
+    """One `sweep.<key>=v1,v2,...` argument into `sweep`; the grid itself is checked by
+    `config.resolve` (sweepable key, ranges, that the run uses the key)."""
+    if key not in names:
+        close = difflib.get_close_matches(key, SWEEPABLE, n=1)
+        hint = f" (did you mean sweep.{close[0]}?)" if close else f" (sweepable: {', '.join(SWEEPABLE)})"
+        raise ConfigError(f"unknown key 'sweep.{key}'{hint}")
+    if key in sweep:
+        raise ConfigError(f"key 'sweep.{key}' given twice")
+    try:
+        sweep[key] = [float(v) for v in values.split(",")]
+    except ValueError:
+        raise ConfigError(f"sweep.{key}={values} is not a comma-separated list of numbers") from None
 
 
 def config_yaml(cfg: Config) -> str:
@@ -132,8 +156,27 @@ def check_config(cfg: Config) -> Config:
         raise ConfigError(f"batch_size={cfg.batch_size} exceeds buffer_size={cfg.buffer_size}")
     if cfg.num_envs > cfg.buffer_size:
         raise ConfigError(f"num_envs={cfg.num_envs} exceeds buffer_size={cfg.buffer_size}")
-    sharding.device_count(cfg.devices, cfg.seeds)
+    sharding.device_count(cfg.devices, runs(cfg), _runs_phrase(cfg))
     return cfg
+
+
+def _runs_phrase(cfg: Config) -> str:
+    """How a device-count error names the runs: `seeds=4`, or the grid's runs."""
+    points = len(grid(cfg))
+    if points == 1:
+        return f"seeds={cfg.seeds}"
+    return f"the {runs(cfg)} runs ({points} grid points x {cfg.seeds} seeds)"
+
+
+def _runs_description(cfg: Config) -> str:
+    points = len(grid(cfg))
+    return f"{cfg.seeds} seed(s)" if points == 1 else f"{points} grid points x {cfg.seeds} seed(s)"
+
+
+def run_names(cfg: Config) -> list[str]:
+    """One name per run of the program, in order: the seed, after the grid point if swept."""
+    return [", ".join([*(f"{k}={v:g}" for k, v in point.items()), f"seed {cfg.seed + s}"])
+            if point else str(cfg.seed + s) for point in grid(cfg) for s in range(cfg.seeds)]
 
 
 def _resume_config(cfg: Config, given: set[str]) -> Config:
@@ -164,18 +207,12 @@ class RunResult:
     devices: int  # the seed axis was split over this many devices
     compile_s: float  # compilation time of the chunk and evaluation programs
     wall_s: float
+    config: Config  # as resolved and recorded in config.yaml
 
 
 def _leaf_name(path) -> str:
     """A checkpoint-safe name for a pytree leaf path, e.g. learner.actor.params...kernel."""
     return re.sub(r"[^A-Za-z0-9_]+", ".", jax.tree_util.keystr(path)).strip(".")
-
-
-def _latest_on_disk(directory: str) -> int | None:
-    """The newest finished checkpoint step in `directory`, read without opening it (orbax
-    writes each into a temporary name and renames it to the step number when complete)."""
-    steps = [int(n) for n in os.listdir(directory) if n.isdigit()] if os.path.isdir(directory) else []
-    return max(steps) if steps else None
 
 
 class _Checkpoints:
@@ -209,7 +246,7 @@ class _Checkpoints:
 
     def latest(self) -> int | None:
         """Read from disk, so it stays right after a failed write."""
-        return _latest_on_disk(self.directory)
+        return rundir.latest_checkpoint(os.path.dirname(self.directory))
 
     def save(self, step: int, state: loop.TrainState) -> None:
         self.manager.save(step, args=self._ocp.args.StandardSave(self._named_leaves(state)),
@@ -233,24 +270,11 @@ class _Checkpoints:
         self.manager.close()
 
 
-def _read_rows(path: str, last_step: int) -> list[dict]:
-    """metrics.csv rows up to `last_step`, typed as `run` writes them: int step and seed,
-    float or "" elsewhere (floats are written as repr, so the round trip is exact). Rows
-    past it, possibly cut short by a kill, are dropped: they are trained again."""
-    def typed(name, value):
-        if name in ("step", "seed"):
-            return int(value)
-        return "" if value in ("", None) else float(value)
-
-    with open(path, newline="") as fh:
-        rows = [r for r in csv.DictReader(fh) if r["step"].isdigit() and int(r["step"]) <= last_step]
-    return [{k: typed(k, v) for k, v in row.items()} for row in rows]
-
-
-def _rows_for_chunk(step, summary, returns, table, stats, sps, columns, seed0, num_levels):
+def _rows_for_chunk(step, summary, returns, table, stats, sps, columns, cfg, num_levels):
     rows = []
-    for i in range(returns.shape[0]):
-        row = {"step": step, "seed": seed0 + i, "eval_return": float(np.mean(returns[i])),
+    members = [(point, cfg.seed + s) for point in grid(cfg) for s in range(cfg.seeds)]
+    for i, (point, seed) in enumerate(members):
+        row = {"step": step, "seed": seed, **point, "eval_return": float(np.mean(returns[i])),
                "eval_return_std": float(np.std(returns[i])), "env_steps_per_s": sps}
         for name, value in summary.items():
             if name == "level_fraction":
@@ -267,13 +291,15 @@ def _rows_for_chunk(step, summary, returns, table, stats, sps, columns, seed0, n
     return rows
 
 
-def _columns(summary_names, table_size: int, num_levels: int) -> list[str]:
+def _columns(summary_names, table_size: int, num_levels: int, swept=()) -> list[str]:
+    """BASE_COLUMNS (a sweep's keys right after `seed`), the other summary entries, the level
+    fractions and the table's temperatures."""
     extra = sorted(n for n in summary_names
                    if n not in BASE_COLUMNS and n not in ("level_fraction", loop.NONFINITE))
     levels = [f"level_{k}" for k in range(-num_levels, num_levels + 1)]
     alphas = (["alpha_level_0"] if table_size == 1
               else [f"alpha_level_{k}" for k in range(-num_levels, num_levels + 1)])
-    return list(BASE_COLUMNS) + extra + levels + alphas
+    return list(BASE_COLUMNS[:2]) + list(swept) + list(BASE_COLUMNS[2:]) + extra + levels + alphas
 
 
 class _Progress:
@@ -312,20 +338,20 @@ class Programs:
     devices: int
     per_seed: jax.sharding.NamedSharding  # of every state leaf and summary entry
     shared: jax.sharding.NamedSharding  # of the env-step counter
-    init: object  # keys [seeds, 2] -> TrainState (vmapped, not jitted: eval_shape uses it)
+    init: object  # (keys [runs, 2], Hyper [runs]) -> TrainState (vmapped, not jitted: eval_shape uses it)
     chunk: object  # jitted (state, t) -> (state, t, summary); donates the state
     evaluate: object  # jitted (state, t) -> returns [seeds, eval_episodes]
 
 
 def programs(cfg: Config, env) -> Programs:
     spec = loop.LoopSpec.from_config(cfg)
-    devices = sharding.device_count(cfg.devices, cfg.seeds)
+    devices = sharding.device_count(cfg.devices, runs(cfg), _runs_phrase(cfg))
     mesh = sharding.seed_mesh(devices)
     per_seed, shared = sharding.per_seed(mesh), sharding.shared(mesh)
     seed_fn = functools.partial(sharding.over_seeds, mesh=mesh)
     state_and_t = (sharding.PER_SEED, sharding.SHARED)
-    init = seed_fn(jax.vmap(lambda k: loop.init(cfg, env, k)),
-                   in_specs=sharding.PER_SEED, out_specs=sharding.PER_SEED)
+    init = seed_fn(jax.vmap(lambda k, hp: loop.init(cfg, env, k, hp)),
+                   in_specs=(sharding.PER_SEED, sharding.PER_SEED), out_specs=sharding.PER_SEED)
     chunk = jax.jit(
         seed_fn(functools.partial(loop.train_chunk, spec, env), in_specs=state_and_t,
                 out_specs=(sharding.PER_SEED, sharding.SHARED, sharding.PER_SEED)),
@@ -338,10 +364,21 @@ def programs(cfg: Config, env) -> Programs:
     return Programs(devices, per_seed, shared, init, chunk, evaluate)
 
 
-def abstract_state(progs: Programs, keys: jax.Array):
-    """Shapes, dtypes and placement of the TrainState `progs.init(keys)` would build."""
+def run_inputs(cfg: Config, progs: Programs) -> tuple[jax.Array, learner.Hyper]:
+    """What `progs.init` builds the runs from, placed on their devices: keys [runs, 2] and
+    hyperparameters [runs]. Run g * seeds + s is seed s of grid point g and gets the key of
+    seed s of a run without the sweep, so a grid point trains as that run would."""
+    points = grid(cfg)
+    keys = jnp.tile(loop.seed_keys(cfg.seed, cfg.seeds), (len(points), 1))
+    per_run = [learner.Hyper.from_config(at_point(cfg, p)) for p in points for _ in range(cfg.seeds)]
+    hp = jax.tree.map(lambda *values: jnp.stack(values), *per_run)
+    return jax.device_put((keys, hp), progs.per_seed)
+
+
+def abstract_state(progs: Programs, inputs):
+    """Shapes, dtypes and placement of the TrainState `progs.init(*inputs)` would build."""
     return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=progs.per_seed),
-                        jax.eval_shape(progs.init, keys))
+                        jax.eval_shape(progs.init, *inputs))
 
 
 def compile_programs(progs: Programs, state_shapes):
@@ -423,14 +460,17 @@ def _create_run_dir(run_dir: str, cfg: Config, state) -> _Checkpoints:
     return _Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
 
 
-def _divergence(nonfinite: dict, seed0: int, step: int, last_checkpoint, run_dir: str) -> str | None:
-    """The message for the non-finite quantities of a chunk, or None if all were finite."""
+def _divergence(nonfinite: dict, names: list[str], step: int, last_checkpoint,
+                run_dir: str) -> str | None:
+    """The message for the non-finite quantities of a chunk, or None if all were finite;
+    `names` are the runs' names (`run_names`)."""
     first = {name: int(steps[steps >= 0].min()) for name, steps in nonfinite.items() if np.any(steps >= 0)}
     if not first:
         return None
-    seeds = sorted({seed0 + int(i) for steps in nonfinite.values() for i in np.flatnonzero(steps >= 0)})
+    bad = sorted({int(i) for steps in nonfinite.values() for i in np.flatnonzero(steps >= 0)})
     what = ", ".join(f"{name} (step {s})" for name, s in sorted(first.items(), key=lambda kv: kv[1]))
-    return (f"non-finite values in seed(s) {', '.join(map(str, seeds))} from env step "
+    kind = "seed(s)" if all(names[i].isdigit() for i in bad) else "run(s)"
+    return (f"non-finite values in {kind} {'; '.join(names[i] for i in bad)} from env step "
             f"{min(first.values())}: {what}; the chunk ending at step {step} was not saved; "
             f"metrics.csv and the checkpoint at step {last_checkpoint} are intact (resume={run_dir} "
             "continues from there)")
@@ -461,20 +501,20 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
     cfg = dataclasses.replace(cfg, run_dir=run_dir)
     checkpoints, step = None, 0
     if cfg.resume:
-        step = _latest_on_disk(os.path.join(run_dir, CHECKPOINT_DIR))
+        step = rundir.latest_checkpoint(run_dir)
         if step is None:
             raise ConfigError(f"resume={run_dir} has no complete checkpoint to continue from")
 
     env = envs.make(cfg.env, cfg.backend)
     progs = programs(cfg, env)
-    keys = jax.device_put(loop.seed_keys(cfg.seed, cfg.seeds), progs.per_seed)
-    state_shapes = abstract_state(progs, keys)
+    inputs = run_inputs(cfg, progs)
+    state_shapes = abstract_state(progs, inputs)
     memory = resources.estimate(state_shapes, progs.devices)
     if cfg.memory_check:
         resources.check_fits(memory)
     if progress:
         print(f"{'resuming' if cfg.resume else 'starting'} {run_dir} at step {step}: {cfg.env} "
-              f"{cfg.algo}, {cfg.seeds} seed(s) on {progs.devices} {jax.default_backend()} "
+              f"{cfg.algo}, {_runs_description(cfg)} on {progs.devices} {jax.default_backend()} "
               f"device(s); memory: {memory.line()}", flush=True)
 
     # Compiled ahead of time, once each: a later call with other shapes fails instead of
@@ -488,9 +528,9 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
     if cfg.resume:
         checkpoints = _Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
         state = checkpoints.restore(step, state_shapes)
-        rows = _read_rows(metrics_path, step) if os.path.exists(metrics_path) else []
+        rows = rundir.read_metrics(run_dir, step)  # rows past the checkpoint are trained again
     else:
-        state = jax.jit(progs.init, out_shardings=progs.per_seed)(keys)
+        state = jax.jit(progs.init, out_shardings=progs.per_seed)(*inputs)
         _release_freed_memory()
         checkpoints = _create_run_dir(run_dir, cfg, state)
         rows = []
@@ -498,7 +538,11 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
 
     num_levels = state.learner.spec.num_levels
     summary_names = chunk.out_info[2].keys()
-    columns = _columns(summary_names, state.learner.temperature.params.shape[1], num_levels)
+    columns = _columns(summary_names, state.learner.temperature.params.shape[1], num_levels,
+                       cfg.sweep)
+    names = run_names(cfg)
+    tags = ["".join(f"{k}={v:g}," for k, v in point.items()) + f"seed{cfg.seed + s}"
+            for point in grid(cfg) for s in range(cfg.seeds)]  # TensorBoard: <column>/<tag>
     tmp_path = metrics_path + ".tmp"
     with open(tmp_path, "w", newline="") as fh:  # rows past the checkpoint are dropped
         writer = csv.DictWriter(fh, fieldnames=columns)
@@ -524,13 +568,13 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
                 stats = (state.learner.curiosity.stats.mu, state.learner.curiosity.stats.sigma)
             summary, returns, table, stats = jax.device_get(
                 (summary, returns, state.learner.temperature.params, stats))
-            diverged = _divergence(summary.pop(loop.NONFINITE), cfg.seed, int(t),
+            diverged = _divergence(summary.pop(loop.NONFINITE), names, int(t),
                                    checkpoints.latest(), run_dir)
             if diverged:
                 raise RunStopped(diverged, 1)
             step = int(t)
             new_rows = _rows_for_chunk(step, summary, returns, table, stats, sps, columns,
-                                       cfg.seed, num_levels)
+                                       cfg, num_levels)
             try:
                 writer.writerows(new_rows)
                 csv_file.flush()
@@ -539,10 +583,10 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
                 raise RunStopped(f"metrics.csv could not be written ({_first_line(err)}); the "
                                  f"checkpoint at step {checkpoints.latest()} and the rows up to it "
                                  f"are intact: free space, then resume={run_dir}", 1) from err
-            for row in new_rows:
-                for name in columns[2:]:
+            for row, tag in zip(new_rows, tags, strict=True):
+                for name in columns[2 + len(cfg.sweep):]:
                     if row[name] != "" and math.isfinite(row[name]):
-                        tb.add_scalar(f"{name}/seed{row['seed']}", row[name], step)
+                        tb.add_scalar(f"{name}/{tag}", row[name], step)
             tb.flush()
             rows.extend(new_rows)
             bar.update(step, cfg.eval_every, sps, float(np.mean(returns)))
@@ -562,12 +606,26 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
 
     final = [float(r["eval_return"]) for r in rows if int(r["step"]) == step]
     wall_s = time.time() - wall_start
+    summary = {"step": step, "seeds": cfg.seeds, "devices": progs.devices,
+               "final_eval_return_mean": float(np.mean(final)),
+               "final_eval_return_std": float(np.std(final)), "compile_s": compile_s,
+               "wall_s": wall_s}
+    if cfg.sweep:
+        summary["points"] = final_by_point(cfg, rows, step)
     with open(os.path.join(run_dir, SUMMARY_FILE), "w") as fh:
-        json.dump({"step": step, "seeds": cfg.seeds, "devices": progs.devices,
-                   "final_eval_return_mean": float(np.mean(final)),
-                   "final_eval_return_std": float(np.std(final)), "compile_s": compile_s,
-                   "wall_s": wall_s}, fh, indent=2)
-    return RunResult(state, step, rows, run_dir, progs.devices, compile_s, wall_s)
+        json.dump(summary, fh, indent=2)
+    return RunResult(state, step, rows, run_dir, progs.devices, compile_s, wall_s, cfg)
+
+
+def final_by_point(cfg: Config, rows: list[dict], step: int) -> list[dict]:
+    """Each grid point's values with the mean and std over its seeds of the return at `step`."""
+    out = []
+    for point in grid(cfg):
+        final = [r["eval_return"] for r in rows
+                 if r["step"] == step and all(r[k] == v for k, v in point.items())]
+        out.append({**point, "final_eval_return_mean": float(np.mean(final)),
+                    "final_eval_return_std": float(np.std(final))})
+    return out
 
 
 def _release_freed_memory() -> None:
@@ -601,10 +659,16 @@ def main(argv: list[str] | None = None) -> int:
     except RunStopped as err:
         print(f"{'error' if err.exit_code == 1 else 'stopped'}: {err}", file=sys.stderr)
         return err.exit_code
+    cfg = result.config
     final = [float(r["eval_return"]) for r in result.rows if int(r["step"]) == result.step]
     print(f"done: step {result.step}, eval_return {np.mean(final):.2f} +- {np.std(final):.2f} "
-          f"over {len(final)} seed(s), compile {result.compile_s:.1f} s, wall {result.wall_s:.1f} s, "
-          f"run_dir {result.run_dir}")
+          f"over {len(final)} {'run(s)' if cfg.sweep else 'seed(s)'}, compile {result.compile_s:.1f} s, "
+          f"wall {result.wall_s:.1f} s, run_dir {result.run_dir}")
+    if cfg.sweep:
+        for point in final_by_point(cfg, result.rows, result.step):
+            values = ", ".join(f"{k}={point[k]:g}" for k in cfg.sweep)
+            print(f"  {values}: eval_return {point['final_eval_return_mean']:.2f} +- "
+                  f"{point['final_eval_return_std']:.2f} over {cfg.seeds} seed(s)")
     return 0
 
 

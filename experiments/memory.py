@@ -44,7 +44,7 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
 
-    from catsac_jax import envs, loop, train
+    from catsac_jax import envs, train
     from catsac_jax.config import Config
 
     mark("imports (jax, brax, mujoco)")
@@ -56,11 +56,11 @@ def main() -> None:
     env = envs.make(cfg.env, cfg.backend)
     progs = train.programs(cfg, env)
     mark("env made")
-    keys = jax.device_put(loop.seed_keys(cfg.seed, cfg.seeds), progs.per_seed)
+    inputs = train.run_inputs(cfg, progs)
     # The order of train.run: compile from shapes first, then build the state.
-    chunk, evaluate = train.compile_programs(progs, train.abstract_state(progs, keys))
+    chunk, evaluate = train.compile_programs(progs, train.abstract_state(progs, inputs))
     mark("chunk and evaluation compiled (heap trimmed)")
-    state = jax.jit(progs.init, out_shardings=progs.per_seed)(keys)
+    state = jax.jit(progs.init, out_shardings=progs.per_seed)(*inputs)
     jax.block_until_ready(state)
     mark("state initialised")
     t = jax.device_put(jnp.int32(0), progs.shared)

@@ -47,3 +47,24 @@ def random_batch(key, batch=BATCH, obs_dim=OBS_DIM, act_dim=ACT_DIM) -> Transiti
 @pytest.fixture
 def batch():
     return random_batch(jax.random.PRNGKey(42))
+
+
+SWEPT_BETAS = [0.1, 0.5]
+
+
+@pytest.fixture(scope="session")
+def sweep_runs(tmp_path_factory):
+    """A 2-point grid over beta x 2 seeds as one program (catsac, 300 steps), and each point as
+    its own run: {beta: RunResult}. Shared by the sweep and plot tests."""
+    from catsac_jax import train
+    from tests.test_train import TINY
+
+    tmp = tmp_path_factory.mktemp("sweep")
+
+    def config(name, **overrides):
+        return tiny_config(**{**TINY, "algo": "catsac", "seeds": 2, "total_steps": 300,
+                              "checkpoint_every": 300, "run_dir": str(tmp / name), **overrides})
+
+    swept = train.run(config("grid", sweep={"beta": SWEPT_BETAS}), progress=False)
+    alone = {b: train.run(config(f"beta{b}", beta=b), progress=False) for b in SWEPT_BETAS}
+    return swept, alone

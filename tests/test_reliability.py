@@ -76,6 +76,15 @@ BAD_INPUTS = [
     (["seeds=3", "devices=2"], "seeds=3 must be a multiple of devices=2"),
     (["seeds=4", "devices=64"], "devices=64 but only"),
     (["buffer_size=5e8"], "the run does not fit: it needs ~"),  # ant: over 100 GiB
+    (["sweep.hidden_size=16,32"], "sweep.hidden_size is not sweepable: hidden_size sets a shape"),
+    (["sweep.bta=0.1,0.2"], "unknown key 'sweep.bta' (did you mean sweep.beta?)"),
+    (["sweep.beta=0.1,x"], "sweep.beta=0.1,x is not a comma-separated list of numbers"),
+    (["sweep.lr=0.001,-1"], "sweep.lr: lr=-1.0 must be > 0"),
+    (["sweep.lr=0.001,0.001"], "sweep.lr=0.001,0.001 repeats a value"),
+    (["beta=0.2", "sweep.beta=0.1,0.5"], "beta is both set and swept"),
+    (["algo=sac", "sweep.beta=0.1,0.5"], "sweep.beta has no effect in this run: only X-RND"),
+    (["seeds=3", "devices=2", "sweep.lr=0.001,0.0003"],
+     "the 6 runs (2 grid points x 3 seeds) must be a multiple of devices=2"),
     (["run_dir={run}"], "already exists: pick a new one, or resume="),
     (["resume={tmp}/nowhere"], "has no config.yaml: not a catsac_jax run directory"),
     (["resume={bare}"], "has no complete checkpoint to continue from"),
@@ -143,11 +152,14 @@ def test_at_least_twenty_bad_inputs():
 def test_divergence_message_names_step_seeds_and_quantities():
     nonfinite = {"transition": np.array([-1, 151]), "critic_loss": np.array([-1, 152]),
                  "actor_loss": np.array([-1, -1]), "parameters": np.array([-1, 200])}
-    message = train._divergence(nonfinite, 3, 200, 100, "runs/x")
+    message = train._divergence(nonfinite, ["3", "4"], 200, 100, "runs/x")
     assert message.startswith("non-finite values in seed(s) 4 from env step 151: transition "
                               "(step 151), critic_loss (step 152), parameters (step 200);")
     assert "checkpoint at step 100 are intact (resume=runs/x" in message
-    assert train._divergence({"critic_loss": np.array([-1, -1])}, 0, 200, 100, "x") is None
+    assert train._divergence({"critic_loss": np.array([-1, -1])}, ["0", "1"], 200, 100, "x") is None
+    swept = train._divergence({"critic_loss": np.array([-1, 120])}, ["beta=0.1, seed 0", "beta=0.5, seed 0"],
+                              200, 100, "x")
+    assert swept.startswith("non-finite values in run(s) beta=0.5, seed 0 from env step 120")
 
 
 def test_first_nonfinite_step_per_seed():

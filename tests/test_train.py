@@ -61,7 +61,8 @@ def test_help_lists_every_key():
     proc = cli("--help")
     assert proc.returncode == 0
     for f in dataclasses.fields(Config):
-        assert f"  {f.name}=" in proc.stdout, f.name
+        shown = "sweep.<key>=" if f.name == "sweep" else f"{f.name}="
+        assert f"  {shown}" in proc.stdout, f.name
 
 
 def _comparable(rows):

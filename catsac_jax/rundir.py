@@ -1,0 +1,71 @@
+"""What a run directory holds and how to read it, for the trainer and the tools that read runs
+(`plot`, `render`) without importing the training loop.
+
+A run directory exists only once it is resumable (config.yaml and a step-0 checkpoint); it is
+finished once summary.json exists. metrics.csv may be read while the run is writing it.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+
+import yaml
+
+METRICS_FILE = "metrics.csv"
+CONFIG_FILE = "config.yaml"
+SUMMARY_FILE = "summary.json"
+CHECKPOINT_DIR = "checkpoints"
+INT_COLUMNS = ("step", "seed")
+
+
+class RunDirError(ValueError):
+    """A path that is not a usable run directory; the message is one line."""
+
+
+def read_config(run_dir: str) -> dict:
+    """config.yaml as a plain dict; RunDirError if there is none."""
+    path = os.path.join(run_dir, CONFIG_FILE)
+    if not os.path.isfile(path):
+        raise RunDirError(f"{run_dir} has no {CONFIG_FILE}: not a catsac_jax run directory")
+    with open(path) as fh:
+        return yaml.safe_load(fh) or {}
+
+
+def read_metrics(run_dir: str, last_step: int | None = None) -> list[dict]:
+    """metrics.csv rows, typed: int step and seed, float or "" elsewhere (floats are written
+    as repr, so the round trip is exact); string columns (none yet) stay strings.
+
+    Rows past `last_step` are dropped, and so is a last line cut short by a kill or still being
+    written. No file yet (a run still compiling) reads as no rows."""
+    path = os.path.join(run_dir, METRICS_FILE)
+    if not os.path.exists(path):
+        return []
+    with open(path, newline="") as fh:
+        text = fh.read()
+    if not text.endswith("\n"):  # the last line is incomplete
+        text = text[:text.rfind("\n") + 1]
+    rows = [r for r in csv.DictReader(io.StringIO(text, newline=""))
+            if None not in r.values() and r["step"].isdigit()
+            and (last_step is None or int(r["step"]) <= last_step)]
+    return [{k: _typed(k, v) for k, v in row.items()} for row in rows]
+
+
+def _typed(name: str, value: str):
+    if name in INT_COLUMNS:
+        return int(value)
+    if value == "":
+        return ""
+    try:
+        return float(value)
+    except ValueError:
+        return value
+
+
+def latest_checkpoint(run_dir: str) -> int | None:
+    """The newest finished checkpoint step, read without opening it (orbax writes each into a
+    temporary name and renames it to the step number when complete)."""
+    directory = os.path.join(run_dir, CHECKPOINT_DIR)
+    steps = [int(n) for n in os.listdir(directory) if n.isdigit()] if os.path.isdir(directory) else []
+    return max(steps) if steps else None
