@@ -3,9 +3,12 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
+# Headless Chromium (the viewer's browser test) and EGL for MuJoCo's offscreen renderer (GIFs).
+SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install test train lint bench bench-update bench-memory swiss-roll clean
+.PHONY: install system-deps test train lint bench bench-update bench-memory swiss-roll clean
 
 # catsac_jax/__init__.py too: an editable install made before it existed would not run it.
 $(STAMP): pyproject.toml requirements.lock catsac_jax/__init__.py
@@ -13,9 +16,23 @@ $(STAMP): pyproject.toml requirements.lock catsac_jax/__init__.py
 	$(PY) -m pip install -q -c requirements.lock -e ".[dev]"
 	touch $(STAMP)
 
-install: $(STAMP)
+# The viewer's JS libraries (three.js, lil-gui, pako, es-module-shims), pinned and digest-checked,
+# from the npm registry: the HTML viewer inlines them, so nothing is fetched when it is made.
+$(VIEWER): $(STAMP) catsac_jax/viewer.py
+	$(PY) -m catsac_jax.viewer fetch
+	touch $(VIEWER)
 
-test: $(STAMP)
+install: $(STAMP) $(VIEWER)
+
+# Debian packages, installed only when missing (with sudo unless root).
+system-deps:
+	@if ! command -v chromium >/dev/null || ! ldconfig -p | grep -q 'libEGL.so.1 '; then \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $(SYSTEM_DEPS) >/dev/null; \
+	fi
+
+test: $(STAMP) $(VIEWER) system-deps
 	$(PY) -m pytest -q
 
 train: $(STAMP)

@@ -21,3 +21,13 @@ def _one_host_device_per_core() -> None:
 
 
 _one_host_device_per_core()
+
+
+def enable_compilation_cache() -> None:
+    """Reuse compiled programs across runs (JAX's persistent cache) unless the user chose a
+    directory (JAX_COMPILATION_CACHE_DIR); for the command-line tools, not on import."""
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        import jax
+
+        cache = os.path.join(os.path.expanduser("~"), ".cache", "catsac_jax", "xla")
+        jax.config.update("jax_compilation_cache_dir", cache)

@@ -16,7 +16,6 @@ import functools
 import json
 import math
 import os
-import re
 import shutil
 import signal
 import sys
@@ -30,9 +29,16 @@ import numpy as np
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from catsac_jax import envs, learner, loop, resources, rundir, sharding
+from catsac_jax import enable_compilation_cache, envs, learner, loop, resources, rundir, sharding
 from catsac_jax.config import SWEEPABLE, Config, ConfigError, at_point, field_help, grid, resolve, runs
-from catsac_jax.rundir import CHECKPOINT_DIR, CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
+from catsac_jax.rundir import (
+    CHECKPOINT_DIR,
+    CONFIG_FILE,
+    METRICS_FILE,
+    SUMMARY_FILE,
+    config_yaml,
+    load_config,
+)
 
 CHECKPOINTS_KEPT = 3
 # Keys that may change when resuming: none of them changes a shape or the past.
@@ -120,14 +126,6 @@ def _parse_sweep(key: str, values: str, names: list[str], sweep: dict) -> None:
         raise ConfigError(f"sweep.{key}={values} is not a comma-separated list of numbers") from None
 
 
-def config_yaml(cfg: Config) -> str:
-    return OmegaConf.to_yaml(OmegaConf.structured(cfg))
-
-
-def load_config(path: str) -> Config:
-    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.load(path)))
-
-
 # ---------------------------------------------------------------- run directory
 
 def _default_run_dir(cfg: Config) -> str:
@@ -210,11 +208,6 @@ class RunResult:
     config: Config  # as resolved and recorded in config.yaml
 
 
-def _leaf_name(path) -> str:
-    """A checkpoint-safe name for a pytree leaf path, e.g. learner.actor.params...kernel."""
-    return re.sub(r"[^A-Za-z0-9_]+", ".", jax.tree_util.keystr(path)).strip(".")
-
-
 class _Checkpoints:
     """Orbax checkpoints of the whole TrainState; each write is atomic (orbax commits a
     finished temporary directory by renaming it).
@@ -240,7 +233,7 @@ class _Checkpoints:
         named = {}
         for path, leaf in leaves:
             if math.prod(leaf.shape) > 0:
-                name = _leaf_name(path)
+                name = rundir.leaf_name(path)
                 named[name] = leaf
         return named
 
@@ -261,7 +254,7 @@ class _Checkpoints:
         leaves, treedef = jax.tree_util.tree_flatten_with_path(abstract_state)
         out = []
         for path, leaf in leaves:
-            name = _leaf_name(path)
+            name = rundir.leaf_name(path)
             out.append(restored[name] if name in restored
                        else jax.device_put(jnp.zeros(leaf.shape, leaf.dtype), leaf.sharding))
         return jax.tree_util.tree_unflatten(treedef, out)
@@ -637,13 +630,6 @@ def _release_freed_memory() -> None:
         pass
 
 
-def _enable_compilation_cache() -> None:
-    """Reuse compiled programs across runs (JAX's persistent cache) unless the user chose."""
-    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        cache = os.path.join(os.path.expanduser("~"), ".cache", "catsac_jax", "xla")
-        jax.config.update("jax_compilation_cache_dir", cache)
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help", "help") for a in argv):
@@ -651,7 +637,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         cfg, given = parse_args(argv)
-        _enable_compilation_cache()
+        enable_compilation_cache()
         result = run(cfg, given)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -15,7 +15,7 @@ import dataclasses
 import statistics
 import tempfile
 
-from catsac_jax import train
+from catsac_jax import enable_compilation_cache, train
 from catsac_jax.config import Config
 
 
@@ -31,7 +31,7 @@ def main() -> None:
     args = parser.parse_args()
     extra, given = train.parse_args(args.set)
     extra = {k: getattr(extra, k) for k in given}
-    train._enable_compilation_cache()
+    enable_compilation_cache()
     print(f"extra keys: {' '.join(args.set) or '(none)'}")
     print("| env | algo | seeds | env-steps/s per seed | aggregate | compile s |")
     print("|---|---|---|---|---|---|")

@@ -1,0 +1,260 @@
+"""`python -m catsac_jax.render RUN_DIR [seed=0 steps=1000 format=html out=PATH]`: roll out the
+deterministic policy of the latest checkpoint and write a viewer of the trajectory.
+
+format=html: a single self-contained page (`catsac_jax.viewer`: Brax's viewer, its libraries
+inlined) to open in any browser, offline. format=gif: frames from MuJoCo's own offscreen
+renderer (`mujoco.Renderer`; set MUJOCO_GL=egl or osmesa on a machine without a display).
+Prints the episode return. For a sweep, the swept keys pick the grid point (e.g. beta=0.5).
+
+Only the actor's parameters are read from the checkpoint (a partial restore): the replay
+buffers are never loaded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+
+from catsac_jax import enable_compilation_cache, rundir
+from catsac_jax.config import Config, grid
+from catsac_jax.viewer import AssetsMissing
+
+FORMATS = ("html", "gif")
+GIF_MAX_FRAMES = 300  # longer rollouts are subsampled: a GIF for a README, not a video
+ACTOR_PREFIX = "learner.actor.params."
+
+
+@dataclass(frozen=True)
+class Rollout:
+    states: list  # per step, the Brax pipeline state (what a viewer draws)
+    episode_return: float
+    steps: int
+    done: bool  # the episode terminated before `steps`
+
+
+class RendererUnavailable(RuntimeError):
+    """No OpenGL context for MuJoCo's renderer; the message says what to install."""
+
+
+def _error(message: str) -> rundir.RunDirError:
+    return rundir.RunDirError(message)
+
+
+def run_index(cfg: Config, seed: int, point: dict[str, float]) -> int:
+    """Index of (grid point, seed) on the run axis of the checkpoint (see train.run_inputs)."""
+    if not cfg.seed <= seed < cfg.seed + cfg.seeds:
+        raise _error(f"seed={seed} is not in this run (seeds {cfg.seed}..{cfg.seed + cfg.seeds - 1})")
+    points = grid(cfg)
+    unknown = sorted(set(point) - set(cfg.sweep))
+    if unknown:
+        raise _error(f"{unknown[0]} is not swept in this run"
+                     + (f" (swept: {', '.join(cfg.sweep)})" if cfg.sweep else ""))
+    matches = [i for i, p in enumerate(points) if all(p[k] == v for k, v in point.items())]
+    if not matches:
+        raise _error("no grid point has " + ", ".join(f"{k}={v:g}" for k, v in point.items()))
+    return matches[0] * cfg.seeds + (seed - cfg.seed)
+
+
+def load_actor(run_dir: str, index: int):
+    """(actor params of run `index`, checkpoint step) from the latest checkpoint."""
+    import logging
+
+    import orbax.checkpoint as ocp
+
+    logging.getLogger("absl").setLevel(logging.ERROR)  # orbax warns of a metadata file we never write
+
+    step = rundir.latest_checkpoint(run_dir)
+    if step is None:
+        raise _error(f"{run_dir} has no complete checkpoint")
+    path = os.path.join(os.path.abspath(run_dir), rundir.CHECKPOINT_DIR, str(step), "default")
+    checkpointer = ocp.PyTreeCheckpointer()
+    metadata = checkpointer.metadata(path)
+    tree = getattr(metadata, "item_metadata", metadata)
+    names = [n for n in tree.keys() if n.startswith(ACTOR_PREFIX)]
+    item = {n: np.zeros(tree[n].shape, tree[n].dtype) for n in names}
+    restored = checkpointer.restore(path, args=ocp.args.PyTreeRestore(
+        item=item, restore_args={n: ocp.RestoreArgs(restore_type=np.ndarray) for n in names},
+        partial_restore=True))
+    params: dict = {}
+    for name, value in restored.items():  # learner.actor.params.params.MLP_0.Dense_0.kernel
+        node = params
+        *parents, leaf = name[len(ACTOR_PREFIX):].split(".")
+        for key in parents:
+            node = node.setdefault(key, {})
+        node[leaf] = value[index]
+    return params, step
+
+
+def rollout(cfg: Config, params, steps: int, seed: int) -> Rollout:
+    """One episode of the deterministic policy (tanh of the mean), at most `steps` long."""
+    import jax
+
+    from catsac_jax import distributions, envs
+    from catsac_jax.learner import LearnerSpec, networks
+
+    env = envs.make(cfg.env, cfg.backend)
+    reset = jax.jit(env.reset)(jax.random.PRNGKey(seed))
+    # Not env.observation_size: Brax computes it with an eager reset (hundreds of compiles).
+    spec = LearnerSpec.from_config(cfg, reset.obs.shape[-1], env.action_size)
+    actor = networks(spec).actor
+
+    def episode(params, state):
+        def step(state, _):
+            mean, _ = actor.apply(params, state.obs)
+            nxt = env.step(state, distributions.mode(mean))
+            return nxt, (nxt.pipeline_state, nxt.reward, nxt.done)
+
+        return jax.lax.scan(step, state, None, length=steps)[1]
+
+    # params as an argument, not a constant: one compiled program (and cache entry) for
+    # every seed, checkpoint and format
+    pipeline, rewards, dones = jax.jit(episode)(params, reset)
+    # On the host once, then sliced there: indexing device arrays leaf by leaf and step by
+    # step would dispatch (and compile) thousands of tiny programs.
+    first, pipeline, rewards, dones = jax.device_get((reset.pipeline_state, pipeline, rewards, dones))
+    dones = dones > 0
+    length = int(np.argmax(dones)) + 1 if dones.any() else steps
+    states = [first] + [jax.tree.map(lambda x, i=i: x[i], pipeline) for i in range(length)]
+    return Rollout(states, float(rewards[:length].sum()), length, bool(dones.any()))
+
+
+def write_html(cfg: Config, states, path: str, title: str) -> None:
+    from brax.io import json as brax_json
+
+    from catsac_jax import envs, viewer
+
+    env = envs.make(cfg.env, cfg.backend)
+    page = viewer.page(brax_json.dumps(env.sys, states), title)
+    _write(path, page.encode("utf-8"))
+
+
+def gif_frames(cfg: Config, states, width: int = 480, height: int = 360) -> tuple[list, float]:
+    """RGB frames [H, W, 3] uint8 from MuJoCo's renderer, and the seconds between them."""
+    import mujoco
+
+    from catsac_jax import envs
+
+    env = envs.make(cfg.env, cfg.backend)
+    model = env.sys.mj_model
+    data = mujoco.MjData(model)
+    every = max(1, -(-len(states) // GIF_MAX_FRAMES))
+    frames = []
+    try:
+        renderer = mujoco.Renderer(model, height, width)
+    except Exception as err:  # mujoco raises several types for a missing GL
+        raise RendererUnavailable(
+            f"MuJoCo's offscreen renderer could not start with MUJOCO_GL="
+            f"{os.environ.get('MUJOCO_GL', '(unset)')} ({type(err).__name__}: {err}); install "
+            "EGL (Debian: libegl1 libgl1-mesa-dri) or OSMesa (libosmesa6) and set MUJOCO_GL") from None
+    with renderer:
+        for state in states[::every]:
+            data.qpos[:] = np.asarray(state.q)
+            data.qvel[:] = np.asarray(state.qd)
+            mujoco.mj_forward(model, data)
+            camera = mujoco.MjvCamera()
+            mujoco.mjv_defaultFreeCamera(model, camera)
+            camera.lookat[:] = data.subtree_com[min(1, model.nbody - 1)]  # follow the torso
+            renderer.update_scene(data, camera)
+            frames.append(renderer.render().copy())
+    return frames, float(env.dt) * every
+
+
+def write_gif(cfg: Config, states, path: str) -> None:
+    import io
+
+    from PIL import Image
+
+    frames, seconds = gif_frames(cfg, states)
+    images = [Image.fromarray(f) for f in frames]
+    buffer = io.BytesIO()
+    images[0].save(buffer, format="GIF", save_all=True, append_images=images[1:],
+                   duration=max(20, int(round(seconds * 1000))), loop=0)
+    _write(path, buffer.getvalue())
+
+
+def _write(path: str, content: bytes) -> None:
+    """Into a temporary name, then renamed: never half a file under the final name."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path + ".tmp", "wb") as fh:
+        fh.write(content)
+    os.replace(path + ".tmp", path)
+
+
+def _parse(argv: list[str]):
+    parser = argparse.ArgumentParser(prog="python -m catsac_jax.render",
+                                     description=__doc__.split("\n\n")[0])
+    parser.add_argument("run_dir", metavar="RUN_DIR")
+    parser.add_argument("options", nargs="*", metavar="key=value",
+                        help="seed=<k> (default: the run's first), steps=1000, format=html|gif, "
+                        "out=PATH, and for a sweep the swept keys")
+    args = parser.parse_args(argv)
+    options, point = {}, {}
+    for arg in args.options:
+        key, sep, value = arg.partition("=")
+        if not sep:
+            raise _error(f"expected key=value, got {arg!r}")
+        if key in ("seed", "steps"):
+            try:
+                options[key] = int(value)
+            except ValueError:
+                raise _error(f"{key}={value} is not an integer") from None
+        elif key == "format":
+            if value not in FORMATS:
+                raise _error(f"format={value} is not one of: {', '.join(FORMATS)}")
+            options[key] = value
+        elif key == "out":
+            options[key] = value
+        else:
+            try:
+                point[key] = float(value)
+            except ValueError:
+                raise _error(f"unknown option {key!r} (seed, steps, format, out, or a swept key "
+                             "with a number)") from None
+    if options.get("steps", 1) < 1:
+        raise _error(f"steps={options['steps']} must be >= 1")
+    return args.run_dir, options, point
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        run_dir, options, point = _parse(sys.argv[1:] if argv is None else argv)
+        enable_compilation_cache()
+        rundir.read_config(run_dir)  # a clear error for a non-run directory
+        cfg = rundir.load_config(os.path.join(run_dir, rundir.CONFIG_FILE))
+        seed = options.get("seed", cfg.seed)
+        index = run_index(cfg, seed, point)
+        fmt = options.get("format", "html")
+        if fmt == "html":
+            from catsac_jax import viewer
+
+            viewer.check_assets()
+        elif not os.environ.get("DISPLAY"):
+            # Before mujoco is first imported (by brax): it picks its GL backend then.
+            os.environ.setdefault("MUJOCO_GL", "egl")
+        params, step = load_actor(run_dir, index)
+        result = rollout(cfg, params, options.get("steps", cfg.episode_length), seed)
+        chosen = "".join(f"_{k}{v:g}" for k, v in grid(cfg)[index // cfg.seeds].items())
+        out = options.get("out") or os.path.join(run_dir, "render", f"seed{seed}{chosen}_step{step}.{fmt}")
+        title = f"{cfg.env} {cfg.algo}, seed {seed}{chosen.replace('_', ' ')}, step {step}"
+        if fmt == "html":
+            write_html(cfg, result.states, out, title)
+        else:
+            write_gif(cfg, result.states, out)
+    except (rundir.RunDirError, AssetsMissing) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except RendererUnavailable as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    ended = "terminated" if result.done else "time limit"
+    print(f"episode return {result.episode_return:.2f} over {result.steps} steps ({ended}), "
+          f"checkpoint step {step}; wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
