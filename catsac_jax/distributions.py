@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 
-_HALF_LOG_2PI = 0.5 * jnp.log(2.0 * jnp.pi)
+# A Python float, not a jnp constant: importing the package must not start JAX's backends
+# (jax.distributed.initialize has to come first in a multi-process run).
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 def tanh_log_det(u: jnp.ndarray) -> jnp.ndarray:

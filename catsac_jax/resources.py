@@ -74,7 +74,9 @@ def estimate(state_shapes, devices: int) -> Estimate:
         buffer_bytes += _nbytes(state_shapes.cache)
     platform = jax.default_backend()
     if platform == "cpu":
-        needed, available = state_bytes + HOST_OVERHEAD_BYTES, _host_available()
+        # this host's share: in a multi-process run each process holds its devices' runs
+        local = state_bytes // jax.process_count()
+        needed, available = local + HOST_OVERHEAD_BYTES, _host_available()
     else:
         needed = state_bytes // devices + DEVICE_OVERHEAD_BYTES
         stats = jax.devices()[0].memory_stats() or {}

@@ -29,7 +29,7 @@ import numpy as np
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from catsac_jax import enable_compilation_cache, envs, learner, loop, resources, rundir, sharding
+from catsac_jax import distributed, enable_compilation_cache, envs, learner, loop, resources, rundir, sharding
 from catsac_jax.config import SWEEPABLE, Config, ConfigError, at_point, field_help, grid, resolve, runs
 from catsac_jax.rundir import (
     CHECKPOINT_DIR,
@@ -442,14 +442,19 @@ def _create_run_dir(run_dir: str, cfg: Config, state) -> _Checkpoints:
     checkpoint are written into `<run_dir>.incomplete`, which is then renamed. A staging
     directory left by a start that was killed holds nothing else and is replaced."""
     staging = run_dir.rstrip(os.sep) + ".incomplete"
-    shutil.rmtree(staging, ignore_errors=True)
-    os.makedirs(staging)
-    with open(os.path.join(staging, CONFIG_FILE), "w") as fh:
-        fh.write(config_yaml(cfg))
+    if distributed.is_lead():
+        shutil.rmtree(staging, ignore_errors=True)
+        os.makedirs(staging)
+        with open(os.path.join(staging, CONFIG_FILE), "w") as fh:
+            fh.write(config_yaml(cfg))
+    distributed.barrier("staging created")
     checkpoints = _Checkpoints(os.path.join(staging, CHECKPOINT_DIR))
-    _save(checkpoints, 0, state, staging)
+    _save(checkpoints, 0, state, staging)  # every process writes its shards
     checkpoints.close()
-    os.rename(staging, run_dir)
+    distributed.barrier("step-0 checkpoint written")
+    if distributed.is_lead():
+        os.rename(staging, run_dir)
+    distributed.barrier("run directory in place")
     return _Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
 
 
@@ -498,6 +503,8 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
         if step is None:
             raise ConfigError(f"resume={run_dir} has no complete checkpoint to continue from")
 
+    lead = distributed.is_lead()  # the one process (of a multi-host run) that writes files
+    progress = progress and lead
     env = envs.make(cfg.env, cfg.backend)
     progs = programs(cfg, env)
     inputs = run_inputs(cfg, progs)
@@ -536,21 +543,27 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
     names = run_names(cfg)
     tags = ["".join(f"{k}={v:g}," for k, v in point.items()) + f"seed{cfg.seed + s}"
             for point in grid(cfg) for s in range(cfg.seeds)]  # TensorBoard: <column>/<tag>
-    tmp_path = metrics_path + ".tmp"
-    with open(tmp_path, "w", newline="") as fh:  # rows past the checkpoint are dropped
-        writer = csv.DictWriter(fh, fieldnames=columns)
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp_path, metrics_path)
+    tb = csv_file = writer = None
+    if lead:
+        tmp_path = metrics_path + ".tmp"
+        with open(tmp_path, "w", newline="") as fh:  # rows past the checkpoint are dropped
+            rewrite = csv.DictWriter(fh, fieldnames=columns)
+            rewrite.writeheader()
+            rewrite.writerows(rows)
+        os.replace(tmp_path, metrics_path)
 
-    from tensorboardX import SummaryWriter
+        from tensorboardX import SummaryWriter
 
-    tb = SummaryWriter(os.path.join(run_dir, "tensorboard"))
+        tb = SummaryWriter(os.path.join(run_dir, "tensorboard"))
+        csv_file = open(metrics_path, "a", newline="")
+        writer = csv.DictWriter(csv_file, fieldnames=columns)
     bar = _Progress(cfg.total_steps, step, progress)
-    csv_file = open(metrics_path, "a", newline="")
-    writer = csv.DictWriter(csv_file, fieldnames=columns)
+    stop_signal = 0
     try:
-        while step < cfg.total_steps and stop.received is None:
+        while step < cfg.total_steps:
+            stop_signal = distributed.max_over_processes(stop.received or 0)
+            if stop_signal:
+                break
             chunk_start = time.time()
             state, t, summary = chunk(state, t)
             jax.block_until_ready(t)
@@ -559,7 +572,7 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
             stats = None
             if state.learner.curiosity is not None:
                 stats = (state.learner.curiosity.stats.mu, state.learner.curiosity.stats.sigma)
-            summary, returns, table, stats = jax.device_get(
+            summary, returns, table, stats = distributed.fetch(
                 (summary, returns, state.learner.temperature.params, stats))
             diverged = _divergence(summary.pop(loop.NONFINITE), names, int(t),
                                    checkpoints.latest(), run_dir)
@@ -568,19 +581,13 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
             step = int(t)
             new_rows = _rows_for_chunk(step, summary, returns, table, stats, sps, columns,
                                        cfg, num_levels)
-            try:
-                writer.writerows(new_rows)
-                csv_file.flush()
-                os.fsync(csv_file.fileno())
-            except OSError as err:
-                raise RunStopped(f"metrics.csv could not be written ({_first_line(err)}); the "
-                                 f"checkpoint at step {checkpoints.latest()} and the rows up to it "
-                                 f"are intact: free space, then resume={run_dir}", 1) from err
-            for row, tag in zip(new_rows, tags, strict=True):
-                for name in columns[2 + len(cfg.sweep):]:
-                    if row[name] != "" and math.isfinite(row[name]):
-                        tb.add_scalar(f"{name}/{tag}", row[name], step)
-            tb.flush()
+            if lead:
+                _append_rows(writer, csv_file, new_rows, checkpoints, run_dir)
+                for row, tag in zip(new_rows, tags, strict=True):
+                    for name in columns[2 + len(cfg.sweep):]:
+                        if row[name] != "" and math.isfinite(row[name]):
+                            tb.add_scalar(f"{name}/{tag}", row[name], step)
+                tb.flush()
             rows.extend(new_rows)
             bar.update(step, cfg.eval_every, sps, float(np.mean(returns)))
             if step % cfg.checkpoint_every == 0 or step >= cfg.total_steps:
@@ -588,13 +595,14 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
         if step < cfg.total_steps:  # stopped by a signal
             if checkpoints.latest() != step:
                 _save(checkpoints, step, state, run_dir)
-            name = signal.Signals(stop.received).name
+            name = signal.Signals(stop_signal).name
             raise RunStopped(f"{name} at step {step}: checkpoint saved; continue with "
-                             f"python -m catsac_jax.train resume={run_dir}", 128 + stop.received)
+                             f"python -m catsac_jax.train resume={run_dir}", 128 + stop_signal)
     finally:
         bar.close()
-        csv_file.close()
-        tb.close()
+        if lead:
+            csv_file.close()
+            tb.close()
         checkpoints.close()
 
     final = [float(r["eval_return"]) for r in rows if int(r["step"]) == step]
@@ -605,9 +613,22 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
                "wall_s": wall_s}
     if cfg.sweep:
         summary["points"] = final_by_point(cfg, rows, step)
-    with open(os.path.join(run_dir, SUMMARY_FILE), "w") as fh:
-        json.dump(summary, fh, indent=2)
+    if lead:
+        with open(os.path.join(run_dir, SUMMARY_FILE), "w") as fh:
+            json.dump(summary, fh, indent=2)
     return RunResult(state, step, rows, run_dir, progs.devices, compile_s, wall_s, cfg)
+
+
+def _append_rows(writer, csv_file, rows, checkpoints, run_dir) -> None:
+    """A chunk's rows on disk (fsynced) before anything depends on them."""
+    try:
+        writer.writerows(rows)
+        csv_file.flush()
+        os.fsync(csv_file.fileno())
+    except OSError as err:
+        raise RunStopped(f"metrics.csv could not be written ({_first_line(err)}); the "
+                         f"checkpoint at step {checkpoints.latest()} and the rows up to it "
+                         f"are intact: free space, then resume={run_dir}", 1) from err
 
 
 def final_by_point(cfg: Config, rows: list[dict], step: int) -> list[dict]:
@@ -636,15 +657,18 @@ def main(argv: list[str] | None = None) -> int:
         print(usage())
         return 0
     try:
+        distributed.initialize_if_launched()  # first: before anything touches JAX's backends
         cfg, given = parse_args(argv)
         enable_compilation_cache()
         result = run(cfg, given)
-    except ConfigError as err:
+    except (ConfigError, distributed.LaunchError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except RunStopped as err:
         print(f"{'error' if err.exit_code == 1 else 'stopped'}: {err}", file=sys.stderr)
         return err.exit_code
+    if not distributed.is_lead():
+        return 0  # the lead process reports
     cfg = result.config
     final = [float(r["eval_return"]) for r in result.rows if int(r["step"]) == result.step]
     print(f"done: step {result.step}, eval_return {np.mean(final):.2f} +- {np.std(final):.2f} "

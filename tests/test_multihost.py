@@ -1,0 +1,80 @@
+"""Two processes as one run (`jax.distributed.initialize` from JAX_COORDINATOR_ADDRESS,
+JAX_NUM_PROCESSES, JAX_PROCESS_ID), one CPU device each: the same metrics as one process
+with two devices, and a checkpoint that one process can resume."""
+
+import csv
+import os
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from tests.test_reliability import REPO, cli_env, tiny_args
+
+ONE_DEVICE = "--xla_force_host_platform_device_count=1"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _train(args, **env):
+    return subprocess.Popen([sys.executable, "-m", "catsac_jax.train", *args], cwd=REPO,
+                            env={**cli_env(), **env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def _rows(run_dir):
+    with open(os.path.join(run_dir, "metrics.csv"), newline="") as fh:
+        return [{k: v for k, v in r.items() if k != "env_steps_per_s"} for r in csv.DictReader(fh)]
+
+
+@pytest.fixture(scope="module")
+def two_process_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("multihost")
+    args = tiny_args(algo="catsac", seeds=2, total_steps=300, checkpoint_every=100)
+    launch = {"JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{_free_port()}", "JAX_NUM_PROCESSES": "2",
+              "XLA_FLAGS": ONE_DEVICE}
+    procs = [_train([*args, f"run_dir={tmp / 'multi'}"], **launch, JAX_PROCESS_ID=str(i))
+             for i in range(2)]
+    outputs = [p.communicate(timeout=600) for p in procs]
+    single = _train([*args, f"run_dir={tmp / 'single'}"])  # two devices in one process
+    single_out = single.communicate(timeout=600)
+    return tmp, procs, outputs, single, single_out
+
+
+def test_two_processes_equal_one_process_with_two_devices(two_process_run):
+    tmp, procs, outputs, single, single_out = two_process_run
+    for proc, (_, err) in zip(procs, outputs, strict=True):
+        assert proc.returncode == 0, err
+    assert single.returncode == 0, single_out[1]
+    assert "2 seed(s) on 2 cpu device(s)" in outputs[0][0]
+    assert "done: step 300" in outputs[0][0]
+    # process 0 reports; process 1 prints only gloo's connection notice
+    assert [line for line in outputs[1][0].splitlines() if not line.startswith("[Gloo]")] == []
+    # Each process runs the per-device program of the one-process run on its own seed.
+    assert _rows(tmp / "multi") == _rows(tmp / "single")
+    assert sorted(os.listdir(tmp / "multi" / "checkpoints"), key=int) == ["100", "200", "300"]
+
+
+def test_one_process_resumes_the_two_process_checkpoint(two_process_run):
+    tmp, *_ = two_process_run
+    proc = _train([f"resume={tmp / 'multi'}", "total_steps=400"])
+    out, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err
+    rows = _rows(tmp / "multi")
+    assert [int(r["step"]) for r in rows] == [100, 100, 200, 200, 300, 300, 400, 400]
+    assert rows[:6] == _rows(tmp / "single")
+
+
+def test_incomplete_launch_variables_are_a_one_line_error(tmp_path):
+    proc = _train(tiny_args(run_dir=tmp_path / "run"), JAX_COORDINATOR_ADDRESS="127.0.0.1:1")
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 2
+    assert err.strip().splitlines() == ["error: JAX_COORDINATOR_ADDRESS is set but JAX_NUM_PROCESSES "
+                                        "and JAX_PROCESS_ID are not: set all three (or none, to train "
+                                        "in one process)"]
+    assert not (tmp_path / "run").exists()
