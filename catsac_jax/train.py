@@ -198,7 +198,7 @@ def _resume_config(cfg: Config, given: set[str]) -> Config:
 
 @dataclass
 class RunResult:
-    state: loop.TrainState  # batched over seeds
+    state: loop.TrainState  # batched over runs (grid points x seeds)
     step: int  # env steps per seed
     rows: list[dict]  # metrics.csv rows, as written
     run_dir: str
@@ -333,7 +333,7 @@ class Programs:
     shared: jax.sharding.NamedSharding  # of the env-step counter
     init: object  # (keys [runs, 2], Hyper [runs]) -> TrainState (vmapped, not jitted: eval_shape uses it)
     chunk: object  # jitted (state, t) -> (state, t, summary); donates the state
-    evaluate: object  # jitted (state, t) -> returns [seeds, eval_episodes]
+    evaluate: object  # jitted (state, t) -> returns [runs, eval_episodes]
 
 
 def programs(cfg: Config, env) -> Programs:
