@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml requirements.lock catsac_jax/__init__.py
 # from the npm registry: the HTML viewer inlines them, so nothing is fetched when it is made.
 $(VIEWER): $(STAMP) catsac_jax/viewer.py
 	$(PY) -m catsac_jax.viewer fetch
-	touch $(VIEWER)
+	mkdir -p $(dir $(VIEWER)) && touch $(VIEWER)
 
 install: $(STAMP) $(VIEWER)
 

@@ -97,10 +97,20 @@ class Config:
                                         f"{', '.join(SWEEPABLE)}: grid x seeds run as one program"})
 
 
+def default_of(f: dataclasses.Field):
+    """A Config field's default value (also for the ones built by a default_factory)."""
+    return f.default_factory() if f.default is dataclasses.MISSING else f.default
+
+
 def field_help() -> dict[str, tuple[object, str]]:
     """Each key's default and one-line doc, in declaration order (for `--help`)."""
-    return {f.name: (f.default_factory() if f.default is dataclasses.MISSING else f.default,
-                     f.metadata["help"]) for f in dataclasses.fields(Config)}
+    return {f.name: (default_of(f), f.metadata["help"]) for f in dataclasses.fields(Config)}
+
+
+def value_text(value: float) -> str:
+    """A swept value as names show it (labels, tags, file names): the shortest text that reads
+    back as the same float, so distinct values never share a name."""
+    return repr(float(value))
 
 
 def grid(cfg: Config) -> list[dict[str, float]]:

@@ -2,10 +2,10 @@
 is detected, and the few host-side helpers the trainer needs then.
 
 Detected launches: JAX's own variables (JAX_COORDINATOR_ADDRESS, with JAX_NUM_PROCESSES and
-JAX_PROCESS_ID), or a SLURM or Open MPI job of more than one task, whose variables JAX reads
-itself. Every process runs the same command; the seed axis spans all their devices; process 0
-writes metrics, TensorBoard and summaries; every process writes its shards of each checkpoint
-(orbax), so `run_dir` must be on a filesystem all hosts share.
+JAX_PROCESS_ID), or a SLURM job step (`srun`) or Open MPI job of more than one task, whose
+variables JAX reads itself. Every process runs the same command; the seed axis spans all their
+devices; process 0 writes metrics, TensorBoard and summaries; every process writes its shards
+of each checkpoint (orbax), so `run_dir` must be on a filesystem all hosts share.
 """
 
 from __future__ import annotations
@@ -33,8 +33,9 @@ def _tasks(variable: str) -> int:
 
 
 def launched() -> bool:
-    """Whether this process is one of several of a launch JAX can join."""
-    return (COORDINATOR in os.environ or ("SLURM_JOB_ID" in os.environ and _tasks("SLURM_NTASKS") > 1)
+    """Whether this process is one of several of a launch JAX can join. For SLURM, a job step of
+    several tasks (`srun`): the batch script of a many-task job is a single process."""
+    return (COORDINATOR in os.environ or _tasks("SLURM_STEP_NUM_TASKS") > 1
             or _tasks("OMPI_COMM_WORLD_SIZE") > 1)
 
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from catsac_jax import rundir
-from catsac_jax.config import Config, ConfigError, resolve
+from catsac_jax.config import Config, ConfigError, resolve, value_text
 
 # Keys that say where or how a run ran, not what it trained: never part of a label.
 NOT_IN_LABELS = ("run_dir", "resume", "devices", "memory_check", "checkpoint_every", "total_steps",
@@ -107,7 +107,7 @@ def _follows_algo(config: dict, key: str) -> bool:
 
 
 def _short(value) -> str:
-    return f"{value:g}" if isinstance(value, float) else str(value)
+    return value_text(value) if isinstance(value, float) else str(value)
 
 
 def _band(ax, steps, values, label, **style):

@@ -13,6 +13,7 @@ buffers are never loaded.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from dataclasses import dataclass
@@ -20,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from catsac_jax import enable_compilation_cache, rundir
-from catsac_jax.config import Config, grid
+from catsac_jax.config import Config, grid, value_text
 from catsac_jax.viewer import AssetsMissing
 
 FORMATS = ("html", "gif")
@@ -53,9 +54,14 @@ def run_index(cfg: Config, seed: int, point: dict[str, float]) -> int:
     if unknown:
         raise _error(f"{unknown[0]} is not swept in this run"
                      + (f" (swept: {', '.join(cfg.sweep)})" if cfg.sweep else ""))
-    matches = [i for i, p in enumerate(points) if all(p[k] == v for k, v in point.items())]
+    for key, values in cfg.sweep.items():
+        if key not in point and len(values) > 1:
+            raise _error(f"{key} is swept in this run: give {key}=<one of "
+                         f"{', '.join(value_text(v) for v in values)}>")
+    matches = [i for i, p in enumerate(points)
+               if all(math.isclose(p[k], v, rel_tol=1e-9) for k, v in point.items())]
     if not matches:
-        raise _error("no grid point has " + ", ".join(f"{k}={v:g}" for k, v in point.items()))
+        raise _error("no grid point has " + ", ".join(f"{k}={value_text(v)}" for k, v in point.items()))
     return matches[0] * cfg.seeds + (seed - cfg.seed)
 
 
@@ -237,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
             os.environ.setdefault("MUJOCO_GL", "egl")
         params, step = load_actor(run_dir, index)
         result = rollout(cfg, params, options.get("steps", cfg.episode_length), seed)
-        chosen = "".join(f"_{k}{v:g}" for k, v in grid(cfg)[index // cfg.seeds].items())
+        chosen = "".join(f"_{k}{value_text(v)}" for k, v in grid(cfg)[index // cfg.seeds].items())
         out = options.get("out") or os.path.join(run_dir, "render", f"seed{seed}{chosen}_step{step}.{fmt}")
         title = f"{cfg.env} {cfg.algo}, seed {seed}{chosen.replace('_', ' ')}, step {step}"
         if fmt == "html":

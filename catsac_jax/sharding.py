@@ -24,6 +24,12 @@ def device_count(requested: int, seeds: int, what: str | None = None) -> int:
     """Devices to split `seeds` runs over: `requested`, or with 0 the most that divide `seeds`.
     `what` names the runs in the error (default `seeds=<seeds>`)."""
     available = jax.device_count()
+    if jax.process_count() > 1:  # every process must hold some runs, or it has nothing to do
+        if (requested not in (0, available)) or seeds % available:
+            raise ConfigError(f"a run over {jax.process_count()} processes uses all {available} "
+                              f"devices: {what or f'seeds={seeds}'} must be a multiple of {available}"
+                              + ("" if requested in (0, available) else f" (and devices=0 or {available})"))
+        return available
     if requested == 0:
         return max(d for d in range(1, min(available, seeds) + 1) if seeds % d == 0)
     if requested > available:

@@ -30,7 +30,18 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from catsac_jax import distributed, enable_compilation_cache, envs, learner, loop, resources, rundir, sharding
-from catsac_jax.config import SWEEPABLE, Config, ConfigError, at_point, field_help, grid, resolve, runs
+from catsac_jax.config import (
+    SWEEPABLE,
+    Config,
+    ConfigError,
+    at_point,
+    default_of,
+    field_help,
+    grid,
+    resolve,
+    runs,
+    value_text,
+)
 from catsac_jax.rundir import (
     CHECKPOINT_DIR,
     CONFIG_FILE,
@@ -173,7 +184,7 @@ def _runs_description(cfg: Config) -> str:
 
 def run_names(cfg: Config) -> list[str]:
     """One name per run of the program, in order: the seed, after the grid point if swept."""
-    return [", ".join([*(f"{k}={v:g}" for k, v in point.items()), f"seed {cfg.seed + s}"])
+    return [", ".join([*(f"{k}={value_text(v)}" for k, v in point.items()), f"seed {cfg.seed + s}"])
             if point else str(cfg.seed + s) for point in grid(cfg) for s in range(cfg.seeds)]
 
 
@@ -442,19 +453,19 @@ def _create_run_dir(run_dir: str, cfg: Config, state) -> _Checkpoints:
     checkpoint are written into `<run_dir>.incomplete`, which is then renamed. A staging
     directory left by a start that was killed holds nothing else and is replaced."""
     staging = run_dir.rstrip(os.sep) + ".incomplete"
-    if distributed.is_lead():
+
+    def make_staging():
         shutil.rmtree(staging, ignore_errors=True)
         os.makedirs(staging)
         with open(os.path.join(staging, CONFIG_FILE), "w") as fh:
             fh.write(config_yaml(cfg))
-    distributed.barrier("staging created")
+
+    _on_every_process(make_staging, lead_only=True)  # also the barrier before the shards
     checkpoints = _Checkpoints(os.path.join(staging, CHECKPOINT_DIR))
     _save(checkpoints, 0, state, staging)  # every process writes its shards
     checkpoints.close()
     distributed.barrier("step-0 checkpoint written")
-    if distributed.is_lead():
-        os.rename(staging, run_dir)
-    distributed.barrier("run directory in place")
+    _on_every_process(os.rename, staging, run_dir, lead_only=True)
     return _Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
 
 
@@ -489,10 +500,13 @@ def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> Ru
 def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals) -> RunResult:
     wall_start = time.time()
     if given is None:
-        given = {f.name for f in dataclasses.fields(Config) if getattr(cfg, f.name) != f.default}
+        given = {f.name for f in dataclasses.fields(Config) if getattr(cfg, f.name) != default_of(f)}
     if cfg.resume:
         cfg = _resume_config(cfg, given)
     cfg = check_config(cfg)
+    if jax.process_count() > 1 and not cfg.run_dir:
+        raise ConfigError("a multi-process run needs run_dir= (one every host sees): the default "
+                          "name holds each host's own clock")
     run_dir = cfg.run_dir or _default_run_dir(cfg)
     if not cfg.resume and os.path.exists(run_dir):
         raise ConfigError(f"run_dir={run_dir} already exists: pick a new one, or resume={run_dir}")
@@ -511,7 +525,7 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
     state_shapes = abstract_state(progs, inputs)
     memory = resources.estimate(state_shapes, progs.devices)
     if cfg.memory_check:
-        resources.check_fits(memory)
+        _on_every_process(resources.check_fits, memory)
     if progress:
         print(f"{'resuming' if cfg.resume else 'starting'} {run_dir} at step {step}: {cfg.env} "
               f"{cfg.algo}, {_runs_description(cfg)} on {progs.devices} {jax.default_backend()} "
@@ -541,10 +555,11 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
     columns = _columns(summary_names, state.learner.temperature.params.shape[1], num_levels,
                        cfg.sweep)
     names = run_names(cfg)
-    tags = ["".join(f"{k}={v:g}," for k, v in point.items()) + f"seed{cfg.seed + s}"
+    tags = ["".join(f"{k}={value_text(v)}," for k, v in point.items()) + f"seed{cfg.seed + s}"
             for point in grid(cfg) for s in range(cfg.seeds)]  # TensorBoard: <column>/<tag>
-    tb = csv_file = writer = None
-    if lead:
+    outputs = {}  # process 0's open files
+
+    def open_outputs():
         tmp_path = metrics_path + ".tmp"
         with open(tmp_path, "w", newline="") as fh:  # rows past the checkpoint are dropped
             rewrite = csv.DictWriter(fh, fieldnames=columns)
@@ -554,9 +569,13 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
 
         from tensorboardX import SummaryWriter
 
-        tb = SummaryWriter(os.path.join(run_dir, "tensorboard"))
-        csv_file = open(metrics_path, "a", newline="")
-        writer = csv.DictWriter(csv_file, fieldnames=columns)
+        outputs["tb"] = SummaryWriter(os.path.join(run_dir, "tensorboard"))
+        outputs["csv"] = open(metrics_path, "a", newline="")
+
+    _on_every_process(open_outputs, lead_only=True)
+    tb, csv_file = outputs.get("tb"), outputs.get("csv")
+    writer = csv.DictWriter(csv_file, fieldnames=columns) if lead else None
+    last_saved = step  # the same on every process (a directory listing may lag on NFS)
     bar = _Progress(cfg.total_steps, step, progress)
     stop_signal = 0
     try:
@@ -581,8 +600,9 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
             step = int(t)
             new_rows = _rows_for_chunk(step, summary, returns, table, stats, sps, columns,
                                        cfg, num_levels)
+            _on_every_process(_append_rows, writer, csv_file, new_rows, checkpoints, run_dir,
+                              lead_only=True)
             if lead:
-                _append_rows(writer, csv_file, new_rows, checkpoints, run_dir)
                 for row, tag in zip(new_rows, tags, strict=True):
                     for name in columns[2 + len(cfg.sweep):]:
                         if row[name] != "" and math.isfinite(row[name]):
@@ -592,17 +612,17 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
             bar.update(step, cfg.eval_every, sps, float(np.mean(returns)))
             if step % cfg.checkpoint_every == 0 or step >= cfg.total_steps:
                 _save(checkpoints, step, state, run_dir)
+                last_saved = step
         if step < cfg.total_steps:  # stopped by a signal
-            if checkpoints.latest() != step:
+            if last_saved != step:
                 _save(checkpoints, step, state, run_dir)
             name = signal.Signals(stop_signal).name
             raise RunStopped(f"{name} at step {step}: checkpoint saved; continue with "
                              f"python -m catsac_jax.train resume={run_dir}", 128 + stop_signal)
     finally:
         bar.close()
-        if lead:
-            csv_file.close()
-            tb.close()
+        for output in outputs.values():
+            output.close()
         checkpoints.close()
 
     final = [float(r["eval_return"]) for r in rows if int(r["step"]) == step]
@@ -617,6 +637,22 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
         with open(os.path.join(run_dir, SUMMARY_FILE), "w") as fh:
             json.dump(summary, fh, indent=2)
     return RunResult(state, step, rows, run_dir, progs.devices, compile_s, wall_s, cfg)
+
+
+def _on_every_process(action, *args, lead_only: bool = False) -> None:
+    """Run `action(*args)` (on process 0 only if `lead_only`); if it raises on any process, every
+    process stops, so that none waits forever at the next collective. One process: just run."""
+    error = None
+    if not lead_only or distributed.is_lead():
+        try:
+            action(*args)
+        except Exception as err:
+            error = err
+    if distributed.max_over_processes(int(error is not None)):
+        if error is not None:
+            raise error
+        raise RunStopped("another process of this multi-process run stopped with an error (see "
+                         "its output)", 1)
 
 
 def _append_rows(writer, csv_file, rows, checkpoints, run_dir) -> None:
@@ -676,7 +712,7 @@ def main(argv: list[str] | None = None) -> int:
           f"wall {result.wall_s:.1f} s, run_dir {result.run_dir}")
     if cfg.sweep:
         for point in final_by_point(cfg, result.rows, result.step):
-            values = ", ".join(f"{k}={point[k]:g}" for k in cfg.sweep)
+            values = ", ".join(f"{k}={value_text(point[k])}" for k in cfg.sweep)
             print(f"  {values}: eval_return {point['final_eval_return_mean']:.2f} +- "
                   f"{point['final_eval_return_std']:.2f} over {cfg.seeds} seed(s)")
     return 0

@@ -38,6 +38,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = REPO / "experiments" / "results" / "swiss_roll"
 LABELS = {"rnd": "RND", "xrnd": "X-RND"}
 SNAPSHOTS = 12  # maps per method in Fig. 7 / 8
+TITLE = "# Swiss Roll maze: X-RND versus RND"
 ROBUSTNESS = ({"steps_per_cell": 30}, {"steps_per_cell": 300}, {"size": 11}, {"size": 19},
               {"margin": 0.5})
 
@@ -203,7 +204,7 @@ def summary(cfg, results, robustness, command, seconds) -> str:
     wins = [sr.METRICS[name][0] for name, (_, word) in verdicts.items() if word == "beats"]
     losses = [sr.METRICS[name][0] for name, (_, word) in verdicts.items() if word == "loses to"]
     lines = [
-        "# Swiss Roll maze: X-RND versus RND (paper Sec. 5.2, Fig. 2, 7, 8)",
+        TITLE + " (paper Sec. 5.2, Fig. 2, 7, 8)",
         "",
         f"Command: `{command}`  ",
         f"Commit {commit()}, {datetime.date.today()}, {platform.machine()} "
@@ -303,6 +304,12 @@ def positive_int(text: str) -> int:
     return value
 
 
+def _is_result(directory: Path) -> bool:
+    """A directory this script wrote (and may replace): its summary.md has our title."""
+    summary = directory / "summary.md"
+    return summary.is_file() and summary.read_text().startswith(TITLE)
+
+
 def fail(message: str) -> None:
     """Bad input: one line and exit status 2, as argparse and the training CLI do."""
     print(f"error: {message}", file=sys.stderr)
@@ -330,7 +337,7 @@ def main() -> None:
     except ValueError as e:
         fail(str(e))
     out = args.out.resolve()
-    if out.exists() and not (out / "summary.md").exists():
+    if out.exists() and not _is_result(out):
         fail(f"{out} exists and is not a Swiss Roll result directory; choose another --out")
 
     start = time.perf_counter()

@@ -40,7 +40,11 @@ def two_process_run(tmp_path_factory):
               "XLA_FLAGS": ONE_DEVICE}
     procs = [_train([*args, f"run_dir={tmp / 'multi'}"], **launch, JAX_PROCESS_ID=str(i))
              for i in range(2)]
-    outputs = [p.communicate(timeout=600) for p in procs]
+    try:
+        outputs = [p.communicate(timeout=600) for p in procs]
+    finally:  # one process dying early must not leave the other waiting for it
+        for p in procs:
+            p.kill()
     single = _train([*args, f"run_dir={tmp / 'single'}"])  # two devices in one process
     single_out = single.communicate(timeout=600)
     return tmp, procs, outputs, single, single_out
@@ -68,6 +72,23 @@ def test_one_process_resumes_the_two_process_checkpoint(two_process_run):
     rows = _rows(tmp / "multi")
     assert [int(r["step"]) for r in rows] == [100, 100, 200, 200, 300, 300, 400, 400]
     assert rows[:6] == _rows(tmp / "single")
+
+
+def test_runs_that_leave_a_process_idle_are_refused(tmp_path):
+    launch = {"JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{_free_port()}", "JAX_NUM_PROCESSES": "2",
+              "XLA_FLAGS": ONE_DEVICE}
+    procs = [_train(tiny_args(seeds=3, run_dir=tmp_path / "run"), **launch, JAX_PROCESS_ID=str(i))
+             for i in range(2)]
+    try:
+        outputs = [p.communicate(timeout=300) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    for proc, (_, err) in zip(procs, outputs, strict=True):
+        assert proc.returncode == 2, err
+        assert err.strip().splitlines()[-1] == ("error: a run over 2 processes uses all 2 devices: "
+                                                "seeds=3 must be a multiple of 2")
+    assert not (tmp_path / "run").exists()
 
 
 def test_incomplete_launch_variables_are_a_one_line_error(tmp_path):

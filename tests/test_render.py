@@ -145,9 +145,11 @@ def test_grid_point_and_seed_pick_the_run_index(sweep_runs):
     swept, _ = sweep_runs
     cfg = swept.config
     assert render.run_index(cfg, 1, {"beta": 0.5}) == 3
-    assert render.run_index(cfg, 0, {}) == 0
+    assert render.run_index(cfg, 0, {"beta": 0.1 + 1e-12}) == 0  # as typed from a printed value
     with pytest.raises(rundir.RunDirError, match="no grid point has beta=0.3"):
         render.run_index(cfg, 0, {"beta": 0.3})
+    with pytest.raises(rundir.RunDirError, match=r"beta is swept in this run: give beta=<one of 0.1, 0.5>"):
+        render.run_index(cfg, 0, {})
 
 
 def test_missing_viewer_libraries_are_a_clear_error(monkeypatch, tmp_path):

@@ -60,6 +60,9 @@ def test_grid_is_the_product_in_key_order_with_keys_shared_across_points():
                           {"beta": 0.1, "lr": 1e-4}, {"beta": 0.5, "lr": 1e-3}]
     assert train.run_names(cfg)[:3] == ["beta=0.1, lr=0.001, seed 0", "beta=0.1, lr=0.001, seed 1",
                                         "beta=0.1, lr=0.0003, seed 0"]
+    # distinct values never share a name (a 6-digit format would print both as 0.000123457)
+    close = resolve(Config(sweep={"lr": [0.00012345678, 0.00012345679]}))
+    assert len(set(train.run_names(close))) == 2
     assert grid(Config()) == [{}] and train.run_names(Config(seeds=2)) == ["0", "1"]
 
 
@@ -71,6 +74,18 @@ def test_parse_sweep_and_its_errors():
     with pytest.raises(ConfigError, match="only the intrinsic bonus"):
         resolve(Config(algo="sac", sweep={"bonus_scale": [0.1, 1.0]}))
     resolve(Config(algo="sac", bonus="rnd", sweep={"bonus_scale": [0.1, 1.0]}))  # fine
+
+
+def test_a_stopped_sweep_resumes_from_python_to_the_uninterrupted_rows(sweep_runs, tmp_path):
+    """`run(Config(resume=...))` (no `given`): the saved grid is kept, and the resumed rows are
+    bitwise those of the uninterrupted run."""
+    swept, _ = sweep_runs
+    part = dataclasses.replace(swept.config, run_dir=str(tmp_path / "part"), total_steps=200,
+                               checkpoint_every=100)
+    train.run(part, progress=False)
+    resumed = train.run(Config(resume=str(tmp_path / "part"), total_steps=300), progress=False)
+    assert resumed.config.sweep == {"beta": BETAS}
+    np.testing.assert_array_equal(_values(resumed.rows), _values(swept.rows))
 
 
 def test_resume_keeps_the_grid(sweep_runs, tmp_path):

@@ -182,10 +182,14 @@ def test_script_rejects_bad_input_without_touching_files(tmp_path):
     other = tmp_path / "mine"
     other.mkdir()
     (other / "notes.txt").write_text("keep")
-    for args in (["--size", "6"], ["--seeds", "0"], ["--out", str(other)]):
+    plots = tmp_path / "plots"  # another tool's summary.md: not ours to replace
+    plots.mkdir()
+    (plots / "summary.md").write_text("# Final returns\n")
+    for args in (["--size", "6"], ["--seeds", "0"], ["--out", str(other)], ["--out", str(plots)]):
         done = script(*args, cwd=tmp_path)
         assert done.returncode == 2, (args, done.stderr)
         assert "Traceback" not in done.stderr
         assert "error:" in done.stderr.strip().splitlines()[-1]
     assert (other / "notes.txt").read_text() == "keep"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
+    assert (plots / "summary.md").read_text() == "# Final returns\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine", "plots"]
