@@ -27,6 +27,20 @@ def _train(args, **env):
                             text=True)
 
 
+def _two_processes(args):
+    """Run the CLI as processes 0 and 1 of one launch (one CPU device each); returns
+    [(returncode, stdout, stderr)] per process."""
+    launch = {"JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{_free_port()}", "JAX_NUM_PROCESSES": "2",
+              "XLA_FLAGS": ONE_DEVICE}
+    procs = [_train(args, **launch, JAX_PROCESS_ID=str(i)) for i in range(2)]
+    try:
+        outputs = [p.communicate(timeout=600) for p in procs]
+    finally:  # one process dying early must not leave the other waiting for it
+        for p in procs:
+            p.kill()
+    return [(p.returncode, *out) for p, out in zip(procs, outputs, strict=True)]
+
+
 def _rows(run_dir):
     with open(os.path.join(run_dir, "metrics.csv"), newline="") as fh:
         return [{k: v for k, v in r.items() if k != "env_steps_per_s"} for r in csv.DictReader(fh)]
@@ -36,29 +50,21 @@ def _rows(run_dir):
 def two_process_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("multihost")
     args = tiny_args(algo="catsac", seeds=2, total_steps=300, checkpoint_every=100)
-    launch = {"JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{_free_port()}", "JAX_NUM_PROCESSES": "2",
-              "XLA_FLAGS": ONE_DEVICE}
-    procs = [_train([*args, f"run_dir={tmp / 'multi'}"], **launch, JAX_PROCESS_ID=str(i))
-             for i in range(2)]
-    try:
-        outputs = [p.communicate(timeout=600) for p in procs]
-    finally:  # one process dying early must not leave the other waiting for it
-        for p in procs:
-            p.kill()
+    processes = _two_processes([*args, f"run_dir={tmp / 'multi'}"])
     single = _train([*args, f"run_dir={tmp / 'single'}"])  # two devices in one process
     single_out = single.communicate(timeout=600)
-    return tmp, procs, outputs, single, single_out
+    return tmp, processes, single, single_out
 
 
 def test_two_processes_equal_one_process_with_two_devices(two_process_run):
-    tmp, procs, outputs, single, single_out = two_process_run
-    for proc, (_, err) in zip(procs, outputs, strict=True):
-        assert proc.returncode == 0, err
+    tmp, processes, single, single_out = two_process_run
+    for returncode, _, err in processes:
+        assert returncode == 0, err
     assert single.returncode == 0, single_out[1]
-    assert "2 seed(s) on 2 cpu device(s)" in outputs[0][0]
-    assert "done: step 300" in outputs[0][0]
+    assert "2 seed(s) on 2 cpu device(s)" in processes[0][1]
+    assert "done: step 300" in processes[0][1]
     # process 0 reports; process 1 prints only gloo's connection notice
-    assert [line for line in outputs[1][0].splitlines() if not line.startswith("[Gloo]")] == []
+    assert [line for line in processes[1][1].splitlines() if not line.startswith("[Gloo]")] == []
     # Each process runs the per-device program of the one-process run on its own seed.
     assert _rows(tmp / "multi") == _rows(tmp / "single")
     assert sorted(os.listdir(tmp / "multi" / "checkpoints"), key=int) == ["100", "200", "300"]
@@ -75,17 +81,8 @@ def test_one_process_resumes_the_two_process_checkpoint(two_process_run):
 
 
 def test_runs_that_leave_a_process_idle_are_refused(tmp_path):
-    launch = {"JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{_free_port()}", "JAX_NUM_PROCESSES": "2",
-              "XLA_FLAGS": ONE_DEVICE}
-    procs = [_train(tiny_args(seeds=3, run_dir=tmp_path / "run"), **launch, JAX_PROCESS_ID=str(i))
-             for i in range(2)]
-    try:
-        outputs = [p.communicate(timeout=300) for p in procs]
-    finally:
-        for p in procs:
-            p.kill()
-    for proc, (_, err) in zip(procs, outputs, strict=True):
-        assert proc.returncode == 2, err
+    for returncode, _, err in _two_processes(tiny_args(seeds=3, run_dir=tmp_path / "run")):
+        assert returncode == 2, err
         assert err.strip().splitlines()[-1] == ("error: a run over 2 processes uses all 2 devices: "
                                                 "seeds=3 must be a multiple of 2")
     assert not (tmp_path / "run").exists()
