@@ -469,6 +469,23 @@ def _create_run_dir(run_dir: str, cfg: Config, state) -> _Checkpoints:
     return _Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
 
 
+def _record_resume(run_dir: str, cfg: Config, step: int) -> None:
+    """A resume that changes the run's length or checkpoint cadence rewrites config.yaml
+    (atomically), so that the file describes the run as it now is; a summary.json left by the
+    shorter run is removed, because the run is not finished until it reaches the new length."""
+    path = os.path.join(run_dir, CONFIG_FILE)
+    saved = load_config(path)
+    now = dataclasses.replace(saved, total_steps=cfg.total_steps,
+                              checkpoint_every=cfg.checkpoint_every)
+    if now != saved:
+        with open(path + ".tmp", "w") as fh:
+            fh.write(config_yaml(now))
+        os.replace(path + ".tmp", path)
+    summary = os.path.join(run_dir, SUMMARY_FILE)
+    if step < cfg.total_steps and os.path.exists(summary):
+        os.remove(summary)
+
+
 def _divergence(nonfinite: dict, names: list[str], step: int, last_checkpoint,
                 run_dir: str) -> str | None:
     """The message for the non-finite quantities of a chunk, or None if all were finite;
@@ -560,6 +577,8 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: _StopSignals
     outputs = {}  # process 0's open files
 
     def open_outputs():
+        if cfg.resume:
+            _record_resume(run_dir, cfg, step)
         tmp_path = metrics_path + ".tmp"
         with open(tmp_path, "w", newline="") as fh:  # rows past the checkpoint are dropped
             rewrite = csv.DictWriter(fh, fieldnames=columns)

@@ -103,6 +103,34 @@ def test_stop_and_resume_equals_uninterrupted(resumed_pair):
     on_disk = lambda r: _comparable(list(csv.DictReader(open(os.path.join(r.run_dir, "metrics.csv")))))  # noqa: E731
     assert on_disk(resumed) == on_disk(full)  # bitwise: the CSV holds float reprs
     assert len(on_disk(full)) == 10
+    saved = train.load_config(os.path.join(resumed.run_dir, "config.yaml"))
+    assert saved == dataclasses.replace(train.load_config(os.path.join(full.run_dir, "config.yaml")),
+                                        run_dir=resumed.run_dir)  # total_steps=500 recorded
+    assert json.load(open(os.path.join(resumed.run_dir, "summary.json")))["step"] == 500
+
+
+def test_resume_that_extends_rewrites_config_and_drops_the_old_summary(tmp_path):
+    cfg = Config(env="fast", total_steps=300, checkpoint_every=100, run_dir=str(tmp_path))
+    (tmp_path / "config.yaml").write_text(train.config_yaml(cfg))
+    (tmp_path / "summary.json").write_text('{"step": 300}')
+    resumed = dataclasses.replace(cfg, total_steps=500, checkpoint_every=200, devices=1,
+                                  memory_check=False, resume=str(tmp_path))
+    train._record_resume(str(tmp_path), resumed, 300)
+    # The run's extent is recorded; where it runs (devices, resume) is not part of the run.
+    assert train.load_config(tmp_path / "config.yaml") == dataclasses.replace(
+        cfg, total_steps=500, checkpoint_every=200)
+    assert not (tmp_path / "summary.json").exists()  # unfinished until step 500
+    assert not (tmp_path / "config.yaml.tmp").exists()
+
+
+def test_resume_of_a_finished_run_keeps_its_summary(tmp_path):
+    cfg = Config(env="fast", total_steps=300, run_dir=str(tmp_path))
+    (tmp_path / "config.yaml").write_text(train.config_yaml(cfg))
+    (tmp_path / "summary.json").write_text('{"step": 300}')
+    before = (tmp_path / "config.yaml").stat().st_mtime_ns
+    train._record_resume(str(tmp_path), dataclasses.replace(cfg, resume=str(tmp_path)), 300)
+    assert (tmp_path / "summary.json").read_text() == '{"step": 300}'
+    assert (tmp_path / "config.yaml").stat().st_mtime_ns == before  # nothing to record
 
 
 def test_chunk_and_evaluation_compile_once(resumed_pair):

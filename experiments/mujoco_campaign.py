@@ -1,0 +1,484 @@
+"""The MuJoCo campaign (issue 12): the paper's Table 1 and Fig. 1 on Brax/MJX, and the SAC
+baseline check against Brax's own SAC trainer. One resumable command runs all of it:
+
+    python experiments/mujoco_campaign.py            # run, or continue, whatever is left (make mujoco)
+    python experiments/mujoco_campaign.py --plan     # what is done, what is left, the estimated time
+    python experiments/mujoco_campaign.py --commit   # also `git commit` each finished run's results
+
+`TASKS` below is the list of runs, in order. A task whose results are already in
+experiments/results/mujoco/runs/ is skipped; a run whose run directory exists (under
+~/catsac_runs/mujoco, or --runs / $CATSAC_RUNS) is resumed (`resume=`); otherwise it starts.
+After every training segment the run's config.yaml, metrics.csv, summary.json and
+campaign.json (each segment's command, git commit, machine, wall time and exit code) are
+copied into the results, never its checkpoints. Ctrl-C or SIGTERM stops the current run at
+the end of its chunk with a checkpoint (so a stop costs at most one chunk) and exits 130 / 143;
+the next start continues it. Brax's SAC runs cannot resume: a stopped one starts again (its
+seeds run at once, one process each, about 20 minutes in all). The figures and tables come
+from the copied CSVs alone: `python experiments/mujoco_report.py` (make mujoco-report).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import json
+import math
+import os
+import platform
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from importlib import metadata
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(REPO, "experiments", "results", "mujoco")
+RUNS = os.environ.get("CATSAC_RUNS", os.path.join(os.path.expanduser("~"), "catsac_runs", "mujoco"))
+CAMPAIGN_FILE = "campaign.json"
+RESULT_FILES = ("config.yaml", "metrics.csv", "summary.json")
+
+ENVS = ("halfcheetah", "walker2d", "hopper", "ant")
+ALGOS = ("sac", "catsac")
+SEEDS = 4  # seeds 0-3: one vmapped program per env and algo, two per device
+STEPS = 200_000
+BASELINE_ENV = "halfcheetah"
+BASELINE_STEPS = 100_000
+BASELINE_SEEDS = (0, 1, 2)
+
+
+@dataclass(frozen=True)
+class Run:
+    """One of our runs: an env and algo, all its seeds in one program (`python -m
+    catsac_jax.train`); `keys` are its command-line keys but run_dir and total_steps."""
+
+    name: str
+    keys: tuple[str, ...]
+    total_steps: int
+    kind: str = "ours"
+
+
+@dataclass(frozen=True)
+class BraxRun:
+    """Brax's own SAC trainer (`brax.training.agents.sac.train`), one process per seed."""
+
+    name: str
+    env: str
+    seeds: tuple[int, ...]
+    total_steps: int
+    kind: str = "brax"
+
+
+@dataclass(frozen=True)
+class Task:
+    """Train `run` up to env step `until` (a run may be trained in stages)."""
+
+    run: Run | BraxRun
+    until: int
+
+
+def table1_run(env: str, algo: str, seeds: int = SEEDS, steps: int = STEPS, **extra) -> Run:
+    # buffer_size = total_steps is exact: a buffer never full samples only filled slots, so
+    # its capacity changes no result (tests/test_mujoco_campaign.py), and it saves 4/5 of the
+    # memory and checkpoint writes.
+    keys = {"env": env, "backend": "mjx", "algo": algo, "seeds": seeds, "seed": 0,
+            "buffer_size": steps, **extra}
+    return Run(f"{env}-{algo}", tuple(f"{k}={v}" for k, v in keys.items()), steps)
+
+
+# The campaign, in order. Our halfcheetah SAC run stops at 100K for the baseline check against
+# Brax's SAC (its first 100K steps are those of the 200K run: the step count sets no shape),
+# before the long runs.
+TASKS = [
+    Task(table1_run(BASELINE_ENV, "sac"), BASELINE_STEPS),
+    Task(BraxRun(f"brax-sac-{BASELINE_ENV}", BASELINE_ENV, BASELINE_SEEDS, BASELINE_STEPS),
+         BASELINE_STEPS),
+    *(Task(table1_run(env, algo), STEPS) for env in ENVS for algo in ALGOS),
+]
+
+# Seconds of wall time per env step of a whole program (all its seeds, evaluations and
+# checkpoints included) when no finished run of the kind says better: measured here.
+DEFAULT_S_PER_STEP = {"sac": 0.016, "catsac": 0.020, "brax": 0.012}
+
+
+# ---------------------------------------------------------------- what is where
+
+def results_dir(results: str, run) -> str:
+    return os.path.join(results, "runs", run.name)
+
+
+def _read_json(path: str) -> dict | None:
+    try:
+        with open(path) as fh:
+            return json.load(fh)
+    except (OSError, ValueError):
+        return None
+
+
+def result_step(results: str, run) -> int:
+    """Env steps per seed of the run's copied results (0 if none)."""
+    summary = _read_json(os.path.join(results_dir(results, run), "summary.json"))
+    return int(summary["step"]) if summary else 0
+
+
+def run_step(runs: str, run) -> int:
+    """How far the run directory got: its summary's step, else its newest checkpoint."""
+    run_dir = os.path.join(runs, run.name)
+    if run.kind == "brax":
+        done = [_read_json(os.path.join(run_dir, f"seed{s}", "summary.json")) for s in run.seeds]
+        return min(int(d["step"]) if d else 0 for d in done)
+    summary = _read_json(os.path.join(run_dir, "summary.json"))
+    if summary:
+        return int(summary["step"])
+    ckpt = os.path.join(run_dir, "checkpoints")
+    steps = [int(n) for n in os.listdir(ckpt) if n.isdigit()] if os.path.isdir(ckpt) else []
+    return max(steps, default=0)
+
+
+def _algo(run) -> str:
+    return "brax" if run.kind == "brax" else dict(k.split("=", 1) for k in run.keys)["algo"]
+
+
+def seconds_per_step(results: str, run) -> float:
+    """From finished runs of the same algorithm in the results, else DEFAULT_S_PER_STEP."""
+    rates = []
+    for task in TASKS:
+        other = task.run
+        record = _read_json(os.path.join(results_dir(results, other), CAMPAIGN_FILE))
+        step = result_step(results, other)
+        if record and step and _algo(other) == _algo(run) and record.get("wall_s"):
+            rates.append(record["wall_s"] / step)
+    return sum(rates) / len(rates) if rates else DEFAULT_S_PER_STEP[_algo(run)]
+
+
+def plan(tasks: list[Task], results: str, runs: str) -> str:
+    lines, left_s = [], 0.0
+    for task in tasks:
+        run = task.run
+        done, reached = result_step(results, run), run_step(runs, run)
+        if done >= task.until:
+            lines.append(f"done   {run.name:24s} to {task.until:>7d}  (results at step {done})")
+            continue
+        start = reached if run.kind == "ours" and reached < task.until else 0
+        left = (task.until - start) * seconds_per_step(results, run)
+        left_s += left
+        where = f"resumes at {start}" if start else "starts"
+        lines.append(f"left   {run.name:24s} to {task.until:>7d}  {where}, about "
+                     f"{datetime.timedelta(seconds=int(left))}")
+    lines.append(f"left in all: about {datetime.timedelta(seconds=int(left_s))} "
+                 f"(results: {results}, run directories: {runs})")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- provenance
+
+def _git(*args: str) -> str:
+    try:
+        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return ""
+
+
+def provenance() -> dict:
+    """The code and the machine a segment runs on."""
+    dirty = [line[3:] for line in _git("status", "--porcelain").splitlines()
+             if line[3:].startswith(("catsac_jax/", "experiments/mujoco_", "pyproject", "requirements"))]
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next((line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")), "")
+    except OSError:
+        pass
+    try:
+        mem_gib = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    except (ValueError, OSError):
+        mem_gib = float("nan")
+    versions = {}
+    for package in ("jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "flax", "optax"):
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            pass
+    return {"commit": _git("rev-parse", "HEAD"), "uncommitted_changes": dirty,
+            "machine": {"host": platform.node(), "cpu": cpu, "cores": os.cpu_count(),
+                        "memory_gib": round(mem_gib, 1), "python": platform.python_version(),
+                        **versions}}
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+
+
+def _add_segment(path: str, segment: dict) -> dict:
+    """Append one segment to a campaign.json and refresh its totals; returns the record."""
+    record = _read_json(path) or {"segments": []}
+    record["segments"].append(segment)
+    record["commits"] = list(dict.fromkeys(s["commit"] for s in record["segments"] if s["commit"]))
+    record["wall_s"] = sum(s["wall_s"] for s in record["segments"])
+    with open(path + ".tmp", "w") as fh:
+        json.dump(record, fh, indent=2)
+    os.replace(path + ".tmp", path)
+    return record
+
+
+def _publish(files: dict[str, str], out: str) -> None:
+    """Put `files` ({name: source path}) into `out` at once: a reader sees the old set or the
+    new one, never a mix."""
+    staging, old = out + ".incomplete", out + ".old"
+    shutil.rmtree(staging, ignore_errors=True)
+    os.makedirs(staging)
+    for name, source in files.items():
+        shutil.copy2(source, os.path.join(staging, name))
+    shutil.rmtree(old, ignore_errors=True)
+    if os.path.exists(out):
+        os.rename(out, old)
+    os.rename(staging, out)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+# ---------------------------------------------------------------- running
+
+class Campaign:
+    """Runs tasks one after the other; a SIGINT / SIGTERM goes to the running trainers once
+    (they are in their own process group, so a terminal's Ctrl-C does not reach them twice)."""
+
+    def __init__(self, tasks: list[Task], results: str, runs: str, log=None, commit=False):
+        self.tasks, self.results, self.runs, self.commit = tasks, results, runs, commit
+        self.log = log
+        self.children: list[subprocess.Popen] = []
+        self.stop_signal = 0
+
+    def _say(self, text: str) -> None:
+        line = f"[{_now()}] {text}"
+        print(line, flush=True)
+        if self.log:
+            self.log.write(line + "\n")
+            self.log.flush()
+
+    def _on_signal(self, signum, _frame) -> None:
+        first = not self.stop_signal
+        self.stop_signal = self.stop_signal or signum
+        for child in self.children:
+            if child.poll() is None:  # a second signal also reaches the trainers: they die
+                child.send_signal(signum if first else signal.SIGKILL)
+
+    def run(self) -> int:
+        handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            for task in self.tasks:
+                if self.stop_signal:
+                    break
+                if result_step(self.results, task.run) >= task.until:
+                    continue
+                code = (self._ours if task.run.kind == "ours" else self._brax)(task)
+                if self.stop_signal:
+                    break
+                if code != 0:
+                    self._say(f"{task.run.name} failed (exit {code}): the campaign stops here; "
+                              "see the log above, fix it, and start the campaign again")
+                    return 1
+        finally:
+            for s, handler in handlers.items():
+                signal.signal(s, handler)
+        if self.stop_signal:
+            self._say(f"stopped by {signal.Signals(self.stop_signal).name}: start the campaign "
+                      "again to continue")
+            return 128 + self.stop_signal
+        self._say("the campaign is complete: make mujoco-report draws the figures and tables")
+        return 0
+
+    def _child(self, cmd: list[str], output=subprocess.PIPE) -> subprocess.Popen:
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=output, stderr=subprocess.STDOUT,
+                                text=True, start_new_session=True)
+        self.children.append(proc)
+        return proc
+
+    def _relay(self, proc: subprocess.Popen) -> int:
+        """The child's output into the log, line by line, until it exits; its exit code."""
+        for line in proc.stdout or ():
+            line = line.rstrip("\n")
+            if line and "settotalmass" not in line:  # MuJoCo's deprecation note on every start
+                self._say(line)
+        code = proc.wait()
+        self.children.remove(proc)
+        return code
+
+    def _ours(self, task: Task) -> int:
+        run, run_dir = task.run, os.path.join(self.runs, task.run.name)
+        if run_step(self.runs, run) < task.until:
+            base = [sys.executable, "-m", "catsac_jax.train"]
+            if os.path.isdir(run_dir):
+                cmd = base + [f"resume={run_dir}", f"total_steps={task.until}"]
+            else:
+                os.makedirs(self.runs, exist_ok=True)
+                cmd = base + list(run.keys) + [f"total_steps={task.until}", f"run_dir={run_dir}"]
+            from_step = run_step(self.runs, run)
+            self._say(f"{run.name}: {' '.join(cmd[1:])}")
+            started, start = _now(), time.time()
+            code = self._relay(self._child(cmd))
+            if not os.path.isdir(run_dir):  # stopped before the run directory was born
+                return code
+            _add_segment(os.path.join(run_dir, CAMPAIGN_FILE), {
+                "command": " ".join(["python"] + cmd[1:]), **provenance(), "started": started,
+                "ended": _now(), "wall_s": round(time.time() - start, 1), "exit_code": code,
+                "from_step": from_step, "to_step": run_step(self.runs, run)})
+            if code != 0:
+                return code
+        files = {name: os.path.join(run_dir, name) for name in RESULT_FILES + (CAMPAIGN_FILE,)}
+        _publish(files, results_dir(self.results, run))
+        self._say(f"{run.name}: results at step {result_step(self.results, run)} in "
+                  f"{results_dir(self.results, run)}")
+        self._commit(run, task.until)
+        return 0
+
+    def _brax(self, task: Task) -> int:
+        run, run_dir = task.run, os.path.join(self.runs, task.run.name)
+        todo = [s for s in run.seeds
+                if not _read_json(os.path.join(run_dir, f"seed{s}", "summary.json"))]
+        procs, started, start = {}, _now(), time.time()
+        for seed in todo:  # all at once: one CPU device each; they cannot resume
+            out = os.path.join(run_dir, f"seed{seed}")
+            shutil.rmtree(out, ignore_errors=True)
+            os.makedirs(out)
+            cmd = [sys.executable, os.path.abspath(__file__), "--brax-worker", run.env,
+                   str(seed), str(task.until), out]
+            self._say(f"{run.name} seed {seed}: {' '.join(cmd[1:])} (output in {out}/worker.log)")
+            with open(os.path.join(out, "worker.log"), "w") as output:
+                procs[seed] = (cmd, self._child(cmd, output))
+        codes = {}
+        for seed, (_, proc) in procs.items():
+            codes[seed] = self._relay(proc)
+            self._say(f"{run.name} seed {seed}: exit {codes[seed]}")
+        for seed, (cmd, _) in procs.items():
+            out = os.path.join(run_dir, f"seed{seed}")
+            _add_segment(os.path.join(out, CAMPAIGN_FILE), {
+                "command": " ".join(["python"] + cmd[1:]), **provenance(), "started": started,
+                "ended": _now(), "wall_s": round(time.time() - start, 1),
+                "exit_code": codes[seed], "seeds_at_once": len(procs)})
+        if any(codes.values()):
+            return next(c for c in codes.values() if c)
+        rows, segments = [], []
+        for seed in run.seeds:
+            out = os.path.join(run_dir, f"seed{seed}")
+            with open(os.path.join(out, "metrics.csv"), newline="") as fh:
+                rows += list(csv.DictReader(fh))
+            segments += _read_json(os.path.join(out, CAMPAIGN_FILE))["segments"]
+        merged = os.path.join(run_dir, "merged")
+        os.makedirs(merged, exist_ok=True)
+        rows.sort(key=lambda r: (int(r["step"]), int(r["seed"])))
+        with open(os.path.join(merged, "metrics.csv"), "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        final = [float(r["eval_return"]) for r in rows if int(r["step"]) == task.until]
+        with open(os.path.join(merged, "summary.json"), "w") as fh:
+            json.dump({"step": task.until, "seeds": len(run.seeds),
+                       "final_eval_return_mean": sum(final) / len(final),
+                       "final_eval_return_std": _std(final)}, fh, indent=2)
+        record = {"segments": segments, "commits": list(dict.fromkeys(s["commit"] for s in segments)),
+                  # the seeds ran side by side: the campaign's wall time is the longest segment's
+                  "wall_s": max(s["wall_s"] for s in segments)}
+        with open(os.path.join(merged, CAMPAIGN_FILE), "w") as fh:
+            json.dump(record, fh, indent=2)
+        _publish({name: os.path.join(merged, name)
+                  for name in ("metrics.csv", "summary.json", CAMPAIGN_FILE)},
+                 results_dir(self.results, run))
+        self._say(f"{run.name}: results in {results_dir(self.results, run)}")
+        self._commit(run, task.until)
+        return 0
+
+    def _commit(self, run, step: int) -> None:
+        if not self.commit:
+            return
+        path = os.path.relpath(results_dir(self.results, run), REPO)
+        _git("add", "--", path)
+        out = _git("commit", "-q", "-m", f"mujoco results: {run.name} at step {step}", "--", path)
+        self._say(f"committed {path}" if _git("log", "-1", "--format=%s").endswith(
+            f"{run.name} at step {step}") else f"could not commit {path} {out}")
+
+
+def _std(values: list[float]) -> float:
+    mean = sum(values) / len(values)
+    return math.sqrt(sum((v - mean) ** 2 for v in values) / len(values))
+
+
+# ---------------------------------------------------------------- Brax's SAC, one seed
+
+def brax_worker(env_name: str, seed: int, steps: int, out: str) -> int:
+    """Brax's SAC with the paper's settings as far as its arguments allow; every evaluation
+    (10 deterministic episodes) is a metrics.csv row as soon as it is made."""
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_force_host_platform_device_count=1")
+    import functools
+
+    import jax
+    import jax._src.api as jax_api
+
+    if not hasattr(jax, "device_put_replicated"):  # removed from jax; brax 0.14 still calls it
+        jax.device_put_replicated = jax_api.device_put_replicated
+    from brax.training.agents.sac import networks as sac_networks
+    from brax.training.agents.sac import train as sac
+
+    from catsac_jax import envs
+
+    learning_starts, every = 5000, 1000
+    columns = ["step", "seed", "eval_return", "eval_return_std", "env_steps_per_s", "walltime_s"]
+    start = time.time()
+    with open(os.path.join(out, "metrics.csv"), "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns)
+        writer.writeheader()
+
+        def progress(step, metrics):
+            writer.writerow({"step": int(step), "seed": seed,
+                             "eval_return": float(metrics["eval/episode_reward"]),
+                             "eval_return_std": float(metrics["eval/episode_reward_std"]),
+                             "env_steps_per_s": float(metrics.get("training/sps", math.nan)),
+                             "walltime_s": round(time.time() - start, 2)})
+            fh.flush()
+            print(f"step {step}/{steps}  eval_return {float(metrics['eval/episode_reward']):.2f}",
+                  flush=True)
+
+        # Evaluations at 0, after the 5000 random steps + 1000, then every 1000 steps.
+        sac.train(
+            environment=envs.make(env_name, "mjx"), num_timesteps=steps, episode_length=1000,
+            num_envs=1, num_eval_envs=10, learning_rate=3e-4, discounting=0.99, batch_size=256,
+            num_evals=(steps - learning_starts) // every + 1, min_replay_size=learning_starts,
+            max_replay_size=1_000_000, grad_updates_per_step=1, deterministic_eval=True,
+            seed=seed, max_devices_per_host=1,
+            network_factory=functools.partial(sac_networks.make_sac_networks,
+                                              hidden_layer_sizes=(256, 256)),
+            progress_fn=progress)
+    with open(os.path.join(out, "metrics.csv"), newline="") as fh:
+        final = [r for r in csv.DictReader(fh) if int(r["step"]) == steps]
+    with open(os.path.join(out, "summary.json"), "w") as fh:
+        json.dump({"step": steps, "seed": seed, "final_eval_return": float(final[0]["eval_return"]),
+                   "wall_s": time.time() - start}, fh, indent=2)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--brax-worker"]:
+        env_name, seed, steps, out = argv[1:5]
+        return brax_worker(env_name, int(seed), int(steps), out)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--plan", action="store_true", help="print what is done and what is left")
+    parser.add_argument("--commit", action="store_true",
+                        help="git commit each run's results as soon as they are copied")
+    parser.add_argument("--runs", default=RUNS, help="where the run directories live "
+                        "(default $CATSAC_RUNS or ~/catsac_runs/mujoco)")
+    parser.add_argument("--results", default=RESULTS, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.plan:
+        print(plan(TASKS, args.results, args.runs))
+        return 0
+    os.makedirs(args.runs, exist_ok=True)
+    with open(os.path.join(args.runs, "campaign.log"), "a") as log:
+        return Campaign(TASKS, args.results, args.runs, log, args.commit).run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

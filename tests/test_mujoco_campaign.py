@@ -1,0 +1,156 @@
+"""The MuJoCo campaign runner (experiments/mujoco_campaign.py) on tiny runs of the `fast` env:
+stages, skipping, resuming, provenance, stops; and that buffer_size = total_steps changes no
+result (what lets the campaign's runs use the smaller buffer)."""
+
+import csv
+import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from catsac_jax import loop, train
+from tests.conftest import tiny_config
+from tests.test_train import TINY_ARGS, _comparable
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPT = os.path.join(REPO, "experiments", "mujoco_campaign.py")
+_spec = importlib.util.spec_from_file_location("mujoco_campaign", SCRIPT)
+campaign = sys.modules["mujoco_campaign"] = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(campaign)
+
+TINY_RUN = campaign.Run("fast-catsac", tuple(TINY_ARGS) + ("algo=catsac", "seeds=2"), 400)
+TASKS = [campaign.Task(TINY_RUN, 200), campaign.Task(TINY_RUN, 400)]
+
+
+def _rows(path):
+    with open(path, newline="") as fh:
+        return _comparable(list(csv.DictReader(fh)))
+
+
+def test_buffer_capacity_changes_no_result(tmp_path, monkeypatch):
+    """A buffer that never fills samples only filled slots, so its capacity is invisible:
+    metrics.csv is bitwise the same with capacity = total_steps and with a larger one. A small
+    refresh block makes the curiosity cache's last block overlap (as 200K slots do)."""
+    monkeypatch.setattr(loop, "REFRESH_BLOCK", 64)
+    base = dict(env="fast", episode_length=50, learning_starts=100, eval_every=100,
+                checkpoint_every=300, curiosity_update_every=50, curiosity_batches=3,
+                eval_episodes=2, algo="catsac", seeds=2, total_steps=300,
+                curiosity_cache="buffer")
+    exact = train.run(tiny_config(**base, buffer_size=300, run_dir=str(tmp_path / "a")),
+                      progress=False)
+    larger = train.run(tiny_config(**base, buffer_size=1000, run_dir=str(tmp_path / "b")),
+                       progress=False)
+    assert [r.state.buffer.data.reward.shape[1] for r in (exact, larger)] == [300, 1000]  # [seeds, slots]
+    assert _rows(tmp_path / "a" / "metrics.csv") == _rows(tmp_path / "b" / "metrics.csv")
+
+
+@pytest.fixture(scope="module")
+def staged(tmp_path_factory):
+    """The two-stage tiny campaign run once, then started again with nothing left to do."""
+    base = tmp_path_factory.mktemp("campaign")
+    results, runs = str(base / "results"), str(base / "runs")
+    first = campaign.Campaign(TASKS[:1], results, runs).run()
+    after_first = campaign.result_step(results, TINY_RUN)
+    second = campaign.Campaign(TASKS, results, runs).run()
+    out = campaign.results_dir(results, TINY_RUN)
+    mtimes = {n: os.stat(os.path.join(out, n)).st_mtime_ns for n in os.listdir(out)}
+    again = campaign.Campaign(TASKS, results, runs).run()
+    return dict(results=results, runs=runs, out=out, codes=(first, second, again),
+                after_first=after_first, mtimes=mtimes)
+
+
+def test_stages_resume_one_run_and_publish_its_results(staged):
+    assert staged["codes"] == (0, 0, 0)
+    assert staged["after_first"] == 200
+    out = staged["out"]
+    assert sorted(os.listdir(out)) == ["campaign.json", "config.yaml", "metrics.csv", "summary.json"]
+    assert train.load_config(os.path.join(out, "config.yaml")).total_steps == 400
+    assert json.load(open(os.path.join(out, "summary.json")))["step"] == 400
+    steps = sorted({int(r["step"]) for r in _rows(os.path.join(out, "metrics.csv"))})
+    assert steps == [100, 200, 300, 400]
+    record = json.load(open(os.path.join(out, "campaign.json")))
+    segments = record["segments"]
+    assert [(s["from_step"], s["to_step"], s["exit_code"]) for s in segments] == [(0, 200, 0), (200, 400, 0)]
+    assert "run_dir=" in segments[0]["command"] and "resume=" in segments[1]["command"]
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True,
+                          text=True).stdout.strip()
+    assert record["commits"] == [head] and segments[0]["machine"]["cores"] == os.cpu_count()
+    assert record["wall_s"] == pytest.approx(sum(s["wall_s"] for s in segments))
+
+
+def test_staged_run_equals_one_uninterrupted_run(staged, tmp_path):
+    cfg, _ = train.parse_args(list(TINY_RUN.keys) + ["total_steps=400", f"run_dir={tmp_path / 'one'}"])
+    train.run(cfg, progress=False)
+    assert _rows(os.path.join(staged["out"], "metrics.csv")) == _rows(tmp_path / "one" / "metrics.csv")
+
+
+def test_finished_tasks_are_skipped(staged):
+    out = staged["out"]
+    assert {n: os.stat(os.path.join(out, n)).st_mtime_ns for n in os.listdir(out)} == staged["mtimes"]
+
+
+def test_plan_says_what_is_done_and_what_is_left(staged, tmp_path):
+    text = campaign.plan(TASKS, staged["results"], staged["runs"])
+    assert text.splitlines()[0].startswith("done   fast-catsac") and "left in all: about 0:00:00" in text
+    longer = TASKS + [campaign.Task(TINY_RUN, 1000)]
+    line = campaign.plan(longer, staged["results"], staged["runs"]).splitlines()[2]
+    assert line.startswith("left   fast-catsac") and "resumes at 400" in line
+    fresh = campaign.plan(TASKS, str(tmp_path / "r"), str(tmp_path / "d")).splitlines()
+    assert fresh[0].startswith("left") and "starts" in fresh[0]
+
+
+DRIVER = """
+import importlib.util, sys
+spec = importlib.util.spec_from_file_location("c", sys.argv[1])
+c = sys.modules["c"] = importlib.util.module_from_spec(spec); spec.loader.exec_module(c)
+run = c.Run("fast-sac", tuple(sys.argv[4:]) + ("algo=sac", "seeds=2"), 3000)
+sys.exit(c.Campaign([c.Task(run, 3000)], sys.argv[2], sys.argv[3]).run())
+"""
+
+
+def test_sigint_stops_the_run_with_a_checkpoint_and_the_next_start_finishes_it(tmp_path):
+    results, runs = str(tmp_path / "results"), str(tmp_path / "runs")
+    keys = [k for k in TINY_ARGS if not k.startswith("checkpoint_every=")] + ["checkpoint_every=1000"]
+    args = [sys.executable, "-c", DRIVER, SCRIPT, results, runs, *keys]
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=os.path.join(REPO, ".jax_cache"))
+    proc = subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.PIPE, text=True)
+    for line in proc.stdout:  # stop once the run is training
+        if "step 300/3000" in line:
+            proc.send_signal(signal.SIGINT)
+            break
+    out = proc.stdout.read()
+    assert proc.wait(timeout=300) == 130, out
+    assert "stopped by SIGINT" in out and "checkpoint saved" in out
+    run = campaign.Run("fast-sac", (), 3000)
+    stopped_at = campaign.run_step(runs, run)
+    assert 300 <= stopped_at < 3000  # the trainer checkpointed where it stopped, not killed
+    assert campaign.result_step(results, run) == 0  # nothing published for an unfinished run
+    start = time.time()
+    assert subprocess.run(args, cwd=REPO, env=env, capture_output=True, timeout=600).returncode == 0
+    assert time.time() - start < 600
+    assert campaign.result_step(results, run) == 3000
+    record = json.load(open(os.path.join(campaign.results_dir(results, run), "campaign.json")))
+    assert [s["exit_code"] for s in record["segments"]] == [130, 0]
+    assert record["segments"][1]["from_step"] == stopped_at
+
+
+def test_a_failing_run_stops_the_campaign(tmp_path):
+    bad = campaign.Run("bad", ("env=fast", "lr=-1"), 100)
+    never = campaign.Run("never", tuple(TINY_ARGS), 100)
+    tasks = [campaign.Task(bad, 100), campaign.Task(never, 100)]
+    assert campaign.Campaign(tasks, str(tmp_path / "r"), str(tmp_path / "d")).run() == 1
+    assert not os.path.exists(tmp_path / "d" / "never") and not os.path.exists(tmp_path / "r")
+
+
+def test_table1_runs_share_seeds_and_differ_only_in_algo():
+    sac, catsac = campaign.table1_run("hopper", "sac"), campaign.table1_run("hopper", "catsac")
+    differ = set(sac.keys) ^ set(catsac.keys)
+    assert differ == {"algo=sac", "algo=catsac"}
+    assert {"seeds=4", "seed=0", "buffer_size=200000", "backend=mjx"} <= set(sac.keys)
+    cfg, _ = train.parse_args(list(sac.keys))  # the keys are valid trainer keys
+    assert (cfg.env, cfg.algo, cfg.seeds, cfg.buffer_size) == ("hopper", "sac", 4, 200_000)
