@@ -8,7 +8,7 @@ VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
 SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install system-deps test train lint bench bench-update bench-memory swiss-roll clean
+.PHONY: install system-deps test train lint bench bench-update bench-memory swiss-roll mujoco mujoco-plan mujoco-report clean
 
 # catsac_jax/__init__.py too: an editable install made before it existed would not run it.
 $(STAMP): pyproject.toml requirements.lock catsac_jax/__init__.py
@@ -52,6 +52,17 @@ bench-memory: $(STAMP)
 
 swiss-roll: $(STAMP)
 	$(PY) experiments/swiss_roll.py $(ARGS)
+
+# Table 1 / Fig. 1 (issue 12): resumable, hours of CPU; Ctrl-C stops it with a checkpoint.
+mujoco: $(STAMP)
+	$(PY) experiments/mujoco_campaign.py $(ARGS)
+
+mujoco-plan: $(STAMP)
+	$(PY) experiments/mujoco_campaign.py --plan
+
+# Figures and tables from the results' CSVs alone (no training).
+mujoco-report: $(STAMP)
+	$(PY) experiments/mujoco_report.py $(ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache
