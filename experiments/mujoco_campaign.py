@@ -99,8 +99,9 @@ TASKS = [
 ]
 
 # Seconds of wall time per env step of a whole program (all its seeds, evaluations and
-# checkpoints included) when no finished run of the kind says better: measured here.
-DEFAULT_S_PER_STEP = {"sac": 0.016, "catsac": 0.020, "brax": 0.012}
+# checkpoints included) when no finished run of the kind says better: rough figures from
+# the first halfcheetah chunks here (2026-12-13, a slow day: 22 env-steps/s per seed).
+DEFAULT_S_PER_STEP = {"sac": 0.05, "catsac": 0.06, "brax": 0.02}
 
 
 # ---------------------------------------------------------------- what is where
@@ -155,12 +156,15 @@ def seconds_per_step(results: str, run) -> float:
 
 def plan(tasks: list[Task], results: str, runs: str) -> str:
     lines, left_s = [], 0.0
+    planned: dict[str, int] = {}  # where an earlier task of the same run will have left it
     for task in tasks:
         run = task.run
         done, reached = result_step(results, run), run_step(runs, run)
         if done >= task.until:
             lines.append(f"done   {run.name:24s} to {task.until:>7d}  (results at step {done})")
             continue
+        reached = max(reached, planned.get(run.name, 0))
+        planned[run.name] = task.until
         start = reached if run.kind == "ours" and reached < task.until else 0
         left = (task.until - start) * seconds_per_step(results, run)
         left_s += left
