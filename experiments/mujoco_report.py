@@ -1,0 +1,296 @@
+"""Figures and tables of the MuJoCo campaign from its copied CSVs alone (no training):
+
+    python experiments/mujoco_report.py        # make mujoco-report
+
+Reads experiments/results/mujoco/runs/ (what experiments/mujoco_campaign.py copies there) and
+writes, next to it: fig1_learning_curves.png (Fig. 1's style: mean +- 1 std over seeds per env),
+diagnostics.png (CAT-SAC's temperature per curiosity level, the fraction of update states at
+each level, entropy against target), table1.md (Table 1 and each run's cost), baseline.png and
+baseline.md (our SAC beside Brax's SAC on halfcheetah). Cells not run yet are marked as such,
+so the report can be drawn at any point of the campaign.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import math
+import os
+import sys
+
+import numpy as np
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+_spec = importlib.util.spec_from_file_location(
+    "mujoco_campaign", os.path.join(REPO, "experiments", "mujoco_campaign.py"))
+campaign = sys.modules.setdefault("mujoco_campaign", importlib.util.module_from_spec(_spec))
+if not hasattr(campaign, "TASKS"):
+    _spec.loader.exec_module(campaign)
+
+from catsac_jax import plot, rundir  # noqa: E402
+
+LAST = 10  # "the mean over the last 10 evaluations"
+# The paper's Table 1 (Gym's MuJoCo tasks, v2-era, 6 runs, 200K steps): mean, std.
+PAPER = {"halfcheetah": {"sac": (5470.9, 600.8), "catsac": (6159.7, 865.6)},
+         "walker2d": {"sac": (1419.3, 364.8), "catsac": (2666.2, 633.0)},
+         "hopper": {"sac": (1341.2, 694.9), "catsac": (3011.1, 274.1)},
+         "ant": {"sac": (1055.3, 292.5), "catsac": (2444.8, 856.3)}}
+ALGO_NAMES = {"sac": "SAC", "catsac": "CAT-SAC", "brax": "Brax SAC"}
+
+
+def series(rows: list[dict], column: str = "eval_return", seeds=None, last_step=None):
+    """(steps [T], values [seeds, T]) at the steps every chosen seed has reached."""
+    by_seed: dict[int, dict[int, float]] = {}
+    for row in rows:
+        if (seeds is None or row["seed"] in seeds) and (last_step is None or row["step"] <= last_step):
+            value = row.get(column, "")
+            by_seed.setdefault(row["seed"], {})[row["step"]] = math.nan if value == "" else float(value)
+    if not by_seed:
+        return np.zeros(0, int), np.zeros((0, 0))
+    steps = sorted(set.intersection(*(set(v) for v in by_seed.values())))
+    return np.asarray(steps), np.array([[by_seed[s][t] for t in steps] for s in sorted(by_seed)])
+
+
+def welch_p(a, b) -> float:
+    """Two-sided Welch t-test p-value; NaN with fewer than two values on a side."""
+    from scipy import stats
+
+    if len(a) < 2 or len(b) < 2:
+        return math.nan
+    return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
+
+
+def relative(new: float, old: float) -> str:
+    return f"{(new - old) / abs(old):+.0%}" if old else "n/a"
+
+
+def _mean_std(values) -> str:
+    values = np.asarray(values, float)
+    return f"{values.mean():.1f} ± {values.std():.1f}" if values.size else "—"
+
+
+def load(results: str, run) -> tuple[list[dict], dict, dict] | None:
+    """A run's (rows, summary, campaign record) from the results, or None if not there."""
+    out = campaign.results_dir(results, run)
+    if not os.path.exists(os.path.join(out, "metrics.csv")):
+        return None
+    rows = rundir.read_metrics(out)
+    summary = campaign._read_json(os.path.join(out, "summary.json")) or {}
+    record = campaign._read_json(os.path.join(out, campaign.CAMPAIGN_FILE)) or {}
+    return rows, summary, record
+
+
+def final_stats(rows, step: int, seeds=None):
+    """Per seed: the return of the evaluation at `step`, and the mean of the last LAST
+    evaluations up to it; None if some seed has not reached `step`."""
+    steps, values = series(rows, seeds=seeds, last_step=step)
+    if not steps.size or steps[-1] != step:
+        return None
+    return values[:, -1], values[:, -LAST:].mean(axis=1)
+
+
+def run_cost(rows, record, seeds: int) -> tuple[float, float]:
+    """(whole-run wall hours over all segments, mean env-steps/s of the program: per-seed
+    steps/s of the training chunks past the random phase, times the seeds)."""
+    learning = [r["env_steps_per_s"] for r in rows
+                if r["seed"] == rows[0]["seed"] and r["step"] > 5000 and r["env_steps_per_s"] != ""]
+    return record.get("wall_s", math.nan) / 3600, (np.mean(learning) * seeds if learning else math.nan)
+
+
+def table1(results: str) -> str:
+    lines = [
+        "# Table 1 on Brax/MJX: final evaluation return at 200K env steps",
+        "",
+        "Mean ± std over seeds 0-3 (4 seeds) of the deterministic-policy return (10 episodes) "
+        "at step 200K, and of each seed's mean over the last 10 evaluations (191K-200K). "
+        "Δ: CAT-SAC's relative change over SAC; p: two-sided Welch t-test over the seeds. "
+        "Paper: Table 1 of the CAT-SAC paper, **Gym's** MuJoCo tasks (6 runs), not Brax's: "
+        "the environments differ (physics, rewards, observations), so only the direction of "
+        "the comparison carries over, not the numbers.",
+        "",
+        "| env | SAC @200K | CAT-SAC @200K | Δ | p | SAC last 10 | CAT-SAC last 10 | Δ | p | "
+        "paper SAC | paper CAT-SAC | paper Δ |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    cost = ["", "## Cost of each run (4 seeds in one program, sharded over both cores)", "",
+            "| run | status | wall time (h, all segments) | mean env-steps/s (program) | "
+            "per seed | commits |", "|---|---|---|---|---|---|"]
+    for env in campaign.ENVS:
+        cells = {}
+        for algo in campaign.ALGOS:
+            run = campaign.table1_run(env, algo)
+            loaded = load(results, run)
+            cells[algo] = final_stats(loaded[0], run.total_steps) if loaded else None
+            if loaded and cells[algo] is None:
+                cells[algo] = f"at {max(r['step'] for r in loaded[0]) // 1000}K"
+            cells[algo] = cells[algo] or "not run yet"
+            if loaded:
+                rows, summary, record = loaded
+                hours, sps = run_cost(rows, record, campaign.SEEDS)
+                done = summary.get("step", 0)
+                status = "finished" if done >= run.total_steps else f"at step {done}"
+                commits = ", ".join(c[:7] for c in record.get("commits", []))
+                cost.append(f"| {run.name} | {status} | {hours:.2f} | {sps:.1f} | "
+                            f"{sps / campaign.SEEDS:.1f} | {commits} |")
+            else:
+                cost.append(f"| {run.name} | not run yet | | | | |")
+        paper = PAPER[env]
+        paper_cells = (f"{paper['sac'][0]:.1f} ± {paper['sac'][1]:.1f} | "
+                       f"{paper['catsac'][0]:.1f} ± {paper['catsac'][1]:.1f} | "
+                       f"{relative(paper['catsac'][0], paper['sac'][0])}")
+        sac, cat = cells["sac"], cells["catsac"]
+        row = [env]
+        for i in (0, 1):  # final, last-10 mean
+            a = None if isinstance(sac, str) else sac[i]
+            b = None if isinstance(cat, str) else cat[i]
+            row += [sac if a is None else _mean_std(a), cat if b is None else _mean_std(b)]
+            if a is not None and b is not None:
+                row += [relative(b.mean(), a.mean()), f"{welch_p(b, a):.3f}"]
+            else:
+                row += ["", ""]
+        lines.append("| " + " | ".join(row) + f" | {paper_cells} |")
+    return "\n".join(lines + cost) + "\n"
+
+
+def baseline(results: str) -> tuple[str, dict]:
+    """Our SAC (seeds 0-2, the first 100K steps of the halfcheetah run) beside Brax's SAC."""
+    ours = load(results, campaign.table1_run(campaign.BASELINE_ENV, "sac"))
+    brax = load(results, next(t.run for t in campaign.TASKS if t.run.kind == "brax"))
+    seeds, step = set(campaign.BASELINE_SEEDS), campaign.BASELINE_STEPS
+    curves = {}
+    if ours:
+        curves["catsac_jax SAC (target entropy -|A| = -6)"] = series(ours[0], seeds=seeds, last_step=step)
+    if brax:
+        curves["Brax SAC (target entropy -0.5|A| = -3)"] = series(brax[0], seeds=seeds, last_step=step)
+    lines = ["# Baseline: our SAC beside Brax's SAC, halfcheetah (mjx), 100K env steps", "",
+             "Both: 1 env, one update per env step, batch 256, 2x256 MLPs, lr 3e-4, 5000 uniform "
+             "random steps, 10 deterministic evaluation episodes every 1000 steps (Brax: at 0, "
+             "then from 6000 on), seeds 0-2. Brax's replay buffer holds 1e6 transitions, ours "
+             "200K (= the run's length: never full, so it samples exactly as a 1e6 one would; "
+             "tests/test_mujoco_campaign.py). "
+             "Brax's SAC fixes its target entropy at -0.5|A|, ours uses the paper's -|A|.", "",
+             "| trainer | seeds | return @50K | return @100K | mean of last 10 evals | per seed @100K |",
+             "|---|---|---|---|---|---|"]
+    stats = {}
+    for name, (steps, values) in curves.items():
+        if not steps.size:
+            continue
+        final, half = _at(steps, values, step), _at(steps, values, 50_000)
+        last = values[:, -LAST:].mean(axis=1) if final is not None else None
+        stats[name] = (final, last)
+        per_seed = ", ".join(f"{v:.0f}" for v in final) if final is not None else "—"
+        lines.append(f"| {name} | {values.shape[0]} | "
+                     f"{_mean_std(half) if half is not None else '—'} | "
+                     f"{_mean_std(final) if final is not None else 'not reached'} | "
+                     f"{_mean_std(last) if last is not None else '—'} | {per_seed} |")
+    if len(stats) == 2 and all(v[0] is not None for v in stats.values()):
+        (a_final, a_last), (b_final, b_last) = stats.values()
+        gap = abs(a_last.mean() - b_last.mean())
+        spread = max(a_last.std(), b_last.std())
+        lines += ["", f"Difference of the last-10 means: {gap:.1f}; the larger seed std: "
+                  f"{spread:.1f}; Welch p (last-10 means) = {welch_p(a_last, b_last):.3f}, "
+                  f"(return @100K) = {welch_p(a_final, b_final):.3f}. "
+                  + ("The curves differ by more than the seed spread."
+                     if gap > spread else "The curves agree within the seed spread.")]
+    return "\n".join(lines) + "\n", curves
+
+
+def _at(steps, values, step: int):
+    """Each seed's value at `step`, or None if the curve has no evaluation there."""
+    hit = np.flatnonzero(steps == step)
+    return values[:, hit[0]] if hit.size else None
+
+
+def _band(ax, steps, values, label, **style):
+    mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
+    (line,) = ax.plot(steps, mean, label=label, **style)
+    ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2, lw=0)
+
+
+def figures(results: str, out: str, baseline_curves: dict) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
+
+    written = []
+    fig, axes = plt.subplots(1, len(campaign.ENVS), figsize=(4.2 * len(campaign.ENVS), 3.6))
+    for ax, env in zip(axes, campaign.ENVS, strict=True):
+        for algo, color in (("sac", "tab:blue"), ("catsac", "tab:red")):
+            loaded = load(results, campaign.table1_run(env, algo))
+            if loaded:
+                steps, values = series(loaded[0])
+                _band(ax, steps, values, f"{ALGO_NAMES[algo]} ({values.shape[0]} seeds)", color=color)
+        ax.set_title(f"{env} (Brax, mjx)")
+        ax.set_xlim(0, campaign.STEPS)
+        ax.xaxis.set_major_formatter(EngFormatter(sep=""))
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    axes[0].set_ylabel("evaluation return")
+    fig.suptitle("CAT-SAC vs SAC: mean ± 1 std over seeds (deterministic policy, 10 episodes)")
+    fig.tight_layout()
+    written.append(_save(fig, out, "fig1_learning_curves.png"))
+    plt.close(fig)
+
+    catsac_dirs = [campaign.results_dir(results, campaign.table1_run(env, "catsac"))
+                   for env in campaign.ENVS]
+    catsac_dirs = [d for d in catsac_dirs if os.path.exists(os.path.join(d, "metrics.csv"))]
+    if catsac_dirs:
+        fig = plot.diagnostics(plot.load(catsac_dirs), plt)
+        written.append(_save(fig, out, "diagnostics.png"))
+        plt.close(fig)
+
+    if baseline_curves:
+        fig, ax = plt.subplots(figsize=(6.5, 4))
+        for (name, (steps, values)), color in zip(baseline_curves.items(), ("tab:blue", "tab:green"),
+                                                  strict=False):
+            _band(ax, steps, values, f"{name} ({values.shape[0]} seeds)", color=color)
+        ax.xaxis.set_major_formatter(EngFormatter(sep=""))
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("evaluation return")
+        ax.set_title("halfcheetah (mjx): our SAC vs Brax's SAC, mean ± 1 std")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        written.append(_save(fig, out, "baseline.png"))
+        plt.close(fig)
+    return written
+
+
+def _save(fig, out: str, name: str) -> str:
+    path = os.path.join(out, name)
+    fig.savefig(path + ".tmp", format="png", dpi=110, bbox_inches="tight")
+    os.replace(path + ".tmp", path)
+    return path
+
+
+def _write(path: str, text: str) -> str:
+    with open(path + ".tmp", "w") as fh:
+        fh.write(text)
+    os.replace(path + ".tmp", path)
+    return path
+
+
+def report(results: str) -> list[str]:
+    os.makedirs(results, exist_ok=True)
+    base_text, base_curves = baseline(results)
+    written = [_write(os.path.join(results, "table1.md"), table1(results)),
+               _write(os.path.join(results, "baseline.md"), base_text)]
+    return written + figures(results, results, base_curves)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--results", default=campaign.RESULTS, help="the campaign's results "
+                        "directory (default experiments/results/mujoco)")
+    args = parser.parse_args(argv)
+    for path in report(args.results):
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,119 @@
+"""The campaign's report (experiments/mujoco_report.py) on synthetic results with known values:
+Table 1's cells against hand computations, the baseline table, partial campaigns, figures."""
+
+import csv
+import importlib.util
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from catsac_jax import rundir
+from catsac_jax.config import Config
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_spec = importlib.util.spec_from_file_location(
+    "mujoco_report", os.path.join(REPO, "experiments", "mujoco_report.py"))
+report = sys.modules["mujoco_report"] = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(report)
+campaign = report.campaign
+
+STEPS = [1000, 50_000] + list(range(91_000, 100_001, 1000)) + list(range(191_000, 200_001, 1000))
+
+
+def _value(algo_offset, seed, step):
+    return algo_offset + 10.0 * seed + step / 1000.0
+
+
+def _write_run(results, run, offset, seeds, steps, algo="sac", wall_s=3600.0):
+    out = campaign.results_dir(results, run)
+    os.makedirs(out)
+    columns = ["step", "seed", "eval_return", "env_steps_per_s", "level_0", "alpha_level_0",
+               "entropy", "target_entropy"]
+    with open(os.path.join(out, "metrics.csv"), "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns)
+        writer.writeheader()
+        for step in steps:
+            for seed in seeds:
+                writer.writerow({"step": step, "seed": seed,
+                                 "eval_return": repr(_value(offset, seed, step)),
+                                 "env_steps_per_s": "5.0" if step <= 5000 else "20.0",
+                                 "level_0": "1.0", "alpha_level_0": "0.5", "entropy": "-3.0",
+                                 "target_entropy": "-6.0"})
+    with open(os.path.join(out, "config.yaml"), "w") as fh:
+        fh.write(rundir.config_yaml(Config(env="hopper", algo=algo, buffer_size=200_000)))
+    with open(os.path.join(out, "summary.json"), "w") as fh:
+        json.dump({"step": max(steps)}, fh)
+    with open(os.path.join(out, "campaign.json"), "w") as fh:
+        json.dump({"wall_s": wall_s, "commits": ["abcdef0123"], "segments": []}, fh)
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    results = str(tmp_path_factory.mktemp("results"))
+    for env in campaign.ENVS[:3]:  # ant left out: a campaign not yet complete
+        _write_run(results, campaign.table1_run(env, "sac"), 0.0, range(4), STEPS)
+        _write_run(results, campaign.table1_run(env, "catsac"), 100.0, range(4), STEPS,
+                   algo="catsac", wall_s=7200.0)
+    brax = next(t.run for t in campaign.TASKS if t.run.kind == "brax")
+    _write_run(results, brax, 5.0, range(3), [0, 6000, 50_000] + list(range(91_000, 100_001, 1000)))
+    written = report.report(results)
+    return results, written
+
+
+def test_table1_cells_match_a_hand_computation(results):
+    path, _ = results
+    text = open(os.path.join(path, "table1.md")).read()
+    row = next(line for line in text.splitlines() if line.startswith("| hopper |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    sac_final = np.array([_value(0, s, 200_000) for s in range(4)])  # 200, 210, 220, 230
+    cat_final = sac_final + 100
+    assert cells[1] == f"{sac_final.mean():.1f} ± {sac_final.std():.1f}" == "215.0 ± 11.2"
+    assert cells[2] == "315.0 ± 11.2"
+    assert cells[3] == f"{(315 - 215) / 215:+.0%}" == "+47%"
+    assert cells[4] == f"{stats.ttest_ind(cat_final, sac_final, equal_var=False).pvalue:.3f}"
+    sac_last = np.array([np.mean([_value(0, s, t) for t in range(191_000, 200_001, 1000)])
+                         for s in range(4)])
+    assert cells[5] == f"{sac_last.mean():.1f} ± {sac_last.std():.1f}" == "210.5 ± 11.2"
+    assert cells[9:] == ["1341.2 ± 694.9", "3011.1 ± 274.1", "+125%"]
+    ant = next(line for line in text.splitlines() if line.startswith("| ant |"))
+    assert ant.count("not run yet") == 4
+
+
+def test_cost_table_has_wall_time_and_program_rate(results):
+    text = open(os.path.join(results[0], "table1.md")).read()
+    row = next(line for line in text.splitlines() if line.startswith("| hopper-catsac |"))
+    # 2 h; 20 env-steps/s per seed in the learning chunks (the random phase left out) x 4 seeds
+    assert [c.strip() for c in row.strip("|").split("|")] == [
+        "hopper-catsac", "finished", "2.00", "80.0", "20.0", "abcdef0"]
+    assert "| ant-sac | not run yet |" in text
+
+
+def test_baseline_compares_seeds_0_to_2_at_100k(results):
+    text = open(os.path.join(results[0], "baseline.md")).read()
+    ours = next(line for line in text.splitlines() if line.startswith("| catsac_jax SAC"))
+    # ours: seeds 0-2 of the halfcheetah run (seed 3 left out), cut at 100K
+    assert "| 3 | 60.0 ± 8.2 | 110.0 ± 8.2 | 105.5 ± 8.2 | 100, 110, 120 |" in ours
+    brax = next(line for line in text.splitlines() if line.startswith("| Brax SAC"))
+    assert "| 3 | 65.0 ± 8.2 | 115.0 ± 8.2 | 110.5 ± 8.2 | 105, 115, 125 |" in brax
+    assert "Difference of the last-10 means: 5.0" in text and "agree within the seed spread" in text
+
+
+def test_figures_are_pngs(results):
+    _, written = results
+    names = sorted(os.path.basename(p) for p in written if p.endswith(".png"))
+    assert names == ["baseline.png", "diagnostics.png", "fig1_learning_curves.png"]
+    for path in written:
+        if path.endswith(".png"):
+            assert open(path, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+            assert os.path.getsize(path) > 10_000
+
+
+def test_an_empty_campaign_reports_nothing_run(tmp_path):
+    written = report.report(str(tmp_path))
+    assert {os.path.basename(p) for p in written} == {"table1.md", "baseline.md",
+                                                      "fig1_learning_curves.png"}
+    assert open(tmp_path / "table1.md").read().count("not run yet") == 4 * 4 + 8
