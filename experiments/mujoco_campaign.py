@@ -178,9 +178,9 @@ def plan(tasks: list[Task], results: str, runs: str) -> str:
 
 # ---------------------------------------------------------------- provenance
 
-def _git(*args: str) -> str:
+def _git(*args: str, cwd: str = REPO) -> str:
     try:
-        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True,
+        return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True,
                               check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return ""
@@ -395,13 +395,16 @@ class Campaign:
         return 0
 
     def _commit(self, run, step: int) -> None:
+        """In the repository that holds the results (which may not be the one whose code runs:
+        a campaign can run from a separate worktree while the main one is edited)."""
         if not self.commit:
             return
-        path = os.path.relpath(results_dir(self.results, run), REPO)
-        _git("add", "--", path)
-        out = _git("commit", "-q", "-m", f"mujoco results: {run.name} at step {step}", "--", path)
-        self._say(f"committed {path}" if _git("log", "-1", "--format=%s").endswith(
-            f"{run.name} at step {step}") else f"could not commit {path} {out}")
+        path = results_dir(self.results, run)
+        message = f"mujoco results: {run.name} at step {step}"
+        _git("add", "--", path, cwd=self.results)
+        _git("commit", "-q", "-m", message, "--", path, cwd=self.results)
+        done = _git("log", "-1", "--format=%s", cwd=self.results) == message
+        self._say(f"committed {path}" if done else f"could not commit {path}: commit it by hand")
 
 
 def _std(values: list[float]) -> float:
@@ -414,6 +417,7 @@ def _std(values: list[float]) -> float:
 def brax_worker(env_name: str, seed: int, steps: int, out: str) -> int:
     """Brax's SAC with the paper's settings as far as its arguments allow; every evaluation
     (10 deterministic episodes) is a metrics.csv row as soon as it is made."""
+    sys.path.insert(0, REPO)  # this checkout's catsac_jax, whatever the venv's install points to
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
                                + " --xla_force_host_platform_device_count=1")
     import functools
@@ -474,7 +478,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="git commit each run's results as soon as they are copied")
     parser.add_argument("--runs", default=RUNS, help="where the run directories live "
                         "(default $CATSAC_RUNS or ~/catsac_runs/mujoco)")
-    parser.add_argument("--results", default=RESULTS, help=argparse.SUPPRESS)
+    parser.add_argument("--results", default=RESULTS, help="where results are copied (default "
+                        "experiments/results/mujoco of this checkout)")
     args = parser.parse_args(argv)
     if args.plan:
         print(plan(TASKS, args.results, args.runs))
