@@ -321,12 +321,12 @@ class Campaign:
                 cmd = base + list(run.keys) + [f"total_steps={task.until}", f"run_dir={run_dir}"]
             from_step = run_step(self.runs, run)
             self._say(f"{run.name}: {' '.join(cmd[1:])}")
-            started, start = _now(), time.time()
+            started, start, code_and_machine = _now(), time.time(), provenance()
             code = self._relay(self._child(cmd))
             if not os.path.isdir(run_dir):  # stopped before the run directory was born
                 return code
             _add_segment(os.path.join(run_dir, CAMPAIGN_FILE), {
-                "command": " ".join(["python"] + cmd[1:]), **provenance(), "started": started,
+                "command": " ".join(["python"] + cmd[1:]), **code_and_machine, "started": started,
                 "ended": _now(), "wall_s": round(time.time() - start, 1), "exit_code": code,
                 "from_step": from_step, "to_step": run_step(self.runs, run)})
             if code != 0:
@@ -342,7 +342,7 @@ class Campaign:
         run, run_dir = task.run, os.path.join(self.runs, task.run.name)
         todo = [s for s in run.seeds
                 if not _read_json(os.path.join(run_dir, f"seed{s}", "summary.json"))]
-        procs, started, start = {}, _now(), time.time()
+        procs, started, start, code_and_machine = {}, _now(), time.time(), provenance()
         for seed in todo:  # all at once: one CPU device each; they cannot resume
             out = os.path.join(run_dir, f"seed{seed}")
             shutil.rmtree(out, ignore_errors=True)
@@ -359,7 +359,7 @@ class Campaign:
         for seed, (cmd, _) in procs.items():
             out = os.path.join(run_dir, f"seed{seed}")
             _add_segment(os.path.join(out, CAMPAIGN_FILE), {
-                "command": " ".join(["python"] + cmd[1:]), **provenance(), "started": started,
+                "command": " ".join(["python"] + cmd[1:]), **code_and_machine, "started": started,
                 "ended": _now(), "wall_s": round(time.time() - start, 1),
                 "exit_code": codes[seed], "seeds_at_once": len(procs)})
         if any(codes.values()):
