@@ -12,33 +12,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-
-@struct.dataclass
-class Transition:
-    """One transition, or a batch of them along leading axes.
-
-    `terminated` (the MDP ended: no bootstrap) and `truncated` (time limit: bootstrap from the
-    true `next_obs`) are kept apart all the way into the critic target.
-    """
-
-    obs: jnp.ndarray  # [..., obs_dim] float32
-    action: jnp.ndarray  # [..., act_dim] float32
-    reward: jnp.ndarray  # [...] float32
-    next_obs: jnp.ndarray  # [..., obs_dim] float32
-    terminated: jnp.ndarray  # [...] bool
-    truncated: jnp.ndarray  # [...] bool
-
-
-def example_transition(obs_dim: int, act_dim: int) -> Transition:
-    """An unbatched zero transition with the stored dtypes: the buffer's per-field layout."""
-    return Transition(
-        obs=jnp.zeros((obs_dim,), jnp.float32),
-        action=jnp.zeros((act_dim,), jnp.float32),
-        reward=jnp.zeros((), jnp.float32),
-        next_obs=jnp.zeros((obs_dim,), jnp.float32),
-        terminated=jnp.zeros((), jnp.bool_),
-        truncated=jnp.zeros((), jnp.bool_),
-    )
+from catsac_jax.transition import Transition
 
 
 @struct.dataclass
@@ -83,16 +57,16 @@ def add(buffer: ReplayBuffer, batch: Transition) -> ReplayBuffer:
     )
 
 
-def can_sample(buffer: ReplayBuffer) -> jnp.ndarray:
-    return buffer.size > 0
-
-
 def sample_indices(buffer: ReplayBuffer, key: jax.Array, shape: tuple[int, ...]) -> jnp.ndarray:
     """Slots drawn uniformly, with replacement, among the filled ones."""
     return jax.random.randint(key, shape, 0, jnp.maximum(buffer.size, 1), dtype=jnp.int32)
 
 
+def gather(buffer: ReplayBuffer, idx: jnp.ndarray) -> Transition:
+    """The stored transitions at slots `idx` (any shape): leaves shaped idx.shape + [...]."""
+    return jax.tree.map(lambda store: store[idx], buffer.data)
+
+
 def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Transition:
     """A uniform minibatch of filled slots; leaves shaped [batch_size, ...]."""
-    idx = sample_indices(buffer, key, (batch_size,))
-    return jax.tree.map(lambda store: store[idx], buffer.data)
+    return gather(buffer, sample_indices(buffer, key, (batch_size,)))

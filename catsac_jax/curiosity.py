@@ -1,10 +1,13 @@
 """Curiosity models (algorithm.md sec. 2 and 4; paper Eq. 6, 7, 10) and their statistics.
 
 A model is three pure functions in `MODELS`:
-  init(key, spec)                              -> (trained params, fixed params)
-  score(trained, fixed, batch, spec)           -> (c(s) [B], c(s') [B])
-  loss(trained, fixed, batch, key, beta, margin, spec) -> (scalar, info)
-A new model is one more entry. `fixed` holds what no update may touch (the RND target).
+  init(key, spec)                          -> (trained params, fixed params)
+  score(trained, fixed, batch, spec)       -> (c(s) [B], c(s') [B])
+  loss(trained, fixed, batch, key, hp, spec) -> (scalar, info)
+`fixed` holds what no update may touch (the RND target); `hp` holds the traced
+hyperparameters (`learner.Hyper`), of which each model reads its own (X-RND: beta, margin).
+A new model is its three functions (in a module of its own if they are long) and one entry
+in `MODELS`, plus its name in `config.CURIOSITIES` (a test checks that the two agree).
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from catsac_jax.buffer import Transition
+from catsac_jax.transition import Transition
 from catsac_jax.networks import ICM, MLP
 
 SIGMA_FLOOR = 1e-6
@@ -92,8 +95,8 @@ def rnd_score(predictor, target, batch: Transition, spec: CuriositySpec):
     return jnp.split(c, 2)
 
 
-def rnd_loss(predictor, target, batch: Transition, key, beta, margin, spec: CuriositySpec):
-    del key, beta, margin
+def rnd_loss(predictor, target, batch: Transition, key, hp, spec: CuriositySpec):
+    del key, hp
     c = rnd_curiosity(predictor, target, batch.obs, spec)
     return jnp.mean(c), {"curiosity_loss_visited": jnp.mean(c)}
 
@@ -110,8 +113,9 @@ def synthesize(key: jax.Array, states: jnp.ndarray) -> jnp.ndarray:
     return states + eps * (partners - states)
 
 
-def xrnd_loss(predictor, target, batch: Transition, key, beta, margin, spec: CuriositySpec):
-    """E_s[c(s)] + beta * E_s'[max(m - c(s'), 0)] (Eq. 10)."""
+def xrnd_loss(predictor, target, batch: Transition, key, hp, spec: CuriositySpec):
+    """E_s[c(s)] + beta * E_s'[max(m - c(s'), 0)] (Eq. 10); beta and m from `hp`."""
+    beta, margin = hp.beta, hp.margin
     synth = synthesize(key, batch.obs)
     c = rnd_curiosity(predictor, target, jnp.concatenate([batch.obs, synth], axis=0), spec)
     c_visited, c_synth = jnp.split(c, 2)
@@ -153,8 +157,8 @@ def icm_score(params, fixed, batch: Transition, spec: CuriositySpec):
     return forward, forward
 
 
-def icm_loss(params, fixed, batch: Transition, key, beta, margin, spec: CuriositySpec):
-    del fixed, key, beta, margin
+def icm_loss(params, fixed, batch: Transition, key, hp, spec: CuriositySpec):
+    del fixed, key, hp
     forward, inverse = _icm_errors(params, batch, spec)
     loss = ICM_FORWARD_WEIGHT * jnp.mean(forward) + (1 - ICM_FORWARD_WEIGHT) * jnp.mean(inverse)
     return loss, {"curiosity_forward": jnp.mean(forward), "curiosity_inverse": jnp.mean(inverse)}

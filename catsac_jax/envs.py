@@ -19,7 +19,7 @@ from flax import struct
 with contextlib.redirect_stdout(io.StringIO()):
     from brax import envs as brax_envs
 
-from catsac_jax.buffer import Transition
+from catsac_jax.transition import Transition
 
 BACKENDS = ("mjx", "generalized", "positional", "spring")
 

@@ -19,7 +19,7 @@ from flax import struct
 
 from catsac_jax import curiosity as cur
 from catsac_jax import distributions, losses, optim, temperature
-from catsac_jax.buffer import Transition
+from catsac_jax.transition import Transition
 from catsac_jax.config import Config, resolve
 from catsac_jax.networks import Actor, TwinCritic
 
@@ -267,7 +267,7 @@ def train_curiosity(state: LearnerState, batches: Transition) -> tuple[LearnerSt
         params, opt_state, k = carry
         k, k_loss = jax.random.split(k)
         (loss, info), grads = jax.value_and_grad(model.loss, has_aux=True)(
-            params, fixed, batch, k_loss, hp.beta, hp.margin, spec.curiosity)
+            params, fixed, batch, k_loss, hp, spec.curiosity)
         params, opt_state = optim.step(params, opt_state, grads, hp.lr)
         return (params, opt_state, k), dict(info, curiosity_loss=loss)
 

@@ -19,6 +19,7 @@ from flax import struct
 
 from catsac_jax import buffer, envs, learner
 from catsac_jax.buffer import ReplayBuffer
+from catsac_jax.transition import example_transition
 from catsac_jax.config import Config
 
 
@@ -91,7 +92,7 @@ def init(cfg: Config, env, key: jax.Array, hp: learner.Hyper | None = None) -> T
                                jnp.zeros((cfg.buffer_size,), jnp.float32))
     return TrainState(
         learner=learner_state,
-        buffer=buffer.init(buffer.example_transition(env.observation_size, env.action_size),
+        buffer=buffer.init(example_transition(env.observation_size, env.action_size),
                            cfg.buffer_size),
         env=envs.reset(env, k_env, cfg.num_envs),
         key=k_loop,
@@ -110,7 +111,7 @@ def _updates(spec: LoopSpec, ts: TrainState, key: jax.Array):
     """`updates_per_step` SAC updates on fresh minibatches; metrics averaged over them."""
     def one(state, k):
         idx = buffer.sample_indices(ts.buffer, k, (spec.batch_size,))
-        batch = jax.tree.map(lambda store: store[idx], ts.buffer.data)
+        batch = buffer.gather(ts.buffer, idx)
         cached = None if ts.cache is None else (ts.cache.c_obs[idx], ts.cache.c_next[idx])
         return learner.update(state, batch, cached)
 
@@ -135,7 +136,7 @@ def refresh_cache(learner_state: learner.LearnerState, buf: ReplayBuffer,
 
 def _curiosity(spec: LoopSpec, ts: TrainState, key: jax.Array):
     idx = buffer.sample_indices(ts.buffer, key, (spec.curiosity_batches, spec.batch_size))
-    batches = jax.tree.map(lambda store: store[idx], ts.buffer.data)
+    batches = buffer.gather(ts.buffer, idx)
     if ts.cache is None:
         learner_state, metrics = learner.curiosity_update(ts.learner, batches)
         return (learner_state, None), metrics

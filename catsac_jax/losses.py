@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 
 from catsac_jax import distributions
-from catsac_jax.buffer import Transition
+from catsac_jax.transition import Transition
 from catsac_jax.networks import Actor, TwinCritic
 
 

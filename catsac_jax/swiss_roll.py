@@ -22,7 +22,7 @@ import numpy as np
 
 from catsac_jax import curiosity as cur
 from catsac_jax import optim
-from catsac_jax.buffer import Transition
+from catsac_jax.transition import Transition
 
 METHODS = ("rnd", "xrnd")
 FAR_AHEAD = 10  # "unvisited cells at least 10 cells further along the path"
@@ -128,7 +128,7 @@ def run(cfg: SwissRollConfig, method: str) -> jnp.ndarray:
         trained, fixed = model.init(k_init, spec)
 
         def loss(params, batch, k_loss):
-            return model.loss(params, fixed, batch, k_loss, cfg.beta, cfg.margin, spec)
+            return model.loss(params, fixed, batch, k_loss, cfg, spec)  # cfg has beta, margin
 
         def after_new_cell(carry, visited):
             def adam_step(carry, _):

@@ -15,6 +15,8 @@ scalars for levels k = -K..K (entry k + K), K = ceil(|H~|); `global` (plain SAC)
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -23,12 +25,6 @@ import jax.numpy as jnp
 def num_levels(target_entropy: float) -> int:
     """K = ceil(|H~|): levels run from -K to K."""
     return int(math.ceil(abs(target_entropy)))
-
-
-def init_table(scheme: str, num_levels_k: int, init_alpha: float) -> jnp.ndarray:
-    """The log-temperature table: [1] for `global`, else [2K + 1], all log(init_alpha)."""
-    size = 1 if scheme == "global" else 2 * num_levels_k + 1
-    return jnp.full((size,), math.log(init_alpha), jnp.float32)
 
 
 def level_index(z: jnp.ndarray, num_levels_k: int) -> jnp.ndarray:
@@ -43,34 +39,57 @@ def interpolation(z: jnp.ndarray, num_levels_k: int) -> tuple[jnp.ndarray, jnp.n
     return k0.astype(jnp.int32), zc - k0
 
 
+def _real_log_alpha(table, z, num_levels_k):
+    k0, w = interpolation(z, num_levels_k)
+    return (1.0 - w) * table[k0 + num_levels_k] + w * table[k0 + 1 + num_levels_k]
+
+
+class Scheme(NamedTuple):
+    """A temperature scheme: the table size for K levels, the per-state log alpha from the
+    table and normalised curiosity z, and the offset of h(s) from H~ (negated with rev)."""
+
+    table_size: Callable[[int], int]
+    log_alpha: Callable[[jnp.ndarray, jnp.ndarray, int], jnp.ndarray]
+    offset: Callable[[jnp.ndarray, int], jnp.ndarray]
+
+
+# A new scheme is one entry here, plus its name in `config.TEMPERATURES` (a test checks that
+# the two agree).
+SCHEMES: dict[str, Scheme] = {
+    "global": Scheme(lambda k: 1,
+                     lambda table, z, k: jnp.broadcast_to(table[0], z.shape),
+                     lambda z, k: jnp.zeros_like(z)),
+    "discrete": Scheme(lambda k: 2 * k + 1,
+                       lambda table, z, k: table[level_index(z, k) + k],
+                       lambda z, k: level_index(z, k).astype(z.dtype)),
+    "real": Scheme(lambda k: 2 * k + 1, _real_log_alpha,
+                   lambda z, k: jnp.clip(z, -k, k)),
+}
+
+
+def _scheme(name: str) -> Scheme:
+    if name not in SCHEMES:
+        raise ValueError(f"unknown temperature scheme {name!r}")
+    return SCHEMES[name]
+
+
+def init_table(scheme: str, num_levels_k: int, init_alpha: float) -> jnp.ndarray:
+    """The log-temperature table ([1] for `global`, else [2K + 1]), all log(init_alpha)."""
+    return jnp.full((_scheme(scheme).table_size(num_levels_k),), math.log(init_alpha), jnp.float32)
+
+
 def log_alpha(
     table: jnp.ndarray, z: jnp.ndarray, scheme: str, num_levels_k: int
 ) -> jnp.ndarray:
     """Per-state log-temperature [...] for normalised curiosity z [...]."""
-    if scheme == "global":
-        return jnp.broadcast_to(table[0], z.shape)
-    if scheme == "discrete":
-        return table[level_index(z, num_levels_k) + num_levels_k]
-    if scheme == "real":
-        k0, w = interpolation(z, num_levels_k)
-        lower = table[k0 + num_levels_k]
-        upper = table[k0 + 1 + num_levels_k]
-        return (1.0 - w) * lower + w * upper
-    raise ValueError(f"unknown temperature scheme {scheme!r}")
+    return _scheme(scheme).log_alpha(table, z, num_levels_k)
 
 
 def target_entropy(
     z: jnp.ndarray, base: float, scheme: str, num_levels_k: int, rev: bool
 ) -> jnp.ndarray:
     """The curiosity-augmented target entropy h(s) [...] (Eq. 7 with the scheme's offset)."""
-    if scheme == "global":
-        offset = jnp.zeros_like(z)
-    elif scheme == "discrete":
-        offset = level_index(z, num_levels_k).astype(z.dtype)
-    elif scheme == "real":
-        offset = jnp.clip(z, -num_levels_k, num_levels_k)
-    else:
-        raise ValueError(f"unknown temperature scheme {scheme!r}")
+    offset = _scheme(scheme).offset(z, num_levels_k)
     return base - offset if rev else base + offset
 
 

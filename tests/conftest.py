@@ -12,7 +12,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import pytest  # noqa: E402
 
-from catsac_jax.buffer import Transition  # noqa: E402
+from catsac_jax.transition import Transition  # noqa: E402
 from catsac_jax.config import Config  # noqa: E402
 
 jax.config.update(

@@ -6,7 +6,7 @@ import pytest
 from absl.testing import parameterized
 
 from catsac_jax import buffer
-from catsac_jax.buffer import Transition
+from catsac_jax.transition import Transition, example_transition
 
 
 def _transitions(start, n, obs_dim=2, act_dim=1):
@@ -23,7 +23,7 @@ def _transitions(start, n, obs_dim=2, act_dim=1):
 
 
 def _empty(capacity):
-    return buffer.init(buffer.example_transition(2, 1), capacity)
+    return buffer.init(example_transition(2, 1), capacity)
 
 
 class BufferTest(parameterized.TestCase):
@@ -34,8 +34,6 @@ class BufferTest(parameterized.TestCase):
         assert buf.data.terminated.dtype == jnp.bool_ and buf.data.truncated.dtype == jnp.bool_
         assert buf.data.reward.dtype == jnp.float32
         assert int(buf.size) == 0 and int(buf.ptr) == 0
-        assert not buffer.can_sample(buf)
-        assert buffer.can_sample(buffer.add(buf, _transitions(0, 1)))
 
     @chex.variants(with_jit=True, without_jit=True)
     def test_wraparound_and_fifo_overwrite(self):

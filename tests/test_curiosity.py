@@ -1,3 +1,5 @@
+from types import SimpleNamespace
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -6,9 +8,15 @@ from absl.testing import parameterized
 
 from catsac_jax import curiosity as cur
 from catsac_jax import optim
+from catsac_jax.config import CURIOSITIES
 from tests.conftest import random_batch
 
 SPEC = cur.CuriositySpec(name="xrnd", obs_dim=5, act_dim=3, hidden=(16, 16), features=8)
+
+
+def _hp(beta, margin):
+    """The traced hyperparameters a model's loss reads (learner.Hyper has these and more)."""
+    return SimpleNamespace(beta=beta, margin=margin)
 
 
 def _params(seed=0, spec=SPEC):
@@ -28,7 +36,7 @@ class CuriosityShapeTest(parameterized.TestCase):
         assert jnp.all(c_s >= 0) and jnp.all(c_next >= 0)
 
         def loss(p):
-            return model.loss(p, fixed, batch, jax.random.PRNGKey(2), 0.1, 10.0, spec)
+            return model.loss(p, fixed, batch, jax.random.PRNGKey(2), _hp(0.1, 10.0), spec)
 
         (value, info), grads = self.variant(jax.value_and_grad(loss, has_aux=True))(trained)
         chex.assert_shape(value, ())
@@ -62,7 +70,7 @@ def test_xrnd_loss_equals_hand_computation():
     trained, fixed = _params(1)
     batch = random_batch(jax.random.PRNGKey(6))
     key, beta, margin = jax.random.PRNGKey(7), 0.3, 40.0
-    loss, _ = cur.xrnd_loss(trained, fixed, batch, key, beta, margin, SPEC)
+    loss, _ = cur.xrnd_loss(trained, fixed, batch, key, _hp(beta, margin), SPEC)
     synth = cur.synthesize(key, batch.obs)
     c = np.asarray(cur.rnd_curiosity(trained, fixed, batch.obs, SPEC), np.float64)
     c_syn = np.asarray(cur.rnd_curiosity(trained, fixed, synth, SPEC), np.float64)
@@ -78,10 +86,10 @@ def test_hinge_vanishes_once_synthesised_curiosity_reaches_margin():
     key = jax.random.PRNGKey(9)
     c_syn = cur.rnd_curiosity(trained, fixed, cur.synthesize(key, batch.obs), SPEC)
     margin = float(jnp.min(c_syn)) * 0.5
-    rnd = jax.value_and_grad(lambda p: cur.rnd_loss(p, fixed, batch, key, 0.5, margin, SPEC)[0])
+    rnd = jax.value_and_grad(lambda p: cur.rnd_loss(p, fixed, batch, key, _hp(0.5, margin), SPEC)[0])
     for beta, m in ((0.5, margin), (0.0, 100.0)):
-        xrnd = jax.value_and_grad(lambda p, b=beta, mm=m: cur.xrnd_loss(p, fixed, batch, key, b,
-                                                                       mm, SPEC)[0])
+        xrnd = jax.value_and_grad(lambda p, b=beta, mm=m: cur.xrnd_loss(p, fixed, batch, key,
+                                                                       _hp(b, mm), SPEC)[0])
         chex.assert_trees_all_close(xrnd(trained), rnd(trained), rtol=1e-5, atol=1e-6)
 
 
@@ -99,7 +107,7 @@ def test_xrnd_keeps_curiosity_outside_a_cluster_higher_than_rnd():
             k_idx, k_loss = jax.random.split(k)
             obs = cluster[jax.random.randint(k_idx, (64,), 0, cluster.shape[0])]
             batch = random_batch(k, batch=64, obs_dim=2, act_dim=1).replace(obs=obs)
-            grads = jax.grad(lambda p: loss_fn(p, fixed, batch, k_loss, 0.5, 1.0, spec)[0])(params)
+            grads = jax.grad(lambda p: loss_fn(p, fixed, batch, k_loss, _hp(0.5, 1.0), spec)[0])(params)
             return optim.step(params, opt, grads, 1e-3), None
 
         (params, _), _ = jax.lax.scan(one, (trained0, optim.init(trained0)),
@@ -125,3 +133,8 @@ def test_statistics_and_normalisation():
     np.testing.assert_array_equal(cur.bonus(c, cur.CuriosityStats.empty()), 0.0)
     flat = cur.compute_stats(jnp.full((5,), 2.0))
     assert float(flat.sigma) == np.float32(cur.SIGMA_FLOOR)
+
+
+def test_config_choices_are_the_registry():
+    """`curiosity=` accepts exactly the registered models (and none)."""
+    assert set(CURIOSITIES) == set(cur.MODELS) | {"none"}

@@ -6,7 +6,7 @@ import pytest
 from absl.testing import parameterized
 
 from catsac_jax import learner
-from catsac_jax.buffer import Transition
+from catsac_jax.transition import Transition
 from tests.conftest import ACT_DIM, BATCH, OBS_DIM, random_batch, tiny_config
 
 VARIANTS = {

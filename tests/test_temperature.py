@@ -84,3 +84,10 @@ class TemperatureGradientTest(parameterized.TestCase):
         np.testing.assert_allclose(grad[K], -0.75, rtol=1e-6)
         np.testing.assert_allclose(grad[K + 1], -0.25, rtol=1e-6)
         assert np.count_nonzero(np.asarray(grad)) == 2
+
+
+def test_config_choices_are_the_registry():
+    """`temperature=` accepts exactly the registered schemes."""
+    from catsac_jax.config import TEMPERATURES
+
+    assert set(TEMPERATURES) == set(T.SCHEMES)
