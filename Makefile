@@ -8,10 +8,9 @@ VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
 SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install system-deps test train lint bench bench-update bench-memory swiss-roll mujoco mujoco-plan mujoco-report clean
+.PHONY: install system-deps test test-fast train lint bench bench-update bench-memory swiss-roll mujoco mujoco-plan mujoco-report clean
 
-# catsac_jax/__init__.py too: an editable install made before it existed would not run it.
-$(STAMP): pyproject.toml requirements.lock catsac_jax/__init__.py
+$(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q -c requirements.lock -e ".[dev]"
 	touch $(STAMP)
@@ -34,6 +33,10 @@ system-deps:
 
 test: $(STAMP) $(VIEWER) system-deps
 	$(PY) -m pytest -q
+
+# The unit tests only: nothing that trains or launches a process (those are marked `slow`).
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow"
 
 train: $(STAMP)
 	$(PY) -m catsac_jax.train env=ant $(ARGS)

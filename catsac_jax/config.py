@@ -31,8 +31,10 @@ class ConfigError(ValueError):
     """A config value or combination that makes no sense; the message is one line."""
 
 
-def _doc(default, help_text: str):
-    return field(default=default, metadata={"help": help_text})
+def _doc(default, help_text: str, operational: bool = False):
+    """A field with its one-line doc. `operational` marks a key that says where or how a run
+    runs, not what it trains: a resume may change it (but run_dir), plot labels leave it out."""
+    return field(default=default, metadata={"help": help_text, "operational": operational})
 
 
 @dataclass(frozen=True)
@@ -55,8 +57,9 @@ class Config:
     seed: int = _doc(0, "first seed; a K-seed run trains seeds seed..seed+K-1")
     seeds: int = _doc(1, "number of independent seeds trained in one vmapped program")
     devices: int = _doc(0, "devices the seeds are split over; 0 = as many as evenly divide seeds "
-                        "(on a CPU, one device per core)")
-    total_steps: int = _doc(200_000, "environment steps per seed (the paper reports 200K)")
+                        "(on a CPU, one device per core)", operational=True)
+    total_steps: int = _doc(200_000, "environment steps per seed (the paper reports 200K)",
+                            operational=True)
     num_envs: int = _doc(1, "vectorised environments per seed")
     updates_per_step: int = _doc(1, "gradient updates per loop step (one loop step = num_envs env steps)")
     episode_length: int = _doc(1000, "time limit of an episode (truncation, not termination)")
@@ -86,15 +89,21 @@ class Config:
     # Evaluation, outputs and resuming.
     eval_every: int = _doc(1000, "env steps between evaluations")
     eval_episodes: int = _doc(10, "deterministic-policy episodes per evaluation")
-    checkpoint_every: int = _doc(10_000, "env steps between checkpoints (and one at the end)")
-    run_dir: str | None = _doc(None, "output directory; empty means runs/<env>-<algo>-<time>")
-    resume: str | None = _doc(None, "run directory to continue from its latest checkpoint")
+    checkpoint_every: int = _doc(10_000, "env steps between checkpoints (and one at the end)",
+                                 operational=True)
+    run_dir: str | None = _doc(None, "output directory; empty means runs/<env>-<algo>-<time>",
+                               operational=True)
+    resume: str | None = _doc(None, "run directory to continue from its latest checkpoint",
+                              operational=True)
     memory_check: bool = _doc(True, "refuse to start a run whose estimated memory exceeds what is "
-                              "available")
+                              "available", operational=True)
     # Hyperparameter grids.
     sweep: dict[str, list[float]] = field(
         default_factory=dict, metadata={"help": "grid as sweep.<key>=v1,v2,... over "
                                         f"{', '.join(SWEEPABLE)}: grid x seeds run as one program"})
+
+
+OPERATIONAL = tuple(f.name for f in dataclasses.fields(Config) if f.metadata.get("operational"))
 
 
 def default_of(f: dataclasses.Field):
@@ -122,6 +131,18 @@ def grid(cfg: Config) -> list[dict[str, float]]:
 def runs(cfg: Config) -> int:
     """Independent trainings in the program: grid points x seeds."""
     return len(grid(cfg)) * cfg.seeds
+
+
+def members(cfg: Config) -> list[tuple[dict[str, float], int]]:
+    """(grid point, seed) of every run, in the order of the program's run axis: run
+    g * seeds + s is seed `seed + s` of grid point g. Every per-run list derives from this."""
+    return [(point, cfg.seed + s) for point in grid(cfg) for s in range(cfg.seeds)]
+
+
+def run_names(cfg: Config) -> list[str]:
+    """One name per run, in run-axis order: the seed, after the grid point if swept."""
+    return [", ".join([*(f"{k}={value_text(v)}" for k, v in point.items()), f"seed {seed}"])
+            if point else str(seed) for point, seed in members(cfg)]
 
 
 def at_point(cfg: Config, point: dict[str, float]) -> Config:
@@ -173,6 +194,24 @@ def resolve(cfg: Config) -> Config:
     _check_ranges(resolved)
     _check_sweep(resolved)
     return resolved
+
+
+def check_loop_sizes(cfg: Config) -> None:
+    """What a training run also needs (a learner alone does not): whole chunks, whole
+    checkpoints, a first batch before the first update."""
+    if cfg.eval_every % cfg.num_envs:
+        raise ConfigError(f"eval_every={cfg.eval_every} must be a multiple of num_envs={cfg.num_envs}")
+    if cfg.total_steps % cfg.eval_every:
+        raise ConfigError(f"total_steps={cfg.total_steps} must be a multiple of eval_every={cfg.eval_every}")
+    if cfg.checkpoint_every % cfg.eval_every:
+        raise ConfigError(f"checkpoint_every={cfg.checkpoint_every} must be a multiple of "
+                          f"eval_every={cfg.eval_every}")
+    if cfg.learning_starts < cfg.batch_size:
+        raise ConfigError(f"learning_starts={cfg.learning_starts} must be >= batch_size={cfg.batch_size}")
+    if cfg.batch_size > cfg.buffer_size:
+        raise ConfigError(f"batch_size={cfg.batch_size} exceeds buffer_size={cfg.buffer_size}")
+    if cfg.num_envs > cfg.buffer_size:
+        raise ConfigError(f"num_envs={cfg.num_envs} exceeds buffer_size={cfg.buffer_size}")
 
 
 def _check_sweep(cfg: Config) -> None:

@@ -20,8 +20,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from catsac_jax.transition import Transition
 from catsac_jax.networks import ICM, MLP
+from catsac_jax.transition import Transition
 
 SIGMA_FLOOR = 1e-6
 SYNTH_EPS_HIGH = 1.5  # eps ~ U[0, 1.5]^d (paper Sec. 4.3)

@@ -16,6 +16,8 @@ import jax
 import numpy as np
 from jax.experimental import multihost_utils
 
+from catsac_jax.stops import RunStopped
+
 COORDINATOR = "JAX_COORDINATOR_ADDRESS"
 NUM_PROCESSES = "JAX_NUM_PROCESSES"
 PROCESS_ID = "JAX_PROCESS_ID"
@@ -79,6 +81,22 @@ def max_over_processes(value: int) -> int:
     if jax.process_count() == 1:
         return value
     return int(np.max(multihost_utils.process_allgather(np.int32(value))))
+
+
+def on_every_process(action, *args, lead_only: bool = False) -> None:
+    """Run `action(*args)` (on process 0 only if `lead_only`); if it raises on any process, every
+    process stops, so that none waits forever at the next collective. One process: just run."""
+    error = None
+    if not lead_only or is_lead():
+        try:
+            action(*args)
+        except Exception as err:
+            error = err
+    if max_over_processes(int(error is not None)):
+        if error is not None:
+            raise error
+        raise RunStopped("another process of this multi-process run stopped with an error (see "
+                         "its output)", 1)
 
 
 def barrier(name: str) -> None:

@@ -19,6 +19,7 @@ from flax import struct
 with contextlib.redirect_stdout(io.StringIO()):
     from brax import envs as brax_envs
 
+from catsac_jax.config import ConfigError
 from catsac_jax.transition import Transition
 
 BACKENDS = ("mjx", "generalized", "positional", "spring")
@@ -29,12 +30,17 @@ def names() -> list[str]:
     return sorted(brax_envs._envs)  # brax keeps its registry here; there is no public getter
 
 
+def check(name: str, backend: str) -> None:
+    """ConfigError (one line) unless `name` is a Brax environment and `backend` a backend."""
+    if name not in brax_envs._envs:
+        raise ConfigError(f"env={name} is not a Brax environment; choose one of: {', '.join(names())}")
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend={backend} is not one of: {', '.join(BACKENDS)}")
+
+
 def make(name: str, backend: str) -> brax_envs.Env:
     """A raw (unwrapped, unbatched) Brax environment."""
-    if name not in brax_envs._envs:
-        raise ValueError(f"env={name} is not a Brax environment; choose one of: {', '.join(names())}")
-    if backend not in BACKENDS:
-        raise ValueError(f"backend={backend} is not one of: {', '.join(BACKENDS)}")
+    check(name, backend)
     with warnings.catch_warnings():  # brax warns on every load that it is unmaintained
         warnings.filterwarnings("ignore", message="Brax System", category=UserWarning)
         return brax_envs.get_environment(name, backend=backend)

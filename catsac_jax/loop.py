@@ -19,8 +19,8 @@ from flax import struct
 
 from catsac_jax import buffer, envs, learner
 from catsac_jax.buffer import ReplayBuffer
-from catsac_jax.transition import example_transition
 from catsac_jax.config import Config
+from catsac_jax.transition import example_transition
 
 
 @dataclass(frozen=True)

@@ -6,8 +6,8 @@ import jax
 import jax.numpy as jnp
 
 from catsac_jax import distributions
-from catsac_jax.transition import Transition
 from catsac_jax.networks import Actor, TwinCritic
+from catsac_jax.transition import Transition
 
 
 def critic_target(

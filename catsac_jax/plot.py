@@ -18,11 +18,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from catsac_jax import rundir
-from catsac_jax.config import Config, ConfigError, resolve, value_text
+from catsac_jax.config import OPERATIONAL, Config, ConfigError, resolve, value_text
 
-# Keys that say where or how a run ran, not what it trained: never part of a label.
-NOT_IN_LABELS = ("run_dir", "resume", "devices", "memory_check", "checkpoint_every", "total_steps",
-                 "sweep")
+# Keys that say where or how a run ran, not what it trained, are never part of a label; a
+# sweep's values are, through each curve's grid point.
+NOT_IN_LABELS = OPERATIONAL + ("sweep",)
 FORMATS = ("png", "svg")
 
 

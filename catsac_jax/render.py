@@ -21,12 +21,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from catsac_jax import enable_compilation_cache, rundir
-from catsac_jax.config import Config, grid, value_text
+from catsac_jax.config import Config, members, value_text
 from catsac_jax.viewer import AssetsMissing
 
 FORMATS = ("html", "gif")
 GIF_MAX_FRAMES = 300  # longer rollouts are subsampled: a GIF for a README, not a video
-ACTOR_PREFIX = "learner.actor.params."
 
 
 @dataclass(frozen=True)
@@ -46,10 +45,9 @@ def _error(message: str) -> rundir.RunDirError:
 
 
 def run_index(cfg: Config, seed: int, point: dict[str, float]) -> int:
-    """Index of (grid point, seed) on the run axis of the checkpoint (see train.run_inputs)."""
+    """Index of (grid point, seed) on the run axis of the checkpoint (`config.members`)."""
     if not cfg.seed <= seed < cfg.seed + cfg.seeds:
         raise _error(f"seed={seed} is not in this run (seeds {cfg.seed}..{cfg.seed + cfg.seeds - 1})")
-    points = grid(cfg)
     unknown = sorted(set(point) - set(cfg.sweep))
     if unknown:
         raise _error(f"{unknown[0]} is not swept in this run"
@@ -58,41 +56,11 @@ def run_index(cfg: Config, seed: int, point: dict[str, float]) -> int:
         if key not in point and len(values) > 1:
             raise _error(f"{key} is swept in this run: give {key}=<one of "
                          f"{', '.join(value_text(v) for v in values)}>")
-    matches = [i for i, p in enumerate(points)
-               if all(math.isclose(p[k], v, rel_tol=1e-9) for k, v in point.items())]
+    matches = [i for i, (p, s) in enumerate(members(cfg)) if s == seed
+               and all(math.isclose(p[k], v, rel_tol=1e-9) for k, v in point.items())]
     if not matches:
         raise _error("no grid point has " + ", ".join(f"{k}={value_text(v)}" for k, v in point.items()))
-    return matches[0] * cfg.seeds + (seed - cfg.seed)
-
-
-def load_actor(run_dir: str, index: int):
-    """(actor params of run `index`, checkpoint step) from the latest checkpoint."""
-    import logging
-
-    import orbax.checkpoint as ocp
-
-    logging.getLogger("absl").setLevel(logging.ERROR)  # orbax warns of a metadata file we never write
-
-    step = rundir.latest_checkpoint(run_dir)
-    if step is None:
-        raise _error(f"{run_dir} has no complete checkpoint")
-    path = os.path.join(os.path.abspath(run_dir), rundir.CHECKPOINT_DIR, str(step), "default")
-    checkpointer = ocp.PyTreeCheckpointer()
-    metadata = checkpointer.metadata(path)
-    tree = getattr(metadata, "item_metadata", metadata)
-    names = [n for n in tree.keys() if n.startswith(ACTOR_PREFIX)]
-    item = {n: np.zeros(tree[n].shape, tree[n].dtype) for n in names}
-    restored = checkpointer.restore(path, args=ocp.args.PyTreeRestore(
-        item=item, restore_args={n: ocp.RestoreArgs(restore_type=np.ndarray) for n in names},
-        partial_restore=True))
-    params: dict = {}
-    for name, value in restored.items():  # learner.actor.params.params.MLP_0.Dense_0.kernel
-        node = params
-        *parents, leaf = name[len(ACTOR_PREFIX):].split(".")
-        for key in parents:
-            node = node.setdefault(key, {})
-        node[leaf] = value[index]
-    return params, step
+    return matches[0]
 
 
 def rollout(cfg: Config, params, steps: int, seed: int) -> Rollout:
@@ -241,9 +209,11 @@ def main(argv: list[str] | None = None) -> int:
         elif not os.environ.get("DISPLAY"):
             # Before mujoco is first imported (by brax): it picks its GL backend then.
             os.environ.setdefault("MUJOCO_GL", "egl")
+        from catsac_jax.checkpoints import load_actor
+
         params, step = load_actor(run_dir, index)
         result = rollout(cfg, params, options.get("steps", cfg.episode_length), seed)
-        chosen = "".join(f"_{k}{value_text(v)}" for k, v in grid(cfg)[index // cfg.seeds].items())
+        chosen = "".join(f"_{k}{value_text(v)}" for k, v in members(cfg)[index][0].items())
         out = options.get("out") or os.path.join(run_dir, "render", f"seed{seed}{chosen}_step{step}.{fmt}")
         title = f"{cfg.env} {cfg.algo}, seed {seed}{chosen.replace('_', ' ')}, step {step}"
         if fmt == "html":

@@ -3,6 +3,7 @@ against what the host (or each accelerator) has available."""
 
 from __future__ import annotations
 
+import ctypes
 import math
 from dataclasses import dataclass
 
@@ -91,3 +92,12 @@ def check_fits(est: Estimate) -> None:
         raise ConfigError(f"the run does not fit: it {est.line()}; lower buffer_size (or seeds, "
                           f"num_envs){more}, or set memory_check=false to try anyway")
 
+
+
+def release_freed_memory() -> None:
+    """Hand the heap that compilation freed back to the OS (glibc keeps it otherwise, and the
+    resident size stays at the compile peak for the whole run); a no-op without glibc."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass

@@ -10,9 +10,7 @@ from __future__ import annotations
 import csv
 import io
 import os
-import re
 
-import jax
 import yaml
 from omegaconf import OmegaConf
 
@@ -36,12 +34,6 @@ def config_yaml(cfg: Config) -> str:
 def load_config(path: str) -> Config:
     """A config.yaml as a typed Config (keys it lacks take their defaults)."""
     return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.load(path)))
-
-
-def leaf_name(path) -> str:
-    """A checkpoint's name for a TrainState leaf path, e.g. learner.actor.params.params.MLP_0...:
-    checkpoints store the state as a flat {name: array} dict (see train._Checkpoints)."""
-    return re.sub(r"[^A-Za-z0-9_]+", ".", jax.tree_util.keystr(path)).strip(".")
 
 
 def read_config(run_dir: str) -> dict:

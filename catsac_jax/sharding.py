@@ -8,6 +8,8 @@ cross-device reduction on every env step.
 
 from __future__ import annotations
 
+import os
+
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding
@@ -18,6 +20,23 @@ from catsac_jax.config import ConfigError
 SEED_AXIS = "seed"
 PER_SEED = P(SEED_AXIS)  # leading axis of every state leaf and summary entry
 SHARED = P()  # the global env-step counter
+
+
+def one_cpu_device_per_core() -> bool:
+    """Ask XLA for one host device per usable core, so that the run axis can be split over the
+    cores: one XLA CPU device barely keeps two cores busy at these network sizes. Only the
+    command-line tools and `train.run` call it, never an import. It acts only before JAX's
+    backends start and when XLA_FLAGS does not already set the count (yours wins); GPUs and
+    TPUs are unaffected. Returns whether it set the flag."""
+    flag = "--xla_force_host_platform_device_count"
+    flags = os.environ.get("XLA_FLAGS", "")
+    from jax._src import xla_bridge  # no public "have the backends started?"
+
+    if flag in flags or xla_bridge.backends_are_initialized():
+        return False
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    os.environ["XLA_FLAGS"] = f"{flags} {flag}={cores or 1}".strip()
+    return True
 
 
 def device_count(requested: int, seeds: int, what: str | None = None) -> int:

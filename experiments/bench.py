@@ -79,10 +79,10 @@ def worker_brax(args) -> dict:
 
 
 def worker_ours(args) -> dict:
-    from catsac_jax import train
+    from catsac_jax import cli, train
     from catsac_jax.config import Config
 
-    extra, given = train.parse_args(args.set)
+    extra, given = cli.parse_args(args.set)
     overrides = {k: getattr(extra, k) for k in given}
     every = args.eval_every
     total = (-(-args.learning_starts // every) + args.learning_chunks) * every
@@ -103,13 +103,14 @@ def worker_ours(args) -> dict:
 
 def worker_flops(args) -> dict:
     """FLOPs of one update (XLA's cost analysis) and this CPU's matmul GFLOP/s."""
-    import catsac_jax  # noqa: F401, I001  (before jax: the devices a run gets, one per core)
     import jax
     import jax.numpy as jnp
 
-    from catsac_jax import learner
-    from catsac_jax.buffer import Transition
+    from catsac_jax import learner, sharding
     from catsac_jax.config import Config
+    from catsac_jax.transition import Transition
+
+    sharding.one_cpu_device_per_core()  # the devices a run gets
 
     obs_dim, act_dim, batch = 27, 8, 256
 

@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 
 from catsac_jax import learner
-from catsac_jax.buffer import Transition
 from catsac_jax.config import Config
+from catsac_jax.transition import Transition
 
 OBS_DIM, ACT_DIM = 27, 8
 

@@ -44,21 +44,22 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
 
-    from catsac_jax import envs, train
+    from catsac_jax import cli, envs, programs, sharding, train
     from catsac_jax.config import Config
 
+    sharding.one_cpu_device_per_core()  # as train.run does
     mark("imports (jax, brax, mujoco)")
-    extra, given = train.parse_args(args.set)
+    extra, given = cli.parse_args(args.set)
     cfg = train.check_config(Config(**{**{k: getattr(extra, k) for k in given}, "env": args.env,
                                        "algo": args.algo, "seeds": args.seeds,
                                        "buffer_size": args.buffer_size, "learning_starts": 1000,
                                        "eval_every": 1000}))
     env = envs.make(cfg.env, cfg.backend)
-    progs = train.programs(cfg, env)
+    progs = programs.build(cfg, env)
     mark("env made")
-    inputs = train.run_inputs(cfg, progs)
+    inputs = programs.run_inputs(cfg, progs)
     # The order of train.run: compile from shapes first, then build the state.
-    chunk, evaluate = train.compile_programs(progs, train.abstract_state(progs, inputs))
+    chunk, evaluate = programs.compile_all(progs, programs.abstract_state(progs, inputs))
     mark("chunk and evaluation compiled (heap trimmed)")
     state = jax.jit(progs.init, out_shardings=progs.per_seed)(*inputs)
     jax.block_until_ready(state)

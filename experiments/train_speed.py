@@ -15,7 +15,7 @@ import dataclasses
 import statistics
 import tempfile
 
-from catsac_jax import enable_compilation_cache, train
+from catsac_jax import cli, enable_compilation_cache, train
 from catsac_jax.config import Config
 
 
@@ -29,7 +29,7 @@ def main() -> None:
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="more config keys, as on the training command line")
     args = parser.parse_args()
-    extra, given = train.parse_args(args.set)
+    extra, given = cli.parse_args(args.set)
     extra = {k: getattr(extra, k) for k in given}
     enable_compilation_cache()
     print(f"extra keys: {' '.join(args.set) or '(none)'}")

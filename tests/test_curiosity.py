@@ -9,7 +9,7 @@ from absl.testing import parameterized
 from catsac_jax import curiosity as cur
 from catsac_jax import optim
 from catsac_jax.config import CURIOSITIES
-from tests.conftest import random_batch
+from tests.helpers import random_batch
 
 SPEC = cur.CuriositySpec(name="xrnd", obs_dim=5, act_dim=3, hidden=(16, 16), features=8)
 

@@ -9,7 +9,7 @@ import pytest
 
 from catsac_jax import envs, loop
 from catsac_jax.config import resolve
-from tests.conftest import tiny_config
+from tests.helpers import tiny_config
 
 
 def _random_phase_buffer(env_name, episode_length, num_envs, steps):

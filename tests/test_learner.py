@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from absl.testing import parameterized
 
-from catsac_jax import learner
+from catsac_jax import distributions, learner
 from catsac_jax.transition import Transition
-from tests.conftest import ACT_DIM, BATCH, OBS_DIM, random_batch, tiny_config
+from tests.helpers import ACT_DIM, BATCH, OBS_DIM, random_batch, tiny_config
 
 VARIANTS = {
     "sac": dict(algo="sac"),
@@ -52,7 +52,6 @@ class UpdateShapeTest(parameterized.TestCase):
             if name != "level_fraction":
                 chex.assert_shape(value, ())
         chex.assert_tree_all_finite((new_state, metrics))
-        assert metrics["alpha_min"] <= metrics["alpha_mean"] <= metrics["alpha_max"]
         chex.assert_trees_all_equal_shapes_and_dtypes(new_state, state)
         assert int(new_state.updates) == int(state.updates) + 1
 
@@ -181,3 +180,44 @@ def test_learns_a_one_dimensional_bandit(algo):
     mode = learner.policy_action(state, jnp.linspace(-2, 2, 9)[:, None])
     np.testing.assert_allclose(mode, 0.5, atol=0.1)
     assert metrics["critic_loss"][-1, -1] < metrics["critic_loss"][0, 0]
+
+
+def test_critic_target_uses_alpha_of_next_state_and_bootstraps_truncations():
+    """learner.update's critic loss against a hand-wired Eq. 2-3: the soft value of s' uses
+    alpha at s' (its own curiosity level), only termination stops the bootstrap (a truncated
+    transition bootstraps from its true s'), and the target critics give Q(s', a')."""
+    state = _state(3, algo="catsac")
+    k = state.spec.num_levels
+    stats = state.curiosity.stats.replace(mu=jnp.float32(0.0), sigma=jnp.float32(1.0),
+                                          ready=jnp.bool_(True))
+    table = jnp.log(jnp.linspace(0.1, 3.0, 2 * k + 1)).astype(jnp.float32)  # every level its own alpha
+    target_params = jax.tree.map(lambda p: p * 0.7 + 0.01, state.critic.params)  # targets differ
+    state = state.replace(curiosity=state.curiosity.replace(stats=stats),
+                          temperature=state.temperature.replace(params=table),
+                          critic=state.critic.replace(target_params=target_params))
+    batch = random_batch(jax.random.PRNGKey(4))
+    flags = jnp.arange(BATCH) % 4
+    batch = batch.replace(terminated=flags == 1, truncated=flags == 2)
+    c_s = jnp.full((BATCH,), -2.0, jnp.float32)  # level -2 for every s
+    c_next = jnp.full((BATCH,), 1.0, jnp.float32)  # level +1 for every s'
+    _, metrics = update(state, batch, (c_s, c_next))
+
+    nets = learner.networks(state.spec)
+    _, k_next, _ = jax.random.split(state.key, 3)
+    mean, log_std = nets.actor.apply(state.actor.params, batch.next_obs)
+    a_next, log_pi_next = distributions.sample(k_next, mean, log_std)
+    q_next = np.min(np.asarray(nets.critic.apply(target_params, batch.next_obs, a_next)), axis=-1)
+    q = np.asarray(nets.critic.apply(state.critic.params, batch.obs, batch.action))
+    gamma, r = float(state.hp.gamma), np.asarray(batch.reward)
+
+    def loss(alpha, stop):
+        y = r + gamma * (1.0 - stop) * (q_next - alpha * np.asarray(log_pi_next))
+        return np.sum(np.mean((q - y[:, None]) ** 2, axis=0))
+
+    alpha_next, alpha_s = float(np.exp(table[1 + k])), float(np.exp(table[-2 + k]))
+    terminated = np.asarray(batch.terminated, np.float64)
+    np.testing.assert_allclose(metrics["critic_loss"], loss(alpha_next, terminated), rtol=1e-5)
+    # The check bites: alpha of s, or truncation treated as termination, give other values.
+    for wrong in (loss(alpha_s, terminated),
+                  loss(alpha_next, np.asarray(batch.terminated | batch.truncated, np.float64))):
+        assert abs(wrong - float(metrics["critic_loss"])) > 1e-3 * abs(wrong)

@@ -10,7 +10,9 @@ import pytest
 
 from catsac_jax import envs, learner, loop
 from catsac_jax.config import resolve
-from tests.conftest import tiny_config
+from tests.helpers import tiny_config
+
+pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
 
 def _setup(**overrides):
@@ -66,12 +68,15 @@ def test_different_seeds_differ(seed_runs):
     assert not np.array_equal(states[1].buffer.data.action[0], states[1].buffer.data.action[1])
 
 
-def test_random_phase_actions_are_uniform_and_no_update_runs(seed_runs):
+def test_random_phase_actions_are_uniform_and_updates_start_at_learning_starts(seed_runs):
     _, states = seed_runs[3]
     first = states[1]
-    assert int(first.learner.updates[0]) == 1  # only the last step reached learning_starts
+    # Of the first 100 loop steps only the last ends at t_next = learning_starts: one update.
+    assert int(first.learner.updates[0]) == 1
     actions = np.asarray(first.buffer.data.action[0, :100])
-    assert actions.min() >= -1 and actions.max() <= 1 and actions.std() > 0.4
+    # U[-1, 1]: inside the box, mean ~0, std ~1/sqrt(3) = 0.577 (300 values)
+    assert actions.min() >= -1 and actions.max() <= 1
+    assert abs(actions.mean()) < 0.15 and 0.45 < actions.std() < 0.7
 
 
 @pytest.mark.parametrize("num_envs, updates_per_step", [(1, 1), (4, 2)])

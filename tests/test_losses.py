@@ -6,7 +6,7 @@ from absl.testing import parameterized
 
 from catsac_jax import losses
 from catsac_jax.networks import Actor, TwinCritic
-from tests.conftest import random_batch
+from tests.helpers import random_batch
 
 
 def test_critic_target_hand_computed():

@@ -13,11 +13,11 @@ import time
 
 import pytest
 
-from catsac_jax import loop, train
-from tests.conftest import tiny_config
-from tests.test_train import TINY_ARGS, _comparable
+from catsac_jax import cli, loop, rundir, train
+from tests.helpers import REPO, TINY_ARGS, comparable, tiny_config
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
+
 SCRIPT = os.path.join(REPO, "experiments", "mujoco_campaign.py")
 _spec = importlib.util.spec_from_file_location("mujoco_campaign", SCRIPT)
 campaign = sys.modules["mujoco_campaign"] = importlib.util.module_from_spec(_spec)
@@ -29,7 +29,7 @@ TASKS = [campaign.Task(TINY_RUN, 200), campaign.Task(TINY_RUN, 400)]
 
 def _rows(path):
     with open(path, newline="") as fh:
-        return _comparable(list(csv.DictReader(fh)))
+        return comparable(list(csv.DictReader(fh)))
 
 
 def test_buffer_capacity_changes_no_result(tmp_path, monkeypatch):
@@ -69,7 +69,7 @@ def test_stages_resume_one_run_and_publish_its_results(staged):
     assert staged["after_first"] == 200
     out = staged["out"]
     assert sorted(os.listdir(out)) == ["campaign.json", "config.yaml", "metrics.csv", "summary.json"]
-    assert train.load_config(os.path.join(out, "config.yaml")).total_steps == 400
+    assert rundir.load_config(os.path.join(out, "config.yaml")).total_steps == 400
     assert json.load(open(os.path.join(out, "summary.json")))["step"] == 400
     steps = sorted({int(r["step"]) for r in _rows(os.path.join(out, "metrics.csv"))})
     assert steps == [100, 200, 300, 400]
@@ -84,7 +84,7 @@ def test_stages_resume_one_run_and_publish_its_results(staged):
 
 
 def test_staged_run_equals_one_uninterrupted_run(staged, tmp_path):
-    cfg, _ = train.parse_args(list(TINY_RUN.keys) + ["total_steps=400", f"run_dir={tmp_path / 'one'}"])
+    cfg, _ = cli.parse_args(list(TINY_RUN.keys) + ["total_steps=400", f"run_dir={tmp_path / 'one'}"])
     train.run(cfg, progress=False)
     assert _rows(os.path.join(staged["out"], "metrics.csv")) == _rows(tmp_path / "one" / "metrics.csv")
 
@@ -152,5 +152,5 @@ def test_table1_runs_share_seeds_and_differ_only_in_algo():
     differ = set(sac.keys) ^ set(catsac.keys)
     assert differ == {"algo=sac", "algo=catsac"}
     assert {"seeds=4", "seed=0", "buffer_size=200000", "backend=mjx"} <= set(sac.keys)
-    cfg, _ = train.parse_args(list(sac.keys))  # the keys are valid trainer keys
+    cfg, _ = cli.parse_args(list(sac.keys))  # the keys are valid trainer keys
     assert (cfg.env, cfg.algo, cfg.seeds, cfg.buffer_size) == ("hopper", "sac", 4, 200_000)

@@ -10,7 +10,9 @@ import sys
 
 import pytest
 
-from tests.test_reliability import REPO, cli_env, tiny_args
+from tests.helpers import REPO, cli_env, tiny_args
+
+pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
 ONE_DEVICE = "--xla_force_host_platform_device_count=1"
 

@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from catsac_jax import plot, rundir
-from tests.test_reliability import REPO, cli_env
+from tests.helpers import REPO, cli_env
+
+pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
 
 def plot_cli(*args, cwd):

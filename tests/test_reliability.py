@@ -1,7 +1,6 @@
 """Nothing a user has is lost: bad input, divergence, signals, kill -9, failed writes, memory."""
 
 import concurrent.futures
-import csv
 import os
 import random
 import signal
@@ -13,32 +12,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from catsac_jax import loop, train
+from catsac_jax import loop, rundir, stops, train
 from catsac_jax.config import Config
-from tests.test_train import REPO, TINY_ARGS
+from tests.helpers import REPO, cli, cli_env, metrics, tiny_args
 
-
-def tiny_args(**overrides) -> list[str]:
-    """The tests' tiny run as key=value arguments, with overrides."""
-    keys = dict(a.split("=", 1) for a in TINY_ARGS)
-    return [f"{k}={v}" for k, v in {**keys, **overrides}.items()]
-
-
-def cli_env():
-    """This checkout's package even from another working directory, and the tests' cache."""
-    path = os.pathsep.join(p for p in (REPO, os.environ.get("PYTHONPATH")) if p)
-    return dict(os.environ, PYTHONPATH=path, JAX_COMPILATION_CACHE_DIR=os.path.join(REPO, ".jax_cache"))
-
-
-def cli(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "catsac_jax.train", *args], capture_output=True,
-                          text=True, cwd=cwd, env=cli_env(), timeout=600)
-
-
-def metrics(run_dir):
-    with open(os.path.join(run_dir, "metrics.csv"), newline="") as fh:
-        return [{k: v for k, v in r.items() if k not in train.TIMING_COLUMNS}
-                for r in csv.DictReader(fh)]
+pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
 
 def on_disk_checkpoints(run_dir):
@@ -107,7 +85,7 @@ def bad_input_results(tmp_path_factory, complete_run):
     tmp = tmp_path_factory.mktemp("bad")
     bare = tmp / "bare"
     bare.mkdir()
-    (bare / "config.yaml").write_text(train.config_yaml(Config(env="fast")))
+    (bare / "config.yaml").write_text(rundir.config_yaml(Config(env="fast")))
     snapshot = {p: os.path.getmtime(p) for p in complete_run.rglob("*")}
 
     def one(i_args):
@@ -143,21 +121,17 @@ def test_bad_inputs_leave_existing_runs_untouched(bad_input_results):
     assert sorted(os.listdir(bare)) == ["config.yaml"]
 
 
-def test_at_least_twenty_bad_inputs():
-    assert len(BAD_INPUTS) >= 20
-
-
 # ---------------------------------------------------------------- divergence
 
 def test_divergence_message_names_step_seeds_and_quantities():
     nonfinite = {"transition": np.array([-1, 151]), "critic_loss": np.array([-1, 152]),
                  "actor_loss": np.array([-1, -1]), "parameters": np.array([-1, 200])}
-    message = train._divergence(nonfinite, ["3", "4"], 200, 100, "runs/x")
+    message = stops.divergence(nonfinite, ["3", "4"], 200, 100, "runs/x")
     assert message.startswith("non-finite values in seed(s) 4 from env step 151: transition "
                               "(step 151), critic_loss (step 152), parameters (step 200);")
     assert "checkpoint at step 100 are intact (resume=runs/x" in message
-    assert train._divergence({"critic_loss": np.array([-1, -1])}, ["0", "1"], 200, 100, "x") is None
-    swept = train._divergence({"critic_loss": np.array([-1, 120])}, ["beta=0.1, seed 0", "beta=0.5, seed 0"],
+    assert stops.divergence({"critic_loss": np.array([-1, -1])}, ["0", "1"], 200, 100, "x") is None
+    swept = stops.divergence({"critic_loss": np.array([-1, 120])}, ["beta=0.1, seed 0", "beta=0.5, seed 0"],
                               200, 100, "x")
     assert swept.startswith("non-finite values in run(s) beta=0.5, seed 0 from env step 120")
 

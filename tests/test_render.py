@@ -13,8 +13,9 @@ import pytest
 from PIL import Image
 
 from catsac_jax import render, rundir, train, viewer
-from tests.conftest import tiny_config
-from tests.test_reliability import REPO, cli_env
+from tests.helpers import REPO, cli_env, tiny_config
+
+pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync",

@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 from jax.sharding import PartitionSpec as P
 
-from catsac_jax import sharding, train
+from catsac_jax import metrics_log, sharding, train
 from catsac_jax.config import ConfigError
-from tests.conftest import tiny_config
-from tests.test_train import TINY
+from tests.helpers import TINY, tiny_config
+
+pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
 
 def _config(tmp_path, name, **overrides):
@@ -33,7 +34,7 @@ def runs(tmp_path_factory):
 
 def _values(rows):
     return np.array([[float(v) if v != "" else np.nan for k, v in r.items()
-                      if k not in train.TIMING_COLUMNS] for r in rows])
+                      if k not in metrics_log.TIMING_COLUMNS] for r in rows])
 
 
 def test_each_device_holds_only_its_seeds(runs):

@@ -8,14 +8,16 @@ import jax
 import numpy as np
 import pytest
 
-from catsac_jax import train
+from catsac_jax import cli, config, metrics_log, rundir, train
 from catsac_jax.config import Config, ConfigError, grid, resolve, runs
-from tests.conftest import SWEPT_BETAS as BETAS
+from tests.helpers import SWEPT_BETAS as BETAS
+
+pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
 
 def _values(rows):
     return np.array([[np.nan if v == "" else float(v) for k, v in r.items()
-                      if k not in train.TIMING_COLUMNS and k != "beta"] for r in rows])
+                      if k not in metrics_log.TIMING_COLUMNS and k != "beta"] for r in rows])
 
 
 def test_each_grid_point_equals_its_separate_run(sweep_runs):
@@ -42,7 +44,7 @@ def test_rows_carry_the_grid_values_and_summary_has_each_point(sweep_runs):
         final = [r["eval_return"] for r in alone[beta].rows if r["step"] == 300]
         assert point["beta"] == beta
         np.testing.assert_allclose(point["final_eval_return_mean"], np.mean(final), rtol=1e-4)
-    assert train.load_config(f"{swept.run_dir}/config.yaml").sweep == {"beta": BETAS}
+    assert rundir.load_config(f"{swept.run_dir}/config.yaml").sweep == {"beta": BETAS}
 
 
 def test_swept_hyperparameters_are_per_run_leaves(sweep_runs):
@@ -58,19 +60,19 @@ def test_grid_is_the_product_in_key_order_with_keys_shared_across_points():
     assert runs(cfg) == 12 and len(points) == 6
     assert points[:4] == [{"beta": 0.1, "lr": 1e-3}, {"beta": 0.1, "lr": 3e-4},
                           {"beta": 0.1, "lr": 1e-4}, {"beta": 0.5, "lr": 1e-3}]
-    assert train.run_names(cfg)[:3] == ["beta=0.1, lr=0.001, seed 0", "beta=0.1, lr=0.001, seed 1",
+    assert config.run_names(cfg)[:3] == ["beta=0.1, lr=0.001, seed 0", "beta=0.1, lr=0.001, seed 1",
                                         "beta=0.1, lr=0.0003, seed 0"]
     # distinct values never share a name (a 6-digit format would print both as 0.000123457)
     close = resolve(Config(sweep={"lr": [0.00012345678, 0.00012345679]}))
-    assert len(set(train.run_names(close))) == 2
-    assert grid(Config()) == [{}] and train.run_names(Config(seeds=2)) == ["0", "1"]
+    assert len(set(config.run_names(close))) == 2
+    assert grid(Config()) == [{}] and config.run_names(Config(seeds=2)) == ["0", "1"]
 
 
 def test_parse_sweep_and_its_errors():
-    cfg, given = train.parse_args(["sweep.beta=0.1,0.5", "sweep.tau=0.01,0.005", "seeds=2"])
+    cfg, given = cli.parse_args(["sweep.beta=0.1,0.5", "sweep.tau=0.01,0.005", "seeds=2"])
     assert cfg.sweep == {"beta": [0.1, 0.5], "tau": [0.01, 0.005]} and "sweep" in given
     with pytest.raises(ConfigError, match="given twice"):
-        train.parse_args(["sweep.beta=0.1", "sweep.beta=0.2"])
+        cli.parse_args(["sweep.beta=0.1", "sweep.beta=0.2"])
     with pytest.raises(ConfigError, match="only the intrinsic bonus"):
         resolve(Config(algo="sac", sweep={"bonus_scale": [0.1, 1.0]}))
     resolve(Config(algo="sac", bonus="rnd", sweep={"bonus_scale": [0.1, 1.0]}))  # fine

@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 
 from catsac_jax import swiss_roll as sr
-from tests.test_reliability import REPO, cli_env
+from tests.helpers import REPO, cli_env
+
+pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
 SCRIPT = os.path.join(REPO, "experiments", "swiss_roll.py")
 

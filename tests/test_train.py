@@ -5,28 +5,14 @@ import dataclasses
 import glob
 import json
 import os
-import subprocess
-import sys
 
 import pytest
 
-from catsac_jax import loop, train
+from catsac_jax import lifecycle, loop, rundir, train
 from catsac_jax.config import Config
-from tests.conftest import tiny_config
+from tests.helpers import TINY, TINY_ARGS, cli, comparable, tiny_config
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TINY = dict(env="fast", buffer_size=1000, episode_length=50, learning_starts=100,
-            eval_every=100, checkpoint_every=200, curiosity_update_every=50,
-            curiosity_batches=3, eval_episodes=2)
-TINY_ARGS = [f"{k}={v}" for k, v in {**TINY, "hidden_size": 16, "curiosity_hidden_size": 16,
-                                     "curiosity_layers": 2, "curiosity_features": 8,
-                                     "batch_size": 32}.items()]
-
-
-def cli(*args, cwd=None):
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=os.path.join(REPO, ".jax_cache"))
-    return subprocess.run([sys.executable, "-m", "catsac_jax.train", *args], capture_output=True,
-                          text=True, cwd=cwd or REPO, env=env, timeout=600)
+pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +27,7 @@ def test_cli_run_writes_every_output(cli_run):
     proc, run_dir = cli_run
     assert proc.returncode == 0, proc.stderr
     assert "done: step 400" in proc.stdout
-    saved = train.load_config(run_dir / "config.yaml")
+    saved = rundir.load_config(run_dir / "config.yaml")
     assert (saved.seeds, saved.seed, saved.temperature, saved.curiosity) == (2, 3, "discrete", "xrnd")
     rows = list(csv.DictReader(open(run_dir / "metrics.csv")))
     assert [(int(r["step"]), int(r["seed"])) for r in rows] == [
@@ -63,10 +49,6 @@ def test_help_lists_every_key():
     for f in dataclasses.fields(Config):
         shown = "sweep.<key>=" if f.name == "sweep" else f"{f.name}="
         assert f"  {shown}" in proc.stdout, f.name
-
-
-def _comparable(rows):
-    return [{k: v for k, v in r.items() if k not in train.TIMING_COLUMNS} for r in rows]
 
 
 @pytest.fixture(scope="module")
@@ -100,24 +82,24 @@ def resumed_pair(tmp_path_factory):
 def test_stop_and_resume_equals_uninterrupted(resumed_pair):
     full, part, resumed, _ = resumed_pair
     assert part.step == 300 and resumed.step == 500
-    on_disk = lambda r: _comparable(list(csv.DictReader(open(os.path.join(r.run_dir, "metrics.csv")))))  # noqa: E731
+    on_disk = lambda r: comparable(list(csv.DictReader(open(os.path.join(r.run_dir, "metrics.csv")))))  # noqa: E731
     assert on_disk(resumed) == on_disk(full)  # bitwise: the CSV holds float reprs
     assert len(on_disk(full)) == 10
-    saved = train.load_config(os.path.join(resumed.run_dir, "config.yaml"))
-    assert saved == dataclasses.replace(train.load_config(os.path.join(full.run_dir, "config.yaml")),
+    saved = rundir.load_config(os.path.join(resumed.run_dir, "config.yaml"))
+    assert saved == dataclasses.replace(rundir.load_config(os.path.join(full.run_dir, "config.yaml")),
                                         run_dir=resumed.run_dir)  # total_steps=500 recorded
     assert json.load(open(os.path.join(resumed.run_dir, "summary.json")))["step"] == 500
 
 
 def test_resume_that_extends_rewrites_config_and_drops_the_old_summary(tmp_path):
     cfg = Config(env="fast", total_steps=300, checkpoint_every=100, run_dir=str(tmp_path))
-    (tmp_path / "config.yaml").write_text(train.config_yaml(cfg))
+    (tmp_path / "config.yaml").write_text(rundir.config_yaml(cfg))
     (tmp_path / "summary.json").write_text('{"step": 300}')
     resumed = dataclasses.replace(cfg, total_steps=500, checkpoint_every=200, devices=1,
                                   memory_check=False, resume=str(tmp_path))
-    train._record_resume(str(tmp_path), resumed, 300)
+    lifecycle.record_resume(str(tmp_path), resumed, 300)
     # The run's extent is recorded; where it runs (devices, resume) is not part of the run.
-    assert train.load_config(tmp_path / "config.yaml") == dataclasses.replace(
+    assert rundir.load_config(tmp_path / "config.yaml") == dataclasses.replace(
         cfg, total_steps=500, checkpoint_every=200)
     assert not (tmp_path / "summary.json").exists()  # unfinished until step 500
     assert not (tmp_path / "config.yaml.tmp").exists()
@@ -125,10 +107,10 @@ def test_resume_that_extends_rewrites_config_and_drops_the_old_summary(tmp_path)
 
 def test_resume_of_a_finished_run_keeps_its_summary(tmp_path):
     cfg = Config(env="fast", total_steps=300, run_dir=str(tmp_path))
-    (tmp_path / "config.yaml").write_text(train.config_yaml(cfg))
+    (tmp_path / "config.yaml").write_text(rundir.config_yaml(cfg))
     (tmp_path / "summary.json").write_text('{"step": 300}')
     before = (tmp_path / "config.yaml").stat().st_mtime_ns
-    train._record_resume(str(tmp_path), dataclasses.replace(cfg, resume=str(tmp_path)), 300)
+    lifecycle.record_resume(str(tmp_path), dataclasses.replace(cfg, resume=str(tmp_path)), 300)
     assert (tmp_path / "summary.json").read_text() == '{"step": 300}'
     assert (tmp_path / "config.yaml").stat().st_mtime_ns == before  # nothing to record
 

@@ -1,0 +1,83 @@
+"""The command line's `key=value` arguments as a typed Config (and `--help`): one line of error
+for an unknown key (with a did-you-mean), a wrong type, a repeated key or a bad sweep."""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from catsac_jax.config import SWEEPABLE, Config, ConfigError, field_help
+
+
+def usage() -> str:
+    lines = ["usage: python -m catsac_jax.train [key=value ...]", "",
+             "Trains CAT-SAC or SAC on a Brax environment. Keys (default: doc):"]
+    for name, (default, doc) in field_help().items():
+        shown = "" if default is None else str(default).lower() if isinstance(default, bool) else default
+        if name == "sweep":
+            lines.append("  sweep.<key>=v1,v2,...".ljust(34) + f" {doc}")
+            continue
+        lines.append(f"  {name}={shown}".ljust(34) + f" {doc}")
+    return "\n".join(lines)
+
+
+def parse_args(argv: list[str]) -> tuple[Config, set[str]]:
+    """`key=value` arguments -> (config, keys given). Raises ConfigError with one line."""
+    names = [f.name for f in dataclasses.fields(Config)]
+    int_fields = {f.name for f in dataclasses.fields(Config) if f.type in ("int", int)}
+    merged = OmegaConf.structured(Config)
+    given = set()
+    sweep: dict[str, list[float]] = {}
+    for arg in argv:
+        key, sep, value = arg.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"expected key=value, got {arg!r} (see --help)")
+        if key.startswith("sweep."):
+            _parse_sweep(key.removeprefix("sweep."), value, names, sweep)
+            given.add("sweep")
+            continue
+        if key not in names:
+            close = difflib.get_close_matches(key, names, n=1)
+            hint = f" (did you mean {close[0]}?)" if close else " (see --help)"
+            raise ConfigError(f"unknown key {key!r}{hint}")
+        if key in given:
+            raise ConfigError(f"key {key!r} given twice")
+        if key in int_fields:  # accept 1e6 and 200_000 for integer keys
+            try:
+                as_float = float(value)
+                if as_float.is_integer():
+                    value = str(int(as_float))
+            except ValueError:
+                pass
+        given.add(key)
+        try:
+            merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([f"{key}={value}"]))
+        except OmegaConfBaseException:
+            kind = {"int": "an integer", "float": "a number", "bool": "true or false",
+                    "str": "a string"}
+            ftype = next(f.type for f in dataclasses.fields(Config) if f.name == key)
+            wanted = kind.get(str(ftype).replace(" | None", ""), "a valid value")
+            raise ConfigError(f"{key}={value} is not {wanted}") from None
+    both = sorted(set(sweep) & given)
+    if both:
+        raise ConfigError(f"{both[0]} is both set and swept: give {both[0]}=... or sweep.{both[0]}=...")
+    cfg = OmegaConf.to_object(merged)
+    return (dataclasses.replace(cfg, sweep=sweep) if sweep else cfg), given
+
+
+def _parse_sweep(key: str, values: str, names: list[str], sweep: dict) -> None:
+    """One `sweep.<key>=v1,v2,...` argument into `sweep`; the grid itself is checked by
+    `config.resolve` (sweepable key, ranges, that the run uses the key)."""
+    if key not in names:
+        close = difflib.get_close_matches(key, SWEEPABLE, n=1)
+        hint = f" (did you mean sweep.{close[0]}?)" if close else f" (sweepable: {', '.join(SWEEPABLE)})"
+        raise ConfigError(f"unknown key 'sweep.{key}'{hint}")
+    if key in sweep:
+        raise ConfigError(f"key 'sweep.{key}' given twice")
+    try:
+        sweep[key] = [float(v) for v in values.split(",")]
+    except ValueError:
+        raise ConfigError(f"sweep.{key}={values} is not a comma-separated list of numbers") from None

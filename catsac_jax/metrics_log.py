@@ -1,0 +1,150 @@
+"""What a run reports per evaluation: metrics.csv (its columns and rows), the TensorBoard
+events with the same scalars, and the progress shown on the terminal or in a log."""
+
+from __future__ import annotations
+
+import csv
+import datetime
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+from catsac_jax import loop
+from catsac_jax.config import Config, grid, members, value_text
+from catsac_jax.rundir import METRICS_FILE
+from catsac_jax.stops import RunStopped, first_line
+
+# Columns every metrics.csv starts with, in this order (the public part of the format).
+BASE_COLUMNS = (
+    "step", "seed", "eval_return", "eval_return_std", "env_steps_per_s", "critic_loss",
+    "actor_loss", "alpha_loss", "alpha_mean", "alpha_min", "alpha_max", "entropy",
+    "target_entropy", "q_mean", "curiosity_mean", "curiosity_std", "curiosity_mu",
+    "curiosity_sigma", "reward_mean", "train_return", "episodes",
+)
+TIMING_COLUMNS = ("env_steps_per_s",)  # the only columns that differ between identical runs
+
+
+def columns(summary_names, table_size: int, num_levels: int, swept=()) -> list[str]:
+    """BASE_COLUMNS (a sweep's keys right after `seed`), the other summary entries, the level
+    fractions and the table's temperatures."""
+    extra = sorted(n for n in summary_names
+                   if n not in BASE_COLUMNS and n not in ("level_fraction", loop.NONFINITE))
+    levels = [f"level_{k}" for k in range(-num_levels, num_levels + 1)]
+    alphas = (["alpha_level_0"] if table_size == 1
+              else [f"alpha_level_{k}" for k in range(-num_levels, num_levels + 1)])
+    return list(BASE_COLUMNS[:2]) + list(swept) + list(BASE_COLUMNS[2:]) + extra + levels + alphas
+
+
+def rows(cfg: Config, cols: list[str], num_levels: int, step: int, summary: dict, returns,
+         table, stats, sps: float) -> list[dict]:
+    """One chunk's rows, one per run in run-axis order, from the host copies of its summary,
+    evaluation returns [runs, episodes], log-alpha table [runs, T] and curiosity (mu, sigma)."""
+    out = []
+    for i, (point, seed) in enumerate(members(cfg)):
+        row = {"step": step, "seed": seed, **point, "eval_return": float(np.mean(returns[i])),
+               "eval_return_std": float(np.std(returns[i])), "env_steps_per_s": sps}
+        for name, value in summary.items():
+            if name == "level_fraction":
+                for j, frac in enumerate(value[i]):
+                    row[f"level_{j - num_levels}"] = float(frac)
+            elif name in cols:
+                row[name] = float(value[i])
+        for j, la in enumerate(table[i]):
+            level = 0 if table.shape[1] == 1 else j - num_levels
+            row[f"alpha_level_{level}"] = float(np.exp(la))
+        if stats is not None:
+            row["curiosity_mu"], row["curiosity_sigma"] = float(stats[0][i]), float(stats[1][i])
+        out.append({c: row.get(c, "") for c in cols})
+    return out
+
+
+def tags(cfg: Config) -> list[str]:
+    """Each run's TensorBoard tag suffix (scalars are `<column>/<tag>`), in run-axis order."""
+    return ["".join(f"{k}={value_text(v)}," for k, v in point.items()) + f"seed{seed}"
+            for point, seed in members(cfg)]
+
+
+def final_by_point(cfg: Config, rows: list[dict], step: int) -> list[dict]:
+    """Each grid point's values with the mean and std over its seeds of the return at `step`."""
+    out = []
+    for point in grid(cfg):
+        final = [r["eval_return"] for r in rows
+                 if r["step"] == step and all(r[k] == v for k, v in point.items())]
+        out.append({**point, "final_eval_return_mean": float(np.mean(final)),
+                    "final_eval_return_std": float(np.std(final))})
+    return out
+
+
+class MetricsLog:
+    """metrics.csv and the TensorBoard events of one run (written by the lead process only).
+
+    Opening rewrites metrics.csv with `kept` (the rows up to the checkpoint resumed from), so
+    rows written after that checkpoint are trained again rather than duplicated."""
+
+    def __init__(self, run_dir: str, cfg: Config, cols: list[str], kept: list[dict]):
+        from tensorboardX import SummaryWriter
+
+        self.run_dir, self.cols, self.tags = run_dir, cols, tags(cfg)
+        self.first_value = 2 + len(cfg.sweep)  # columns before it: step, seed, swept keys
+        path = os.path.join(run_dir, METRICS_FILE)
+        with open(path + ".tmp", "w", newline="") as fh:
+            rewrite = csv.DictWriter(fh, fieldnames=cols)
+            rewrite.writeheader()
+            rewrite.writerows(kept)
+        os.replace(path + ".tmp", path)
+        self.tb = SummaryWriter(os.path.join(run_dir, "tensorboard"))
+        self.file = open(path, "a", newline="")
+        self.writer = csv.DictWriter(self.file, fieldnames=cols)
+
+    def append(self, new_rows: list[dict], step: int, checkpoints) -> None:
+        """A chunk's rows on disk (fsynced) before anything depends on them, then in
+        TensorBoard; RunStopped (exit 1) if metrics.csv cannot be written."""
+        try:
+            self.writer.writerows(new_rows)
+            self.file.flush()
+            os.fsync(self.file.fileno())
+        except OSError as err:
+            raise RunStopped(f"metrics.csv could not be written ({first_line(err)}); the "
+                             f"checkpoint at step {checkpoints.latest()} and the rows up to it "
+                             f"are intact: free space, then resume={self.run_dir}", 1) from err
+        for row, tag in zip(new_rows, self.tags, strict=True):
+            for name in self.cols[self.first_value:]:
+                if row[name] != "" and math.isfinite(row[name]):
+                    self.tb.add_scalar(f"{name}/{tag}", row[name], step)
+        self.tb.flush()
+
+    def close(self) -> None:
+        self.tb.close()
+        self.file.close()
+
+
+class Progress:
+    """A tqdm bar on a terminal; one plain line per chunk otherwise (logs, CI)."""
+
+    def __init__(self, total: int, initial: int, enabled: bool):
+        self.enabled = enabled
+        self.bar = None
+        self.start = time.time()
+        self.initial = initial
+        self.total = total
+        if enabled and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True)
+
+    def update(self, step: int, steps: int, sps: float, eval_mean: float) -> None:
+        if self.bar is not None:
+            self.bar.update(steps)
+            self.bar.set_postfix(sps=f"{sps:.0f}", eval=f"{eval_mean:.1f}")
+        elif self.enabled:
+            done = step - self.initial
+            eta = (self.total - step) * (time.time() - self.start) / max(done, 1)
+            print(f"step {step}/{self.total}  eval_return {eval_mean:.2f}  env-steps/s {sps:.0f}  "
+                  f"ETA {datetime.timedelta(seconds=int(eta))}", flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()

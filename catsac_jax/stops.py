@@ -1,0 +1,74 @@
+"""How a run stops early with everything up to its last checkpoint kept: `RunStopped` (and its
+exit code), SIGINT / SIGTERM handling, and the message for non-finite values (divergence)."""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+
+import numpy as np
+
+
+class RunStopped(Exception):
+    """The run stopped before `total_steps` with everything up to its last checkpoint kept.
+    `exit_code` is the command line's: 1 for divergence or a failed write, 128 + the signal
+    number for an interrupt."""
+
+    def __init__(self, message: str, exit_code: int):
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+class StopSignals:
+    """While active, SIGINT and SIGTERM ask the host loop to stop after the current chunk
+    (then it checkpoints); a second one of the same signal acts as usual, i.e. kills."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.received: int | None = None
+        self._previous = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():  # only it may set handlers
+            self._previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
+        return self
+
+    def _handle(self, signum, frame):
+        self.received = signum
+        signal.signal(signum, signal.SIG_DFL)
+        print(f"{signal.Signals(signum).name}: stopping after the current chunk with a checkpoint "
+              "(send it again to kill at once)", file=sys.stderr, flush=True)
+
+    def __exit__(self, *exc_info):
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def interrupted(signum: int, step: int, run_dir: str) -> RunStopped:
+    name = signal.Signals(signum).name
+    return RunStopped(f"{name} at step {step}: checkpoint saved; continue with "
+                      f"python -m catsac_jax.train resume={run_dir}", 128 + signum)
+
+
+def first_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0] if text else ''}"
+
+
+def divergence(nonfinite: dict, names: list[str], step: int, last_checkpoint,
+               run_dir: str) -> str | None:
+    """The message for the non-finite quantities of a chunk, or None if all were finite;
+    `nonfinite` maps each quantity to the first bad env step per run (-1: none), `names` are
+    the runs' names (`config.run_names`)."""
+    first = {name: int(steps[steps >= 0].min()) for name, steps in nonfinite.items() if np.any(steps >= 0)}
+    if not first:
+        return None
+    bad = sorted({int(i) for steps in nonfinite.values() for i in np.flatnonzero(steps >= 0)})
+    what = ", ".join(f"{name} (step {s})" for name, s in sorted(first.items(), key=lambda kv: kv[1]))
+    kind = "seed(s)" if all(names[i].isdigit() for i in bad) else "run(s)"
+    return (f"non-finite values in {kind} {'; '.join(names[i] for i in bad)} from env step "
+            f"{min(first.values())}: {what}; the chunk ending at step {step} was not saved; "
+            f"metrics.csv and the checkpoint at step {last_checkpoint} are intact (resume={run_dir} "
+            "continues from there)")

@@ -1,0 +1,75 @@
+"""What several test modules share: tiny configs and batches, the tiny run's command-line keys,
+the environment for launching the command line, and metrics rows without timing columns.
+(Fixtures live in conftest.py; test modules import helpers from here, never from each other.)"""
+
+import csv
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+
+from catsac_jax import metrics_log
+from catsac_jax.config import Config
+from catsac_jax.transition import Transition
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+OBS_DIM, ACT_DIM, BATCH = 5, 3, 32
+# The end-to-end tests' tiny run on Brax's `fast` env (with TINY_ARGS' tiny networks).
+TINY = dict(env="fast", buffer_size=1000, episode_length=50, learning_starts=100,
+            eval_every=100, checkpoint_every=200, curiosity_update_every=50,
+            curiosity_batches=3, eval_episodes=2)
+TINY_ARGS = [f"{k}={v}" for k, v in {**TINY, "hidden_size": 16, "curiosity_hidden_size": 16,
+                                     "curiosity_layers": 2, "curiosity_features": 8,
+                                     "batch_size": 32}.items()]
+SWEPT_BETAS = [0.1, 0.5]
+
+
+def tiny_config(**overrides) -> Config:
+    """Table 2 structure with tiny sizes so that tests compile and run in seconds."""
+    sizes = dict(hidden_size=16, hidden_layers=2, curiosity_hidden_size=16, curiosity_layers=2,
+                 curiosity_features=8, batch_size=BATCH)
+    sizes.update(overrides)
+    return Config(**sizes)
+
+
+def tiny_args(**overrides) -> list[str]:
+    """The tests' tiny run as key=value arguments, with overrides."""
+    keys = dict(a.split("=", 1) for a in TINY_ARGS)
+    return [f"{k}={v}" for k, v in {**keys, **overrides}.items()]
+
+
+def random_batch(key, batch=BATCH, obs_dim=OBS_DIM, act_dim=ACT_DIM) -> Transition:
+    k = jax.random.split(key, 5)
+    return Transition(
+        obs=jax.random.normal(k[0], (batch, obs_dim)),
+        action=jnp.tanh(jax.random.normal(k[1], (batch, act_dim))),
+        reward=jax.random.normal(k[2], (batch,)),
+        next_obs=jax.random.normal(k[3], (batch, obs_dim)),
+        terminated=jax.random.bernoulli(k[4], 0.2, (batch,)),
+        truncated=jnp.zeros((batch,), jnp.bool_),
+    )
+
+
+def cli_env():
+    """This checkout's package even from another working directory, and the tests' cache."""
+    path = os.pathsep.join(p for p in (REPO, os.environ.get("PYTHONPATH")) if p)
+    return dict(os.environ, PYTHONPATH=path, JAX_COMPILATION_CACHE_DIR=os.path.join(REPO, ".jax_cache"))
+
+
+def cli(*args, cwd=REPO):
+    """`python -m catsac_jax.train *args` as a user runs it; the finished process."""
+    return subprocess.run([sys.executable, "-m", "catsac_jax.train", *args], capture_output=True,
+                          text=True, cwd=cwd, env=cli_env(), timeout=600)
+
+
+def comparable(rows):
+    """metrics rows without the columns that vary between identical runs (timings)."""
+    return [{k: v for k, v in r.items() if k not in metrics_log.TIMING_COLUMNS} for r in rows]
+
+
+def metrics(run_dir):
+    """A run's metrics.csv rows (strings), without the timing columns."""
+    with open(os.path.join(run_dir, "metrics.csv"), newline="") as fh:
+        return comparable(csv.DictReader(fh))
