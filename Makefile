@@ -8,7 +8,7 @@ VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
 SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install system-deps test test-fast train lint bench bench-update bench-memory swiss-roll mujoco mujoco-plan mujoco-report clean
+.PHONY: install system-deps test test-fast train lint bench bench-update bench-memory swiss-roll curves mujoco mujoco-plan mujoco-report clean
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -55,6 +55,10 @@ bench-memory: $(STAMP)
 
 swiss-roll: $(STAMP)
 	$(PY) experiments/swiss_roll.py $(ARGS)
+
+# The README's example curves (inverted_pendulum, SAC and CAT-SAC): experiments/results/curves/.
+curves: $(STAMP)
+	$(PY) experiments/curves.py $(ARGS)
 
 # Table 1 / Fig. 1 (issue 12): resumable, hours of CPU; Ctrl-C stops it with a checkpoint.
 mujoco: $(STAMP)

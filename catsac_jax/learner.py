@@ -169,12 +169,6 @@ def normalised_curiosity(state: LearnerState, c: jnp.ndarray) -> jnp.ndarray:
     return cur.normalise(c, state.curiosity.stats)
 
 
-def levels(state: LearnerState, batch: Transition) -> jnp.ndarray:
-    """The discrete curiosity level k of each state of the batch, int32 [B] in [-K, K]."""
-    c_s, _ = curiosity_of(state, batch)
-    return temperature.level_index(normalised_curiosity(state, c_s), state.spec.num_levels)
-
-
 def update(state: LearnerState, batch: Transition,
            curiosity: tuple[jnp.ndarray, jnp.ndarray] | None = None) -> tuple[LearnerState, dict]:
     """One SAC / CAT-SAC gradient step on a batch [B]; returns (new state, metrics).

@@ -234,16 +234,14 @@ def main() -> None:
         print("RESULT " + json.dumps(WORKERS[args.worker](args)), flush=True)
         return
 
-    lines = ["# Benchmark: Brax SAC vs catsac_jax (`make bench`)", ""]
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True, cwd=REPO).stdout.strip()
-    lines.append(f"Date {datetime.date.today()}, commit {commit}, {platform.machine()}, "
-                 f"{os.cpu_count()} CPUs, no GPU; env=ant backend=mjx, 1 env, 1 update per env "
-                 f"step, batch 256, 2x256 MLPs, learning_starts {args.learning_starts}, "
-                 f"{args.learning_chunks} timed 1000-step epochs per run, medians of "
-                 f"{args.repeats} alternating repeats.")
-    print("\n".join(lines), flush=True)
-    results = {}
+    stamp = (f"_Section made by `python experiments/bench.py {' '.join(sys.argv[1:])}`, commit "
+             f"{commit}, {datetime.date.today()}, {platform.machine()}, {os.cpu_count()} CPUs; "
+             f"learning_starts {args.learning_starts}, {args.learning_chunks} timed 1000-step "
+             f"epochs per run, {args.repeats} alternating repeats._")
+    print(stamp, flush=True)
+    lines, results = [], {}
 
     if "trainers" in args.sections:
         runs = {"brax": [], "sac": [], "catsac": []}
@@ -253,7 +251,7 @@ def main() -> None:
                 runs[kind].append(_spawn(kind, args, **extra))
                 print(f"  repeat {rep} {kind}: {runs[kind][-1]['sps']:.1f} env-steps/s", flush=True)
         brax_sps = _median(runs["brax"], "sps")
-        table = ["", "## Trainers side by side", "",
+        table = ["", "## Trainers side by side", "", stamp, "",
                  "| trainer | env-steps/s | ratio to Brax | compile s | peak RSS MiB | runs (env-steps/s) |",
                  "|---|---|---|---|---|---|"]
         for kind, rs in runs.items():
@@ -272,7 +270,7 @@ def main() -> None:
     if "flops" in args.sections:
         f = _spawn("flops", args)
         best = max(f["matmul_gflops"].values())
-        table = ["", "## FLOP bound", "",
+        table = ["", "## FLOP bound", "", stamp, "",
                  "| quantity | value |", "|---|---|"]
         for key, value in f.items():
             if key.endswith("_gflop"):
@@ -294,7 +292,7 @@ def main() -> None:
     if "seeds" in args.sections:
         # Default devices (one per core, as many as divide seeds) and, for contrast, the largest
         # seed count on one device.
-        table = ["", "## Vmapped seeds (ours)", "",
+        table = ["", "## Vmapped seeds (ours)", "", stamp, "",
                  "| algo | seeds | devices | env-steps/s per seed | aggregate | aggregate / 1 seed "
                  "| GFLOP/s (share of all-device matmul) |",
                  "|---|---|---|---|---|---|---|"]
@@ -316,7 +314,7 @@ def main() -> None:
 
     if "envs" in args.sections:
         # eval_every = 1024 so that every num_envs divides a chunk.
-        table = ["", "## Vectorised envs (ours, 1 seed, eval_every 1024)", "",
+        table = ["", "## Vectorised envs (ours, 1 seed, eval_every 1024)", "", stamp, "",
                  "| algo | num_envs | updates_per_step | env-steps/s | updates/s |",
                  "|---|---|---|---|---|"]
         for algo in ("sac", "catsac"):
@@ -329,9 +327,39 @@ def main() -> None:
                     print(table[-1], flush=True)
         lines += table
 
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as fh:
-        fh.write("\n".join(lines) + "\n")
+    write_sections(args.out, "\n".join(lines))
+
+
+HEADER = """# Benchmark: Brax SAC vs catsac_jax (`make bench`)
+
+Written by `experiments/bench.py` only: each run rewrites the sections it measures and keeps
+the others, and every section names the command, commit and date that made it. Setting of all
+sections: env=ant backend=mjx, 1 env, 1 update per env step, batch 256, 2x256 MLPs,
+learning_starts 5000, 3 timed 1000-step epochs per run, medians of alternating repeats; 2-core
+x86_64 CPU, no GPU. Hand analysis of these figures: `bench-notes.md`.
+"""
+SECTION_ORDER = ("Trainers side by side", "FLOP bound", "Vmapped seeds (ours)",
+                 "Vectorised envs (ours, 1 seed, eval_every 1024)")
+
+
+def _sections(text: str) -> dict[str, str]:
+    """`## ` sections of a markdown text by heading (each with its heading line)."""
+    out = {}
+    for part in text.split("\n## ")[1:]:
+        heading = part.split("\n", 1)[0].strip()
+        out[heading] = "## " + part.strip() + "\n"
+    return out
+
+
+def write_sections(path: str, new: str) -> None:
+    """The file with `new`'s sections replaced or added and the others kept, in a fixed order."""
+    old = open(path).read() if os.path.exists(path) else ""
+    sections = {**_sections(old), **_sections("\n" + new)}
+    order = [h for h in SECTION_ORDER if h in sections] + [h for h in sections if h not in SECTION_ORDER]
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path + ".tmp", "w") as fh:
+        fh.write(HEADER + "\n" + "\n".join(sections[h] for h in order))
+    os.replace(path + ".tmp", path)
 
 
 if __name__ == "__main__":

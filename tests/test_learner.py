@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from absl.testing import parameterized
 
-from catsac_jax import distributions, learner
+from catsac_jax import distributions, learner, temperature
 from catsac_jax.transition import Transition
 from tests.helpers import ACT_DIM, BATCH, OBS_DIM, random_batch, tiny_config
 
@@ -79,6 +79,12 @@ def test_rnd_target_network_never_changes(variant):
                                          _state(**VARIANTS[variant]).curiosity.params))
 
 
+def _levels(state, batch):
+    """The discrete curiosity level of each state of the batch, as update computes it."""
+    c_s, _ = learner.curiosity_of(state, batch)
+    return temperature.level_index(learner.normalised_curiosity(state, c_s), state.spec.num_levels)
+
+
 def test_curiosity_update_refreshes_statistics_from_its_states():
     state = _state(algo="catsac")
     batches = _batches(3)
@@ -90,14 +96,14 @@ def test_curiosity_update_refreshes_statistics_from_its_states():
     np.testing.assert_allclose(metrics["curiosity_mu"], c.mean(), rtol=1e-5)
     assert int(new.curiosity_updates) == 1
     # Before any curiosity update every state sits at level 0.
-    np.testing.assert_array_equal(learner.levels(state, flat), 0)
-    assert len(np.unique(learner.levels(new, flat))) > 1
+    np.testing.assert_array_equal(_levels(state, flat), 0)
+    assert len(np.unique(_levels(new, flat))) > 1
 
 
 def test_first_update_moves_only_the_table_entries_of_hit_levels():
     state, _ = curiosity_update(_state(algo="catsac"), _batches(3))
     batch = random_batch(jax.random.PRNGKey(5))
-    hit = np.unique(np.asarray(learner.levels(state, batch))) + state.spec.num_levels
+    hit = np.unique(np.asarray(_levels(state, batch))) + state.spec.num_levels
     new, _ = update(state, batch)
     moved = np.nonzero(np.asarray(new.temperature.params != state.temperature.params))[0]
     np.testing.assert_array_equal(moved, hit)
