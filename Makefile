@@ -51,7 +51,7 @@ bench-update: $(STAMP)
 	$(PY) experiments/bench_update.py $(ARGS)
 
 bench-memory: $(STAMP)
-	$(PY) experiments/memory.py $(ARGS)
+	$(PY) experiments/memory.py --algo sac --out experiments/results/memory.md $(ARGS)
 
 swiss-roll: $(STAMP)
 	$(PY) experiments/swiss_roll.py $(ARGS)

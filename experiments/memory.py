@@ -2,6 +2,7 @@
 and XLA's own accounting of the compiled chunk.
 
     python experiments/memory.py --algo sac            # ant/mjx, 1 seed, buffer 1e6
+    make bench-memory                                  # the same, written to results/memory.md
 
 The issue-4 target is peak RSS <= raw replay-buffer bytes + 1.5 GiB.
 """
@@ -9,7 +10,11 @@ The issue-4 target is peak RSS <= raw replay-buffer bytes + 1.5 GiB.
 from __future__ import annotations
 
 import argparse
+import datetime
+import os
 import resource
+import subprocess
+import sys
 import time
 
 MIB = 1024.0 * 1024.0
@@ -34,6 +39,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=1)
     parser.add_argument("--buffer-size", type=int, default=1_000_000)
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--out", help="also write the report, whole, to this markdown file")
     args = parser.parse_args()
     phases = []
 
@@ -76,20 +82,29 @@ def main() -> None:
     buffer_mib = sum(x.nbytes for x in jax.tree.leaves(state.buffer)) / MIB
     state_mib = sum(x.nbytes for x in jax.tree.leaves(state)) / MIB
     memory = chunk.memory_analysis()
-    print(f"config: env={cfg.env} algo={cfg.algo} seeds={cfg.seeds} buffer_size={cfg.buffer_size} "
-          f"curiosity_cache={cfg.curiosity_cache}; jax {jax.__version__}, {jax.devices()[0].platform}")
-    print("| phase | RSS MiB | peak RSS so far MiB |")
-    print("|---|---|---|")
-    for name, rss, peak in phases:
-        print(f"| {name} | {rss:.0f} | {peak:.0f} |")
-    print(f"\nreplay buffer {buffer_mib:.0f} MiB; whole TrainState {state_mib:.0f} MiB")
+    lines = [f"config: env={cfg.env} algo={cfg.algo} seeds={cfg.seeds} buffer_size={cfg.buffer_size} "
+             f"curiosity_cache={cfg.curiosity_cache}; jax {jax.__version__}, {jax.devices()[0].platform}",
+             "", "| phase | RSS MiB | peak RSS so far MiB |", "|---|---|---|"]
+    lines += [f"| {name} | {rss:.0f} | {peak:.0f} |" for name, rss, peak in phases]
+    lines += ["", f"replay buffer {buffer_mib:.0f} MiB; whole TrainState {state_mib:.0f} MiB"]
     if memory is not None:
-        print(f"compiled chunk: arguments {memory.argument_size_in_bytes / MIB:.0f} MiB, outputs "
-              f"{memory.output_size_in_bytes / MIB:.0f} MiB, aliased (donated) "
-              f"{memory.alias_size_in_bytes / MIB:.0f} MiB, temporaries "
-              f"{memory.temp_size_in_bytes / MIB:.0f} MiB")
-    print(f"peak RSS {_peak_mib():.0f} MiB = buffer + {(_peak_mib() - buffer_mib) / 1024:.2f} GiB "
-          f"(target: buffer + 1.5 GiB = {buffer_mib + 1536:.0f} MiB)")
+        lines.append(f"compiled chunk: arguments {memory.argument_size_in_bytes / MIB:.0f} MiB, "
+                     f"outputs {memory.output_size_in_bytes / MIB:.0f} MiB, aliased (donated) "
+                     f"{memory.alias_size_in_bytes / MIB:.0f} MiB, temporaries "
+                     f"{memory.temp_size_in_bytes / MIB:.0f} MiB")
+    lines.append(f"peak RSS {_peak_mib():.0f} MiB = buffer + {(_peak_mib() - buffer_mib) / 1024:.2f} GiB "
+                 f"(target: buffer + 1.5 GiB = {buffer_mib + 1536:.0f} MiB)")
+    print("\n".join(lines))
+    if args.out:
+        repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, cwd=repo).stdout.strip()
+        head = ["# Host memory of a run, by phase (`make bench-memory`)", "",
+                f"_Made by `python experiments/memory.py {' '.join(sys.argv[1:])}`, commit {commit}, "
+                f"{datetime.date.today()}, {os.cpu_count()} CPUs._", ""]
+        with open(args.out + ".tmp", "w") as fh:
+            fh.write("\n".join(head + lines) + "\n")
+        os.replace(args.out + ".tmp", args.out)
 
 
 if __name__ == "__main__":

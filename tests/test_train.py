@@ -10,7 +10,7 @@ import pytest
 
 from catsac_jax import lifecycle, loop, rundir, train
 from catsac_jax.config import Config
-from tests.helpers import TINY, TINY_ARGS, cli, comparable, tiny_config
+from tests.helpers import REPO, TINY, TINY_ARGS, cli, comparable, tiny_config
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
@@ -41,6 +41,22 @@ def test_cli_run_writes_every_output(cli_run):
     assert sorted(os.listdir(run_dir / "checkpoints"), key=int) == ["0", "200", "400"]
     summary = json.load(open(run_dir / "summary.json"))
     assert summary["step"] == 400 and summary["seeds"] == 2
+
+
+def test_cli_run_reproduces_the_recorded_metrics(cli_run):
+    """A regression guard for refactors: the tiny CAT-SAC run's metrics.csv as recorded at
+    commit 24e2ce6 (before the module split of issue 13; bitwise equal on the machine that
+    recorded it). Compared to float tolerance, since another CPU may round differently."""
+    _, run_dir = cli_run
+    recorded = list(csv.DictReader(open(os.path.join(REPO, "tests", "data", "cli_run_metrics.csv"))))
+    now = comparable(csv.DictReader(open(run_dir / "metrics.csv")))
+    assert [list(r) for r in now] == [list(r) for r in recorded]  # same columns, same order
+    for got, want in zip(now, recorded, strict=True):
+        for column, value in want.items():
+            if value == "":
+                assert got[column] == "", column
+            else:
+                assert float(got[column]) == pytest.approx(float(value), rel=1e-5, abs=1e-6), column
 
 
 def test_help_lists_every_key():
