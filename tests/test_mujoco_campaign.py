@@ -54,6 +54,8 @@ def staged(tmp_path_factory):
     """The two-stage tiny campaign run once, then started again with nothing left to do."""
     base = tmp_path_factory.mktemp("campaign")
     results, runs = str(base / "results"), str(base / "runs")
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True,
+                          text=True).stdout.strip()
     first = campaign.Campaign(TASKS[:1], results, runs).run()
     after_first = campaign.result_step(results, TINY_RUN)
     second = campaign.Campaign(TASKS, results, runs).run()
@@ -61,7 +63,7 @@ def staged(tmp_path_factory):
     mtimes = {n: os.stat(os.path.join(out, n)).st_mtime_ns for n in os.listdir(out)}
     again = campaign.Campaign(TASKS, results, runs).run()
     return dict(results=results, runs=runs, out=out, codes=(first, second, again),
-                after_first=after_first, mtimes=mtimes)
+                after_first=after_first, mtimes=mtimes, head=head)
 
 
 def test_stages_resume_one_run_and_publish_its_results(staged):
@@ -77,9 +79,8 @@ def test_stages_resume_one_run_and_publish_its_results(staged):
     segments = record["segments"]
     assert [(s["from_step"], s["to_step"], s["exit_code"]) for s in segments] == [(0, 200, 0), (200, 400, 0)]
     assert "run_dir=" in segments[0]["command"] and "resume=" in segments[1]["command"]
-    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True,
-                          text=True).stdout.strip()
-    assert record["commits"] == [head] and segments[0]["machine"]["cores"] == os.cpu_count()
+    assert record["commits"] == [staged["head"]]  # the commit each segment started with
+    assert segments[0]["machine"]["cores"] == os.cpu_count()
     assert record["wall_s"] == pytest.approx(sum(s["wall_s"] for s in segments))
 
 
