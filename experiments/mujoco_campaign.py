@@ -42,7 +42,13 @@ RESULT_FILES = ("config.yaml", "metrics.csv", "summary.json")
 
 ENVS = ("halfcheetah", "walker2d", "hopper", "ant")
 ALGOS = ("sac", "catsac")
-SEEDS = 4  # seeds 0-3: one vmapped program per env and algo, two per device
+SEEDS = 4  # seeds 0-3 per cell
+# ...trained as two programs of two seeds each, one seed per device: a program is the most an
+# interruption can cost (about 1.5 h here for 200K steps; four seeds in one program took
+# about 3 h, a whole session). Seed i of a K-seed program is the experiment of a 1-seed run
+# with that seed (identical keys, initial networks and random-phase data), so the split
+# changes which seeds share a program, not what each seed trains.
+SEEDS_PER_PROGRAM = 2
 STEPS = 200_000
 BASELINE_ENV = "halfcheetah"
 BASELINE_STEPS = 100_000
@@ -51,8 +57,8 @@ BASELINE_SEEDS = (0, 1, 2)
 
 @dataclass(frozen=True)
 class Run:
-    """One of our runs: an env and algo, all its seeds in one program (`python -m
-    catsac_jax.train`); `keys` are its command-line keys but run_dir and total_steps."""
+    """One of our programs (`python -m catsac_jax.train`); `keys` are its command-line keys
+    but run_dir and total_steps."""
 
     name: str
     keys: tuple[str, ...]
@@ -79,29 +85,38 @@ class Task:
     until: int
 
 
-def table1_run(env: str, algo: str, seeds: int = SEEDS, steps: int = STEPS, **extra) -> Run:
+def _run(name: str, env: str, algo: str, first_seed: int, seeds: int, steps: int) -> Run:
     # buffer_size = total_steps is exact: a buffer never full samples only filled slots, so
     # its capacity changes no result (tests/test_mujoco_campaign.py), and it saves 4/5 of the
     # memory and checkpoint writes.
-    keys = {"env": env, "backend": "mjx", "algo": algo, "seeds": seeds, "seed": 0,
-            "buffer_size": steps, **extra}
-    return Run(f"{env}-{algo}", tuple(f"{k}={v}" for k, v in keys.items()), steps)
+    keys = {"env": env, "backend": "mjx", "algo": algo, "seeds": seeds, "seed": first_seed,
+            "buffer_size": STEPS}
+    return Run(name, tuple(f"{k}={v}" for k, v in keys.items()), steps)
 
 
-# The campaign, in order. Our halfcheetah SAC run stops at 100K for the baseline check against
-# Brax's SAC (its first 100K steps are those of the 200K run: the step count sets no shape),
-# before the long runs.
+def table1_runs(env: str, algo: str) -> list[Run]:
+    """The programs of one Table 1 cell: seeds 0-1 and 2-3."""
+    return [_run(f"{env}-{algo}-seeds{s}-{s + SEEDS_PER_PROGRAM - 1}", env, algo, s,
+                 SEEDS_PER_PROGRAM, STEPS) for s in range(0, SEEDS, SEEDS_PER_PROGRAM)]
+
+
+# Our SAC on halfcheetah beside Brax's SAC (seeds 0-2 compared; the program has seed 3 too).
+BASELINE = _run(f"baseline-sac-{BASELINE_ENV}", BASELINE_ENV, "sac", 0, 4, BASELINE_STEPS)
+BRAX = BraxRun(f"brax-sac-{BASELINE_ENV}", BASELINE_ENV, BASELINE_SEEDS, BASELINE_STEPS)
+
+# The campaign, in order: the baseline check first, before the long runs; then each env's
+# SAC and CAT-SAC side by side, so that a partial campaign already pairs them.
 TASKS = [
-    Task(table1_run(BASELINE_ENV, "sac"), BASELINE_STEPS),
-    Task(BraxRun(f"brax-sac-{BASELINE_ENV}", BASELINE_ENV, BASELINE_SEEDS, BASELINE_STEPS),
-         BASELINE_STEPS),
-    *(Task(table1_run(env, algo), STEPS) for env in ENVS for algo in ALGOS),
+    Task(BASELINE, BASELINE_STEPS),
+    Task(BRAX, BASELINE_STEPS),
+    *(Task(run, STEPS) for env in ENVS
+      for pair in zip(*(table1_runs(env, a) for a in ALGOS), strict=True) for run in pair),
 ]
 
-# Seconds of wall time per env step of a whole program (all its seeds, evaluations and
-# checkpoints included) when no finished run of the kind says better: rough figures from
-# the first halfcheetah chunks here (2026-12-13, a slow day: 22 env-steps/s per seed).
-DEFAULT_S_PER_STEP = {"sac": 0.05, "catsac": 0.06, "brax": 0.02}
+# Seconds of wall time per env step of a whole 2-seed program (evaluations and checkpoints
+# included) when no finished run of the kind says better: rough figures from the first
+# halfcheetah chunks here (2026-12-13, a slow day: 22 env-steps/s per seed with 4 seeds).
+DEFAULT_S_PER_STEP = {"sac": 0.028, "catsac": 0.034, "brax": 0.02}
 
 
 # ---------------------------------------------------------------- what is where
@@ -142,6 +157,13 @@ def _algo(run) -> str:
     return "brax" if run.kind == "brax" else dict(k.split("=", 1) for k in run.keys)["algo"]
 
 
+def _seed_share(run) -> float:
+    """The run's seeds relative to a 2-seed program (its wall time grows with them)."""
+    if run.kind == "brax":
+        return 1.0
+    return int(dict(k.split("=", 1) for k in run.keys)["seeds"]) / SEEDS_PER_PROGRAM
+
+
 def seconds_per_step(results: str, run) -> float:
     """From finished runs of the same algorithm in the results, else DEFAULT_S_PER_STEP."""
     rates = []
@@ -150,8 +172,9 @@ def seconds_per_step(results: str, run) -> float:
         record = _read_json(os.path.join(results_dir(results, other), CAMPAIGN_FILE))
         step = result_step(results, other)
         if record and step and _algo(other) == _algo(run) and record.get("wall_s"):
-            rates.append(record["wall_s"] / step)
-    return sum(rates) / len(rates) if rates else DEFAULT_S_PER_STEP[_algo(run)]
+            rates.append(record["wall_s"] / step / _seed_share(other))
+    rate = sum(rates) / len(rates) if rates else DEFAULT_S_PER_STEP[_algo(run)]
+    return rate * _seed_share(run)
 
 
 def plan(tasks: list[Task], results: str, runs: str) -> str:

@@ -81,9 +81,18 @@ def load(results: str, run) -> tuple[list[dict], dict, dict] | None:
     return rows, summary, record
 
 
+def cell_rows(results: str, env: str, algo: str) -> list[dict]:
+    """The rows of every seed of a Table 1 cell, from all its programs' results."""
+    rows = []
+    for run in campaign.table1_runs(env, algo):
+        loaded = load(results, run)
+        rows += loaded[0] if loaded else []
+    return rows
+
+
 def final_stats(rows, step: int, seeds=None):
     """Per seed: the return of the evaluation at `step`, and the mean of the last LAST
-    evaluations up to it; None if some seed has not reached `step`."""
+    evaluations up to it; None if some seed has not reached `step` (or no rows)."""
     steps, values = series(rows, seeds=seeds, last_step=step)
     if not steps.size or steps[-1] != step:
         return None
@@ -96,6 +105,18 @@ def run_cost(rows, record, seeds: int) -> tuple[float, float]:
     learning = [r["env_steps_per_s"] for r in rows
                 if r["seed"] == rows[0]["seed"] and r["step"] > 5000 and r["env_steps_per_s"] != ""]
     return record.get("wall_s", math.nan) / 3600, (np.mean(learning) * seeds if learning else math.nan)
+
+
+def _cell(rows: list[dict], step: int):
+    """A cell's per-seed (final, last-10 mean), or a short status text."""
+    if not rows:
+        return "not run yet"
+    stats = final_stats(rows, step)
+    seeds = {r["seed"] for r in rows}
+    if stats is None or len(seeds) < campaign.SEEDS:
+        reached = min(max(r["step"] for r in rows if r["seed"] == s) for s in seeds)
+        return f"{len(seeds)} seeds, at {reached // 1000}K"
+    return stats
 
 
 def table1(results: str) -> str:
@@ -113,28 +134,24 @@ def table1(results: str) -> str:
         "paper SAC | paper CAT-SAC | paper Δ |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    cost = ["", "## Cost of each run (4 seeds in one program, sharded over both cores)", "",
-            "| run | status | wall time (h, all segments) | mean env-steps/s (program) | "
+    cost = ["", f"## Cost of each program ({campaign.SEEDS_PER_PROGRAM} seeds each, one per core)",
+            "", "| program | status | wall time (h, all segments) | mean env-steps/s (program) | "
             "per seed | commits |", "|---|---|---|---|---|---|"]
     for env in campaign.ENVS:
-        cells = {}
+        cells = {algo: _cell(cell_rows(results, env, algo), campaign.STEPS) for algo in campaign.ALGOS}
         for algo in campaign.ALGOS:
-            run = campaign.table1_run(env, algo)
-            loaded = load(results, run)
-            cells[algo] = final_stats(loaded[0], run.total_steps) if loaded else None
-            if loaded and cells[algo] is None:
-                cells[algo] = f"at {max(r['step'] for r in loaded[0]) // 1000}K"
-            cells[algo] = cells[algo] or "not run yet"
-            if loaded:
+            for run in campaign.table1_runs(env, algo):
+                loaded = load(results, run)
+                if not loaded:
+                    cost.append(f"| {run.name} | not run yet | | | | |")
+                    continue
                 rows, summary, record = loaded
-                hours, sps = run_cost(rows, record, campaign.SEEDS)
+                hours, sps = run_cost(rows, record, campaign.SEEDS_PER_PROGRAM)
                 done = summary.get("step", 0)
                 status = "finished" if done >= run.total_steps else f"at step {done}"
                 commits = ", ".join(c[:7] for c in record.get("commits", []))
                 cost.append(f"| {run.name} | {status} | {hours:.2f} | {sps:.1f} | "
-                            f"{sps / campaign.SEEDS:.1f} | {commits} |")
-            else:
-                cost.append(f"| {run.name} | not run yet | | | | |")
+                            f"{sps / campaign.SEEDS_PER_PROGRAM:.1f} | {commits} |")
         paper = PAPER[env]
         paper_cells = (f"{paper['sac'][0]:.1f} ± {paper['sac'][1]:.1f} | "
                        f"{paper['catsac'][0]:.1f} ± {paper['catsac'][1]:.1f} | "
@@ -154,9 +171,9 @@ def table1(results: str) -> str:
 
 
 def baseline(results: str) -> tuple[str, dict]:
-    """Our SAC (seeds 0-2, the first 100K steps of the halfcheetah run) beside Brax's SAC."""
-    ours = load(results, campaign.table1_run(campaign.BASELINE_ENV, "sac"))
-    brax = load(results, next(t.run for t in campaign.TASKS if t.run.kind == "brax"))
+    """Our SAC (seeds 0-2 of the 4-seed baseline program) beside Brax's SAC."""
+    ours = load(results, campaign.BASELINE)
+    brax = load(results, campaign.BRAX)
     seeds, step = set(campaign.BASELINE_SEEDS), campaign.BASELINE_STEPS
     curves = {}
     if ours:
@@ -219,9 +236,9 @@ def figures(results: str, out: str, baseline_curves: dict) -> list[str]:
     fig, axes = plt.subplots(1, len(campaign.ENVS), figsize=(4.2 * len(campaign.ENVS), 3.6))
     for ax, env in zip(axes, campaign.ENVS, strict=True):
         for algo, color in (("sac", "tab:blue"), ("catsac", "tab:red")):
-            loaded = load(results, campaign.table1_run(env, algo))
-            if loaded:
-                steps, values = series(loaded[0])
+            rows = cell_rows(results, env, algo)
+            if rows:
+                steps, values = series(rows)
                 _band(ax, steps, values, f"{ALGO_NAMES[algo]} ({values.shape[0]} seeds)", color=color)
         ax.set_title(f"{env} (Brax, mjx)")
         ax.set_xlim(0, campaign.STEPS)
@@ -236,11 +253,19 @@ def figures(results: str, out: str, baseline_curves: dict) -> list[str]:
     written.append(_save(fig, out, "fig1_learning_curves.png"))
     plt.close(fig)
 
-    catsac_dirs = [campaign.results_dir(results, campaign.table1_run(env, "catsac"))
-                   for env in campaign.ENVS]
-    catsac_dirs = [d for d in catsac_dirs if os.path.exists(os.path.join(d, "metrics.csv"))]
-    if catsac_dirs:
-        fig = plot.diagnostics(plot.load(catsac_dirs), plt)
+    curves = []  # one per env: CAT-SAC's seeds of all its programs
+    for env in campaign.ENVS:
+        dirs = [campaign.results_dir(results, run) for run in campaign.table1_runs(env, "catsac")]
+        dirs = [d for d in dirs if os.path.exists(os.path.join(d, "metrics.csv"))]
+        if dirs:
+            first, *others = plot.load(dirs)
+            for other in others:
+                first.rows += other.rows
+                first.seeds = sorted(set(first.seeds) | set(other.seeds))
+            first.label = f"{env}/catsac"
+            curves.append(first)
+    if curves:
+        fig = plot.diagnostics(curves, plt)
         written.append(_save(fig, out, "diagnostics.png"))
         plt.close(fig)
 

@@ -148,10 +148,15 @@ def test_a_failing_run_stops_the_campaign(tmp_path):
     assert not os.path.exists(tmp_path / "d" / "never") and not os.path.exists(tmp_path / "r")
 
 
-def test_table1_runs_share_seeds_and_differ_only_in_algo():
-    sac, catsac = campaign.table1_run("hopper", "sac"), campaign.table1_run("hopper", "catsac")
-    differ = set(sac.keys) ^ set(catsac.keys)
-    assert differ == {"algo=sac", "algo=catsac"}
-    assert {"seeds=4", "seed=0", "buffer_size=200000", "backend=mjx"} <= set(sac.keys)
-    cfg, _ = cli.parse_args(list(sac.keys))  # the keys are valid trainer keys
-    assert (cfg.env, cfg.algo, cfg.seeds, cfg.buffer_size) == ("hopper", "sac", 4, 200_000)
+def test_table1_programs_cover_seeds_0_to_3_and_differ_only_in_algo():
+    sac, catsac = campaign.table1_runs("hopper", "sac"), campaign.table1_runs("hopper", "catsac")
+    for s, c in zip(sac, catsac, strict=True):
+        assert set(s.keys) ^ set(c.keys) == {"algo=sac", "algo=catsac"}
+    seeds = []
+    for run in sac:
+        cfg, _ = cli.parse_args(list(run.keys))  # valid trainer keys
+        assert (cfg.env, cfg.algo, cfg.buffer_size, cfg.backend) == ("hopper", "sac", 200_000, "mjx")
+        seeds += range(cfg.seed, cfg.seed + cfg.seeds)
+    assert seeds == [0, 1, 2, 3]
+    names = [t.run.name for t in campaign.TASKS]
+    assert len(names) == len(set(names)) == 2 + 4 * 2 * 2  # baseline, Brax, 16 programs

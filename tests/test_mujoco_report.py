@@ -55,11 +55,15 @@ def _write_run(results, run, offset, seeds, steps, algo="sac", wall_s=3600.0):
 def results(tmp_path_factory):
     results = str(tmp_path_factory.mktemp("results"))
     for env in campaign.ENVS[:3]:  # ant left out: a campaign not yet complete
-        _write_run(results, campaign.table1_run(env, "sac"), 0.0, range(4), STEPS)
-        _write_run(results, campaign.table1_run(env, "catsac"), 100.0, range(4), STEPS,
-                   algo="catsac", wall_s=7200.0)
-    brax = next(t.run for t in campaign.TASKS if t.run.kind == "brax")
-    _write_run(results, brax, 5.0, range(3), [0, 6000, 50_000] + list(range(91_000, 100_001, 1000)))
+        for half, seeds in zip(campaign.table1_runs(env, "sac"), (range(2), range(2, 4)), strict=True):
+            _write_run(results, half, 0.0, seeds, STEPS)
+        for half, seeds in zip(campaign.table1_runs(env, "catsac"), (range(2), range(2, 4)),
+                               strict=True):
+            _write_run(results, half, 100.0, seeds, STEPS, algo="catsac", wall_s=7200.0)
+    # ant: only the first SAC program, half way
+    _write_run(results, campaign.table1_runs("ant", "sac")[0], 0.0, range(2), [1000, 50_000])
+    _write_run(results, campaign.BASELINE, 0.0, range(4), [1000, 50_000] + list(range(91_000, 100_001, 1000)))
+    _write_run(results, campaign.BRAX, 5.0, range(3), [0, 6000, 50_000] + list(range(91_000, 100_001, 1000)))
     written = report.report(results)
     return results, written
 
@@ -80,16 +84,17 @@ def test_table1_cells_match_a_hand_computation(results):
     assert cells[5] == f"{sac_last.mean():.1f} ± {sac_last.std():.1f}" == "210.5 ± 11.2"
     assert cells[9:] == ["1341.2 ± 694.9", "3011.1 ± 274.1", "+125%"]
     ant = next(line for line in text.splitlines() if line.startswith("| ant |"))
-    assert ant.count("not run yet") == 4
+    assert ant.count("2 seeds, at 50K") == 2 and ant.count("not run yet") == 2
 
 
 def test_cost_table_has_wall_time_and_program_rate(results):
     text = open(os.path.join(results[0], "table1.md")).read()
-    row = next(line for line in text.splitlines() if line.startswith("| hopper-catsac |"))
-    # 2 h; 20 env-steps/s per seed in the learning chunks (the random phase left out) x 4 seeds
+    row = next(line for line in text.splitlines() if line.startswith("| hopper-catsac-seeds2-3 |"))
+    # 2 h; 20 env-steps/s per seed in the learning chunks (the random phase left out) x 2 seeds
     assert [c.strip() for c in row.strip("|").split("|")] == [
-        "hopper-catsac", "finished", "2.00", "80.0", "20.0", "abcdef0"]
-    assert "| ant-sac | not run yet |" in text
+        "hopper-catsac-seeds2-3", "finished", "2.00", "40.0", "20.0", "abcdef0"]
+    assert "| ant-sac-seeds0-1 | at step 50000 |" in text
+    assert "| ant-sac-seeds2-3 | not run yet |" in text
 
 
 def test_baseline_compares_seeds_0_to_2_at_100k(results):
@@ -116,4 +121,4 @@ def test_an_empty_campaign_reports_nothing_run(tmp_path):
     written = report.report(str(tmp_path))
     assert {os.path.basename(p) for p in written} == {"table1.md", "baseline.md",
                                                       "fig1_learning_curves.png"}
-    assert open(tmp_path / "table1.md").read().count("not run yet") == 4 * 4 + 8
+    assert open(tmp_path / "table1.md").read().count("not run yet") == 4 * 4 + 16

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from catsac_jax import render, rundir, train, viewer
+from catsac_jax import checkpoints, render, rundir, train, viewer
 from tests.helpers import REPO, cli_env, tiny_config
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
@@ -39,7 +39,7 @@ def pendulum_run(tmp_path_factory):
 
 
 def test_partial_restore_reads_the_final_actor_of_the_chosen_seed(pendulum_run):
-    params, step = render.load_actor(pendulum_run.run_dir, 1)
+    params, step = checkpoints.load_actor(pendulum_run.run_dir, 1)
     assert step == 200
     expected = jax.device_get(pendulum_run.state.learner.actor.params)
     leaves = jax.tree.leaves(params)
@@ -53,7 +53,7 @@ def test_rollout_return_is_the_sum_of_a_hand_stepped_episode(pendulum_run):
     from catsac_jax.learner import LearnerSpec, networks
 
     cfg = pendulum_run.config
-    params, _ = render.load_actor(pendulum_run.run_dir, 0)
+    params, _ = checkpoints.load_actor(pendulum_run.run_dir, 0)
     result = render.rollout(cfg, params, 5, seed=0)
     env = envs.make(cfg.env, cfg.backend)
     state, total = jax.jit(env.reset)(jax.random.PRNGKey(0)), 0.0
