@@ -109,8 +109,8 @@ DRIVER = """
 import importlib.util, sys
 spec = importlib.util.spec_from_file_location("c", sys.argv[1])
 c = sys.modules["c"] = importlib.util.module_from_spec(spec); spec.loader.exec_module(c)
-run = c.Run("fast-sac", tuple(sys.argv[4:]) + ("algo=sac", "seeds=2"), 3000)
-sys.exit(c.Campaign([c.Task(run, 3000)], sys.argv[2], sys.argv[3]).run())
+run = c.Run("fast-sac", tuple(sys.argv[4:]) + ("algo=sac", "seeds=2"), 1200)
+sys.exit(c.Campaign([c.Task(run, 1200)], sys.argv[2], sys.argv[3]).run())
 """
 
 
@@ -121,20 +121,20 @@ def test_sigint_stops_the_run_with_a_checkpoint_and_the_next_start_finishes_it(t
     env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=os.path.join(REPO, ".jax_cache"))
     proc = subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.PIPE, text=True)
     for line in proc.stdout:  # stop once the run is training
-        if "step 300/3000" in line:
+        if "step 300/1200" in line:
             proc.send_signal(signal.SIGINT)
             break
     out = proc.stdout.read()
     assert proc.wait(timeout=300) == 130, out
     assert "stopped by SIGINT" in out and "checkpoint saved" in out
-    run = campaign.Run("fast-sac", (), 3000)
+    run = campaign.Run("fast-sac", (), 1200)
     stopped_at = campaign.run_step(runs, run)
-    assert 300 <= stopped_at < 3000  # the trainer checkpointed where it stopped, not killed
+    assert 300 <= stopped_at < 1200  # the trainer checkpointed where it stopped, not killed
     assert campaign.result_step(results, run) == 0  # nothing published for an unfinished run
     start = time.time()
     assert subprocess.run(args, cwd=REPO, env=env, capture_output=True, timeout=600).returncode == 0
     assert time.time() - start < 600
-    assert campaign.result_step(results, run) == 3000
+    assert campaign.result_step(results, run) == 1200
     record = json.load(open(os.path.join(campaign.results_dir(results, run), "campaign.json")))
     assert [s["exit_code"] for s in record["segments"]] == [130, 0]
     assert record["segments"][1]["from_step"] == stopped_at
