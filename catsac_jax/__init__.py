@@ -1,8 +1,8 @@
 """CAT-SAC (Soft Actor-Critic with a Curiosity-Aware entropy Temperature) in JAX.
 
 Importing the package or any module of it changes nothing outside it: no XLA flag, no JAX
-backend started. The command-line tools and `train.run` ask for one CPU device per core
-(`sharding.one_cpu_device_per_core`) before JAX's backends start.
+backend started. `python -m catsac_jax.train` and `train.run` ask for one CPU device per
+core (`sharding.one_cpu_device_per_core`) before JAX's backends start.
 """
 
 import os

@@ -13,8 +13,10 @@ from catsac_jax.checkpoints import Checkpoints
 from catsac_jax.config import OPERATIONAL, Config, ConfigError
 from catsac_jax.rundir import CHECKPOINT_DIR, CONFIG_FILE, SUMMARY_FILE, config_yaml, load_config
 
-# Keys a resume may change: the operational ones but the run directory itself.
-RESUME_OVERRIDABLE = tuple(k for k in OPERATIONAL if k != "run_dir")
+# Keys a resume may change: the operational ones but the run directory itself (in the order
+# the refusal message names them).
+RESUME_OVERRIDABLE = ("total_steps", "checkpoint_every", "devices", "memory_check", "resume")
+assert set(RESUME_OVERRIDABLE) == set(OPERATIONAL) - {"run_dir"}
 
 
 def create(run_dir: str, cfg: Config, state) -> Checkpoints:

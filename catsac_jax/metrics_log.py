@@ -12,7 +12,6 @@ import time
 
 import numpy as np
 
-from catsac_jax import loop
 from catsac_jax.config import Config, grid, members, value_text
 from catsac_jax.rundir import METRICS_FILE
 from catsac_jax.stops import RunStopped, first_line
@@ -28,10 +27,9 @@ TIMING_COLUMNS = ("env_steps_per_s",)  # the only columns that differ between id
 
 
 def columns(summary_names, table_size: int, num_levels: int, swept=()) -> list[str]:
-    """BASE_COLUMNS (a sweep's keys right after `seed`), the other summary entries, the level
-    fractions and the table's temperatures."""
-    extra = sorted(n for n in summary_names
-                   if n not in BASE_COLUMNS and n not in ("level_fraction", loop.NONFINITE))
+    """BASE_COLUMNS (a sweep's keys right after `seed`), the other summary entries (the
+    chunk's, without its divergence check), the level fractions and the table's temperatures."""
+    extra = sorted(n for n in summary_names if n not in BASE_COLUMNS and n != "level_fraction")
     levels = [f"level_{k}" for k in range(-num_levels, num_levels + 1)]
     alphas = (["alpha_level_0"] if table_size == 1
               else [f"alpha_level_{k}" for k in range(-num_levels, num_levels + 1)])

@@ -1,5 +1,5 @@
 """Will the run fit? Its memory estimated from the state's shapes, before anything is allocated,
-against what the host (or each accelerator) has available."""
+against what the host (or each accelerator) has available; and handing freed heap back."""
 
 from __future__ import annotations
 
@@ -91,7 +91,6 @@ def check_fits(est: Estimate) -> None:
         more = "" if est.platform == "cpu" else ", or use more devices"
         raise ConfigError(f"the run does not fit: it {est.line()}; lower buffer_size (or seeds, "
                           f"num_envs){more}, or set memory_check=false to try anyway")
-
 
 
 def release_freed_memory() -> None:

@@ -3,7 +3,8 @@ and each device runs the training program on its own seeds with no communication
 
 `shard_map` rather than automatic partitioning: the per-step branches (`any(done)` resets,
 the learning and curiosity cadences) then stay local to a device instead of turning into a
-cross-device reduction on every env step.
+cross-device reduction on every env step. On a CPU, `one_cpu_device_per_core` gives XLA one
+host device per core (asked for by `train.main`, `train.run` and the experiments).
 """
 
 from __future__ import annotations
@@ -24,15 +25,16 @@ SHARED = P()  # the global env-step counter
 
 def one_cpu_device_per_core() -> bool:
     """Ask XLA for one host device per usable core, so that the run axis can be split over the
-    cores: one XLA CPU device barely keeps two cores busy at these network sizes. Only the
-    command-line tools and `train.run` call it, never an import. It acts only before JAX's
+    cores: one XLA CPU device barely keeps two cores busy at these network sizes. Called by
+    `train.main`, `train.run` and the experiments, never by an import. It acts only before JAX's
     backends start and when XLA_FLAGS does not already set the count (yours wins); GPUs and
     TPUs are unaffected. Returns whether it set the flag."""
     flag = "--xla_force_host_platform_device_count"
     flags = os.environ.get("XLA_FLAGS", "")
     from jax._src import xla_bridge  # no public "have the backends started?"
 
-    if flag in flags or xla_bridge.backends_are_initialized():
+    started = getattr(xla_bridge, "backends_are_initialized", lambda: False)()
+    if flag in flags or started:
         return False
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     os.environ["XLA_FLAGS"] = f"{flags} {flag}={cores or 1}".strip()

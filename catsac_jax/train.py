@@ -96,24 +96,26 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
     chunk, evaluate = programs.compile_all(progs, shapes)
     compile_s = time.time() - compile_start
     state, checkpoints, rows = _initial_state(cfg, step, progs, inputs, shapes)
-    cols = metrics_log.columns(chunk.out_info[2].keys(), state.learner.temperature.params.shape[1],
+    cols = metrics_log.columns([n for n in chunk.out_info[2] if n != loop.NONFINITE],
+                               state.learner.temperature.params.shape[1],
                                state.learner.spec.num_levels, cfg.sweep)
-    log = _open_log(cfg, step, cols, rows)
     t = jax.device_put(jnp.asarray(step, jnp.int32), progs.shared)
-    bar, last_saved = metrics_log.Progress(cfg.total_steps, step, progress), step
+    bar, last_saved, log = metrics_log.Progress(cfg.total_steps, step, progress), step, None
     try:
+        log = _open_log(cfg, step, cols, rows)
         while step < cfg.total_steps:
             signum = distributed.max_over_processes(stop.received or 0)  # all stop at one chunk
             if signum:
                 if last_saved != step:
                     checkpoints.save(step, state, cfg.run_dir)
                 raise stops.interrupted(signum, step, cfg.run_dir)
-            state, t, new_rows, sps = _chunk(cfg, chunk, evaluate, state, t, cols, checkpoints)
+            state, t, new_rows, sps, eval_mean = _chunk(cfg, chunk, evaluate, state, t, cols,
+                                                        checkpoints)
             step = int(t)
-            distributed.on_every_process(log and log.append, new_rows, step, checkpoints,
-                                         lead_only=True)  # only the lead process has a log
+            distributed.on_every_process(  # only the lead process has a log
+                lambda rows=new_rows, at=step: log.append(rows, at, checkpoints), lead_only=True)
             rows.extend(new_rows)
-            bar.update(step, cfg.eval_every, sps, float(np.mean([r["eval_return"] for r in new_rows])))
+            bar.update(step, cfg.eval_every, sps, eval_mean)
             if step % cfg.checkpoint_every == 0 or step >= cfg.total_steps:
                 checkpoints.save(step, state, cfg.run_dir)
                 last_saved = step
@@ -126,8 +128,8 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
 
 
 def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints: Checkpoints):
-    """One compiled chunk and its evaluation; (state, t, metrics rows, env-steps/s). Stops the
-    run (nothing of the chunk saved) if any value of it was not finite."""
+    """One compiled chunk and its evaluation; (state, t, metrics rows, env-steps/s, mean
+    evaluation return). Stops the run (nothing of the chunk saved) if any value was not finite."""
     chunk_start = time.time()
     state, t, summary = chunk(state, t)
     jax.block_until_ready(t)
@@ -144,7 +146,7 @@ def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints:
         raise RunStopped(diverged, 1)
     rows = metrics_log.rows(cfg, cols, state.learner.spec.num_levels, int(t), summary, returns,
                             table, stats, sps)
-    return state, t, rows, sps
+    return state, t, rows, sps, float(np.mean(returns))
 
 
 # ---------------------------------------------------------------- before and after the loop
@@ -178,6 +180,9 @@ def prepare(cfg: Config, given: set[str] | None) -> tuple[Config, int]:
         step = rundir.latest_checkpoint(run_dir)
         if step is None:
             raise ConfigError(f"resume={run_dir} has no complete checkpoint to continue from")
+        if cfg.total_steps < step:
+            raise ConfigError(f"total_steps={cfg.total_steps} is below the step of the run's "
+                              f"latest checkpoint ({step}): a resume can only go on")
     return dataclasses.replace(cfg, run_dir=run_dir), step
 
 

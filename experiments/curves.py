@@ -31,13 +31,13 @@ def train(out: str) -> None:
     enable_compilation_cache()
     with tempfile.TemporaryDirectory() as tmp:
         for algo in ALGOS:
-            run_dir = os.path.join(tmp, algo)
-            trainer.run(Config(**KEYS, algo=algo, run_dir=run_dir))
+            trainer.run(Config(**KEYS, algo=algo, run_dir=os.path.join(tmp, algo)))
+        for algo in ALGOS:  # only once both have finished: the kept runs stay one set
             kept = os.path.join(out, "runs", algo)
             shutil.rmtree(kept, ignore_errors=True)
             os.makedirs(kept)
             for name in KEPT:
-                shutil.copy2(os.path.join(run_dir, name), kept)
+                shutil.copy2(os.path.join(tmp, algo, name), kept)
 
 
 def draw(out: str) -> list[str]:
@@ -54,7 +54,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=OUT)
     args = parser.parse_args(argv)
     if not args.plot_only:
-        train(args.out)
+        from catsac_jax.stops import RunStopped
+
+        try:
+            train(args.out)
+        except RunStopped as err:  # Ctrl-C / SIGTERM: nothing kept changed
+            print(f"stopped: {err}; the kept runs and figures are unchanged", file=sys.stderr)
+            return err.exit_code
     for path in draw(args.out):
         print(f"wrote {path}")
     return 0

@@ -68,6 +68,7 @@ BAD_INPUTS = [
     (["resume={bare}"], "has no complete checkpoint to continue from"),
     (["resume={run}", "hidden_size=32"], "hidden_size=32 differs from the resumed run's hidden_size=16"),
     (["resume={run}", "run_dir={tmp}/elsewhere"], "run_dir and resume name different directories"),
+    (["resume={run}", "total_steps=100"], "total_steps=100 is below the step of the run's latest"),
 ]
 
 

@@ -5,12 +5,14 @@ import dataclasses
 import glob
 import json
 import os
+import subprocess
+import sys
 
 import pytest
 
 from catsac_jax import lifecycle, loop, rundir, train
 from catsac_jax.config import Config
-from tests.helpers import REPO, TINY, TINY_ARGS, cli, comparable, tiny_config
+from tests.helpers import REPO, TINY, TINY_ARGS, cli, cli_env, comparable, tiny_config
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
@@ -57,6 +59,22 @@ def test_cli_run_reproduces_the_recorded_metrics(cli_run):
                 assert got[column] == "", column
             else:
                 assert float(got[column]) == pytest.approx(float(value), rel=1e-5, abs=1e-6), column
+
+
+def test_cli_asks_for_one_cpu_device_per_core(tmp_path):
+    """Importing the package sets no XLA flag; the command line asks XLA for one host device
+    per core itself (here with no XLA_FLAGS from the test setup)."""
+    cores = len(os.sched_getaffinity(0))
+    env = {k: v for k, v in cli_env().items() if k != "XLA_FLAGS"}
+    proc = subprocess.run([sys.executable, "-m", "catsac_jax.train", *TINY_ARGS, "algo=sac",
+                           f"seeds={cores}", "total_steps=100", f"run_dir={tmp_path / 'run'}"],
+                          capture_output=True, text=True, cwd=REPO, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert f"{cores} seed(s) on {cores} cpu device(s)" in proc.stdout
+    probe = "import os, catsac_jax.train, catsac_jax.learner; print(os.environ.get('XLA_FLAGS', ''))"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=REPO,
+                         env=env, timeout=300).stdout
+    assert "device_count" not in out  # importing changed nothing
 
 
 def test_help_lists_every_key():
