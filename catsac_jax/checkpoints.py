@@ -9,10 +9,13 @@ Each write is atomic (orbax renames a finished temporary directory to the step n
 
 from __future__ import annotations
 
+import contextlib
+import json
 import logging
 import math
 import os
 import re
+import zlib
 
 import jax
 import jax.numpy as jnp
@@ -23,11 +26,102 @@ from catsac_jax.stops import RunStopped, first_line
 
 KEPT = 3  # the newest checkpoints kept on disk
 ACTOR_PREFIX = "learner.actor.params."
+# Written into each checkpoint after orbax has finished it: {relative path: [size, crc32]} of
+# its files, so that one cut short or removed by a failing filesystem is found before a
+# resume reads it (orbax itself would fail half-way through the read, or not at all).
+FILES = "catsac_files.json"
 
 
 def leaf_name(path) -> str:
     """A TrainState leaf path's name, e.g. learner.actor.params.params.MLP_0.Dense_0.kernel."""
     return re.sub(r"[^A-Za-z0-9_]+", ".", jax.tree_util.keystr(path)).strip(".")
+
+
+def _files(step_dir: str) -> list[str]:
+    found = []
+    for root, _, names in os.walk(step_dir):
+        found += [os.path.relpath(os.path.join(root, n), step_dir) for n in names]
+    return sorted(f for f in found if f != FILES)
+
+
+def _crc32(path: str) -> int:
+    crc = 0
+    with open(path, "rb") as fh:
+        while block := fh.read(1 << 22):
+            crc = zlib.crc32(block, crc)
+    return crc
+
+
+def write_file_list(step_dir: str) -> None:
+    listing = {f: [os.path.getsize(os.path.join(step_dir, f)), _crc32(os.path.join(step_dir, f))]
+               for f in _files(step_dir)}
+    path = os.path.join(step_dir, FILES)
+    with open(path + ".tmp", "w") as fh:
+        json.dump(listing, fh)
+    os.replace(path + ".tmp", path)
+
+
+def damage(step_dir: str) -> str | None:
+    """Why the checkpoint in `step_dir` cannot be trusted by the file list written with it (a
+    file missing, cut short or changed), or None. One without a list (written by an older
+    version, or killed between the checkpoint and its list) is checked by reading it."""
+    path = os.path.join(step_dir, FILES)
+    if not os.path.exists(path):
+        return None
+    try:
+        with open(path) as fh:
+            listing = json.load(fh)
+    except (OSError, ValueError) as err:
+        return f"its file list {FILES} cannot be read ({first_line(err)})"
+    for name, (size, crc) in listing.items():
+        file = os.path.join(step_dir, name)
+        if not os.path.isfile(file):
+            return f"{name} is missing"
+        if os.path.getsize(file) != size:
+            return f"{name} has {os.path.getsize(file)} bytes, {size} when written"
+        if _crc32(file) != crc:
+            return f"{name} has changed since it was written (checksum)"
+    return None
+
+
+@contextlib.contextmanager
+def _orbax_quiet():
+    """Orbax warns of a metadata file we never write whenever a checkpoint is read directly."""
+    absl = logging.getLogger("absl")
+    level = absl.level
+    absl.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        absl.setLevel(level)
+
+
+def stored_arrays(step_dir: str) -> dict:
+    """{leaf name: (shape, dtype)} of the checkpoint's arrays, from its metadata alone;
+    ValueError with one line if that cannot be read."""
+    import orbax.checkpoint as ocp
+
+    try:
+        with _orbax_quiet():
+            metadata = ocp.PyTreeCheckpointer().metadata(os.path.join(step_dir, "default"))
+        tree = getattr(metadata, "item_metadata", metadata)
+        return {name: (tuple(m.shape), np.dtype(m.dtype)) for name, m in tree.items()}
+    except Exception as err:  # orbax and tensorstore wrap the OSError in their own types
+        raise ValueError(f"its metadata cannot be read ({first_line(err)})") from None
+
+
+def mismatch(stored: dict, abstract_state) -> str | None:
+    """How `stored_arrays` differ from the state a config builds (a config.yaml edited to
+    other sizes), or None."""
+    wanted = {n: (tuple(x.shape), np.dtype(x.dtype)) for n, x in _named_leaves(abstract_state).items()}
+    for name in sorted(set(stored) ^ set(wanted)):
+        return f"the checkpoint {'lacks' if name in wanted else 'has an extra'} array {name}"
+    for name in sorted(wanted):
+        if stored[name] != wanted[name]:
+            (shape, dtype), (want_shape, want_dtype) = stored[name], wanted[name]
+            return (f"{name} is {dtype}{list(shape)} in the checkpoint but {want_dtype}"
+                    f"{list(want_shape)} in this config")
+    return None
 
 
 def _named_leaves(tree) -> dict:
@@ -58,6 +152,8 @@ class Checkpoints:
             self.manager.save(step, args=self._ocp.args.StandardSave(_named_leaves(state)),
                               force=True)
             self.manager.wait_until_finished()
+            if jax.process_index() == 0:  # once every process's shards are in (orbax's commit)
+                write_file_list(os.path.join(self.directory, str(step)))
         except Exception as err:  # orbax and tensorstore wrap the OSError in their own types
             raise RunStopped(
                 f"the checkpoint at step {step} could not be written ({first_line(err)}); the "
@@ -86,20 +182,19 @@ def load_actor(run_dir: str, index: int):
     checkpoint, reading only the actor's leaves (never the replay buffers)."""
     import orbax.checkpoint as ocp
 
-    logging.getLogger("absl").setLevel(logging.ERROR)  # orbax warns of a metadata file we never write
-
     step = rundir.latest_checkpoint(run_dir)
     if step is None:
         raise rundir.RunDirError(f"{run_dir} has no complete checkpoint")
     path = os.path.join(os.path.abspath(run_dir), rundir.CHECKPOINT_DIR, str(step), "default")
     checkpointer = ocp.PyTreeCheckpointer()
-    metadata = checkpointer.metadata(path)
-    tree = getattr(metadata, "item_metadata", metadata)
-    names = [n for n in tree.keys() if n.startswith(ACTOR_PREFIX)]
-    item = {n: np.zeros(tree[n].shape, tree[n].dtype) for n in names}
-    restored = checkpointer.restore(path, args=ocp.args.PyTreeRestore(
-        item=item, restore_args={n: ocp.RestoreArgs(restore_type=np.ndarray) for n in names},
-        partial_restore=True))
+    with _orbax_quiet():
+        metadata = checkpointer.metadata(path)
+        tree = getattr(metadata, "item_metadata", metadata)
+        names = [n for n in tree.keys() if n.startswith(ACTOR_PREFIX)]
+        item = {n: np.zeros(tree[n].shape, tree[n].dtype) for n in names}
+        restored = checkpointer.restore(path, args=ocp.args.PyTreeRestore(
+            item=item, restore_args={n: ocp.RestoreArgs(restore_type=np.ndarray) for n in names},
+            partial_restore=True))
     params: dict = {}
     for name, value in restored.items():  # learner.actor.params.params.MLP_0.Dense_0.kernel
         node = params

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 from dataclasses import dataclass, field
 
 ALGOS = ("sac", "catsac")
@@ -128,9 +129,14 @@ def grid(cfg: Config) -> list[dict[str, float]]:
             for values in itertools.product(*cfg.sweep.values())]
 
 
+def grid_points(cfg: Config) -> int:
+    """len(grid(cfg)), counted without building the grid (a typo can make it astronomical)."""
+    return math.prod(len(values) for values in cfg.sweep.values())
+
+
 def runs(cfg: Config) -> int:
     """Independent trainings in the program: grid points x seeds."""
-    return len(grid(cfg)) * cfg.seeds
+    return grid_points(cfg) * cfg.seeds
 
 
 def members(cfg: Config) -> list[tuple[dict[str, float], int]]:

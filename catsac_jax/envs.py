@@ -38,12 +38,28 @@ def check(name: str, backend: str) -> None:
         raise ConfigError(f"backend={backend} is not one of: {', '.join(BACKENDS)}")
 
 
+class _SizedEnv(brax_envs.Wrapper):
+    """A Brax environment whose observation size is worked out once, from shapes: Brax's own
+    property runs a whole reset each time it is read (eagerly outside a trace: ~40 s for
+    ant/mjx on a slow CPU; traced again inside every program that reads it)."""
+
+    def __init__(self, env: brax_envs.Env):
+        super().__init__(env)
+        key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+        self._observation_size = jax.eval_shape(env.reset, key).obs.shape[-1]
+
+    @property
+    def observation_size(self) -> int:
+        return self._observation_size
+
+
 def make(name: str, backend: str) -> brax_envs.Env:
-    """A raw (unwrapped, unbatched) Brax environment."""
+    """A Brax environment, unbatched and without Brax's training wrappers (whose auto-reset
+    loses the true s' of a truncation); only its observation size is read once, from shapes."""
     check(name, backend)
     with warnings.catch_warnings():  # brax warns on every load that it is unmaintained
         warnings.filterwarnings("ignore", message="Brax System", category=UserWarning)
-        return brax_envs.get_environment(name, backend=backend)
+        return _SizedEnv(brax_envs.get_environment(name, backend=backend))
 
 
 @struct.dataclass

@@ -1,17 +1,32 @@
-"""A run directory's life: born atomically (config.yaml and a step-0 checkpoint, or nothing),
-resumed under the resume rules (which keys may change), and a resume that changes the run's
-extent recorded in it. The files themselves: `rundir`."""
+"""A run directory's life: claimed by one process at a time, born atomically (config.yaml and
+a step-0 checkpoint, or nothing), resumed under the resume rules (which keys may change) from
+its newest intact checkpoint, and a resume that changes the run's extent recorded in it. The
+files themselves: `rundir`."""
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import fcntl
 import os
 import shutil
+import sys
 
-from catsac_jax import distributed
+from catsac_jax import checkpoints, distributed, envs
 from catsac_jax.checkpoints import Checkpoints
-from catsac_jax.config import OPERATIONAL, Config, ConfigError
-from catsac_jax.rundir import CHECKPOINT_DIR, CONFIG_FILE, SUMMARY_FILE, config_yaml, load_config
+from catsac_jax.config import OPERATIONAL, Config, ConfigError, check_loop_sizes, resolve
+from catsac_jax.rundir import (
+    CHECKPOINT_DIR,
+    CONFIG_FILE,
+    METRICS_FILE,
+    SKIPPED_DIR,
+    SUMMARY_FILE,
+    checkpoint_steps,
+    config_yaml,
+    load_config,
+    read_metrics,
+)
+from catsac_jax.stops import first_line
 
 # Keys a resume may change: the operational ones but the run directory itself (in the order
 # the refusal message names them).
@@ -19,24 +34,68 @@ RESUME_OVERRIDABLE = ("total_steps", "checkpoint_every", "devices", "memory_chec
 assert set(RESUME_OVERRIDABLE) == set(OPERATIONAL) - {"run_dir"}
 
 
-def create(run_dir: str, cfg: Config, state) -> Checkpoints:
+class RunLock:
+    """One process at a time trains in a run directory: an exclusive OS lock (flock) on the
+    directory itself, held while the run lasts. The kernel drops it when the process ends,
+    however it ends, so a `kill -9` leaves no stale lock; it moves with the directory when a
+    new run's staging directory is renamed. Where the filesystem has no flock, no lock."""
+
+    def __init__(self):
+        self._fds: list[int] = []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc_info):
+        for fd in self._fds:
+            os.close(fd)
+        self._fds.clear()
+
+    def claim(self, path: str, what: str) -> None:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise ConfigError(f"{what} is in use: another process is training in it (wait for it "
+                              "to end, or stop it with Ctrl-C, then resume)") from None
+        except OSError:  # e.g. a filesystem without flock
+            os.close(fd)
+            return
+        self._fds.append(fd)
+
+
+def create(run_dir: str, cfg: Config, state, lock: RunLock) -> Checkpoints:
     """The run directory appears resumable or not at all: config.yaml and the step-0
     checkpoint are written into `<run_dir>.incomplete`, which is then renamed. A staging
-    directory left by a start that was killed holds nothing else and is replaced."""
+    directory left by a start that was killed holds nothing else and is replaced (one that
+    another start of the same run_dir still holds is not)."""
     staging = run_dir.rstrip(os.sep) + ".incomplete"
+    what = f"run_dir={run_dir}"
 
     def make_staging():
-        shutil.rmtree(staging, ignore_errors=True)
+        if os.path.isdir(staging):
+            with RunLock() as probe:
+                probe.claim(staging, f"{staging} (another start of {what})")
+            shutil.rmtree(staging)
         os.makedirs(staging)
+        lock.claim(staging, what)
         with open(os.path.join(staging, CONFIG_FILE), "w") as fh:
             fh.write(config_yaml(cfg))
 
+    def move_in():
+        if os.path.exists(run_dir):
+            shutil.rmtree(staging)
+            raise ConfigError(f"{what} was created by another process while this run started: "
+                              f"pick a new one, or resume={run_dir}")
+        os.rename(staging, run_dir)
+
     distributed.on_every_process(make_staging, lead_only=True)  # also the barrier before the shards
-    checkpoints = Checkpoints(os.path.join(staging, CHECKPOINT_DIR))
-    checkpoints.save(0, state, staging)  # every process writes its shards
-    checkpoints.close()
+    ckpts = Checkpoints(os.path.join(staging, CHECKPOINT_DIR))
+    ckpts.save(0, state, staging)  # every process writes its shards
+    ckpts.close()
     distributed.barrier("step-0 checkpoint written")
-    distributed.on_every_process(os.rename, staging, run_dir, lead_only=True)
+    distributed.on_every_process(move_in, lead_only=True)
     return Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
 
 
@@ -45,7 +104,16 @@ def resume_config(cfg: Config, given: set[str]) -> Config:
     path = os.path.join(run_dir, CONFIG_FILE)
     if not os.path.isfile(path):
         raise ConfigError(f"resume={run_dir} has no {CONFIG_FILE}: not a catsac_jax run directory")
-    saved = load_config(path)
+    try:
+        saved = load_config(path)
+    except Exception as err:  # OmegaConf and YAML errors: an edited or damaged file
+        raise ConfigError(f"{path} cannot be read ({first_line(err)}): restore it to the "
+                          "values the run was started with") from None
+    try:
+        check_saved(saved)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err} (edited? a run resumes with the values it was "
+                          "started with)") from None
     for key in sorted(given):
         if key not in RESUME_OVERRIDABLE and key != "run_dir" and getattr(cfg, key) != getattr(saved, key):
             allowed = ", ".join(k for k in RESUME_OVERRIDABLE if k != "resume")
@@ -55,6 +123,107 @@ def resume_config(cfg: Config, given: set[str]) -> Config:
         raise ConfigError("run_dir and resume name different directories: a run resumes in place")
     overrides = {k: getattr(cfg, k) for k in given if k in RESUME_OVERRIDABLE and k != "resume"}
     return dataclasses.replace(saved, **overrides, resume=run_dir, run_dir=run_dir)
+
+
+def check_saved(saved: Config) -> None:
+    """What a resumed run's own config.yaml must satisfy before any override applies."""
+    cfg = resolve(saved)
+    envs.check(cfg.env, cfg.backend)
+    check_loop_sizes(cfg)
+
+
+def metrics_coverage(rows: list[dict], runs: int, eval_every: int) -> int:
+    """The last step up to which every evaluation has its row for every run."""
+    per_step = collections.Counter(r["step"] for r in rows)
+    covered = 0
+    while per_step[covered + eval_every] >= runs:
+        covered += eval_every
+    return covered
+
+
+def resume_candidates(run_dir: str, runs: int, eval_every: int) -> tuple[list[int], list]:
+    """The checkpoints a resume may continue from, newest first (intact by their file lists,
+    and with every metrics row up to them in metrics.csv), and (step, why) of the others.
+    ConfigError naming the file when there is none."""
+    steps = checkpoint_steps(run_dir)
+    if not steps:
+        raise ConfigError(f"resume={run_dir} has no complete checkpoint to continue from")
+    metrics = os.path.join(run_dir, METRICS_FILE)
+    if steps[0] > 0 and not os.path.isfile(metrics):
+        raise ConfigError(f"{metrics} is missing, but the run has checkpoints up to step "
+                          f"{steps[0]}: put it back (a resume keeps the rows up to its checkpoint)")
+    covered = metrics_coverage(read_metrics(run_dir), runs, eval_every)
+    usable, skipped = [], []
+    for step in steps:
+        why = (f"{METRICS_FILE} has every row only up to step {covered} (cut short?)"
+               if step > covered else checkpoints.damage(checkpoint_dir(run_dir, step)))
+        if why:
+            skipped.append((step, why))
+        else:
+            usable.append(step)
+    if not usable:
+        raise ConfigError(f"resume={run_dir} has no intact checkpoint: "
+                          + "; ".join(f"step {step}: {why}" for step, why in skipped))
+    return usable, skipped
+
+
+def checkpoint_dir(run_dir: str, step: int) -> str:
+    return os.path.join(run_dir, CHECKPOINT_DIR, str(step))
+
+
+def fitting(run_dir: str, usable: list[int], skipped: list, abstract_state) -> list[int]:
+    """The usable checkpoints whose arrays are those `abstract_state` (from config.yaml)
+    describes; one whose metadata cannot be read joins `skipped`. ConfigError, naming
+    config.yaml, if a readable checkpoint has other arrays (the file was edited)."""
+    fit = []
+    for step in usable:
+        try:
+            stored = checkpoints.stored_arrays(checkpoint_dir(run_dir, step))
+        except ValueError as err:
+            skipped.append((step, str(err)))
+            continue
+        why = checkpoints.mismatch(stored, abstract_state)
+        if why:
+            raise ConfigError(f"{os.path.join(run_dir, CONFIG_FILE)} does not fit the run's "
+                              f"checkpoint at step {step}: {why} (edited? a run resumes with "
+                              "the values it was started with)")
+        fit.append(step)
+    if not fit:
+        raise ConfigError(f"resume={run_dir} has no intact checkpoint: "
+                          + "; ".join(f"step {step}: {why}" for step, why in skipped))
+    return fit
+
+
+def restore_newest(run_dir: str, fit: list[int], skipped: list, abstract_state):
+    """(state, step) from the newest checkpoint in `fit` that reads back; the ones that do
+    not join `skipped`. ConfigError if none does."""
+    ckpts = Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
+    try:
+        for step in fit:
+            try:
+                return ckpts.restore(step, abstract_state), step
+            except Exception as err:  # orbax and tensorstore wrap the OSError in their own types
+                skipped.append((step, f"it cannot be read ({first_line(err)})"))
+    finally:
+        ckpts.close()
+    raise ConfigError(f"resume={run_dir} has no intact checkpoint: "
+                      + "; ".join(f"step {step}: {why}" for step, why in skipped))
+
+
+def set_aside(run_dir: str, skipped: list, step: int) -> None:
+    """Move the checkpoints a resume skipped into skipped-checkpoints/ (kept, not deleted; the
+    run writes those steps again), saying which and why on stderr."""
+    for skipped_step, why in sorted(skipped, reverse=True):
+        source = checkpoint_dir(run_dir, skipped_step)
+        target = os.path.join(run_dir, SKIPPED_DIR, str(skipped_step))
+        n = 1
+        while os.path.exists(target):
+            target = os.path.join(run_dir, SKIPPED_DIR, f"{skipped_step}.{n}")
+            n += 1
+        os.makedirs(os.path.dirname(target), exist_ok=True)
+        os.rename(source, target)
+        print(f"warning: checkpoint at step {skipped_step} skipped: {why}; moved to {target}, "
+              f"resuming from step {step}", file=sys.stderr, flush=True)
 
 
 def record_resume(run_dir: str, cfg: Config, step: int) -> None:

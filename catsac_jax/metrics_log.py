@@ -7,6 +7,7 @@ import csv
 import datetime
 import math
 import os
+import socket
 import sys
 import time
 
@@ -76,47 +77,86 @@ def final_by_point(cfg: Config, rows: list[dict], step: int) -> list[dict]:
     return out
 
 
+TENSORBOARD_DIR = "tensorboard"
+
+
+def _events_file(directory: str, step: int) -> tuple[str, str]:
+    """(prefix, suffix) of a new events file that cannot be an existing one: tensorboardX names
+    them by the second and the host only, and opening one truncates it."""
+    os.makedirs(directory, exist_ok=True)
+    prefix, stamp, host = os.path.join(directory, "events"), str(time.time())[:10], socket.gethostname()
+    suffix, n = f".step{step}", 1
+    while os.path.exists(f"{prefix}.out.tfevents.{stamp}.{host}{suffix}"):
+        suffix, n = f".step{step}.{n}", n + 1
+    return prefix, suffix
+
+
 class MetricsLog:
     """metrics.csv and the TensorBoard events of one run (written by the lead process only).
 
     Opening rewrites metrics.csv with `kept` (the rows up to the checkpoint resumed from), so
-    rows written after that checkpoint are trained again rather than duplicated."""
+    rows written after that checkpoint are trained again rather than duplicated; a resumed
+    run's new events file starts with TensorBoard's purge marker for the same reason. Events
+    are written in this thread (tensorboardX's own writer thread would swallow a failed write
+    and then block), so a full disk stops the run like a failed metrics.csv write."""
 
-    def __init__(self, run_dir: str, cfg: Config, cols: list[str], kept: list[dict]):
-        from tensorboardX import SummaryWriter
+    def __init__(self, run_dir: str, cfg: Config, cols: list[str], kept: list[dict], step: int):
+        from tensorboardX import summary
+        from tensorboardX.event_file_writer import EventsWriter
+        from tensorboardX.proto.event_pb2 import Event, SessionLog
 
+        self._event, self._scalar, self._summary = Event, summary.scalar, summary.Summary
         self.run_dir, self.cols, self.tags = run_dir, cols, tags(cfg)
         self.first_value = 2 + len(cfg.sweep)  # columns before it: step, seed, swept keys
+        self.file = self.tb = None
         path = os.path.join(run_dir, METRICS_FILE)
-        with open(path + ".tmp", "w", newline="") as fh:
-            rewrite = csv.DictWriter(fh, fieldnames=cols)
-            rewrite.writeheader()
-            rewrite.writerows(kept)
-        os.replace(path + ".tmp", path)
-        self.tb = SummaryWriter(os.path.join(run_dir, "tensorboard"))
-        self.file = open(path, "a", newline="")
+        try:
+            with open(path + ".tmp", "w", newline="") as fh:
+                rewrite = csv.DictWriter(fh, fieldnames=cols)
+                rewrite.writeheader()
+                rewrite.writerows(kept)
+            os.replace(path + ".tmp", path)
+            self.tb = EventsWriter(*_events_file(os.path.join(run_dir, TENSORBOARD_DIR), step))
+            if step > 0:  # TensorBoard hides the earlier files' events after `step`
+                self.tb.write_event(Event(step=step + 1, wall_time=time.time(),
+                                          session_log=SessionLog(status=SessionLog.START)))
+            self.tb.flush()
+            self.file = open(path, "a", newline="")
+        except OSError as err:
+            self.close()
+            raise self._failed(err, step) from err
         self.writer = csv.DictWriter(self.file, fieldnames=cols)
 
+    def _failed(self, err: OSError, latest) -> RunStopped:
+        return RunStopped(f"the metrics could not be written ({first_line(err)}); the checkpoint "
+                          f"at step {latest} and the rows up to it are intact: free space, then "
+                          f"resume={self.run_dir}", 1)
+
     def append(self, new_rows: list[dict], step: int, checkpoints) -> None:
-        """A chunk's rows on disk (fsynced) before anything depends on them, then in
-        TensorBoard; RunStopped (exit 1) if metrics.csv cannot be written."""
+        """A chunk's rows in metrics.csv and TensorBoard, on disk (fsynced) before anything
+        depends on them; RunStopped (exit 1) if either cannot be written."""
+        # tensorboardX's scalar() cleans the tags (TensorBoard allows no "=" or ",")
+        values = [value for row, tag in zip(new_rows, self.tags, strict=True)
+                  for name in self.cols[self.first_value:]
+                  if row[name] != "" and math.isfinite(row[name])
+                  for value in self._scalar(f"{name}/{tag}", row[name]).value]
         try:
             self.writer.writerows(new_rows)
             self.file.flush()
             os.fsync(self.file.fileno())
+            self.tb.write_event(self._event(step=step, wall_time=time.time(),
+                                            summary=self._summary(value=values)))
+            self.tb.flush()
         except OSError as err:
-            raise RunStopped(f"metrics.csv could not be written ({first_line(err)}); the "
-                             f"checkpoint at step {checkpoints.latest()} and the rows up to it "
-                             f"are intact: free space, then resume={self.run_dir}", 1) from err
-        for row, tag in zip(new_rows, self.tags, strict=True):
-            for name in self.cols[self.first_value:]:
-                if row[name] != "" and math.isfinite(row[name]):
-                    self.tb.add_scalar(f"{name}/{tag}", row[name], step)
-        self.tb.flush()
+            raise self._failed(err, checkpoints.latest()) from err
 
     def close(self) -> None:
-        self.tb.close()
-        self.file.close()
+        for closing in (self.tb, self.file):
+            if closing is not None:
+                try:
+                    closing.close()
+                except OSError:  # a full disk: the rows that matter were fsynced or refused
+                    pass
 
 
 class Progress:

@@ -4,6 +4,7 @@ shapes, and their ahead-of-time compilation. The trainer and experiments/memory.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -11,7 +12,8 @@ import jax
 import jax.numpy as jnp
 
 from catsac_jax import learner, loop, resources, sharding
-from catsac_jax.config import Config, at_point, grid, members, runs
+from catsac_jax.config import Config, at_point, grid, grid_points, members, runs
+from catsac_jax.transition import example_transition
 
 
 @dataclass(frozen=True)
@@ -28,7 +30,7 @@ class Programs:
 
 def runs_phrase(cfg: Config) -> str:
     """How a device-count error names the runs: `seeds=4`, or the grid's runs."""
-    points = len(grid(cfg))
+    points = grid_points(cfg)
     if points == 1:
         return f"seeds={cfg.seeds}"
     return f"the {runs(cfg)} runs ({points} grid points x {cfg.seeds} seeds)"
@@ -37,6 +39,19 @@ def runs_phrase(cfg: Config) -> str:
 def device_count(cfg: Config) -> int:
     """The devices the run axis is split over; ConfigError if `devices=` cannot be met."""
     return sharding.device_count(cfg.devices, runs(cfg), runs_phrase(cfg))
+
+
+def transition_bytes(env) -> int:
+    """One replay-buffer slot."""
+    return resources.nbytes(example_transition(env.observation_size, env.action_size))
+
+
+def footprint(cfg: Config, env) -> resources.Footprint:
+    """One run's memory (seed `seed` of the first grid point) from shapes alone: what grows with
+    the run count is never built here, so a run too large to fit is refused in seconds."""
+    one = dataclasses.replace(at_point(cfg, {k: v[0] for k, v in cfg.sweep.items()}), seeds=1)
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    return resources.footprint(cfg, jax.eval_shape(lambda k: loop.init(one, env, k), key))
 
 
 def build(cfg: Config, env) -> Programs:

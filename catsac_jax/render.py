@@ -72,8 +72,7 @@ def rollout(cfg: Config, params, steps: int, seed: int) -> Rollout:
 
     env = envs.make(cfg.env, cfg.backend)
     reset = jax.jit(env.reset)(jax.random.PRNGKey(seed))
-    # Not env.observation_size: Brax computes it with an eager reset (hundreds of compiles).
-    spec = LearnerSpec.from_config(cfg, reset.obs.shape[-1], env.action_size)
+    spec = LearnerSpec.from_config(cfg, env.observation_size, env.action_size)
     actor = networks(spec).actor
 
     def episode(params, state):

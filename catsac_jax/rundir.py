@@ -20,6 +20,7 @@ METRICS_FILE = "metrics.csv"
 CONFIG_FILE = "config.yaml"
 SUMMARY_FILE = "summary.json"
 CHECKPOINT_DIR = "checkpoints"
+SKIPPED_DIR = "skipped-checkpoints"  # where a resume sets aside the checkpoints it could not use
 INT_COLUMNS = ("step", "seed")
 
 
@@ -75,9 +76,15 @@ def _typed(name: str, value: str):
         return value
 
 
-def latest_checkpoint(run_dir: str) -> int | None:
-    """The newest finished checkpoint step, read without opening it (orbax writes each into a
-    temporary name and renames it to the step number when complete)."""
+def checkpoint_steps(run_dir: str) -> list[int]:
+    """The finished checkpoints' steps, newest first, read without opening them (orbax writes
+    each into a temporary name and renames it to the step number when complete)."""
     directory = os.path.join(run_dir, CHECKPOINT_DIR)
-    steps = [int(n) for n in os.listdir(directory) if n.isdigit()] if os.path.isdir(directory) else []
-    return max(steps) if steps else None
+    names = os.listdir(directory) if os.path.isdir(directory) else []
+    return sorted((int(n) for n in names if n.isdigit()), reverse=True)
+
+
+def latest_checkpoint(run_dir: str) -> int | None:
+    """The newest finished checkpoint step."""
+    steps = checkpoint_steps(run_dir)
+    return steps[0] if steps else None

@@ -15,19 +15,25 @@ class RunStopped(Exception):
     `exit_code` is the command line's: 1 for divergence or a failed write, 128 + the signal
     number for an interrupt."""
 
-    def __init__(self, message: str, exit_code: int):
+    def __init__(self, message: str, exit_code: int, before_start: bool = False):
         super().__init__(message)
         self.exit_code = exit_code
+        self.before_start = before_start  # nothing written; work may go on in a worker thread
 
 
 class StopSignals:
-    """While active, SIGINT and SIGTERM ask the host loop to stop after the current chunk
-    (then it checkpoints); a second one of the same signal acts as usual, i.e. kills."""
+    """SIGINT and SIGTERM while active. Until `start()` (building, compiling, restoring:
+    nothing written yet) a signal stops the run at once, raising RunStopped (`before_start`)
+    wherever the main thread is; long native calls run in `interruptible` so that it is never
+    stuck inside one. After `start()` a signal asks the host loop to stop after the current
+    chunk, which then checkpoints. A second signal of the same kind acts as usual (kills)."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self):
+    def __init__(self, resume: str | None = None):
         self.received: int | None = None
+        self.started = False
+        self.resume = resume
         self._previous = {}
 
     def __enter__(self):
@@ -35,15 +41,48 @@ class StopSignals:
             self._previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
         return self
 
+    def start(self) -> None:
+        """From here on the run writes: a signal waits for the end of the current chunk."""
+        self.started = True
+
     def _handle(self, signum, frame):
         self.received = signum
         signal.signal(signum, signal.SIG_DFL)
-        print(f"{signal.Signals(signum).name}: stopping after the current chunk with a checkpoint "
-              "(send it again to kill at once)", file=sys.stderr, flush=True)
+        name = signal.Signals(signum).name
+        if not self.started:
+            how = ("the run directory is as it was; continue with python -m catsac_jax.train "
+                   f"resume={self.resume}" if self.resume
+                   else "nothing was written; start it again with the same command")
+            raise RunStopped(f"{name} before the run started: {how}", 128 + signum,
+                             before_start=True)
+        print(f"{name}: stopping after the current chunk with a checkpoint (send it again to "
+              "kill at once)", file=sys.stderr, flush=True)
 
     def __exit__(self, *exc_info):
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
+
+
+def interruptible(fn, *args):
+    """`fn(*args)` in a worker thread while the main thread waits in short slices: a signal
+    handler runs only in the main thread between bytecodes, so a handler that stops the run
+    must not wait for a native call (XLA compiling, a checkpoint read) to return. If the wait
+    is interrupted, the worker is left to finish in the background (nothing it does writes)."""
+    outcome = {}
+
+    def work():
+        try:
+            outcome["value"] = fn(*args)
+        except BaseException as err:  # re-raised in the caller's thread
+            outcome["error"] = err
+
+    worker = threading.Thread(target=work, name=getattr(fn, "__name__", "work"), daemon=True)
+    worker.start()
+    while worker.is_alive():
+        worker.join(0.05)
+    if "error" in outcome:
+        raise outcome["error"]
+    return outcome["value"]
 
 
 def interrupted(signum: int, step: int, run_dir: str) -> RunStopped:

@@ -40,9 +40,10 @@ from catsac_jax.config import (
     ConfigError,
     check_loop_sizes,
     default_of,
-    grid,
+    grid_points,
     resolve,
     run_names,
+    runs,
     value_text,
 )
 from catsac_jax.rundir import CHECKPOINT_DIR, SUMMARY_FILE
@@ -67,50 +68,58 @@ def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> Ru
     `given` lists the keys set explicitly (resume refuses changes to most keys); by default,
     the keys whose value differs from the Config default. Raises ConfigError before anything
     is allocated or written, and RunStopped when the run stops early (divergence, a failed
-    write, SIGINT / SIGTERM) with its last checkpoint and the metrics up to it intact.
+    write, SIGINT / SIGTERM) with its last checkpoint and the metrics up to it intact. A
+    signal before the run has started raises RunStopped(before_start=True) at once, leaving
+    the compilation under way to finish in a background thread.
     """
     sharding.one_cpu_device_per_core()  # no effect once JAX's backends have started
-    with stops.StopSignals() as stop:
-        return _run(cfg, given, progress, stop)
+    with stops.StopSignals(cfg.resume) as stop, lifecycle.RunLock() as lock:
+        return _run(cfg, given, progress, stop, lock)
 
 
-def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSignals) -> RunResult:
+@dataclass
+class _Prepared:
+    """What a run has before it writes anything."""
+
+    cfg: Config
+    step: int
+    progs: programs.Programs
+    chunk: object
+    evaluate: object
+    cols: list[str]
+    state: loop.TrainState
+    rows: list[dict]  # a resume's metrics rows up to its checkpoint
+    skipped: list  # (step, why) of the checkpoints a resume could not use
+    compile_s: float
+
+
+def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSignals,
+         lock: lifecycle.RunLock) -> RunResult:
     wall_start = time.time()
-    cfg, step = prepare(cfg, given)
-    env = envs.make(cfg.env, cfg.backend)
-    progs = programs.build(cfg, env)
-    inputs = programs.run_inputs(cfg, progs)
-    shapes = programs.abstract_state(progs, inputs)
-    memory = resources.estimate(shapes, progs.devices)
-    if cfg.memory_check:
-        distributed.on_every_process(resources.check_fits, memory)
-    progress = progress and distributed.is_lead()
-    if progress:
-        print(f"{'resuming' if cfg.resume else 'starting'} {cfg.run_dir} at step {step}: {cfg.env} "
-              f"{cfg.algo}, {_runs_description(cfg)} on {progs.devices} {jax.default_backend()} "
-              f"device(s); memory: {memory.line()}", flush=True)
-    # Compiled ahead of time, once each, before the state exists: compilation is the run's
-    # memory peak, which then does not stack on the replay buffer; a later call with other
-    # shapes fails instead of silently recompiling.
-    compile_start = time.time()
-    chunk, evaluate = programs.compile_all(progs, shapes)
-    compile_s = time.time() - compile_start
-    state, checkpoints, rows = _initial_state(cfg, step, progs, inputs, shapes)
-    cols = metrics_log.columns([n for n in chunk.out_info[2] if n != loop.NONFINITE],
-                               state.learner.temperature.params.shape[1],
-                               state.learner.spec.num_levels, cfg.sweep)
-    t = jax.device_put(jnp.asarray(step, jnp.int32), progs.shared)
+    progress = progress and distributed.is_lead()  # only the lead process reports
+    # Nothing is written before stop.start(), so until then a signal stops the run at once
+    # (the work runs in a worker thread, leaving the main thread free to take the signal).
+    p = stops.interruptible(_prepare_run, cfg, given, progress, lock)
+    stop.start()
+    cfg, step, state, rows = p.cfg, p.step, p.state, p.rows
+    if cfg.resume:
+        distributed.on_every_process(lifecycle.set_aside, cfg.run_dir, p.skipped, step,
+                                     lead_only=True)
+        checkpoints = Checkpoints(os.path.join(cfg.run_dir, CHECKPOINT_DIR))
+    else:
+        checkpoints = lifecycle.create(cfg.run_dir, cfg, state, lock)
+    t = jax.device_put(jnp.asarray(step, jnp.int32), p.progs.shared)
     bar, last_saved, log = metrics_log.Progress(cfg.total_steps, step, progress), step, None
     try:
-        log = _open_log(cfg, step, cols, rows)
+        log = _open_log(cfg, step, p.cols, rows)
         while step < cfg.total_steps:
             signum = distributed.max_over_processes(stop.received or 0)  # all stop at one chunk
             if signum:
                 if last_saved != step:
                     checkpoints.save(step, state, cfg.run_dir)
                 raise stops.interrupted(signum, step, cfg.run_dir)
-            state, t, new_rows, sps, eval_mean = _chunk(cfg, chunk, evaluate, state, t, cols,
-                                                        checkpoints)
+            state, t, new_rows, sps, eval_mean = _chunk(cfg, p.chunk, p.evaluate, state, t,
+                                                        p.cols, checkpoints)
             step = int(t)
             distributed.on_every_process(  # only the lead process has a log
                 lambda rows=new_rows, at=step: log.append(rows, at, checkpoints), lead_only=True)
@@ -124,7 +133,57 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
         if log is not None:
             log.close()
         checkpoints.close()
-    return _finish(cfg, state, step, rows, progs.devices, compile_s, time.time() - wall_start)
+    return _finish(cfg, state, step, rows, p.progs.devices, p.compile_s, time.time() - wall_start)
+
+
+def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
+                 lock: lifecycle.RunLock) -> _Prepared:
+    """Config, memory check, programs, compilation and the initial state (restored from the
+    newest intact checkpoint for a resume): everything before the run writes anything."""
+    cfg, usable, skipped = prepare(cfg, given, lock)
+    env = envs.make(cfg.env, cfg.backend)
+    # Before anything that grows with the run count or a size is built: first from the sizes
+    # alone (at once), then from one run's traced shapes.
+    devices, phrase = programs.device_count(cfg), programs.runs_phrase(cfg)
+    if cfg.memory_check:
+        sized = resources.from_sizes(cfg, programs.transition_bytes(env), env.observation_size,
+                                     env.action_size)
+        distributed.on_every_process(resources.check_fits,
+                                     resources.estimate(sized, runs(cfg), devices), phrase)
+    memory = resources.estimate(programs.footprint(cfg, env), runs(cfg), devices)
+    if cfg.memory_check:
+        distributed.on_every_process(resources.check_fits, memory, phrase)
+    progs = programs.build(cfg, env)
+    inputs = programs.run_inputs(cfg, progs)
+    shapes = programs.abstract_state(progs, inputs)
+    if cfg.resume:  # a config.yaml edited to other sizes is refused before compiling
+        usable = lifecycle.fitting(cfg.run_dir, usable, skipped, shapes)
+    if progress:
+        print(f"{'resuming' if cfg.resume else 'starting'} {cfg.run_dir} at step {usable[0]}: "
+              f"{cfg.env} {cfg.algo}, {_runs_description(cfg)} on {progs.devices} "
+              f"{jax.default_backend()} device(s); memory: {memory.line()}", flush=True)
+    # Compiled ahead of time, once each, before the state exists: compilation is the run's
+    # memory peak, which then does not stack on the replay buffer; a later call with other
+    # shapes fails instead of silently recompiling.
+    compile_start = time.time()
+    chunk, evaluate = programs.compile_all(progs, shapes)
+    compile_s = time.time() - compile_start
+    cols = metrics_log.columns([n for n in chunk.out_info[2] if n != loop.NONFINITE],
+                               shapes.learner.temperature.params.shape[1],
+                               shapes.learner.spec.num_levels, cfg.sweep)
+    rows = []
+    if cfg.resume:
+        state, step = lifecycle.restore_newest(cfg.run_dir, usable, skipped, shapes)
+        # Rows past the checkpoint are trained again, so they are dropped.
+        rows = rundir.read_metrics(cfg.run_dir, step)
+        if rows and set(rows[0]) != set(cols):
+            raise ConfigError(f"{os.path.join(cfg.run_dir, rundir.METRICS_FILE)} has other "
+                              "columns than this run writes (edited?): put the original back")
+    else:
+        state, step = jax.jit(progs.init, out_shardings=progs.per_seed)(*inputs), 0
+        jax.block_until_ready(state)
+        resources.release_freed_memory()
+    return _Prepared(cfg, step, progs, chunk, evaluate, cols, state, rows, skipped, compile_s)
 
 
 def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints: Checkpoints):
@@ -160,12 +219,18 @@ def check_config(cfg: Config) -> Config:
     return cfg
 
 
-def prepare(cfg: Config, given: set[str] | None) -> tuple[Config, int]:
-    """The run's checked config (its run_dir filled in; a resume's from its config.yaml) and
-    the env step it starts from. ConfigError before anything is allocated or written."""
+def prepare(cfg: Config, given: set[str] | None,
+            lock: lifecycle.RunLock | None = None) -> tuple[Config, list[int], list]:
+    """The run's checked config (its run_dir filled in; a resume's from its config.yaml), the
+    steps it may start from, newest first ([0] for a new run), and (step, why) of the
+    checkpoints a resume cannot use. A resume claims its directory first (`lock`).
+    ConfigError before anything is allocated or written."""
     if given is None:
         given = {f.name for f in dataclasses.fields(Config) if getattr(cfg, f.name) != default_of(f)}
     if cfg.resume:
+        if lock is not None and os.path.isdir(cfg.resume):
+            distributed.on_every_process(lock.claim, cfg.resume, f"resume={cfg.resume}",
+                                         lead_only=True)
         cfg = lifecycle.resume_config(cfg, given)
     cfg = check_config(cfg)
     if jax.process_count() > 1 and not cfg.run_dir:
@@ -175,32 +240,18 @@ def prepare(cfg: Config, given: set[str] | None) -> tuple[Config, int]:
         "runs", f"{cfg.env}-{cfg.algo}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
     if not cfg.resume and os.path.exists(run_dir):
         raise ConfigError(f"run_dir={run_dir} already exists: pick a new one, or resume={run_dir}")
-    step = 0
+    usable, skipped = [0], []
     if cfg.resume:
-        step = rundir.latest_checkpoint(run_dir)
-        if step is None:
-            raise ConfigError(f"resume={run_dir} has no complete checkpoint to continue from")
-        if cfg.total_steps < step:
+        usable, skipped = lifecycle.resume_candidates(run_dir, runs(cfg), cfg.eval_every)
+        if cfg.total_steps < usable[0]:
             raise ConfigError(f"total_steps={cfg.total_steps} is below the step of the run's "
-                              f"latest checkpoint ({step}): a resume can only go on")
-    return dataclasses.replace(cfg, run_dir=run_dir), step
+                              f"latest checkpoint ({usable[0]}): a resume can only go on")
+    return dataclasses.replace(cfg, run_dir=run_dir), usable, skipped
 
 
 def _runs_description(cfg: Config) -> str:
-    points = len(grid(cfg))
+    points = grid_points(cfg)
     return f"{cfg.seeds} seed(s)" if points == 1 else f"{points} grid points x {cfg.seeds} seed(s)"
-
-
-def _initial_state(cfg: Config, step: int, progs, inputs, shapes):
-    """(state, the run's checkpoints, the metrics rows up to `step`): restored for a resume;
-    for a new run, built and the run directory born with it."""
-    if cfg.resume:
-        checkpoints = Checkpoints(os.path.join(cfg.run_dir, CHECKPOINT_DIR))
-        # Rows past the checkpoint are trained again, so they are dropped.
-        return checkpoints.restore(step, shapes), checkpoints, rundir.read_metrics(cfg.run_dir, step)
-    state = jax.jit(progs.init, out_shardings=progs.per_seed)(*inputs)
-    resources.release_freed_memory()
-    return state, lifecycle.create(cfg.run_dir, cfg, state), []
 
 
 def _open_log(cfg: Config, step: int, cols: list[str], kept: list[dict]):
@@ -210,7 +261,7 @@ def _open_log(cfg: Config, step: int, cols: list[str], kept: list[dict]):
     def open_log():
         if cfg.resume:
             lifecycle.record_resume(cfg.run_dir, cfg, step)
-        opened.append(metrics_log.MetricsLog(cfg.run_dir, cfg, cols, kept))
+        opened.append(metrics_log.MetricsLog(cfg.run_dir, cfg, cols, kept, step))
 
     distributed.on_every_process(open_log, lead_only=True)
     return opened[0] if opened else None
@@ -248,7 +299,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except RunStopped as err:
         print(f"{'error' if err.exit_code == 1 else 'stopped'}: {err}", file=sys.stderr)
+        if err.before_start:  # a compilation may still run in a worker thread: leave at once
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(err.exit_code)
         return err.exit_code
+    except KeyboardInterrupt:  # Ctrl-C before the run's own handler was installed
+        print("stopped: SIGINT before the run started: nothing was written; start it again "
+              "with the same command", file=sys.stderr)
+        return 130
     if not distributed.is_lead():
         return 0  # the lead process reports
     cfg = result.config
