@@ -70,8 +70,10 @@ def damage(step_dir: str) -> str | None:
         return None
     try:
         with open(path) as fh:
-            listing = json.load(fh)
-    except (OSError, ValueError) as err:
+            listing = {str(name): (int(size), int(crc)) for name, (size, crc) in json.load(fh).items()}
+        if not listing:
+            raise ValueError("no files listed")
+    except (OSError, ValueError, TypeError, AttributeError) as err:
         return f"its file list {FILES} cannot be read ({first_line(err)})"
     for name, (size, crc) in listing.items():
         file = os.path.join(step_dir, name)
@@ -148,6 +150,7 @@ class Checkpoints:
 
     def save(self, step: int, state, run_dir: str) -> None:
         """Write the state at `step`; RunStopped (exit 1) if the write fails."""
+        previous = self.latest()
         try:
             self.manager.save(step, args=self._ocp.args.StandardSave(_named_leaves(state)),
                               force=True)
@@ -157,7 +160,7 @@ class Checkpoints:
         except Exception as err:  # orbax and tensorstore wrap the OSError in their own types
             raise RunStopped(
                 f"the checkpoint at step {step} could not be written ({first_line(err)}); the "
-                f"previous one (step {self.latest()}) is intact: free space or fix "
+                f"previous one (step {previous}) is intact: free space or fix "
                 f"permissions, then resume={run_dir}", 1) from err
 
     def restore(self, step: int, abstract_state):

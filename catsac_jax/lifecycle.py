@@ -42,17 +42,24 @@ class RunLock:
 
     def __init__(self):
         self._fds: list[int] = []
+        self._closed = False
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc_info):
+        self._closed = True  # a worker thread abandoned by a signal must not claim after this
         for fd in self._fds:
             os.close(fd)
         self._fds.clear()
 
     def claim(self, path: str, what: str) -> None:
-        fd = os.open(path, os.O_RDONLY)
+        if self._closed:
+            return
+        try:
+            fd = os.open(path, os.O_RDONLY)
+        except OSError as err:
+            raise ConfigError(f"{what} cannot be opened ({first_line(err)})") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -152,7 +159,11 @@ def resume_candidates(run_dir: str, runs: int, eval_every: int) -> tuple[list[in
     if steps[0] > 0 and not os.path.isfile(metrics):
         raise ConfigError(f"{metrics} is missing, but the run has checkpoints up to step "
                           f"{steps[0]}: put it back (a resume keeps the rows up to its checkpoint)")
-    covered = metrics_coverage(read_metrics(run_dir), runs, eval_every)
+    rows = read_metrics(run_dir)
+    if steps[0] > 0 and not rows:
+        raise ConfigError(f"{metrics} has no rows, but the run has checkpoints up to step "
+                          f"{steps[0]}: put the original back")
+    covered = metrics_coverage(rows, runs, eval_every)
     usable, skipped = [], []
     for step in steps:
         why = (f"{METRICS_FILE} has every row only up to step {covered} (cut short?)"
@@ -195,14 +206,21 @@ def fitting(run_dir: str, usable: list[int], skipped: list, abstract_state) -> l
 
 
 def restore_newest(run_dir: str, fit: list[int], skipped: list, abstract_state):
-    """(state, step) from the newest checkpoint in `fit` that reads back; the ones that do
-    not join `skipped`. ConfigError if none does."""
+    """(state, step) from the newest checkpoint in `fit` that reads back. One without a file
+    list (older versions) that does not read back joins `skipped`; one whose files are as
+    listed but that does not read back (out of memory, a passing I/O error) is not damage:
+    ConfigError. ConfigError too if none reads back."""
     ckpts = Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
     try:
         for step in fit:
             try:
                 return ckpts.restore(step, abstract_state), step
             except Exception as err:  # orbax and tensorstore wrap the OSError in their own types
+                if os.path.exists(os.path.join(checkpoint_dir(run_dir, step), checkpoints.FILES)):
+                    # its files are as written: not damage, so nothing is set aside
+                    raise ConfigError(f"the checkpoint at step {step} is intact but could not be "
+                                      f"read ({first_line(err)}); resume=... again once that "
+                                      "is fixed") from None
                 skipped.append((step, f"it cannot be read ({first_line(err)})"))
     finally:
         ckpts.close()
@@ -212,7 +230,7 @@ def restore_newest(run_dir: str, fit: list[int], skipped: list, abstract_state):
 
 def set_aside(run_dir: str, skipped: list, step: int) -> None:
     """Move the checkpoints a resume skipped into skipped-checkpoints/ (kept, not deleted; the
-    run writes those steps again), saying which and why on stderr."""
+    steps past the one resumed from are written again), saying which and why on stderr."""
     for skipped_step, why in sorted(skipped, reverse=True):
         source = checkpoint_dir(run_dir, skipped_step)
         target = os.path.join(run_dir, SKIPPED_DIR, str(skipped_step))

@@ -100,7 +100,8 @@ class MetricsLog:
     are written in this thread (tensorboardX's own writer thread would swallow a failed write
     and then block), so a full disk stops the run like a failed metrics.csv write."""
 
-    def __init__(self, run_dir: str, cfg: Config, cols: list[str], kept: list[dict], step: int):
+    def __init__(self, run_dir: str, cfg: Config, cols: list[str], kept: list[dict], step: int,
+                 resumed: bool):
         from tensorboardX import summary
         from tensorboardX.event_file_writer import EventsWriter
         from tensorboardX.proto.event_pb2 import Event, SessionLog
@@ -115,9 +116,11 @@ class MetricsLog:
                 rewrite = csv.DictWriter(fh, fieldnames=cols)
                 rewrite.writeheader()
                 rewrite.writerows(kept)
+                fh.flush()
+                os.fsync(fh.fileno())
             os.replace(path + ".tmp", path)
             self.tb = EventsWriter(*_events_file(os.path.join(run_dir, TENSORBOARD_DIR), step))
-            if step > 0:  # TensorBoard hides the earlier files' events after `step`
+            if resumed:  # TensorBoard hides the earlier files' events after `step`
                 self.tb.write_event(Event(step=step + 1, wall_time=time.time(),
                                           session_log=SessionLog(status=SessionLog.START)))
             self.tb.flush()

@@ -26,13 +26,14 @@ class StopSignals:
     nothing written yet) a signal stops the run at once, raising RunStopped (`before_start`)
     wherever the main thread is; long native calls run in `interruptible` so that it is never
     stuck inside one. After `start()` a signal asks the host loop to stop after the current
-    chunk, which then checkpoints. A second signal of the same kind acts as usual (kills)."""
+    chunk, which then checkpoints (from the start with `at_once=False`: several processes).
+    A second signal of the same kind acts as usual (kills)."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self, resume: str | None = None):
+    def __init__(self, resume: str | None = None, at_once: bool = True):
         self.received: int | None = None
-        self.started = False
+        self.started = not at_once  # without at_once, every signal waits for a chunk's end
         self.resume = resume
         self._previous = {}
 

@@ -73,7 +73,10 @@ def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> Ru
     the compilation under way to finish in a background thread.
     """
     sharding.one_cpu_device_per_core()  # no effect once JAX's backends have started
-    with stops.StopSignals(cfg.resume) as stop, lifecycle.RunLock() as lock:
+    # Several processes stop together at a chunk boundary (a process that left at once would
+    # leave the others waiting in a collective).
+    at_once = jax.process_count() == 1
+    with stops.StopSignals(cfg.resume, at_once) as stop, lifecycle.RunLock() as lock:
         return _run(cfg, given, progress, stop, lock)
 
 
@@ -176,9 +179,10 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
         state, step = lifecycle.restore_newest(cfg.run_dir, usable, skipped, shapes)
         # Rows past the checkpoint are trained again, so they are dropped.
         rows = rundir.read_metrics(cfg.run_dir, step)
-        if rows and set(rows[0]) != set(cols):
-            raise ConfigError(f"{os.path.join(cfg.run_dir, rundir.METRICS_FILE)} has other "
-                              "columns than this run writes (edited?): put the original back")
+        if rows and set(rows[0]) - set(cols):  # missing ones are written empty
+            raise ConfigError(f"{os.path.join(cfg.run_dir, rundir.METRICS_FILE)} has columns "
+                              "this run does not write (edited?): put the original back")
+        rows = [{c: r.get(c, "") for c in cols} for r in rows]
     else:
         state, step = jax.jit(progs.init, out_shardings=progs.per_seed)(*inputs), 0
         jax.block_until_ready(state)
@@ -223,14 +227,11 @@ def prepare(cfg: Config, given: set[str] | None,
             lock: lifecycle.RunLock | None = None) -> tuple[Config, list[int], list]:
     """The run's checked config (its run_dir filled in; a resume's from its config.yaml), the
     steps it may start from, newest first ([0] for a new run), and (step, why) of the
-    checkpoints a resume cannot use. A resume claims its directory first (`lock`).
+    checkpoints a resume cannot use. A resume then claims its directory (`lock`).
     ConfigError before anything is allocated or written."""
     if given is None:
         given = {f.name for f in dataclasses.fields(Config) if getattr(cfg, f.name) != default_of(f)}
     if cfg.resume:
-        if lock is not None and os.path.isdir(cfg.resume):
-            distributed.on_every_process(lock.claim, cfg.resume, f"resume={cfg.resume}",
-                                         lead_only=True)
         cfg = lifecycle.resume_config(cfg, given)
     cfg = check_config(cfg)
     if jax.process_count() > 1 and not cfg.run_dir:
@@ -246,6 +247,8 @@ def prepare(cfg: Config, given: set[str] | None,
         if cfg.total_steps < usable[0]:
             raise ConfigError(f"total_steps={cfg.total_steps} is below the step of the run's "
                               f"latest checkpoint ({usable[0]}): a resume can only go on")
+        if lock is not None:  # before anything is written; reading it was harmless
+            distributed.on_every_process(lock.claim, run_dir, f"resume={run_dir}", lead_only=True)
     return dataclasses.replace(cfg, run_dir=run_dir), usable, skipped
 
 
@@ -261,7 +264,7 @@ def _open_log(cfg: Config, step: int, cols: list[str], kept: list[dict]):
     def open_log():
         if cfg.resume:
             lifecycle.record_resume(cfg.run_dir, cfg, step)
-        opened.append(metrics_log.MetricsLog(cfg.run_dir, cfg, cols, kept, step))
+        opened.append(metrics_log.MetricsLog(cfg.run_dir, cfg, cols, kept, step, bool(cfg.resume)))
 
     distributed.on_every_process(open_log, lead_only=True)
     return opened[0] if opened else None

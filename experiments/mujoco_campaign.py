@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import datetime
 import json
 import math
@@ -103,12 +104,18 @@ def table1_runs(env: str, algo: str) -> list[Run]:
 # Our SAC on halfcheetah beside Brax's SAC (seeds 0-2 compared; the program has seed 3 too).
 BASELINE = _run(f"baseline-sac-{BASELINE_ENV}", BASELINE_ENV, "sac", 0, 4, BASELINE_STEPS)
 BRAX = BraxRun(f"brax-sac-{BASELINE_ENV}", BASELINE_ENV, BASELINE_SEEDS, BASELINE_STEPS)
+# Brax's SAC fixes its target entropy at -0.5|A| (-3 here) where ours uses -|A|; at 100K the
+# two differed by about the seed spread (ours 4555 +- 251, Brax 3181 +- 1291 over seeds
+# 0-2), so ours also runs with Brax's target to tell the target apart from a defect.
+BASELINE_TE3 = dataclasses.replace(BASELINE, name=f"{BASELINE.name}-te3",
+                                   keys=BASELINE.keys + ("target_entropy=-3",))
 
 # The campaign, in order: the baseline check first, before the long runs; then each env's
 # SAC and CAT-SAC side by side, so that a partial campaign already pairs them.
 TASKS = [
     Task(BASELINE, BASELINE_STEPS),
     Task(BRAX, BASELINE_STEPS),
+    Task(BASELINE_TE3, BASELINE_STEPS),
     *(Task(run, STEPS) for env in ENVS
       for pair in zip(*(table1_runs(env, a) for a in ALGOS), strict=True) for run in pair),
 ]

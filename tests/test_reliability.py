@@ -348,7 +348,7 @@ def _signal_self_during(monkeypatch, owner, name, when):
     monkeypatch.setattr(owner, name, wrapped)
 
 
-@pytest.mark.parametrize("during", ["step-0 checkpoint", "evaluation", "checkpoint write"])
+@pytest.mark.parametrize("during", ["step-0 checkpoint", "chunk and evaluation", "checkpoint write"])
 def test_a_signal_during_a_write_or_evaluation_lets_it_finish_then_stops(tmp_path, monkeypatch,
                                                                          capsys, during):
     from catsac_jax import lifecycle
@@ -358,8 +358,8 @@ def test_a_signal_during_a_write_or_evaluation_lets_it_finish_then_stops(tmp_pat
     if during == "step-0 checkpoint":  # the new run directory is being born
         _signal_self_during(monkeypatch, lifecycle, "create", lambda *a: True)
         stop_step = 0
-    elif during == "evaluation":
-        _signal_self_during(monkeypatch, train, "_chunk", lambda *a: True)  # the chunk, then its evaluation
+    elif during == "chunk and evaluation":  # the signal as the first chunk starts
+        _signal_self_during(monkeypatch, train, "_chunk", lambda *a: True)
         stop_step = 100
     else:
         _signal_self_during(monkeypatch, Checkpoints, "save", lambda self, step, *a: step == 200)
@@ -418,6 +418,8 @@ def test_kill_9_anywhere_then_resume_equals_the_uninterrupted_run(tmp_path, refe
               f"{on_disk_checkpoints(run_dir) if ckpt_dir.exists() else 'none'}, partial {partial}")
     assert (run_dir / "summary.json").exists()
     assert metrics(run_dir) == reference_runs[0]
+    shown = _visible_scalars(_read_events(run_dir / "tensorboard"))
+    assert len(shown) == len(set(shown))  # the resumes repeated none in TensorBoard either
 
 
 # ---------------------------------------------------------------- damaged run directories
@@ -474,6 +476,8 @@ DAMAGE = {
                                  "skipped: metrics.csv has every row only up to step 300", 300),
     "metrics.csv deleted": (lambda run: (run / "metrics.csv").unlink(), 2,
                             "metrics.csv is missing, but the run has checkpoints up to step 400", None),
+    "metrics.csv emptied": (lambda run: _cut(run / "metrics.csv", 0), 2,
+                            "metrics.csv has no rows, but the run has checkpoints up to step 400", None),
     "config.yaml: not a number": (lambda run: _edit_config(run, "lr: 0.0003", "lr: fast"), 2,
                                   "config.yaml cannot be read (ValidationError: Value 'fast'", None),
     "config.yaml: out of range": (lambda run: _edit_config(run, "gamma: 0.99", "gamma: 1.5"), 2,
