@@ -159,4 +159,7 @@ def test_table1_programs_cover_seeds_0_to_3_and_differ_only_in_algo():
         seeds += range(cfg.seed, cfg.seed + cfg.seeds)
     assert seeds == [0, 1, 2, 3]
     names = [t.run.name for t in campaign.TASKS]
-    assert len(names) == len(set(names)) == 2 + 4 * 2 * 2  # baseline, Brax, 16 programs
+    assert len(names) == len(set(names)) == 3 + 4 * 2 * 2  # baseline, Brax, te3, 16 programs
+    te3 = campaign.BASELINE_TE3
+    assert set(te3.keys) ^ set(campaign.BASELINE.keys) == {"target_entropy=-3"}
+    assert cli.parse_args(list(te3.keys))[0].target_entropy == -3.0
