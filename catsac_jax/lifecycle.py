@@ -173,9 +173,13 @@ def resume_candidates(run_dir: str, runs: int, eval_every: int) -> tuple[list[in
         else:
             usable.append(step)
     if not usable:
-        raise ConfigError(f"resume={run_dir} has no intact checkpoint: "
-                          + "; ".join(f"step {step}: {why}" for step, why in skipped))
+        raise _none_intact(run_dir, skipped)
     return usable, skipped
+
+
+def _none_intact(run_dir: str, skipped: list) -> ConfigError:
+    return ConfigError(f"resume={run_dir} has no intact checkpoint: "
+                       + "; ".join(f"step {step}: {why}" for step, why in skipped))
 
 
 def checkpoint_dir(run_dir: str, step: int) -> str:
@@ -200,8 +204,7 @@ def fitting(run_dir: str, usable: list[int], skipped: list, abstract_state) -> l
                               "the values it was started with)")
         fit.append(step)
     if not fit:
-        raise ConfigError(f"resume={run_dir} has no intact checkpoint: "
-                          + "; ".join(f"step {step}: {why}" for step, why in skipped))
+        raise _none_intact(run_dir, skipped)
     return fit
 
 
@@ -224,8 +227,7 @@ def restore_newest(run_dir: str, fit: list[int], skipped: list, abstract_state):
                 skipped.append((step, f"it cannot be read ({first_line(err)})"))
     finally:
         ckpts.close()
-    raise ConfigError(f"resume={run_dir} has no intact checkpoint: "
-                      + "; ".join(f"step {step}: {why}" for step, why in skipped))
+    raise _none_intact(run_dir, skipped)
 
 
 def set_aside(run_dir: str, skipped: list, step: int) -> None:
