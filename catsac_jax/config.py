@@ -18,6 +18,7 @@ TEMPERATURES = ("global", "discrete", "real")
 CURIOSITIES = ("none", "rnd", "xrnd", "icm")
 BONUSES = ("none", "rnd", "icm")
 CURIOSITY_CACHES = ("batch", "buffer")
+PRECISIONS = ("float32", "bfloat16")  # of the networks' matmuls (catsac_jax/precision.py)
 # `curiosity_cache=auto` picks `buffer` while the filled part of the buffer stays below this
 # many transitions: refreshing every stored state at a curiosity update then costs less than
 # scoring each update's batch (experiments/results/bench.md).
@@ -75,6 +76,9 @@ class Config:
     hidden_layers: int = _doc(2, "hidden layers of the actor and critics")
     init_alpha: float = _doc(1.0, "initial temperature of every table entry")
     target_entropy: float | None = _doc(None, "base target entropy H~; empty means -|A|")
+    precision: str = _doc("float32", "float32 (the paper's protocol) or bfloat16: every network's "
+                          "matmul inputs in bfloat16, accumulated in float32; parameters, Adam "
+                          "state, losses and statistics stay float32")
     # Curiosity (Table 2).
     beta: float = _doc(0.1, "X-RND importance weight of the hinge on synthesised states")
     margin: float = _doc(10.0, "X-RND curiosity margin m")
@@ -171,6 +175,7 @@ def resolve(cfg: Config) -> Config:
     _choice("curiosity", cfg.curiosity, CURIOSITIES + (AUTO,))
     _choice("bonus", cfg.bonus, BONUSES)
     _choice("curiosity_cache", cfg.curiosity_cache, CURIOSITY_CACHES + (AUTO,))
+    _choice("precision", cfg.precision, PRECISIONS)
     if cfg.algo == "sac":
         if cfg.temperature not in (AUTO, "global"):
             raise ConfigError(

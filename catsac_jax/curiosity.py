@@ -37,6 +37,7 @@ class CuriositySpec:
     act_dim: int
     hidden: tuple[int, ...]
     features: int
+    precision: str = "float32"  # of the networks' matmuls (catsac_jax/precision.py)
 
 
 @struct.dataclass
@@ -72,7 +73,7 @@ def bonus(c: jnp.ndarray, stats: CuriosityStats) -> jnp.ndarray:
 # ---- RND (Burda et al. 2018b, Eq. 6) and X-RND (Eq. 10) ----
 
 def _rnd_net(spec: CuriositySpec) -> MLP:
-    return MLP(spec.hidden, spec.features)
+    return MLP(spec.hidden, spec.features, spec.precision)
 
 
 def rnd_init(key: jax.Array, spec: CuriositySpec) -> tuple[Any, Any]:
@@ -131,7 +132,7 @@ def xrnd_loss(predictor, target, batch: Transition, key, hp, spec: CuriositySpec
 # ---- ICM (Pathak et al. 2017), ablation ----
 
 def _icm_net(spec: CuriositySpec) -> ICM:
-    return ICM(spec.hidden, spec.features, spec.act_dim)
+    return ICM(spec.hidden, spec.features, spec.act_dim, spec.precision)
 
 
 def icm_init(key: jax.Array, spec: CuriositySpec) -> tuple[Any, None]:

@@ -38,6 +38,7 @@ class LearnerSpec:
     curiosity: cur.CuriositySpec | None  # None: no curiosity model at all
     bonus: bool  # add the intrinsic reward (algo=sac bonus=rnd|icm)
     init_alpha: float
+    precision: str  # of every network's matmuls: float32 | bfloat16
 
     @classmethod
     def from_config(cls, cfg: Config, obs_dim: int, act_dim: int) -> LearnerSpec:
@@ -48,13 +49,13 @@ class LearnerSpec:
             cspec = cur.CuriositySpec(
                 name=cfg.curiosity, obs_dim=obs_dim, act_dim=act_dim,
                 hidden=(cfg.curiosity_hidden_size,) * cfg.curiosity_layers,
-                features=cfg.curiosity_features,
+                features=cfg.curiosity_features, precision=cfg.precision,
             )
         return cls(
             obs_dim=obs_dim, act_dim=act_dim, hidden=(cfg.hidden_size,) * cfg.hidden_layers,
             temperature=cfg.temperature, rev=cfg.rev, target_entropy=base,
             num_levels=temperature.num_levels(base), curiosity=cspec, bonus=cfg.bonus != "none",
-            init_alpha=cfg.init_alpha,
+            init_alpha=cfg.init_alpha, precision=cfg.precision,
         )
 
 
@@ -118,7 +119,8 @@ class Networks(NamedTuple):
 
 
 def networks(spec: LearnerSpec) -> Networks:
-    return Networks(Actor(spec.hidden, spec.act_dim), TwinCritic(spec.hidden))
+    return Networks(Actor(spec.hidden, spec.act_dim, spec.precision),
+                    TwinCritic(spec.hidden, spec.precision))
 
 
 def init(cfg: Config, obs_dim: int, act_dim: int, key: jax.Array) -> LearnerState:

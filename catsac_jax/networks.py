@@ -11,8 +11,25 @@ from collections.abc import Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
+from catsac_jax import precision as prec
+
 LOG_STD_MIN = -20.0  # algorithm.md sec. 1 [choice: as in rlkit / tianshou]
 LOG_STD_MAX = 2.0
+
+
+class Dense(nn.Module):
+    """`flax.linen.Dense` (same parameters, names and initialisation) computed in `precision`;
+    `grad_rows` as in `precision.dense`."""
+
+    features: int
+    precision: str = "float32"
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray, grad_rows: int | None = None) -> jnp.ndarray:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(),
+                            (x.shape[-1], self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        return prec.dense(x, kernel, bias, self.precision, grad_rows)
 
 
 class MLP(nn.Module):
@@ -20,12 +37,13 @@ class MLP(nn.Module):
 
     hidden: Sequence[int]
     out: int
+    precision: str = "float32"
 
     @nn.compact
-    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+    def __call__(self, x: jnp.ndarray, grad_rows: int | None = None) -> jnp.ndarray:
         for width in self.hidden:
-            x = nn.relu(nn.Dense(width)(x))
-        return nn.Dense(self.out)(x)
+            x = nn.relu(Dense(width, self.precision)(x, grad_rows))
+        return Dense(self.out, self.precision)(x, grad_rows)
 
 
 class Actor(nn.Module):
@@ -33,10 +51,11 @@ class Actor(nn.Module):
 
     hidden: Sequence[int]
     act_dim: int
+    precision: str = "float32"
 
     @nn.compact
-    def __call__(self, obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-        out = MLP(self.hidden, 2 * self.act_dim)(obs)
+    def __call__(self, obs: jnp.ndarray, grad_rows: int | None = None):
+        out = MLP(self.hidden, 2 * self.act_dim, self.precision)(obs, grad_rows)
         mean, log_std = jnp.split(out, 2, axis=-1)
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
@@ -45,12 +64,14 @@ class TwinCritic(nn.Module):
     """Q1 and Q2 as two independent MLPs on [obs, action]; returns [..., 2]."""
 
     hidden: Sequence[int]
+    precision: str = "float32"
 
     @nn.compact
-    def __call__(self, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
+    def __call__(self, obs: jnp.ndarray, action: jnp.ndarray,
+                 grad_rows: int | None = None) -> jnp.ndarray:
         x = jnp.concatenate([obs, action], axis=-1)
-        q1 = MLP(self.hidden, 1, name="q1")(x)
-        q2 = MLP(self.hidden, 1, name="q2")(x)
+        q1 = MLP(self.hidden, 1, self.precision, name="q1")(x, grad_rows)
+        q2 = MLP(self.hidden, 1, self.precision, name="q2")(x, grad_rows)
         return jnp.concatenate([q1, q2], axis=-1)
 
 
@@ -61,12 +82,13 @@ class ICM(nn.Module):
     hidden: Sequence[int]
     features: int
     act_dim: int
+    precision: str = "float32"
 
     def setup(self):
-        self.encoder = MLP(self.hidden, self.features)
+        self.encoder = MLP(self.hidden, self.features, self.precision)
         head = tuple(self.hidden[:1]) * 2
-        self.forward_model = MLP(head, self.features)
-        self.inverse_model = MLP(head, self.act_dim)
+        self.forward_model = MLP(head, self.features, self.precision)
+        self.inverse_model = MLP(head, self.act_dim, self.precision)
 
     def __call__(self, obs, action, next_obs):
         """Returns (predicted phi(s'), phi(s'), predicted action)."""

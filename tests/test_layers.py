@@ -11,7 +11,7 @@ from tests.helpers import REPO
 LAYERS = {
     "config": 0,  # the typed config and its rules
     # 1: the pure algorithm (no envs, no loop, no devices, no files)
-    "transition": 1, "networks": 1, "distributions": 1, "optim": 1, "buffer": 1,
+    "transition": 1, "precision": 1, "networks": 1, "distributions": 1, "optim": 1, "buffer": 1,
     "temperature": 1, "curiosity": 1, "losses": 1, "learner": 1,
     # 2: what runs compiled on the devices
     "envs": 2, "loop": 2, "sharding": 2, "swiss_roll": 2,

@@ -1,0 +1,141 @@
+"""The dense layer in both precisions, the parameter-gradient row mask, and one bf16 learner
+update against float32's."""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from catsac_jax import learner, losses, precision
+from catsac_jax.config import Config, ConfigError, resolve
+from catsac_jax.networks import MLP, Actor, Dense, TwinCritic
+from tests.helpers import random_batch
+
+M, K, N = 12, 9, 5
+
+
+def _operands(seed=0):
+    k = jax.random.split(jax.random.PRNGKey(seed), 4)
+    return (jax.random.normal(k[0], (M, K)), jax.random.normal(k[1], (K, N)),
+            jax.random.normal(k[2], (N,)), jax.random.normal(k[3], (M, N)))
+
+
+def _rounded(x):
+    """x rounded to bfloat16 and back, in float64 for the hand computation."""
+    return np.asarray(jnp.asarray(x).astype(jnp.bfloat16).astype(jnp.float32), np.float64)
+
+
+def test_float32_dense_is_flax_dense_bitwise():
+    """Same parameter names, initialisation, outputs and gradients as flax.linen.Dense."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (7, K))
+    ours, flax_dense = Dense(N), nn.Dense(N)
+    p_ours, p_flax = ours.init(jax.random.PRNGKey(1), x), flax_dense.init(jax.random.PRNGKey(1), x)
+    assert jax.tree.structure(p_ours) == jax.tree.structure(p_flax)
+    for a, b in zip(jax.tree.leaves(p_ours), jax.tree.leaves(p_flax), strict=True):
+        np.testing.assert_array_equal(a, b)
+    loss = lambda net: lambda p, x: jnp.sum(jnp.sin(net.apply(p, x)))  # noqa: E731
+    np.testing.assert_array_equal(ours.apply(p_ours, x), flax_dense.apply(p_flax, x))
+    for a, b in zip(jax.tree.leaves(jax.grad(loss(ours), (0, 1))(p_ours, x)),
+                    jax.tree.leaves(jax.grad(loss(flax_dense), (0, 1))(p_flax, x)), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_bfloat16_dense_against_hand_computation():
+    """Forward and both backward products: bf16-rounded operands, float32 (here: exact)
+    accumulation; the bias and the bias gradient untouched by rounding."""
+    x, w, b, g = _operands()
+    y, vjp = jax.vjp(lambda x, w, b: precision.dense(x, w, b, "bfloat16"), x, w, b)
+    d_x, d_w, d_b = vjp(g)
+    assert {a.dtype for a in (y, d_x, d_w, d_b)} == {np.dtype(np.float32)}
+    np.testing.assert_allclose(y, _rounded(x) @ _rounded(w) + np.asarray(b), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(d_x, _rounded(g) @ _rounded(w).T, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(d_w, _rounded(x).T @ _rounded(g), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(d_b, np.asarray(g).sum(0), rtol=1e-6, atol=1e-6)
+    # and it is not the float32 product: the rounding is really there
+    assert np.max(np.abs(np.asarray(y) - (np.asarray(x) @ np.asarray(w) + b))) > 1e-3
+
+
+@pytest.mark.parametrize("prec", ["float32", "bfloat16"])
+def test_grad_rows_gives_each_loss_its_own_gradient(prec):
+    """An MLP on [x1; x2] with parameter gradients from the first rows only equals: the
+    parameters' gradient of loss1(x1) alone, and the input gradient of both losses."""
+    mlp = MLP((16, 16), 3, prec)
+    x1, x2 = (jax.random.normal(k, (6, 4)) for k in jax.random.split(jax.random.PRNGKey(2)))
+    params = mlp.init(jax.random.PRNGKey(3), x1)
+    loss1 = lambda y: jnp.sum(y ** 2)  # noqa: E731
+    loss2 = lambda y: jnp.sum(jnp.cos(y))  # noqa: E731
+
+    def joint(p, x2):
+        y = mlp.apply(p, jnp.concatenate([x1, x2]), grad_rows=6)
+        return loss1(y[:6]) + loss2(y[6:])
+
+    d_params, d_x2 = jax.grad(joint, (0, 1))(params, x2)
+    want_params = jax.grad(lambda p: loss1(mlp.apply(p, x1)))(params)
+    want_x2 = jax.grad(lambda x: loss2(mlp.apply(params, x)))(x2)
+    for a, b in zip(jax.tree.leaves(d_params), jax.tree.leaves(want_params), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(d_x2, want_x2, rtol=1e-5, atol=1e-5)
+    # Without the mask the second loss would move the parameters too.
+    unmasked = jax.grad(lambda p: loss1(mlp.apply(p, x1)) + loss2(mlp.apply(p, x2)))(params)
+    assert not np.allclose(jax.tree.leaves(unmasked)[0], jax.tree.leaves(want_params)[0])
+
+
+def test_dense_refuses_bad_arguments():
+    x, w, b, _ = _operands()
+    with pytest.raises(ValueError, match="precision=float16"):
+        precision.dense(x, w, b, "float16")
+    with pytest.raises(ValueError, match="grad_rows=13"):
+        precision.dense(x, w, b, "float32", grad_rows=M + 1)
+
+
+def test_config_precision_values():
+    assert resolve(Config(precision="bfloat16")).precision == "bfloat16"
+    assert Config().precision == "float32"  # the paper's protocol stays the default
+    with pytest.raises(ConfigError, match="precision=half is not one of: float32, bfloat16"):
+        resolve(Config(precision="half"))
+
+
+# Stated tolerance of one bf16 step against float32 at Table 2 sizes (2x256): bf16 keeps 8
+# mantissa bits, so each rounded operand is off by up to 2^-9 relative; summed over 256-wide
+# products the errors mostly cancel. Losses within 1%, each gradient leaf within 5% of its
+# float32 norm and pointing the same way (cosine > 0.99).
+LOSS_RTOL, GRAD_RTOL, GRAD_COSINE = 1e-2, 5e-2, 0.99
+
+
+def _grads_and_losses(prec):
+    cfg = Config(precision=prec, algo="sac")
+    batch = random_batch(jax.random.PRNGKey(0), batch=256, obs_dim=27, act_dim=8)
+    state = learner.init(cfg, 27, 8, jax.random.PRNGKey(1))
+    nets = learner.networks(state.spec)
+    target = batch.reward + 0.99 * jax.random.normal(jax.random.PRNGKey(2), batch.reward.shape)
+    alpha = jnp.full_like(batch.reward, 0.2)
+    (c_loss, _), c_grads = jax.value_and_grad(losses.critic_loss, has_aux=True)(
+        state.critic.params, nets.critic, batch, target)
+    (a_loss, _), a_grads = jax.value_and_grad(losses.actor_loss, has_aux=True)(
+        state.actor.params, nets.actor, nets.critic, state.critic.params, batch.obs, alpha,
+        jax.random.PRNGKey(3))
+    _, metrics = learner.update(state, batch)
+    return (c_loss, a_loss, metrics["critic_loss"], metrics["actor_loss"]), (c_grads, a_grads)
+
+
+def test_bfloat16_update_matches_float32_within_tolerance():
+    f32_losses, f32_grads = _grads_and_losses("float32")
+    bf16_losses, bf16_grads = _grads_and_losses("bfloat16")
+    np.testing.assert_allclose(bf16_losses, f32_losses, rtol=LOSS_RTOL)
+    for a, b in zip(jax.tree.leaves(bf16_grads), jax.tree.leaves(f32_grads), strict=True):
+        a, b = np.ravel(a), np.ravel(b)
+        assert np.linalg.norm(a - b) <= GRAD_RTOL * np.linalg.norm(b)
+        assert a @ b / (np.linalg.norm(a) * np.linalg.norm(b)) > GRAD_COSINE
+    # bf16 really ran: the numbers are close, not equal
+    assert not np.array_equal(bf16_losses[0], f32_losses[0])
+
+
+def test_bfloat16_networks_keep_float32_parameters():
+    """The precision changes the matmuls only: same parameter tree, float32 leaves."""
+    obs, act = jnp.zeros((2, 5)), jnp.zeros((2, 3))
+    for net, args in ((Actor((8,), 3, "bfloat16"), (obs,)),
+                      (TwinCritic((8,), "bfloat16"), (obs, act))):
+        params = net.init(jax.random.PRNGKey(0), *args)
+        assert {leaf.dtype for leaf in jax.tree.leaves(params)} == {np.dtype(np.float32)}
+        assert {o.dtype for o in jax.tree.leaves(net.apply(params, *args))} == {np.dtype(np.float32)}
