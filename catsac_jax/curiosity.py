@@ -1,9 +1,11 @@
 """Curiosity models (algorithm.md sec. 2 and 4; paper Eq. 6, 7, 10) and their statistics.
 
-A model is three pure functions in `MODELS`:
+A model is three pure functions in `MODELS`, and a fourth for models that score states:
   init(key, spec)                          -> (trained params, fixed params)
   score(trained, fixed, batch, spec)       -> (c(s) [B], c(s') [B])
   loss(trained, fixed, batch, key, hp, spec) -> (scalar, info)
+  score_states(trained, fixed, obs, spec)  -> c(s) [B], or None where c depends on more than
+                                              the state (ICM scores transitions)
 `fixed` holds what no update may touch (the RND target); `hp` holds the traced
 hyperparameters (`learner.Hyper`), of which each model reads its own (X-RND: beta, margin).
 A new model is its three functions (in a module of its own if they are long) and one entry
@@ -90,6 +92,10 @@ def rnd_curiosity(predictor, target, obs: jnp.ndarray, spec: CuriositySpec) -> j
     return jnp.sum((net.apply(predictor, obs) - target_features) ** 2, axis=-1)
 
 
+def rnd_score_states(predictor, target, obs: jnp.ndarray, spec: CuriositySpec) -> jnp.ndarray:
+    return rnd_curiosity(predictor, target, obs, spec)
+
+
 def rnd_score(predictor, target, batch: Transition, spec: CuriositySpec):
     both = jnp.concatenate([batch.obs, batch.next_obs], axis=0)  # one [2B, obs] forward
     c = rnd_curiosity(predictor, target, both, spec)
@@ -169,10 +175,11 @@ class CuriosityModel(NamedTuple):
     init: Callable
     score: Callable
     loss: Callable
+    score_states: Callable | None = None
 
 
 MODELS: dict[str, CuriosityModel] = {
-    "rnd": CuriosityModel(rnd_init, rnd_score, rnd_loss),
-    "xrnd": CuriosityModel(rnd_init, rnd_score, xrnd_loss),
+    "rnd": CuriosityModel(rnd_init, rnd_score, rnd_loss, rnd_score_states),
+    "xrnd": CuriosityModel(rnd_init, rnd_score, xrnd_loss, rnd_score_states),
     "icm": CuriosityModel(icm_init, icm_score, icm_loss),
 }

@@ -164,6 +164,17 @@ def curiosity_of(state: LearnerState, batch: Transition):
     return jax.lax.stop_gradient(c_s), jax.lax.stop_gradient(c_next)
 
 
+def state_scorer(state: LearnerState):
+    """c(s) [B] of observations [B, obs_dim] under the current model, or None where the
+    model scores whole transitions (ICM) or there is none."""
+    spec = state.spec.curiosity
+    score_states = None if spec is None else cur.MODELS[spec.name].score_states
+    if score_states is None:
+        return None
+    return lambda obs: jax.lax.stop_gradient(
+        score_states(state.curiosity.params, state.curiosity.fixed, obs, spec))
+
+
 def normalised_curiosity(state: LearnerState, c: jnp.ndarray) -> jnp.ndarray:
     """z = (c - mu) / sigma under the state's statistics; zero without a curiosity model."""
     if state.spec.curiosity is None:

@@ -55,7 +55,8 @@ class CuriosityCache:
     """Raw curiosity of every stored transition under the current curiosity model.
 
     Exact, not approximate: the model changes only at curiosity updates, after which every
-    filled slot is rescored; transitions stored in between are scored when stored.
+    filled slot is rescored (see `refresh_cache`); transitions stored in between are scored
+    when stored.
     """
 
     c_obs: jnp.ndarray  # float32 [capacity]: c(s)
@@ -119,19 +120,53 @@ def _updates(spec: LoopSpec, ts: TrainState, key: jax.Array):
     return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
 
 
-def refresh_cache(learner_state: learner.LearnerState, buf: ReplayBuffer,
-                  cache: CuriosityCache) -> CuriosityCache:
-    """Rescore the filled slots [0, size) in blocks (only as many blocks as are filled)."""
+def _score_blocks(score, rows_of, count, block: int, out: jnp.ndarray, slots_of) -> jnp.ndarray:
+    """out with score(rows_of(b)) [block] scattered to slots_of(b) for the blocks b that cover
+    [0, count): only as many blocks as `count` needs run."""
+    def one_block(b, out):
+        return out.at[slots_of(b)].set(score(rows_of(b)), mode="drop")
+
+    return jax.lax.fori_loop(0, (count + block - 1) // block, one_block, out)
+
+
+def refresh_cache(learner_state: learner.LearnerState, buf: ReplayBuffer, cache: CuriosityCache,
+                  num_envs: int) -> CuriosityCache:
+    """Rescore the filled slots [0, size) under the current model, in blocks.
+
+    For a model that scores states (RND, X-RND) each stored observation is scored once: in
+    env j's stream, s' of slot i is s of slot i + num_envs, except where the episode ended
+    there (s' is then the final observation, not the reset one) or where slot i is among the
+    newest num_envs (its successor is not stored yet). Only those few s' are scored apart.
+    Other models score every stored transition (s, a, s')."""
     block = min(REFRESH_BLOCK, buf.capacity)
+    slots = jnp.arange(buf.capacity, dtype=jnp.int32)
 
-    def one_block(i, cache):
-        start = jnp.minimum(i * block, buf.capacity - block)  # the last block may overlap
-        rows = jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, start, block), buf.data)
-        c_obs, c_next = learner.curiosity_of(learner_state, rows)
-        return CuriosityCache(jax.lax.dynamic_update_slice_in_dim(cache.c_obs, c_obs, start, 0),
-                              jax.lax.dynamic_update_slice_in_dim(cache.c_next, c_next, start, 0))
+    def block_slots(b):  # the last block may overlap the one before it
+        start = jnp.minimum(b * block, buf.capacity - block)
+        return jax.lax.dynamic_slice_in_dim(slots, start, block)
 
-    return jax.lax.fori_loop(0, (buf.size + block - 1) // block, one_block, cache)
+    score_states = learner.state_scorer(learner_state)
+    if score_states is None:
+        def one_block(b, cache):
+            idx = block_slots(b)
+            c_obs, c_next = learner.curiosity_of(learner_state, buffer.gather(buf, idx))
+            return CuriosityCache(cache.c_obs.at[idx].set(c_obs), cache.c_next.at[idx].set(c_next))
+        return jax.lax.fori_loop(0, (buf.size + block - 1) // block, one_block, cache)
+
+    obs, next_obs = buf.data.obs, buf.data.next_obs
+    c_obs = _score_blocks(score_states, lambda b: obs[block_slots(b)], buf.size, block,
+                          cache.c_obs, block_slots)
+    newest = (slots - buf.ptr) % buf.capacity >= buf.capacity - num_envs
+    apart = (buf.data.terminated | buf.data.truncated | newest) & (slots < buf.size)
+    # The slots scored apart, first, padded with `capacity` (an index the scatter drops) so
+    # that every block slices whole.
+    apart_slots = jnp.nonzero(apart, size=buf.capacity + block, fill_value=buf.capacity)[0]
+    apart_of = lambda b: jax.lax.dynamic_slice_in_dim(apart_slots, b * block, block)  # noqa: E731
+    c_next = c_obs[(slots + num_envs) % buf.capacity]
+    c_next = _score_blocks(
+        score_states, lambda b: jnp.take(next_obs, apart_of(b), axis=0, mode="fill", fill_value=0),
+        jnp.sum(apart, dtype=jnp.int32), block, c_next, apart_of)
+    return CuriosityCache(c_obs, c_next)
 
 
 def _curiosity(spec: LoopSpec, ts: TrainState, key: jax.Array):
@@ -142,7 +177,7 @@ def _curiosity(spec: LoopSpec, ts: TrainState, key: jax.Array):
         return (learner_state, None), metrics
     # With the cache, the statistics' states are scored by the refresh anyway: gather them.
     learner_state, metrics = learner.train_curiosity(ts.learner, batches)
-    cache = refresh_cache(learner_state, ts.buffer, ts.cache)
+    cache = refresh_cache(learner_state, ts.buffer, ts.cache, spec.num_envs)
     learner_state, stats_metrics = learner.refresh_statistics(learner_state, cache.c_obs[idx])
     return (learner_state, cache), {**metrics, **stats_metrics}
 

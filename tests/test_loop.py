@@ -95,15 +95,23 @@ def test_update_and_curiosity_cadence(num_envs, updates_per_step):
     assert int(state.buffer.size[0]) == 200
 
 
-@pytest.mark.parametrize("curiosity", ["xrnd", "icm"])
-def test_curiosity_cache_equals_scoring_the_stored_states(curiosity):
-    """With curiosity_cache=buffer the stored c(s), c(s') are what the current model gives."""
+@pytest.mark.parametrize("curiosity, num_envs, block", [
+    ("xrnd", 1, loop.REFRESH_BLOCK), ("xrnd", 4, 32), ("icm", 4, 32)])
+def test_curiosity_cache_equals_scoring_the_stored_states(curiosity, num_envs, block, monkeypatch):
+    """With curiosity_cache=buffer the stored c(s), c(s') are what the current model gives,
+    also where X-RND's refresh takes c(s') from the successor slot: across episode ends, the
+    newest slots, a buffer that wraps in the middle of an add (150 slots, 4 envs) and
+    several refresh blocks."""
+    monkeypatch.setattr(loop, "REFRESH_BLOCK", block)
     cfg, init, chunk = _setup(algo="catsac", curiosity=curiosity, curiosity_cache="buffer",
-                              buffer_size=150)  # wraps around within the two chunks
+                              buffer_size=150, num_envs=num_envs, episode_length=23)
     state, t, _ = chunk(init(loop.seed_keys(0, 1)), jnp.int32(0))
     state, t, summary = chunk(state, t)
     assert int(state.learner.curiosity_updates[0]) > 0 and int(state.buffer.size[0]) == 150
     seed0 = jax.tree.map(lambda x: x[0], state)
+    ends = seed0.buffer.data.terminated | seed0.buffer.data.truncated
+    assert 0 < int(jnp.sum(ends)) < 150  # some slots' s' is not their successor's s
+    assert num_envs == 1 or int(seed0.buffer.ptr) % num_envs  # an add wrapped part-way
     c_obs, c_next = jax.jit(learner.curiosity_of)(seed0.learner, seed0.buffer.data)
     np.testing.assert_allclose(seed0.cache.c_obs, c_obs, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(seed0.cache.c_next, c_next, rtol=1e-5, atol=1e-6)
