@@ -18,18 +18,17 @@ LOG_STD_MAX = 2.0
 
 
 class Dense(nn.Module):
-    """`flax.linen.Dense` (same parameters, names and initialisation) computed in `precision`;
-    `grad_rows` as in `precision.dense`."""
+    """`flax.linen.Dense` (same parameters, names and initialisation) computed in `precision`."""
 
     features: int
     precision: str = "float32"
 
     @nn.compact
-    def __call__(self, x: jnp.ndarray, grad_rows: int | None = None) -> jnp.ndarray:
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
         kernel = self.param("kernel", nn.initializers.lecun_normal(),
                             (x.shape[-1], self.features), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
-        return prec.dense(x, kernel, bias, self.precision, grad_rows)
+        return prec.dense(x, kernel, bias, self.precision)
 
 
 class MLP(nn.Module):
@@ -40,10 +39,10 @@ class MLP(nn.Module):
     precision: str = "float32"
 
     @nn.compact
-    def __call__(self, x: jnp.ndarray, grad_rows: int | None = None) -> jnp.ndarray:
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
         for width in self.hidden:
-            x = nn.relu(Dense(width, self.precision)(x, grad_rows))
-        return Dense(self.out, self.precision)(x, grad_rows)
+            x = nn.relu(Dense(width, self.precision)(x))
+        return Dense(self.out, self.precision)(x)
 
 
 class Actor(nn.Module):
@@ -54,8 +53,8 @@ class Actor(nn.Module):
     precision: str = "float32"
 
     @nn.compact
-    def __call__(self, obs: jnp.ndarray, grad_rows: int | None = None):
-        out = MLP(self.hidden, 2 * self.act_dim, self.precision)(obs, grad_rows)
+    def __call__(self, obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+        out = MLP(self.hidden, 2 * self.act_dim, self.precision)(obs)
         mean, log_std = jnp.split(out, 2, axis=-1)
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
@@ -67,11 +66,10 @@ class TwinCritic(nn.Module):
     precision: str = "float32"
 
     @nn.compact
-    def __call__(self, obs: jnp.ndarray, action: jnp.ndarray,
-                 grad_rows: int | None = None) -> jnp.ndarray:
+    def __call__(self, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
         x = jnp.concatenate([obs, action], axis=-1)
-        q1 = MLP(self.hidden, 1, self.precision, name="q1")(x, grad_rows)
-        q2 = MLP(self.hidden, 1, self.precision, name="q2")(x, grad_rows)
+        q1 = MLP(self.hidden, 1, self.precision, name="q1")(x)
+        q2 = MLP(self.hidden, 1, self.precision, name="q2")(x)
         return jnp.concatenate([q1, q2], axis=-1)
 
 

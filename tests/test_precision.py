@@ -1,5 +1,4 @@
-"""The dense layer in both precisions, the parameter-gradient row mask, and one bf16 learner
-update against float32's."""
+"""The dense layer in both precisions, and one bf16 learner update against float32's."""
 
 import flax.linen as nn
 import jax
@@ -9,7 +8,7 @@ import pytest
 
 from catsac_jax import learner, losses, precision
 from catsac_jax.config import Config, ConfigError, resolve
-from catsac_jax.networks import MLP, Actor, Dense, TwinCritic
+from catsac_jax.networks import Actor, Dense, TwinCritic
 from tests.helpers import random_batch
 
 M, K, N = 12, 9, 5
@@ -56,37 +55,10 @@ def test_bfloat16_dense_against_hand_computation():
     assert np.max(np.abs(np.asarray(y) - (np.asarray(x) @ np.asarray(w) + b))) > 1e-3
 
 
-@pytest.mark.parametrize("prec", ["float32", "bfloat16"])
-def test_grad_rows_gives_each_loss_its_own_gradient(prec):
-    """An MLP on [x1; x2] with parameter gradients from the first rows only equals: the
-    parameters' gradient of loss1(x1) alone, and the input gradient of both losses."""
-    mlp = MLP((16, 16), 3, prec)
-    x1, x2 = (jax.random.normal(k, (6, 4)) for k in jax.random.split(jax.random.PRNGKey(2)))
-    params = mlp.init(jax.random.PRNGKey(3), x1)
-    loss1 = lambda y: jnp.sum(y ** 2)  # noqa: E731
-    loss2 = lambda y: jnp.sum(jnp.cos(y))  # noqa: E731
-
-    def joint(p, x2):
-        y = mlp.apply(p, jnp.concatenate([x1, x2]), grad_rows=6)
-        return loss1(y[:6]) + loss2(y[6:])
-
-    d_params, d_x2 = jax.grad(joint, (0, 1))(params, x2)
-    want_params = jax.grad(lambda p: loss1(mlp.apply(p, x1)))(params)
-    want_x2 = jax.grad(lambda x: loss2(mlp.apply(params, x)))(x2)
-    for a, b in zip(jax.tree.leaves(d_params), jax.tree.leaves(want_params), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(d_x2, want_x2, rtol=1e-5, atol=1e-5)
-    # Without the mask the second loss would move the parameters too.
-    unmasked = jax.grad(lambda p: loss1(mlp.apply(p, x1)) + loss2(mlp.apply(p, x2)))(params)
-    assert not np.allclose(jax.tree.leaves(unmasked)[0], jax.tree.leaves(want_params)[0])
-
-
-def test_dense_refuses_bad_arguments():
+def test_dense_refuses_an_unknown_precision():
     x, w, b, _ = _operands()
-    with pytest.raises(ValueError, match="precision=float16"):
+    with pytest.raises(ValueError, match="precision=float16 is not one of: float32, bfloat16"):
         precision.dense(x, w, b, "float16")
-    with pytest.raises(ValueError, match="grad_rows=13"):
-        precision.dense(x, w, b, "float32", grad_rows=M + 1)
 
 
 def test_config_precision_values():
