@@ -29,6 +29,8 @@ import sys
 import tempfile
 import time
 
+from catsac_jax.config import PRECISIONS  # no JAX import: the workers start JAX themselves
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUT = os.path.join(REPO, "experiments", "results", "bench.md")
 
@@ -122,7 +124,7 @@ def worker_flops(args) -> dict:
                           jnp.zeros(shape, bool), jnp.zeros(shape, bool))
 
     out = {}
-    for algo in ("sac", "catsac"):
+    for algo in ("sac", "catsac"):  # FLOPs do not depend on the precision
         for cache in ("batch", "buffer"):
             if algo == "sac" and cache == "buffer":
                 continue
@@ -146,36 +148,48 @@ def worker_flops(args) -> dict:
     # 256-row one on every device at once (a leading device axis, as sharded seeds run).
     reps = 200
 
-    @jax.jit
-    def chained_matmuls(a, w):
-        def body(x, _):
-            y = x @ w
-            # Every entry of y feeds the next step (a slice would let XLA shrink the dot).
-            return x + 1e-3 * jnp.mean(y, axis=-1, keepdims=True), None
+    def chained_matmuls(precision):
+        compute = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[precision]
 
-        return jax.lax.scan(body, a, None, length=reps)[0]
+        @jax.jit
+        def run(a, w):
+            def body(x, _):
+                y = jnp.matmul(x.astype(compute), w.astype(compute),
+                               preferred_element_type=jnp.float32)
+                # Every entry of y feeds the next step (a slice would let XLA shrink the dot).
+                return x + 1e-3 * jnp.mean(y, axis=-1, keepdims=True), None
 
-    def gflops(lead, m, k, n, place=lambda x: x):
+            return jax.lax.scan(body, a, None, length=reps)[0]
+
+        return run
+
+    def gflops(lead, m, k, n, place=lambda x: x, precision="float32"):
         a = place(jax.random.normal(jax.random.PRNGKey(3), lead + (m, k)))
         w = place(jax.random.normal(jax.random.PRNGKey(4), lead + (k, n)) * 0.01)
-        jax.block_until_ready(chained_matmuls(a, w))
+        run = chained_matmuls(precision)
+        jax.block_until_ready(run(a, w))
         times = []
         for _ in range(5):
             t = time.perf_counter()
-            jax.block_until_ready(chained_matmuls(a, w))
+            jax.block_until_ready(run(a, w))
             times.append(time.perf_counter() - t)
         return math.prod(lead) * 2 * m * k * n * reps / statistics.median(times) / 1e9
 
+    # The update's own shapes (batch rows x in -> out: ant's inputs 27 + 8, hidden 256, the
+    # actor's 16 outputs) and 512 rows for contrast; bfloat16 = bf16 inputs, f32 accumulation.
     shapes = [(256, 256, 256), (512, 256, 256), (256, 35, 256), (256, 256, 16)]
-    out["matmul_gflops"] = {f"{m}x{k}x{n}": gflops((), m, k, n) for m, k, n in shapes}
+    out["matmul_gflops"] = {
+        precision: {f"{m}x{k}x{n}": gflops((), m, k, n, precision=precision) for m, k, n in shapes}
+        for precision in PRECISIONS}
     from jax.sharding import NamedSharding
     from jax.sharding import PartitionSpec as P
 
     devices = jax.device_count()
     over_devices = NamedSharding(jax.sharding.Mesh(jax.devices(), ("d",)), P("d"))
     out["devices"] = devices
-    out["matmul_all_devices_gflops"] = gflops(
-        (devices,), 256, 256, 256, lambda x: jax.device_put(x, over_devices))
+    out["matmul_all_devices_gflops"] = {
+        precision: gflops((devices,), 256, 256, 256, lambda x: jax.device_put(x, over_devices),
+                          precision) for precision in PRECISIONS}
     return out
 
 
@@ -225,7 +239,11 @@ def main() -> None:
     parser.add_argument("--eval-every", type=int, default=1000)
     parser.add_argument("--sections", nargs="+", default=["trainers", "flops", "seeds", "envs"],
                         choices=["trainers", "flops", "seeds", "envs"])
-    parser.add_argument("--seed-counts", nargs="+", type=int, default=[1, 2, 4, 8])
+    parser.add_argument("--precisions", nargs="+", default=list(PRECISIONS), choices=PRECISIONS,
+                        help="ours in these precisions (Brax's SAC runs in float32)")
+    parser.add_argument("--seed-counts", nargs="+", type=int, default=[1, 2, 3, 4, 8])
+    parser.add_argument("--seed-algos", nargs="+", default=["sac", "catsac"],
+                        choices=["sac", "catsac"])
     parser.add_argument("--out", default=OUT)
     args = parser.parse_args()
 
@@ -244,47 +262,62 @@ def main() -> None:
     lines, results = [], {}
 
     if "trainers" in args.sections:
-        runs = {"brax": [], "sac": [], "catsac": []}
+        # (trainer, precision) in the order they alternate; Brax's SAC is float32 only.
+        kinds = [("brax", "float32")] + [(algo, p) for p in args.precisions
+                                         for algo in ("sac", "catsac")]
+        runs = {kind: [] for kind in kinds}
         for rep in range(args.repeats):
-            for kind in runs:
-                extra = {} if kind == "brax" else {"algo": kind}
-                runs[kind].append(_spawn(kind, args, **extra))
-                print(f"  repeat {rep} {kind}: {runs[kind][-1]['sps']:.1f} env-steps/s", flush=True)
-        brax_sps = _median(runs["brax"], "sps")
+            for kind, precision in kinds:
+                extra = {} if kind == "brax" else {"algo": kind, "set": [f"precision={precision}"]}
+                runs[kind, precision].append(_spawn(kind, args, **extra))
+                print(f"  repeat {rep} {kind} {precision}: "
+                      f"{runs[kind, precision][-1]['sps']:.1f} env-steps/s", flush=True)
+        brax_sps = _median(runs["brax", "float32"], "sps")
         table = ["", "## Trainers side by side", "", stamp, "",
-                 "| trainer | env-steps/s | ratio to Brax | compile s | peak RSS MiB | runs (env-steps/s) |",
-                 "|---|---|---|---|---|---|"]
-        for kind, rs in runs.items():
+                 "| trainer | precision | env-steps/s | ratio to Brax | compile s | peak RSS MiB "
+                 "| runs (env-steps/s) |",
+                 "|---|---|---|---|---|---|---|"]
+        for (kind, precision), rs in runs.items():
             each = ", ".join(f"{r['sps']:.0f}" for r in rs)
-            table.append(f"| {kind} | {_median(rs, 'sps'):.1f} | {_median(rs, 'sps') / brax_sps:.2f}x "
-                         f"| {_median(rs, 'compile_s'):.1f} | {_median(rs, 'peak_rss_mib'):.0f} | "
-                         f"{each} |")
+            table.append(f"| {kind} | {precision} | {_median(rs, 'sps'):.1f} | "
+                         f"{_median(rs, 'sps') / brax_sps:.2f}x | {_median(rs, 'compile_s'):.1f} | "
+                         f"{_median(rs, 'peak_rss_mib'):.0f} | {each} |")
         table.append("")
-        table.append(f"CAT-SAC overhead over our SAC: "
-                     f"{_median(runs['sac'], 'sps') / _median(runs['catsac'], 'sps') - 1:+.0%} "
-                     "per env step.")
+        for precision in args.precisions:
+            overhead = (_median(runs["sac", precision], "sps")
+                        / _median(runs["catsac", precision], "sps") - 1)
+            table.append(f"CAT-SAC overhead over our SAC in {precision}: {overhead:+.0%} per env "
+                         "step (steps 5K-8K: the curiosity cache holds few transitions).")
+        if set(PRECISIONS) <= set(args.precisions):
+            for algo in ("sac", "catsac"):
+                speedup = (_median(runs[algo, "bfloat16"], "sps")
+                           / _median(runs[algo, "float32"], "sps"))
+                table.append(f"{algo}: bfloat16 / float32 env-steps/s {speedup:.2f}x.")
         lines += table
         print("\n".join(table), flush=True)
         results["trainers"] = runs
 
     if "flops" in args.sections:
         f = _spawn("flops", args)
-        best = max(f["matmul_gflops"].values())
         table = ["", "## FLOP bound", "", stamp, "",
                  "| quantity | value |", "|---|---|"]
         for key, value in f.items():
             if key.endswith("_gflop"):
                 table.append(f"| {key} (XLA cost analysis) | {value:.3f} |")
-        for shape, rate in f["matmul_gflops"].items():
-            table.append(f"| matmul {shape} GFLOP/s | {rate:.0f} |")
-        table.append(f"| matmul 256x256x256 on each of {f['devices']} devices at once, total GFLOP/s "
-                     f"| {f['matmul_all_devices_gflops']:.0f} |")
-        if "trainers" in results:
-            for kind in ("sac", "catsac"):
-                per_step = _flops_per_step(f, kind)
-                sps = _median(results["trainers"][kind], "sps")
-                table.append(f"| {kind}: GFLOP/s achieved (update FLOPs x env-steps/s) | "
-                             f"{per_step * sps:.0f} ({per_step * sps / best:.0%} of best matmul) |")
+        for precision, rates in f["matmul_gflops"].items():
+            for shape, rate in rates.items():
+                table.append(f"| matmul {shape} {precision} GFLOP/s | {rate:.0f} |")
+            table.append(f"| matmul 256x256x256 {precision} on each of {f['devices']} devices at "
+                         f"once, total GFLOP/s | {f['matmul_all_devices_gflops'][precision]:.0f} |")
+        for (kind, precision), rs in results.get("trainers", {}).items():
+            if kind == "brax":
+                continue
+            # The update's dominant shape, in the run's own precision, is the reference rate.
+            rate = f["matmul_gflops"][precision]["256x256x256"]
+            achieved = _flops_per_step(f, kind) * _median(rs, "sps")
+            table.append(f"| {kind} {precision}: GFLOP/s achieved, 1 seed (update FLOPs x "
+                         f"env-steps/s) | {achieved:.0f} ({achieved / rate:.0%} of the "
+                         f"256x256x256 {precision} matmul) |")
         lines += table
         print("\n".join(table), flush=True)
         results["flops"] = f
@@ -293,23 +326,26 @@ def main() -> None:
         # Default devices (one per core, as many as divide seeds) and, for contrast, the largest
         # seed count on one device.
         table = ["", "## Vmapped seeds (ours)", "", stamp, "",
-                 "| algo | seeds | devices | env-steps/s per seed | aggregate | aggregate / 1 seed "
-                 "| GFLOP/s (share of all-device matmul) |",
-                 "|---|---|---|---|---|---|---|"]
+                 "| algo | precision | seeds | devices | env-steps/s per seed | aggregate "
+                 "| aggregate / 1 seed | GFLOP/s (share of all-device matmul) |",
+                 "|---|---|---|---|---|---|---|---|"]
         f = results.get("flops")
-        for algo in ("sac", "catsac"):
-            base = None
-            plan = [(k, 0) for k in args.seed_counts] + [(max(args.seed_counts), 1)]
-            for k, devices in plan:
-                r = _spawn(algo, args, algo=algo, seeds=k, set=[f"devices={devices}"])
-                base = base or r["sps"] * k
-                efficiency = ""
-                if f:
-                    rate = _flops_per_step(f, algo) * r["sps"] * k
-                    efficiency = f"{rate:.0f} ({rate / f['matmul_all_devices_gflops']:.0%})"
-                table.append(f"| {algo} | {k} | {r['devices']} | {r['sps']:.1f} | "
-                             f"{r['sps'] * k:.1f} | {r['sps'] * k / base:.2f}x | {efficiency} |")
-                print(table[-1], flush=True)
+        for precision in args.precisions:
+            for algo in args.seed_algos:
+                base = None
+                plan = [(k, 0) for k in args.seed_counts] + [(max(args.seed_counts), 1)]
+                for k, devices in plan:
+                    r = _spawn(algo, args, algo=algo, seeds=k,
+                               set=[f"devices={devices}", f"precision={precision}"])
+                    base = base or r["sps"] * k
+                    efficiency = ""
+                    if f:
+                        rate = _flops_per_step(f, algo) * r["sps"] * k
+                        all_devices = f["matmul_all_devices_gflops"][precision]
+                        efficiency = f"{rate:.0f} ({rate / all_devices:.0%})"
+                    table.append(f"| {algo} | {precision} | {k} | {r['devices']} | {r['sps']:.1f} | "
+                                 f"{r['sps'] * k:.1f} | {r['sps'] * k / base:.2f}x | {efficiency} |")
+                    print(table[-1], flush=True)
         lines += table
 
     if "envs" in args.sections:
