@@ -110,14 +110,34 @@ BRAX = BraxRun(f"brax-sac-{BASELINE_ENV}", BASELINE_ENV, BASELINE_SEEDS, BASELIN
 BASELINE_TE3 = dataclasses.replace(BASELINE, name=f"{BASELINE.name}-te3",
                                    keys=BASELINE.keys + ("target_entropy=-3",))
 
-# The campaign, in order: the baseline check first, before the long runs; then each env's
-# SAC and CAT-SAC side by side, so that a partial campaign already pairs them.
+# Issue 15: does precision=bfloat16 learn as float32 does? CAT-SAC (every network in bf16)
+# on these envs, seeds 0-2, 100K steps, beside the first 100K steps of the same seeds' float32
+# Table 1 runs (same keys but the precision: identical experiments up to the rounding).
+BF16_ENVS = ("halfcheetah", "hopper")
+BF16_STEPS = 100_000
+BF16_SEEDS = (0, 1, 2)
+
+
+def bf16_run(env: str) -> Run:
+    run = _run(f"{env}-catsac-bf16-seeds{BF16_SEEDS[0]}-{BF16_SEEDS[-1]}", env, "catsac",
+               BF16_SEEDS[0], len(BF16_SEEDS), BF16_STEPS)
+    return dataclasses.replace(run, keys=run.keys + ("precision=bfloat16",))
+
+
+def _env_tasks(env: str) -> list[Task]:
+    """One env's Table 1 cell, SAC and CAT-SAC programs side by side (so that a partial
+    campaign already pairs them), then its bf16 check if it has one."""
+    cell = [Task(run, STEPS)
+            for pair in zip(*(table1_runs(env, a) for a in ALGOS), strict=True) for run in pair]
+    return cell + ([Task(bf16_run(env), BF16_STEPS)] if env in BF16_ENVS else [])
+
+
+# The campaign, in order: the baseline check first, before the long runs; then each env.
 TASKS = [
     Task(BASELINE, BASELINE_STEPS),
     Task(BRAX, BASELINE_STEPS),
     Task(BASELINE_TE3, BASELINE_STEPS),
-    *(Task(run, STEPS) for env in ENVS
-      for pair in zip(*(table1_runs(env, a) for a in ALGOS), strict=True) for run in pair),
+    *(task for env in ENVS for task in _env_tasks(env)),
 ]
 
 # Seconds of wall time per env step of a whole 2-seed program (evaluations and checkpoints

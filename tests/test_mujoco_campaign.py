@@ -159,7 +159,23 @@ def test_table1_programs_cover_seeds_0_to_3_and_differ_only_in_algo():
         seeds += range(cfg.seed, cfg.seed + cfg.seeds)
     assert seeds == [0, 1, 2, 3]
     names = [t.run.name for t in campaign.TASKS]
-    assert len(names) == len(set(names)) == 3 + 4 * 2 * 2  # baseline, Brax, te3, 16 programs
+    assert len(names) == len(set(names)) == 3 + 4 * 2 * 2 + 2  # baseline, Brax, te3, 16, bf16
     te3 = campaign.BASELINE_TE3
     assert set(te3.keys) ^ set(campaign.BASELINE.keys) == {"target_entropy=-3"}
     assert cli.parse_args(list(te3.keys))[0].target_entropy == -3.0
+
+
+def test_bf16_checks_differ_from_table1_only_in_precision_and_seeds():
+    """Each bf16 run follows its env's Table 1 cell and trains the same experiment as seeds 0-2
+    of the float32 CAT-SAC programs (seed i of a program is the 1-seed run of seed i)."""
+    names = [t.run.name for t in campaign.TASKS]
+    for env in campaign.BF16_ENVS:
+        run = campaign.bf16_run(env)
+        assert names.index(run.name) == max(names.index(r.name) for a in campaign.ALGOS
+                                            for r in campaign.table1_runs(env, a)) + 1
+        table1 = campaign.table1_runs(env, "catsac")[0]
+        differ = set(run.keys) ^ set(table1.keys)
+        assert differ == {"precision=bfloat16", "seeds=3", "seeds=2"}
+        cfg, _ = cli.parse_args(list(run.keys))
+        assert (cfg.precision, cfg.seed, cfg.seeds, cfg.buffer_size) == ("bfloat16", 0, 3, 200_000)
+        assert run.total_steps == 100_000
