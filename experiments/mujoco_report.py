@@ -6,8 +6,10 @@ Reads experiments/results/mujoco/runs/ (what experiments/mujoco_campaign.py copi
 writes, next to it: fig1_learning_curves.png (Fig. 1's style: mean +- 1 std over seeds per env),
 diagnostics.png (CAT-SAC's temperature per curiosity level, the fraction of update states at
 each level, entropy against target), table1.md (Table 1 and each run's cost), baseline.png and
-baseline.md (our SAC beside Brax's SAC on halfcheetah). Cells not run yet are marked as such,
-so the report can be drawn at any point of the campaign.
+baseline.md (our SAC, with our and with Brax's target entropy, beside Brax's SAC on
+halfcheetah), precision.png and precision.md (CAT-SAC in bfloat16 beside the same seeds in
+float32). Cells not run yet are marked as such, so the report can be drawn at any point of
+the campaign.
 """
 
 from __future__ import annotations
@@ -170,16 +172,20 @@ def table1(results: str) -> str:
     return "\n".join(lines + cost) + "\n"
 
 
+BRAX_CURVE = "Brax SAC (target entropy -0.5|A| = -3)"
+
+
 def baseline(results: str) -> tuple[str, dict]:
-    """Our SAC (seeds 0-2 of the 4-seed baseline program) beside Brax's SAC."""
-    ours = load(results, campaign.BASELINE)
-    brax = load(results, campaign.BRAX)
+    """Our SAC (seeds 0-2 of the 4-seed baseline programs, with our target entropy and with
+    Brax's) beside Brax's SAC."""
     seeds, step = set(campaign.BASELINE_SEEDS), campaign.BASELINE_STEPS
     curves = {}
-    if ours:
-        curves["catsac_jax SAC (target entropy -|A| = -6)"] = series(ours[0], seeds=seeds, last_step=step)
-    if brax:
-        curves["Brax SAC (target entropy -0.5|A| = -3)"] = series(brax[0], seeds=seeds, last_step=step)
+    for name, run in (("catsac_jax SAC (target entropy -|A| = -6)", campaign.BASELINE),
+                      ("catsac_jax SAC (target entropy -3, as Brax)", campaign.BASELINE_TE3),
+                      (BRAX_CURVE, campaign.BRAX)):
+        loaded = load(results, run)
+        if loaded:
+            curves[name] = series(loaded[0], seeds=seeds, last_step=step)
     lines = ["# Baseline: our SAC beside Brax's SAC, halfcheetah (mjx), 100K env steps", "",
              "Both: 1 env, one update per env step, batch 256, 2x256 MLPs, lr 3e-4, 5000 uniform "
              "random steps, 10 deterministic evaluation episodes every 1000 steps (Brax: at 0, "
@@ -201,15 +207,60 @@ def baseline(results: str) -> tuple[str, dict]:
                      f"{_mean_std(half) if half is not None else '—'} | "
                      f"{_mean_std(final) if final is not None else 'not reached'} | "
                      f"{_mean_std(last) if last is not None else '—'} | {per_seed} |")
-    if len(stats) == 2 and all(v[0] is not None for v in stats.values()):
-        (a_final, a_last), (b_final, b_last) = stats.values()
+    brax = stats.get(BRAX_CURVE, (None, None))
+    for name, (a_final, a_last) in stats.items():
+        if name == BRAX_CURVE or a_final is None or brax[0] is None:
+            continue
+        b_final, b_last = brax
         gap = abs(a_last.mean() - b_last.mean())
         spread = max(a_last.std(), b_last.std())
-        lines += ["", f"Difference of the last-10 means: {gap:.1f}; the larger seed std: "
-                  f"{spread:.1f}; Welch p (last-10 means) = {welch_p(a_last, b_last):.3f}, "
-                  f"(return @100K) = {welch_p(a_final, b_final):.3f}. "
+        lines += ["", f"{name} vs Brax: difference of the last-10 means: {gap:.1f}; the larger "
+                  f"seed std: {spread:.1f}; Welch p (last-10 means) = "
+                  f"{welch_p(a_last, b_last):.3f}, (return @100K) = "
+                  f"{welch_p(a_final, b_final):.3f}. "
                   + ("The curves differ by more than the seed spread."
                      if gap > spread else "The curves agree within the seed spread.")]
+    return "\n".join(lines) + "\n", curves
+
+
+def _progress(rows: list[dict], seeds: set[int]) -> str:
+    """How far the least advanced of `seeds` is, as a table cell."""
+    reached = [max((r["step"] for r in rows if r["seed"] == s), default=0) for s in seeds]
+    return "not run yet" if not rows else f"at {min(reached) // 1000}K"
+
+
+def precision_check(results: str) -> tuple[str, dict]:
+    """CAT-SAC with precision=bfloat16 beside the same seeds' float32 Table 1 runs, up to the
+    bf16 runs' length: is the bf16 mean within the float32 seed spread?"""
+    seeds, step = set(campaign.BF16_SEEDS), campaign.BF16_STEPS
+    lines = [f"# CAT-SAC in bfloat16 beside float32, seeds {min(seeds)}-{max(seeds)}, "
+             f"{step // 1000}K env steps", "",
+             "`precision=bfloat16` (every network's matmul inputs in bf16, float32 accumulation, "
+             "parameters and losses) against the float32 Table 1 programs' first "
+             f"{step // 1000}K steps of the same seeds; all other keys equal. Within spread: "
+             "|bf16 mean - float32 mean| <= the float32 seeds' std.", "",
+             f"| env | float32 @{step // 1000}K | bfloat16 @{step // 1000}K | Δ | within spread "
+             "| float32 last 10 | bfloat16 last 10 | p (last 10) |",
+             "|---|---|---|---|---|---|---|---|"]
+    curves = {}
+    for env in campaign.BF16_ENVS:
+        f32_rows = [r for r in cell_rows(results, env, "catsac") if r["seed"] in seeds]
+        loaded = load(results, campaign.bf16_run(env))
+        runs = {"float32": f32_rows, "bfloat16": loaded[0] if loaded else []}
+        curves[env] = {p: series(rows, seeds=seeds, last_step=step) for p, rows in runs.items()
+                       if rows}
+        stats = {p: final_stats(rows, step, seeds) if rows else None for p, rows in runs.items()}
+        done = {p: s is not None and len(s[0]) == len(seeds) for p, s in stats.items()}
+        if not all(done.values()):
+            cells = [_mean_std(stats[p][0]) if done[p] else _progress(runs[p], seeds)
+                     for p in ("float32", "bfloat16")]
+            lines.append(f"| {env} | {cells[0]} | {cells[1]} | | | | | |")
+            continue
+        (f_final, f_last), (b_final, b_last) = stats["float32"], stats["bfloat16"]
+        within = abs(b_final.mean() - f_final.mean()) <= f_final.std()
+        lines.append(f"| {env} | {_mean_std(f_final)} | {_mean_std(b_final)} | "
+                     f"{relative(b_final.mean(), f_final.mean())} | {'yes' if within else 'no'} | "
+                     f"{_mean_std(f_last)} | {_mean_std(b_last)} | {welch_p(b_last, f_last):.3f} |")
     return "\n".join(lines) + "\n", curves
 
 
@@ -225,7 +276,7 @@ def _band(ax, steps, values, label, **style):
     ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2, lw=0)
 
 
-def figures(results: str, out: str, baseline_curves: dict) -> list[str]:
+def figures(results: str, out: str, baseline_curves: dict, precision_curves: dict) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -269,9 +320,29 @@ def figures(results: str, out: str, baseline_curves: dict) -> list[str]:
         written.append(_save(fig, out, "diagnostics.png"))
         plt.close(fig)
 
+    if any(precision_curves.values()):
+        envs = list(precision_curves)
+        fig, axes = plt.subplots(1, len(envs), figsize=(4.6 * len(envs), 3.6), squeeze=False)
+        for ax, env in zip(axes[0], envs, strict=True):
+            for (p, (steps, values)), color in zip(precision_curves[env].items(),
+                                                   ("tab:red", "tab:purple"), strict=False):
+                _band(ax, steps, values, f"CAT-SAC {p} ({values.shape[0]} seeds)", color=color)
+            ax.set_title(f"{env} (Brax, mjx)")
+            ax.xaxis.set_major_formatter(EngFormatter(sep=""))
+            ax.set_xlabel("env steps")
+            ax.grid(alpha=0.3)
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=8)
+        axes[0][0].set_ylabel("evaluation return")
+        fig.suptitle("CAT-SAC: bfloat16 vs float32 matmuls, same seeds, mean ± 1 std")
+        fig.tight_layout()
+        written.append(_save(fig, out, "precision.png"))
+        plt.close(fig)
+
     if baseline_curves:
         fig, ax = plt.subplots(figsize=(6.5, 4))
-        for (name, (steps, values)), color in zip(baseline_curves.items(), ("tab:blue", "tab:green"),
+        for (name, (steps, values)), color in zip(baseline_curves.items(),
+                                                  ("tab:blue", "tab:orange", "tab:green"),
                                                   strict=False):
             _band(ax, steps, values, f"{name} ({values.shape[0]} seeds)", color=color)
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))
@@ -302,9 +373,11 @@ def _write(path: str, text: str) -> str:
 def report(results: str) -> list[str]:
     os.makedirs(results, exist_ok=True)
     base_text, base_curves = baseline(results)
+    precision_text, precision_curves = precision_check(results)
     written = [_write(os.path.join(results, "table1.md"), table1(results)),
-               _write(os.path.join(results, "baseline.md"), base_text)]
-    return written + figures(results, results, base_curves)
+               _write(os.path.join(results, "baseline.md"), base_text),
+               _write(os.path.join(results, "precision.md"), precision_text)]
+    return written + figures(results, results, base_curves, precision_curves)
 
 
 def main(argv: list[str] | None = None) -> int:

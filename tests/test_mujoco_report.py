@@ -63,7 +63,12 @@ def results(tmp_path_factory):
     # ant: only the first SAC program, half way
     _write_run(results, campaign.table1_runs("ant", "sac")[0], 0.0, range(2), [1000, 50_000])
     _write_run(results, campaign.BASELINE, 0.0, range(4), [1000, 50_000] + list(range(91_000, 100_001, 1000)))
+    _write_run(results, campaign.BASELINE_TE3, -3.0, range(4),
+               [1000, 50_000] + list(range(91_000, 100_001, 1000)))
     _write_run(results, campaign.BRAX, 5.0, range(3), [0, 6000, 50_000] + list(range(91_000, 100_001, 1000)))
+    # hopper in bf16, seeds 0-2 to 100K, 3 above the float32 CAT-SAC runs; halfcheetah not yet
+    _write_run(results, campaign.bf16_run("hopper"), 103.0, range(3),
+               [1000, 50_000] + list(range(91_000, 100_001, 1000)), algo="catsac")
     written = report.report(results)
     return results, written
 
@@ -102,15 +107,36 @@ def test_baseline_compares_seeds_0_to_2_at_100k(results):
     ours = next(line for line in text.splitlines() if line.startswith("| catsac_jax SAC"))
     # ours: seeds 0-2 of the halfcheetah run (seed 3 left out), cut at 100K
     assert "| 3 | 60.0 ± 8.2 | 110.0 ± 8.2 | 105.5 ± 8.2 | 100, 110, 120 |" in ours
+    te3 = next(line for line in text.splitlines() if line.startswith("| catsac_jax SAC (target entropy -3"))
+    assert "| 3 | 57.0 ± 8.2 | 107.0 ± 8.2 | 102.5 ± 8.2 | 97, 107, 117 |" in te3
     brax = next(line for line in text.splitlines() if line.startswith("| Brax SAC"))
     assert "| 3 | 65.0 ± 8.2 | 115.0 ± 8.2 | 110.5 ± 8.2 | 105, 115, 125 |" in brax
-    assert "Difference of the last-10 means: 5.0" in text and "agree within the seed spread" in text
+    # each of ours against Brax: 5.0 within a seed std of 8.2, 8.0 too
+    assert "= -6) vs Brax: difference of the last-10 means: 5.0; the larger seed std: 8.2" in text
+    assert "as Brax) vs Brax: difference of the last-10 means: 8.0; the larger seed std: 8.2" in text
+    assert text.count("agree within the seed spread") == 2
+
+
+def test_precision_check_compares_the_same_seeds_at_100k(results):
+    text = open(os.path.join(results[0], "precision.md")).read()
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.strip("|").split("|")]
+            for line in text.splitlines() if line.startswith("| h")}
+    # float32: seeds 0-2 of the CAT-SAC cell at 100K: 200, 210, 220; bf16 3 above each
+    f32, bf16 = np.array([200.0, 210, 220]), np.array([203.0, 213, 223])
+    f32_last = np.array([np.mean([_value(100, s, t) for t in range(91_000, 100_001, 1000)])
+                         for s in range(3)])
+    assert rows["hopper"][1:7] == ["210.0 ± 8.2", "213.0 ± 8.2", "+1%", "yes",
+                                   f"{f32_last.mean():.1f} ± {f32_last.std():.1f}",
+                                   f"{f32_last.mean() + 3:.1f} ± {f32_last.std():.1f}"]
+    assert rows["hopper"][7] == f"{stats.ttest_ind(f32_last + 3, f32_last, equal_var=False).pvalue:.3f}"
+    assert abs(bf16.mean() - f32.mean()) <= f32.std()
+    assert rows["halfcheetah"][1:3] == ["210.0 ± 8.2", "not run yet"]
 
 
 def test_figures_are_pngs(results):
     _, written = results
     names = sorted(os.path.basename(p) for p in written if p.endswith(".png"))
-    assert names == ["baseline.png", "diagnostics.png", "fig1_learning_curves.png"]
+    assert names == ["baseline.png", "diagnostics.png", "fig1_learning_curves.png", "precision.png"]
     for path in written:
         if path.endswith(".png"):
             assert open(path, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
@@ -119,6 +145,6 @@ def test_figures_are_pngs(results):
 
 def test_an_empty_campaign_reports_nothing_run(tmp_path):
     written = report.report(str(tmp_path))
-    assert {os.path.basename(p) for p in written} == {"table1.md", "baseline.md",
+    assert {os.path.basename(p) for p in written} == {"table1.md", "baseline.md", "precision.md",
                                                       "fig1_learning_curves.png"}
     assert open(tmp_path / "table1.md").read().count("not run yet") == 4 * 4 + 16
