@@ -8,7 +8,7 @@ VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
 SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install system-deps test test-fast train lint bench bench-update bench-memory swiss-roll curves mujoco mujoco-plan mujoco-report clean
+.PHONY: install system-deps test test-fast train lint bench bench-update bench-chunks bench-memory swiss-roll curves mujoco mujoco-plan mujoco-report clean
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -49,6 +49,11 @@ bench: $(STAMP)
 
 bench-update: $(STAMP)
 	$(PY) experiments/bench_update.py $(ARGS)
+
+# Real training chunks of several configs, interleaved in one process (robust to drift):
+# make bench-chunks ARGS='--variants "algo=sac" "algo=sac precision=bfloat16"'
+bench-chunks: $(STAMP)
+	$(PY) experiments/bench_chunks.py $(ARGS)
 
 bench-memory: $(STAMP)
 	$(PY) experiments/memory.py --algo sac --out experiments/results/memory.md $(ARGS)

@@ -120,18 +120,10 @@ def _updates(spec: LoopSpec, ts: TrainState, key: jax.Array):
     return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
 
 
-def _score_blocks(score, rows_of, count, block: int, out: jnp.ndarray, slots_of) -> jnp.ndarray:
-    """out with score(rows_of(b)) [block] scattered to slots_of(b) for the blocks b that cover
-    [0, count): only as many blocks as `count` needs run."""
-    def one_block(b, out):
-        return out.at[slots_of(b)].set(score(rows_of(b)), mode="drop")
-
-    return jax.lax.fori_loop(0, (count + block - 1) // block, one_block, out)
-
-
 def refresh_cache(learner_state: learner.LearnerState, buf: ReplayBuffer, cache: CuriosityCache,
                   num_envs: int) -> CuriosityCache:
-    """Rescore the filled slots [0, size) under the current model, in blocks.
+    """Rescore the filled slots [0, size) under the current model, in blocks (only as many
+    blocks as are filled).
 
     For a model that scores states (RND, X-RND) each stored observation is scored once: in
     env j's stream, s' of slot i is s of slot i + num_envs, except where the episode ended
@@ -139,33 +131,42 @@ def refresh_cache(learner_state: learner.LearnerState, buf: ReplayBuffer, cache:
     newest num_envs (its successor is not stored yet). Only those few s' are scored apart.
     Other models score every stored transition (s, a, s')."""
     block = min(REFRESH_BLOCK, buf.capacity)
-    slots = jnp.arange(buf.capacity, dtype=jnp.int32)
+    filled_blocks = lambda count: (count + block - 1) // block  # noqa: E731
 
-    def block_slots(b):  # the last block may overlap the one before it
-        start = jnp.minimum(b * block, buf.capacity - block)
-        return jax.lax.dynamic_slice_in_dim(slots, start, block)
+    def block_start(b):  # the last block may overlap the one before it
+        return jnp.minimum(b * block, buf.capacity - block)
+
+    def rows(b):
+        return jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, block_start(b), block),
+                            buf.data)
+
+    def put(values, b, into):
+        return jax.lax.dynamic_update_slice_in_dim(into, values, block_start(b), 0)
 
     score_states = learner.state_scorer(learner_state)
     if score_states is None:
-        def one_block(b, cache):
-            idx = block_slots(b)
-            c_obs, c_next = learner.curiosity_of(learner_state, buffer.gather(buf, idx))
-            return CuriosityCache(cache.c_obs.at[idx].set(c_obs), cache.c_next.at[idx].set(c_next))
-        return jax.lax.fori_loop(0, (buf.size + block - 1) // block, one_block, cache)
+        def transitions_block(b, cache):
+            c_obs, c_next = learner.curiosity_of(learner_state, rows(b))
+            return CuriosityCache(put(c_obs, b, cache.c_obs), put(c_next, b, cache.c_next))
 
-    obs, next_obs = buf.data.obs, buf.data.next_obs
-    c_obs = _score_blocks(score_states, lambda b: obs[block_slots(b)], buf.size, block,
-                          cache.c_obs, block_slots)
+        return jax.lax.fori_loop(0, filled_blocks(buf.size), transitions_block, cache)
+
+    c_obs = jax.lax.fori_loop(0, filled_blocks(buf.size),
+                              lambda b, c: put(score_states(rows(b).obs), b, c), cache.c_obs)
+    slots = jnp.arange(buf.capacity, dtype=jnp.int32)
     newest = (slots - buf.ptr) % buf.capacity >= buf.capacity - num_envs
     apart = (buf.data.terminated | buf.data.truncated | newest) & (slots < buf.size)
     # The slots scored apart, first, padded with `capacity` (an index the scatter drops) so
     # that every block slices whole.
     apart_slots = jnp.nonzero(apart, size=buf.capacity + block, fill_value=buf.capacity)[0]
-    apart_of = lambda b: jax.lax.dynamic_slice_in_dim(apart_slots, b * block, block)  # noqa: E731
-    c_next = c_obs[(slots + num_envs) % buf.capacity]
-    c_next = _score_blocks(
-        score_states, lambda b: jnp.take(next_obs, apart_of(b), axis=0, mode="fill", fill_value=0),
-        jnp.sum(apart, dtype=jnp.int32), block, c_next, apart_of)
+
+    def apart_block(b, c_next):
+        idx = jax.lax.dynamic_slice_in_dim(apart_slots, b * block, block)
+        s_next = jnp.take(buf.data.next_obs, idx, axis=0, mode="fill", fill_value=0)
+        return c_next.at[idx].set(score_states(s_next), mode="drop")
+
+    c_next = jax.lax.fori_loop(0, filled_blocks(jnp.sum(apart, dtype=jnp.int32)), apart_block,
+                               c_obs[(slots + num_envs) % buf.capacity])
     return CuriosityCache(c_obs, c_next)
 
 

@@ -1,0 +1,109 @@
+"""Interleaved training chunks: several configs' real training programs in one process, their
+1000-step chunks alternating A B C A B C ... past the random phase, so that this noisy
+machine's drift (whole-run repeats minutes apart differed by up to 1.7x here) hits every
+variant alike. Reports, per variant, the median env-steps/s per seed and the median over
+rounds of its time ratio to the first variant in the same round.
+
+    python experiments/bench_chunks.py --variants "algo=sac" "algo=sac precision=bfloat16" \\
+        [--env ant] [--seeds 1] [--rounds 9] [--set KEY=VALUE ...] [--out FILE]
+
+Each variant is a space-separated list of keys over the paper's defaults (and --set); all
+share env, seeds, learning_starts and eval_every. No evaluation runs between chunks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+from catsac_jax import cli, enable_compilation_cache, envs, programs, sharding
+from catsac_jax.config import Config, check_loop_sizes, resolve
+
+
+def _program(cfg: Config):
+    """(compiled chunk, its initial state, its env-step counter) of a fresh run of `cfg`."""
+    env = envs.make(cfg.env, cfg.backend)
+    progs = programs.build(cfg, env)
+    inputs = programs.run_inputs(cfg, progs)
+    chunk, _ = programs.compile_all(progs, programs.abstract_state(progs, inputs))
+    state = jax.jit(progs.init, out_shardings=progs.per_seed)(*inputs)
+    return chunk, state, jax.device_put(jnp.asarray(0, jnp.int32), progs.shared)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--variants", nargs="+", required=True)
+    parser.add_argument("--env", default="ant")
+    parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--rounds", type=int, default=9)
+    parser.add_argument("--learning-starts", type=int, default=5000)
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--out", help="also write the table (with command, commit, date) here")
+    args = parser.parse_args()
+    sharding.one_cpu_device_per_core()
+    enable_compilation_cache()
+
+    variants = {}
+    for text in args.variants:
+        keys, given = cli.parse_args(args.set + text.split())
+        cfg = Config(**{k: getattr(keys, k) for k in given} | {
+            "env": args.env, "seeds": args.seeds, "learning_starts": args.learning_starts,
+            "total_steps": args.learning_starts + (args.rounds + 1) * 1000, "eval_every": 1000,
+            "checkpoint_every": 1000})
+        cfg = resolve(cfg)
+        check_loop_sizes(cfg)
+        variants[text] = _program(cfg)
+        print(f"compiled {text}", flush=True)
+
+    state = {name: (s, t) for name, (_, s, t) in variants.items()}
+    chunk = {name: c for name, (c, _, _) in variants.items()}
+    # The random phase and one learning chunk (warm), not timed.
+    for name in variants:
+        s, t = state[name]
+        while int(t) < args.learning_starts + 1000:
+            s, t, _ = chunk[name](s, t)
+        state[name] = (jax.block_until_ready(s), t)
+
+    seconds = {name: [] for name in variants}
+    for _ in range(args.rounds):
+        for name in variants:
+            s, t = state[name]
+            start = time.perf_counter()
+            s, t, _ = chunk[name](s, t)
+            jax.block_until_ready(s)
+            seconds[name].append(time.perf_counter() - start)
+            state[name] = (s, t)
+
+    first = args.variants[0]
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip()
+    command = " ".join(["python", "experiments/bench_chunks.py"]
+                       + [f'"{a}"' if " " in a else a for a in sys.argv[1:]])
+    lines = [f"_Made by `{command}`, commit {commit}, {datetime.date.today()}; {args.env}, "
+             f"{args.seeds} seed(s), {args.rounds} interleaved 1000-step chunks per variant "
+             f"(steps {args.learning_starts + 1000}-{args.learning_starts + 1000 * (args.rounds + 1)}), "
+             f"{jax.device_count()} devices._", "",
+             f"| variant | env-steps/s per seed (median) | time ratio to `{first}` (median of "
+             "rounds) | chunks (s) |", "|---|---|---|---|"]
+    for name, values in seconds.items():
+        ratio = statistics.median(a / b for a, b in zip(values, seconds[first], strict=True))
+        lines.append(f"| `{name}` | {1000 / statistics.median(values):.1f} | {ratio:.3f} | "
+                     f"{', '.join(f'{v:.2f}' for v in values)} |")
+    table = "\n".join(lines) + "\n"
+    print("\n" + table)
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as fh:
+            fh.write("# Interleaved training chunks (`experiments/bench_chunks.py`)\n\n" + table)
+
+
+if __name__ == "__main__":
+    main()
