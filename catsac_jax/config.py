@@ -20,9 +20,11 @@ BONUSES = ("none", "rnd", "icm")
 CURIOSITY_CACHES = ("batch", "buffer")
 PRECISIONS = ("float32", "bfloat16")  # of the networks' matmuls (catsac_jax/precision.py)
 # `curiosity_cache=auto` picks `buffer` while the filled part of the buffer stays below this
-# many transitions: refreshing every stored state at a curiosity update then costs less than
-# scoring each update's batch (experiments/results/bench.md).
-CACHE_AUTO_MAX_FILL = 250_000
+# many transitions: refreshing every stored state at each curiosity update then costs less,
+# over the run, than scoring each update's batch (experiments/results/bench_update.md: the
+# refresh overtakes batch scoring near 770K stored in float32 and 390K in bfloat16, and a run
+# fills its buffer only gradually).
+CACHE_AUTO_MAX_FILL = 750_000
 AUTO = "auto"
 # Keys a sweep may grid over in one program: the learner's traced `Hyper` leaves. Every other
 # key sets a shape, a branch or the env, so a grid over it needs separate runs.
