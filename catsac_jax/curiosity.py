@@ -92,10 +92,6 @@ def rnd_curiosity(predictor, target, obs: jnp.ndarray, spec: CuriositySpec) -> j
     return jnp.sum((net.apply(predictor, obs) - target_features) ** 2, axis=-1)
 
 
-def rnd_score_states(predictor, target, obs: jnp.ndarray, spec: CuriositySpec) -> jnp.ndarray:
-    return rnd_curiosity(predictor, target, obs, spec)
-
-
 def rnd_score(predictor, target, batch: Transition, spec: CuriositySpec):
     both = jnp.concatenate([batch.obs, batch.next_obs], axis=0)  # one [2B, obs] forward
     c = rnd_curiosity(predictor, target, both, spec)
@@ -179,7 +175,7 @@ class CuriosityModel(NamedTuple):
 
 
 MODELS: dict[str, CuriosityModel] = {
-    "rnd": CuriosityModel(rnd_init, rnd_score, rnd_loss, rnd_score_states),
-    "xrnd": CuriosityModel(rnd_init, rnd_score, xrnd_loss, rnd_score_states),
+    "rnd": CuriosityModel(rnd_init, rnd_score, rnd_loss, rnd_curiosity),
+    "xrnd": CuriosityModel(rnd_init, rnd_score, xrnd_loss, rnd_curiosity),
     "icm": CuriosityModel(icm_init, icm_score, icm_loss),
 }
