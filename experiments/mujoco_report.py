@@ -173,6 +173,8 @@ def table1(results: str) -> str:
 
 
 BRAX_CURVE = "Brax SAC (target entropy -0.5|A| = -3)"
+BASELINE_CURVES = ("catsac_jax SAC (target entropy -|A| = -6)",
+                   "catsac_jax SAC (target entropy -3, as Brax)", BRAX_CURVE)
 
 
 def baseline(results: str) -> tuple[str, dict]:
@@ -180,9 +182,8 @@ def baseline(results: str) -> tuple[str, dict]:
     Brax's) beside Brax's SAC."""
     seeds, step = set(campaign.BASELINE_SEEDS), campaign.BASELINE_STEPS
     curves = {}
-    for name, run in (("catsac_jax SAC (target entropy -|A| = -6)", campaign.BASELINE),
-                      ("catsac_jax SAC (target entropy -3, as Brax)", campaign.BASELINE_TE3),
-                      (BRAX_CURVE, campaign.BRAX)):
+    for name, run in zip(BASELINE_CURVES, (campaign.BASELINE, campaign.BASELINE_TE3, campaign.BRAX),
+                         strict=True):
         loaded = load(results, run)
         if loaded:
             curves[name] = series(loaded[0], seeds=seeds, last_step=step)
@@ -225,8 +226,12 @@ def baseline(results: str) -> tuple[str, dict]:
 
 def _progress(rows: list[dict], seeds: set[int]) -> str:
     """How far the least advanced of `seeds` is, as a table cell."""
-    reached = [max((r["step"] for r in rows if r["seed"] == s), default=0) for s in seeds]
-    return "not run yet" if not rows else f"at {min(reached) // 1000}K"
+    have = sorted({r["seed"] for r in rows} & seeds)
+    if not have:
+        return "not run yet"
+    reached = min(max(r["step"] for r in rows if r["seed"] == s) for s in have)
+    return f"at {reached // 1000}K" + ("" if len(have) == len(seeds) else
+                                      f" ({len(have)} of {len(seeds)} seeds run)")
 
 
 def precision_check(results: str) -> tuple[str, dict]:
@@ -324,8 +329,8 @@ def figures(results: str, out: str, baseline_curves: dict, precision_curves: dic
         envs = list(precision_curves)
         fig, axes = plt.subplots(1, len(envs), figsize=(4.6 * len(envs), 3.6), squeeze=False)
         for ax, env in zip(axes[0], envs, strict=True):
-            for (p, (steps, values)), color in zip(precision_curves[env].items(),
-                                                   ("tab:red", "tab:purple"), strict=False):
+            for p, (steps, values) in precision_curves[env].items():
+                color = {"float32": "tab:red", "bfloat16": "tab:purple"}[p]
                 _band(ax, steps, values, f"CAT-SAC {p} ({values.shape[0]} seeds)", color=color)
             ax.set_title(f"{env} (Brax, mjx)")
             ax.xaxis.set_major_formatter(EngFormatter(sep=""))
@@ -341,9 +346,9 @@ def figures(results: str, out: str, baseline_curves: dict, precision_curves: dic
 
     if baseline_curves:
         fig, ax = plt.subplots(figsize=(6.5, 4))
-        for (name, (steps, values)), color in zip(baseline_curves.items(),
-                                                  ("tab:blue", "tab:orange", "tab:green"),
-                                                  strict=False):
+        colors = dict(zip(BASELINE_CURVES, ("tab:blue", "tab:orange", "tab:green"), strict=True))
+        for name, (steps, values) in baseline_curves.items():
+            color = colors[name]
             _band(ax, steps, values, f"{name} ({values.shape[0]} seeds)", color=color)
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))
         ax.set_xlabel("env steps")

@@ -8,8 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from catsac_jax import envs, learner, loop
+from catsac_jax import buffer, envs, learner, loop
 from catsac_jax.config import resolve
+from catsac_jax.transition import Transition, example_transition
 from tests.helpers import tiny_config
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
@@ -125,3 +126,36 @@ def test_curiosity_cache_modes_train_alike():
         runs[mode] = chunk(state, t)
     assert runs["buffer"][0].cache is not None and runs["batch"][0].cache is None
     chex.assert_trees_all_close(runs["batch"][2], runs["buffer"][2], rtol=1e-3, atol=1e-4)
+
+
+@pytest.mark.parametrize("steps", [8, 20])  # 24 of 37 slots filled; 60 added: wrapped, ptr % 3 == 2
+def test_refresh_equals_scoring_every_transition(steps, monkeypatch):
+    """refresh_cache on a buffer filled as 3 envs' streams fill it (s' is the next slot's s
+    unless the episode ended), with many episode ends of both kinds and 4-slot blocks, so
+    that the slots scored apart span several blocks."""
+    monkeypatch.setattr(loop, "REFRESH_BLOCK", 4)
+    n, obs_dim, capacity = 3, 5, 37
+    rng = np.random.default_rng(steps)
+    current = rng.normal(size=(n, obs_dim)).astype(np.float32)
+    buf = buffer.init(example_transition(obs_dim, 2), capacity)
+    for _ in range(steps):
+        next_obs = rng.normal(size=(n, obs_dim)).astype(np.float32)
+        end = rng.integers(0, 5, n)  # 0: terminated, 1: truncated, else the episode goes on
+        buf = buffer.add(buf, Transition(
+            obs=jnp.asarray(current), action=jnp.zeros((n, 2)), reward=jnp.zeros((n,)),
+            next_obs=jnp.asarray(next_obs), terminated=jnp.asarray(end == 0),
+            truncated=jnp.asarray(end == 1)))
+        resets = rng.normal(size=(n, obs_dim)).astype(np.float32)
+        current = np.where((end <= 1)[:, None], resets, next_obs)
+    size = int(buf.size)
+    ends = int(jnp.sum((buf.data.terminated | buf.data.truncated)[:size]))
+    assert ends + n > 2 * loop.REFRESH_BLOCK  # three blocks or more scored apart
+    state = learner.init(resolve(tiny_config(algo="catsac")), obs_dim, 2, jax.random.PRNGKey(0))
+    empty = loop.CuriosityCache(jnp.zeros((capacity,)), jnp.zeros((capacity,)))
+    cache = jax.jit(functools.partial(loop.refresh_cache, num_envs=n))(state, buf, empty)
+    c_obs, c_next = learner.curiosity_of(state, buf.data)
+    np.testing.assert_allclose(cache.c_obs[:size], c_obs[:size], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(cache.c_next[:size], c_next[:size], rtol=1e-5, atol=1e-6)
+    # Taking every s' from the successor slot would be wrong here (the test can fail).
+    naive = cache.c_obs[(jnp.arange(capacity) + n) % capacity]
+    assert not np.allclose(naive[:size], c_next[:size], rtol=1e-5, atol=1e-6)

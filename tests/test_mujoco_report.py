@@ -66,9 +66,10 @@ def results(tmp_path_factory):
     _write_run(results, campaign.BASELINE_TE3, -3.0, range(4),
                [1000, 50_000] + list(range(91_000, 100_001, 1000)))
     _write_run(results, campaign.BRAX, 5.0, range(3), [0, 6000, 50_000] + list(range(91_000, 100_001, 1000)))
-    # hopper in bf16, seeds 0-2 to 100K, 3 above the float32 CAT-SAC runs; halfcheetah not yet
-    _write_run(results, campaign.bf16_run("hopper"), 103.0, range(3),
-               [1000, 50_000] + list(range(91_000, 100_001, 1000)), algo="catsac")
+    # bf16, seeds 0-2 to 100K: hopper 3 above the float32 CAT-SAC runs, halfcheetah 20 above
+    for env, offset in (("hopper", 103.0), ("halfcheetah", 120.0)):
+        _write_run(results, campaign.bf16_run(env), offset, range(3),
+                   [1000, 50_000] + list(range(91_000, 100_001, 1000)), algo="catsac")
     written = report.report(results)
     return results, written
 
@@ -129,8 +130,21 @@ def test_precision_check_compares_the_same_seeds_at_100k(results):
                                    f"{f32_last.mean():.1f} ± {f32_last.std():.1f}",
                                    f"{f32_last.mean() + 3:.1f} ± {f32_last.std():.1f}"]
     assert rows["hopper"][7] == f"{stats.ttest_ind(f32_last + 3, f32_last, equal_var=False).pvalue:.3f}"
-    assert abs(bf16.mean() - f32.mean()) <= f32.std()
-    assert rows["halfcheetah"][1:3] == ["210.0 ± 8.2", "not run yet"]
+    assert abs(bf16.mean() - f32.mean()) <= f32.std()  # the hand check behind "yes"
+    # 20 above: outside the float32 spread (std 8.2), though the ratio is small
+    assert rows["halfcheetah"][1:5] == ["210.0 ± 8.2", "230.0 ± 8.2", "+10%", "no"]
+
+
+def test_precision_check_of_runs_not_finished(tmp_path):
+    results = str(tmp_path)
+    text, _ = report.precision_check(results)
+    assert text.count("| not run yet | not run yet |") == 2
+    # float32: only the program of seeds 0-1 at 50K; bf16 seeds 0-2 at 50K
+    _write_run(results, campaign.table1_runs("hopper", "catsac")[0], 100.0, range(2),
+               [1000, 50_000], algo="catsac")
+    _write_run(results, campaign.bf16_run("hopper"), 100.0, range(3), [1000, 50_000], algo="catsac")
+    text, _ = report.precision_check(results)
+    assert "| hopper | at 50K (2 of 3 seeds run) | at 50K |" in text
 
 
 def test_figures_are_pngs(results):

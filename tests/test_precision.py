@@ -111,3 +111,23 @@ def test_bfloat16_networks_keep_float32_parameters():
         params = net.init(jax.random.PRNGKey(0), *args)
         assert {leaf.dtype for leaf in jax.tree.leaves(params)} == {np.dtype(np.float32)}
         assert {o.dtype for o in jax.tree.leaves(net.apply(params, *args))} == {np.dtype(np.float32)}
+
+
+def test_bfloat16_dense_under_vmap_and_with_leading_axes():
+    """As the loop uses it: vmapped over seeds (own parameters each), and on inputs with
+    leading axes (evaluation batches); values and gradients equal the item-by-item ones."""
+    x, w, b, _ = _operands()
+    xs, ws, bs = jnp.stack([x, 2 * x]), jnp.stack([w, -w]), jnp.stack([b, b + 1])
+    loss = lambda x, w, b: jnp.sum(jnp.sin(precision.dense(x, w, b, "bfloat16")))  # noqa: E731
+    batched = jax.vmap(jax.value_and_grad(loss, (0, 1, 2)))(xs, ws, bs)
+    for i in range(2):
+        single = jax.value_and_grad(loss, (0, 1, 2))(xs[i], ws[i], bs[i])
+        for a, s in zip(jax.tree.leaves(batched), jax.tree.leaves(single), strict=True):
+            np.testing.assert_allclose(a[i], s, rtol=1e-5, atol=1e-5)
+    x3 = x.reshape(3, 4, K)
+    np.testing.assert_array_equal(precision.dense(x3, w, b, "bfloat16"),
+                                  precision.dense(x, w, b, "bfloat16").reshape(3, 4, N))
+    g3 = jax.grad(loss, (0, 1))(x3, w, b)
+    g2 = jax.grad(loss, (0, 1))(x, w, b)
+    np.testing.assert_allclose(g3[0].reshape(M, K), g2[0], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(g3[1], g2[1], rtol=1e-6, atol=1e-6)
