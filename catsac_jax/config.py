@@ -60,8 +60,10 @@ class Config:
     # Seeds and budget.
     seed: int = _doc(0, "first seed; a K-seed run trains seeds seed..seed+K-1")
     seeds: int = _doc(1, "number of independent seeds trained in one vmapped program")
-    devices: int = _doc(0, "devices the seeds are split over; 0 = as many as evenly divide seeds "
-                        "(on a CPU, one device per core)", operational=True)
+    devices: int = _doc(0, "devices the runs are split over; 0 = one per run up to all (on a CPU, "
+                        "one device per core); runs that do not fill every device evenly are "
+                        "padded with copies of the last run, whose results are dropped",
+                        operational=True)
     total_steps: int = _doc(200_000, "environment steps per seed (the paper reports 200K)",
                             operational=True)
     num_envs: int = _doc(1, "vectorised environments per seed")
@@ -270,7 +272,7 @@ def _check_ranges(cfg: Config) -> None:
     if not 0 < cfg.tau <= 1:
         raise ConfigError(f"tau={cfg.tau} must be in (0, 1]")
     if cfg.devices < 0:
-        raise ConfigError(f"devices={cfg.devices} must be >= 0 (0 = all that divide seeds)")
+        raise ConfigError(f"devices={cfg.devices} must be >= 0 (0 = one per run up to all)")
     if cfg.learning_starts < 0:
         raise ConfigError(f"learning_starts={cfg.learning_starts} must be >= 0")
     if cfg.algo == "catsac" and cfg.target_entropy is not None and cfg.target_entropy == 0:

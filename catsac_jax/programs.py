@@ -1,6 +1,10 @@
 """A run's compiled programs: its init, chunk and evaluation over the run axis (grid points x
-seeds, split over devices by `sharding`), the inputs they build the runs from, the state's
-shapes, and their ahead-of-time compilation. The trainer and experiments/memory.py use these."""
+seeds, split over devices by `sharding`, padded with copies of the last run where the runs do
+not fill every device evenly), the inputs they build the runs from, the state's shapes, and
+their ahead-of-time compilation. The trainer and experiments/memory.py use these.
+
+Padding stays inside the programs: checkpoints and results hold the real runs only
+(`real_runs`), so a run resumes on any device count (`pad` rebuilds the copies)."""
 
 from __future__ import annotations
 
@@ -21,11 +25,16 @@ class Programs:
     """A run's three programs, each device running its block of runs (`sharding`)."""
 
     devices: int
+    runs: int  # real runs (grid points x seeds)
+    padded: int  # the programs' run axis: the real runs, then copies of the last one
     per_seed: jax.sharding.NamedSharding  # of every state leaf and summary entry
     shared: jax.sharding.NamedSharding  # of the env-step counter
     init: object  # (keys [runs, 2], Hyper [runs]) -> TrainState (vmapped, not jitted: eval_shape uses it)
     chunk: object  # jitted (state, t) -> (state, t, summary); donates the state
-    evaluate: object  # jitted (state, t) -> returns [runs, eval_episodes]
+    evaluate: object  # jitted (state, t) -> returns [padded, eval_episodes]
+    stored: jax.sharding.Sharding  # of the real runs' state (checkpoints, results)
+    real_runs: object  # state -> the state without the copies (the same arrays if none)
+    pad: object  # the real runs' state (`stored_state`) -> with the copies, on the run's devices
 
 
 def runs_phrase(cfg: Config) -> str:
@@ -57,8 +66,11 @@ def footprint(cfg: Config, env) -> resources.Footprint:
 def build(cfg: Config, env) -> Programs:
     spec = loop.LoopSpec.from_config(cfg)
     devices = device_count(cfg)
+    padded = sharding.padded_runs(runs(cfg), devices)
     mesh = sharding.seed_mesh(devices)
     per_seed, shared = sharding.per_seed(mesh), sharding.shared(mesh)
+    # Real runs that do not divide over the devices are kept whole on the first one.
+    stored = per_seed if padded == runs(cfg) else jax.sharding.SingleDeviceSharding(mesh.devices[0])
     seed_fn = functools.partial(sharding.over_seeds, mesh=mesh)
     state_and_t = (sharding.PER_SEED, sharding.SHARED)
     init = seed_fn(jax.vmap(lambda k, hp: loop.init(cfg, env, k, hp)),
@@ -72,24 +84,44 @@ def build(cfg: Config, env) -> Programs:
         seed_fn(functools.partial(loop.evaluate, spec, env), in_specs=state_and_t,
                 out_specs=sharding.PER_SEED),
         in_shardings=(per_seed, shared), out_shardings=per_seed)
-    return Programs(devices, per_seed, shared, init, chunk, evaluate)
+    real, pad = (lambda s: s), (lambda s: s)
+    if padded != runs(cfg):
+        n, index = runs(cfg), _padding_index(runs(cfg), padded)
+        # Leaf by leaf, so that only one leaf's copies exist at a time (the buffer is large).
+        real = functools.partial(jax.tree.map, lambda x: jax.device_put(x, stored)[:n])
+        pad = functools.partial(jax.tree.map, lambda x: jax.device_put(x[index], per_seed))
+    return Programs(devices, runs(cfg), padded, per_seed, shared, init, chunk, evaluate, stored,
+                    real, pad)
+
+
+def _padding_index(runs: int, padded: int) -> jax.Array:
+    """Run-axis index of every padded run: itself, or the last real run for a copy."""
+    return jnp.minimum(jnp.arange(padded), runs - 1)
 
 
 def run_inputs(cfg: Config, progs: Programs) -> tuple[jax.Array, learner.Hyper]:
-    """What `progs.init` builds the runs from, placed on their devices: keys [runs, 2] and
-    hyperparameters [runs], in `config.members` order. Seed s of every grid point gets the key
-    of seed s of a run without the sweep, so a grid point trains as that run would."""
+    """What `progs.init` builds the runs from, placed on their devices: keys [padded, 2] and
+    hyperparameters [padded], in `config.members` order (then the copies). Seed s of every grid
+    point gets the key of seed s of a run without the sweep, so a grid point trains as that
+    run would."""
     points = grid(cfg)
     keys = jnp.tile(loop.seed_keys(cfg.seed, cfg.seeds), (len(points), 1))
     per_run = [learner.Hyper.from_config(at_point(cfg, point)) for point, _ in members(cfg)]
     hp = jax.tree.map(lambda *values: jnp.stack(values), *per_run)
-    return jax.device_put((keys, hp), progs.per_seed)
+    index = _padding_index(progs.runs, progs.padded)
+    return jax.device_put(jax.tree.map(lambda x: x[index], (keys, hp)), progs.per_seed)
 
 
 def abstract_state(progs: Programs, inputs):
     """Shapes, dtypes and placement of the TrainState `progs.init(*inputs)` would build."""
     return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=progs.per_seed),
                         jax.eval_shape(progs.init, *inputs))
+
+
+def stored_state(progs: Programs, state_shapes):
+    """The shapes and placement of the real runs' state (what checkpoints hold)."""
+    return jax.tree.map(lambda s: jax.ShapeDtypeStruct((progs.runs, *s.shape[1:]), s.dtype,
+                                                       sharding=progs.stored), state_shapes)
 
 
 def compile_all(progs: Programs, state_shapes):

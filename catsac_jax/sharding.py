@@ -41,24 +41,35 @@ def one_cpu_device_per_core() -> bool:
     return True
 
 
-def device_count(requested: int, seeds: int, what: str | None = None) -> int:
-    """Devices to split `seeds` runs over: `requested`, or with 0 the most that divide `seeds`.
-    `what` names the runs in the error (default `seeds=<seeds>`)."""
+def device_count(requested: int, runs: int, what: str | None = None) -> int:
+    """Devices to split `runs` runs over: `requested`, or with 0 one per run up to all of them.
+    In one process a count that does not divide the runs is met by padding (`padded_runs`).
+    `what` names the runs in the error (default `seeds=<runs>`)."""
     available = jax.device_count()
+    what = what or f"seeds={runs}"
     if jax.process_count() > 1:  # every process must hold some runs, or it has nothing to do
-        if (requested not in (0, available)) or seeds % available:
+        if (requested not in (0, available)) or runs % available:
             raise ConfigError(f"a run over {jax.process_count()} processes uses all {available} "
-                              f"devices: {what or f'seeds={seeds}'} must be a multiple of {available}"
+                              f"devices: {what} must be a multiple of {available}"
                               + ("" if requested in (0, available) else f" (and devices=0 or {available})"))
         return available
     if requested == 0:
-        return max(d for d in range(1, min(available, seeds) + 1) if seeds % d == 0)
+        return min(available, runs)
     if requested > available:
         raise ConfigError(f"devices={requested} but only {available} {jax.default_backend()} "
                           "device(s) are available")
-    if seeds % requested:
-        raise ConfigError(f"{what or f'seeds={seeds}'} must be a multiple of devices={requested}")
+    if requested > runs:
+        raise ConfigError(f"devices={requested} is more than {what}: a device would train "
+                          "only padding")
     return requested
+
+
+def padded_runs(runs: int, devices: int) -> int:
+    """The run axis of the programs: `runs`, then copies of the last run up to a multiple of
+    `devices`. Every device then holds as many runs, so that seeds=3 uses both cores of a
+    2-core CPU (1.11x the speed of 3 seeds on one device in float32, 1.04x in bfloat16:
+    experiments/results/bench_chunks_seeds.md); the copies' results are dropped."""
+    return -(-runs // devices) * devices
 
 
 def seed_mesh(devices: int) -> Mesh:

@@ -110,7 +110,7 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
                                      lead_only=True)
         checkpoints = Checkpoints(os.path.join(cfg.run_dir, CHECKPOINT_DIR))
     else:
-        checkpoints = lifecycle.create(cfg.run_dir, cfg, state, lock)
+        checkpoints = lifecycle.create(cfg.run_dir, cfg, p.progs.real_runs(state), lock)
     t = jax.device_put(jnp.asarray(step, jnp.int32), p.progs.shared)
     bar, last_saved, log = metrics_log.Progress(cfg.total_steps, step, progress), step, None
     try:
@@ -119,24 +119,25 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
             signum = distributed.max_over_processes(stop.received or 0)  # all stop at one chunk
             if signum:
                 if last_saved != step:
-                    checkpoints.save(step, state, cfg.run_dir)
+                    checkpoints.save(step, p.progs.real_runs(state), cfg.run_dir)
                 raise stops.interrupted(signum, step, cfg.run_dir)
             state, t, new_rows, sps, eval_mean = _chunk(cfg, p.chunk, p.evaluate, state, t,
-                                                        p.cols, checkpoints)
+                                                        p.cols, checkpoints, p.progs.runs)
             step = int(t)
             distributed.on_every_process(  # only the lead process has a log
                 lambda rows=new_rows, at=step: log.append(rows, at, checkpoints), lead_only=True)
             rows.extend(new_rows)
             bar.update(step, cfg.eval_every, sps, eval_mean)
             if step % cfg.checkpoint_every == 0 or step >= cfg.total_steps:
-                checkpoints.save(step, state, cfg.run_dir)
+                checkpoints.save(step, p.progs.real_runs(state), cfg.run_dir)
                 last_saved = step
     finally:
         bar.close()
         if log is not None:
             log.close()
         checkpoints.close()
-    return _finish(cfg, state, step, rows, p.progs.devices, p.compile_s, time.time() - wall_start)
+    return _finish(cfg, p.progs.real_runs(state), step, rows, p.progs.devices, p.compile_s,
+                   time.time() - wall_start)
 
 
 def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
@@ -148,23 +149,26 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
     # Before anything that grows with the run count or a size is built: first from the sizes
     # alone (at once), then from one run's traced shapes.
     devices, phrase = programs.device_count(cfg), programs.runs_phrase(cfg)
+    padded = sharding.padded_runs(runs(cfg), devices)
     if cfg.memory_check:
         sized = resources.from_sizes(cfg, programs.transition_bytes(env), env.observation_size,
                                      env.action_size)
         distributed.on_every_process(resources.check_fits,
-                                     resources.estimate(sized, runs(cfg), devices), phrase)
-    memory = resources.estimate(programs.footprint(cfg, env), runs(cfg), devices)
+                                     resources.estimate(sized, padded, devices), phrase)
+    memory = resources.estimate(programs.footprint(cfg, env), padded, devices)
     if cfg.memory_check:
         distributed.on_every_process(resources.check_fits, memory, phrase)
     progs = programs.build(cfg, env)
     inputs = programs.run_inputs(cfg, progs)
     shapes = programs.abstract_state(progs, inputs)
+    stored = programs.stored_state(progs, shapes)  # checkpoints hold the real runs only
     if cfg.resume:  # a config.yaml edited to other sizes is refused before compiling
-        usable = lifecycle.fitting(cfg.run_dir, usable, skipped, shapes)
+        usable = lifecycle.fitting(cfg.run_dir, usable, skipped, stored)
     if progress:
         print(f"{'resuming' if cfg.resume else 'starting'} {cfg.run_dir} at step {usable[0]}: "
               f"{cfg.env} {cfg.algo}, {_runs_description(cfg)} on {progs.devices} "
-              f"{jax.default_backend()} device(s); memory: {memory.line()}", flush=True)
+              f"{jax.default_backend()} device(s){_padding_description(progs)}; memory: "
+              f"{memory.line()}", flush=True)
     # Compiled ahead of time, once each, before the state exists: compilation is the run's
     # memory peak, which then does not stack on the replay buffer; a later call with other
     # shapes fails instead of silently recompiling.
@@ -176,7 +180,8 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
                                shapes.learner.spec.num_levels, cfg.sweep)
     rows = []
     if cfg.resume:
-        state, step = lifecycle.restore_newest(cfg.run_dir, usable, skipped, shapes)
+        state, step = lifecycle.restore_newest(cfg.run_dir, usable, skipped, stored)
+        state = progs.pad(state)
         # Rows past the checkpoint are trained again, so they are dropped.
         rows = rundir.read_metrics(cfg.run_dir, step)
         if rows and set(rows[0]) - set(cols):  # missing ones are written empty
@@ -190,9 +195,11 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
     return _Prepared(cfg, step, progs, chunk, evaluate, cols, state, rows, skipped, compile_s)
 
 
-def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints: Checkpoints):
+def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints: Checkpoints,
+           real_runs: int):
     """One compiled chunk and its evaluation; (state, t, metrics rows, env-steps/s, mean
-    evaluation return). Stops the run (nothing of the chunk saved) if any value was not finite."""
+    evaluation return) of the first `real_runs` runs (the rest are padding). Stops the run
+    (nothing of the chunk saved) if any value was not finite."""
     chunk_start = time.time()
     state, t, summary = chunk(state, t)
     jax.block_until_ready(t)
@@ -201,8 +208,8 @@ def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints:
     stats = None
     if state.learner.curiosity is not None:
         stats = (state.learner.curiosity.stats.mu, state.learner.curiosity.stats.sigma)
-    summary, returns, table, stats = distributed.fetch(
-        (summary, returns, state.learner.temperature.params, stats))
+    summary, returns, table, stats = jax.tree.map(lambda x: x[:real_runs], distributed.fetch(
+        (summary, returns, state.learner.temperature.params, stats)))
     diverged = stops.divergence(summary.pop(loop.NONFINITE), run_names(cfg), int(t),
                                 checkpoints.latest(), cfg.run_dir)
     if diverged:
@@ -250,6 +257,14 @@ def prepare(cfg: Config, given: set[str] | None,
         if lock is not None:  # before anything is written; reading it was harmless
             distributed.on_every_process(lock.claim, run_dir, f"resume={run_dir}", lead_only=True)
     return dataclasses.replace(cfg, run_dir=run_dir), usable, skipped
+
+
+def _padding_description(progs: programs.Programs) -> str:
+    if progs.padded == progs.runs:
+        return ""
+    copies = progs.padded - progs.runs
+    return (f" ({copies} cop{'y' if copies == 1 else 'ies'} of the last run added so that every "
+            "device holds as many; their results are dropped)")
 
 
 def _runs_description(cfg: Config) -> str:

@@ -323,8 +323,8 @@ def main() -> None:
         results["flops"] = f
 
     if "seeds" in args.sections:
-        # Default devices (one per core, as many as divide seeds) and, for contrast, the largest
-        # seed count on one device.
+        # Default devices (one per run up to one per core, the runs padded to fill them) and,
+        # for contrast, the largest seed count on one device.
         table = ["", "## Vmapped seeds (ours)", "", stamp, "",
                  "| algo | precision | seeds | devices | env-steps/s per seed | aggregate "
                  "| aggregate / 1 seed | GFLOP/s (share of all-device matmul) |",

@@ -8,7 +8,9 @@ rounds of its time ratio to the first variant in the same round.
         [--env ant] [--seeds 1] [--rounds 9] [--set KEY=VALUE ...] [--out FILE]
 
 Each variant is a space-separated list of keys over the paper's defaults (and --set); all
-share env, seeds, learning_starts and eval_every. No evaluation runs between chunks.
+share env, learning_starts and eval_every, and --seeds unless a variant sets `seeds=`
+(ratios are then of whole chunks, aggregate over the variant's seeds). No evaluation runs
+between chunks.
 """
 
 from __future__ import annotations
@@ -51,16 +53,17 @@ def main() -> None:
     sharding.one_cpu_device_per_core()
     enable_compilation_cache()
 
-    variants = {}
+    variants, seed_counts = {}, {}
     for text in args.variants:
         keys, given = cli.parse_args(args.set + text.split())
-        cfg = Config(**{k: getattr(keys, k) for k in given} | {
-            "env": args.env, "seeds": args.seeds, "learning_starts": args.learning_starts,
+        cfg = Config(**{"seeds": args.seeds} | {k: getattr(keys, k) for k in given} | {
+            "env": args.env, "learning_starts": args.learning_starts,
             "total_steps": args.learning_starts + (args.rounds + 1) * 1000, "eval_every": 1000,
             "checkpoint_every": 1000})
         cfg = resolve(cfg)
         check_loop_sizes(cfg)
         variants[text] = _program(cfg)
+        seed_counts[text] = cfg.seeds
         print(f"compiled {text}", flush=True)
 
     state = {name: (s, t) for name, (_, s, t) in variants.items()}
@@ -88,14 +91,15 @@ def main() -> None:
     command = " ".join(["python", "experiments/bench_chunks.py"]
                        + [f'"{a}"' if " " in a else a for a in sys.argv[1:]])
     lines = [f"_Made by `{command}`, commit {commit}, {datetime.date.today()}; {args.env}, "
-             f"{args.seeds} seed(s), {args.rounds} interleaved 1000-step chunks per variant "
+             f"{args.seeds} seed(s) unless set, {args.rounds} interleaved 1000-step chunks per variant "
              f"(steps {args.learning_starts + 1000}-{args.learning_starts + 1000 * (args.rounds + 1)}), "
              f"{jax.device_count()} devices._", "",
-             f"| variant | env-steps/s per seed (median) | time ratio to `{first}` (median of "
-             "rounds) | chunks (s) |", "|---|---|---|---|"]
+             f"| variant | env-steps/s per seed (median) | aggregate env-steps/s | time ratio to "
+             f"`{first}` (median of rounds) | chunks (s) |", "|---|---|---|---|---|"]
     for name, values in seconds.items():
         ratio = statistics.median(a / b for a, b in zip(values, seconds[first], strict=True))
-        lines.append(f"| `{name}` | {1000 / statistics.median(values):.1f} | {ratio:.3f} | "
+        per_seed = 1000 / statistics.median(values)
+        lines.append(f"| `{name}` | {per_seed:.1f} | {per_seed * seed_counts[name]:.1f} | {ratio:.3f} | "
                      f"{', '.join(f'{v:.2f}' for v in values)} |")
     table = "\n".join(lines) + "\n"
     print("\n" + table)

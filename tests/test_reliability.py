@@ -55,7 +55,7 @@ BAD_INPUTS = [
     (["temperature=hot"], "temperature=hot is not one of: global, discrete, real, auto"),
     (["algo=sac", "rev=true"], "rev=true needs algo=catsac"),
     (["algo=catsac", "bonus=rnd"], "bonus=rnd needs algo=sac"),
-    (["seeds=3", "devices=2"], "seeds=3 must be a multiple of devices=2"),
+    (["seeds=1", "devices=2"], "devices=2 is more than seeds=1: a device would train only"),
     (["seeds=4", "devices=64"], "devices=64 but only"),
     (["buffer_size=5e8"], "the run does not fit: it needs at least ~"),  # ant: over 100 GiB
     (["sweep.hidden_size=16,32"], "sweep.hidden_size is not sweepable: hidden_size sets a shape"),
@@ -65,8 +65,6 @@ BAD_INPUTS = [
     (["sweep.lr=0.001,0.001"], "sweep.lr=0.001,0.001 repeats a value"),
     (["beta=0.2", "sweep.beta=0.1,0.5"], "beta is both set and swept"),
     (["algo=sac", "sweep.beta=0.1,0.5"], "sweep.beta has no effect in this run: only X-RND"),
-    (["seeds=3", "devices=2", "sweep.lr=0.001,0.0003,0.0001"],
-     "the 9 runs (3 grid points x 3 seeds) must be a multiple of devices=2"),
     (["run_dir={run}"], "already exists: pick a new one, or resume="),
     (["resume={tmp}/nowhere"], "has no config.yaml: not a catsac_jax run directory"),
     (["resume={bare}"], "has no complete checkpoint to continue from"),
