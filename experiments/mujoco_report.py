@@ -109,6 +109,46 @@ def run_cost(rows, record, seeds: int) -> tuple[float, float]:
     return record.get("wall_s", math.nan) / 3600, (np.mean(learning) * seeds if learning else math.nan)
 
 
+def training_seconds(rows) -> float:
+    """Seconds the training chunks of one seed took (compilation and evaluations left out):
+    each evaluation's step gap over the env-steps/s of the chunk before it."""
+    mine = sorted((r["step"], r["env_steps_per_s"]) for r in rows
+                  if r["seed"] == rows[0]["seed"] and r["env_steps_per_s"] != "")
+    steps = [0] + [step for step, _ in mine]
+    return float(sum((b - a) / sps for a, b, (_, sps) in zip(steps, steps[1:], mine)))
+
+
+def overhead_section(results: str) -> list[str]:
+    """CAT-SAC's whole-run cost over SAC's on the same seeds (issue 15's target: <= 15%), per
+    env whose Table 1 programs have all finished."""
+    lines = ["", "## CAT-SAC's whole-run cost over SAC (same seeds, same programs)", "",
+             "Sums over the env's two programs per algo. Wall: the runner's time over all "
+             "segments (compilation, evaluations and restarts included). Chunks: the training "
+             "chunks alone (each evaluation's step gap over its chunk's env-steps/s). Runs made "
+             "hours apart on a noisy machine: a rough figure, not a side-by-side timing.", "",
+             "| env | SAC wall (h) | CAT-SAC wall (h) | overhead | SAC chunks (h) | "
+             "CAT-SAC chunks (h) | overhead |", "|---|---|---|---|---|---|---|"]
+    reported = 0
+    for env in campaign.ENVS:
+        totals = {}
+        for algo in campaign.ALGOS:
+            loaded = [load(results, run) for run in campaign.table1_runs(env, algo)]
+            if not all(loaded) or any(summary.get("step", 0) < run.total_steps for run, (_, summary, _)
+                                      in zip(campaign.table1_runs(env, algo), loaded, strict=True)):
+                break
+            totals[algo] = (sum(record.get("wall_s", math.nan) for _, _, record in loaded) / 3600,
+                            sum(training_seconds(rows) for rows, _, _ in loaded) / 3600)
+        if len(totals) < len(campaign.ALGOS):
+            continue
+        (sac_wall, sac_chunks), (cat_wall, cat_chunks) = totals["sac"], totals["catsac"]
+        lines.append(f"| {env} | {sac_wall:.2f} | {cat_wall:.2f} | {cat_wall / sac_wall - 1:+.1%} | "
+                     f"{sac_chunks:.2f} | {cat_chunks:.2f} | {cat_chunks / sac_chunks - 1:+.1%} |")
+        reported += 1
+    if not reported:
+        lines.append("| (no env has all its programs finished yet) | | | | | | |")
+    return lines
+
+
 def _cell(rows: list[dict], step: int):
     """A cell's per-seed (final, last-10 mean), or a short status text."""
     if not rows:
@@ -169,7 +209,7 @@ def table1(results: str) -> str:
             else:
                 row += ["", ""]
         lines.append("| " + " | ".join(row) + f" | {paper_cells} |")
-    return "\n".join(lines + cost) + "\n"
+    return "\n".join(lines + cost + overhead_section(results)) + "\n"
 
 
 BRAX_CURVE = "Brax SAC (target entropy -0.5|A| = -3)"

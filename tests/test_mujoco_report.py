@@ -28,7 +28,7 @@ def _value(algo_offset, seed, step):
     return algo_offset + 10.0 * seed + step / 1000.0
 
 
-def _write_run(results, run, offset, seeds, steps, algo="sac", wall_s=3600.0):
+def _write_run(results, run, offset, seeds, steps, algo="sac", wall_s=3600.0, sps=20.0):
     out = campaign.results_dir(results, run)
     os.makedirs(out)
     columns = ["step", "seed", "eval_return", "env_steps_per_s", "level_0", "alpha_level_0",
@@ -40,7 +40,7 @@ def _write_run(results, run, offset, seeds, steps, algo="sac", wall_s=3600.0):
             for seed in seeds:
                 writer.writerow({"step": step, "seed": seed,
                                  "eval_return": repr(_value(offset, seed, step)),
-                                 "env_steps_per_s": "5.0" if step <= 5000 else "20.0",
+                                 "env_steps_per_s": "5.0" if step <= 5000 else repr(sps),
                                  "level_0": "1.0", "alpha_level_0": "0.5", "entropy": "-3.0",
                                  "target_entropy": "-6.0"})
     with open(os.path.join(out, "config.yaml"), "w") as fh:
@@ -59,7 +59,7 @@ def results(tmp_path_factory):
             _write_run(results, half, 0.0, seeds, STEPS)
         for half, seeds in zip(campaign.table1_runs(env, "catsac"), (range(2), range(2, 4)),
                                strict=True):
-            _write_run(results, half, 100.0, seeds, STEPS, algo="catsac", wall_s=7200.0)
+            _write_run(results, half, 100.0, seeds, STEPS, algo="catsac", wall_s=7200.0, sps=16.0)
     # ant: only the first SAC program, half way
     _write_run(results, campaign.table1_runs("ant", "sac")[0], 0.0, range(2), [1000, 50_000])
     _write_run(results, campaign.BASELINE, 0.0, range(4), [1000, 50_000] + list(range(91_000, 100_001, 1000)))
@@ -96,11 +96,23 @@ def test_table1_cells_match_a_hand_computation(results):
 def test_cost_table_has_wall_time_and_program_rate(results):
     text = open(os.path.join(results[0], "table1.md")).read()
     row = next(line for line in text.splitlines() if line.startswith("| hopper-catsac-seeds2-3 |"))
-    # 2 h; 20 env-steps/s per seed in the learning chunks (the random phase left out) x 2 seeds
+    # 2 h; 16 env-steps/s per seed in the learning chunks (the random phase left out) x 2 seeds
     assert [c.strip() for c in row.strip("|").split("|")] == [
-        "hopper-catsac-seeds2-3", "finished", "2.00", "40.0", "20.0", "abcdef0"]
+        "hopper-catsac-seeds2-3", "finished", "2.00", "32.0", "16.0", "abcdef0"]
     assert "| ant-sac-seeds0-1 | at step 50000 |" in text
     assert "| ant-sac-seeds2-3 | not run yet |" in text
+
+
+def test_overhead_of_finished_envs_matches_a_hand_computation(results):
+    text = open(os.path.join(results[0], "table1.md")).read()
+    row = next(line for line in text.splitlines()
+               if line.startswith("| hopper |") and line.count("|") == 8)
+    # chunks of one seed: 1000 steps at 5 env-steps/s, then 199K at 20 (SAC) or 16 (CAT-SAC)
+    sac, cat = 2 * (200 + 199_000 / 20) / 3600, 2 * (200 + 199_000 / 16) / 3600
+    assert [c.strip() for c in row.strip("|").split("|")] == [
+        "hopper", "2.00", "4.00", "+100.0%", f"{sac:.2f}", f"{cat:.2f}", f"{cat / sac - 1:+.1%}"]
+    assert f"{cat / sac - 1:+.1%}" == "+24.5%"
+    assert not any(line.startswith("| ant |") and line.count("|") == 8 for line in text.splitlines())
 
 
 def test_baseline_compares_seeds_0_to_2_at_100k(results):
