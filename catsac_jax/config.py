@@ -26,6 +26,8 @@ PRECISIONS = ("float32", "bfloat16")  # of the networks' matmuls (catsac_jax/pre
 # fills its buffer only gradually).
 CACHE_AUTO_MAX_FILL = 750_000
 AUTO = "auto"
+# Checkpoints land on evaluation steps; by default every ~10K env steps.
+CHECKPOINT_EVERY_NEAR = 10_000
 # Keys a sweep may grid over in one program: the learner's traced `Hyper` leaves. Every other
 # key sets a shape, a branch or the env, so a grid over it needs separate runs.
 SWEEPABLE = ("lr", "gamma", "tau", "beta", "margin", "bonus_scale")
@@ -98,8 +100,9 @@ class Config:
     # Evaluation, outputs and resuming.
     eval_every: int = _doc(1000, "env steps between evaluations")
     eval_episodes: int = _doc(10, "deterministic-policy episodes per evaluation")
-    checkpoint_every: int = _doc(10_000, "env steps between checkpoints (and one at the end)",
-                                 operational=True)
+    checkpoint_every: int | None = _doc(
+        None, "env steps between checkpoints (and one at the end); empty means the multiple of "
+        f"eval_every nearest {CHECKPOINT_EVERY_NEAR}", operational=True)
     run_dir: str | None = _doc(None, "output directory; empty means runs/<env>-<algo>-<time>",
                                operational=True)
     resume: str | None = _doc(None, "run directory to continue from its latest checkpoint",
@@ -169,6 +172,11 @@ def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
         raise ConfigError(f"{name}={value} is not one of: {', '.join(allowed)}")
 
 
+def default_checkpoint_every(eval_every: int) -> int:
+    """The multiple of `eval_every` nearest CHECKPOINT_EVERY_NEAR (at least one)."""
+    return max(1, round(CHECKPOINT_EVERY_NEAR / eval_every)) * eval_every
+
+
 def resolve(cfg: Config) -> Config:
     """Fill the `auto` fields from `algo` and `bonus` and check the combination.
 
@@ -204,8 +212,11 @@ def resolve(cfg: Config) -> Config:
     cache = cfg.curiosity_cache
     if cache == AUTO:
         cache = "buffer" if min(cfg.buffer_size, cfg.total_steps) <= CACHE_AUTO_MAX_FILL else "batch"
+    checkpoint_every = cfg.checkpoint_every
+    if checkpoint_every is None:  # eval_every < 1 is refused below, before this is read
+        checkpoint_every = default_checkpoint_every(max(cfg.eval_every, 1))
     resolved = dataclasses.replace(cfg, temperature=temperature, curiosity=curiosity,
-                                   curiosity_cache=cache)
+                                   curiosity_cache=cache, checkpoint_every=checkpoint_every)
     _check_ranges(resolved)
     _check_sweep(resolved)
     return resolved

@@ -3,6 +3,7 @@ events with the same scalars, and the progress shown on the terminal or in a log
 
 from __future__ import annotations
 
+import collections
 import csv
 import datetime
 import math
@@ -163,28 +164,36 @@ class MetricsLog:
 
 
 class Progress:
-    """A tqdm bar on a terminal; one plain line per chunk otherwise (logs, CI)."""
+    """A tqdm bar on a terminal; one plain line per chunk otherwise (logs, CI). The plain
+    line's ETA uses the rate of the last RATE_WINDOW chunks (evaluations included), as tqdm's
+    bar does: the whole run's average would count the fast random phase far too long."""
 
-    def __init__(self, total: int, initial: int, enabled: bool):
+    RATE_WINDOW = 5
+
+    def __init__(self, total: int, initial: int, enabled: bool, clock=time.time):
         self.enabled = enabled
         self.bar = None
-        self.start = time.time()
-        self.initial = initial
+        self.clock = clock
         self.total = total
+        self.recent = collections.deque([(clock(), initial)], maxlen=self.RATE_WINDOW + 1)
         if enabled and sys.stderr.isatty():
             from tqdm import tqdm
 
             self.bar = tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True)
 
+    def eta_seconds(self) -> float:
+        (t0, step0), (t1, step1) = self.recent[0], self.recent[-1]
+        return (self.total - step1) * (t1 - t0) / max(step1 - step0, 1)
+
     def update(self, step: int, steps: int, sps: float, eval_mean: float) -> None:
+        self.recent.append((self.clock(), step))
         if self.bar is not None:
             self.bar.update(steps)
             self.bar.set_postfix(sps=f"{sps:.0f}", eval=f"{eval_mean:.1f}")
         elif self.enabled:
-            done = step - self.initial
-            eta = (self.total - step) * (time.time() - self.start) / max(done, 1)
+            eta = datetime.timedelta(seconds=int(self.eta_seconds()))
             print(f"step {step}/{self.total}  eval_return {eval_mean:.2f}  env-steps/s {sps:.0f}  "
-                  f"ETA {datetime.timedelta(seconds=int(eta))}", flush=True)
+                  f"ETA {eta}", flush=True)
 
     def close(self) -> None:
         if self.bar is not None:

@@ -115,7 +115,7 @@ def training_seconds(rows) -> float:
     mine = sorted((r["step"], r["env_steps_per_s"]) for r in rows
                   if r["seed"] == rows[0]["seed"] and r["env_steps_per_s"] != "")
     steps = [0] + [step for step, _ in mine]
-    return float(sum((b - a) / sps for a, b, (_, sps) in zip(steps, steps[1:], mine)))
+    return float(sum((b - a) / sps for a, b, (_, sps) in zip(steps[:-1], steps[1:], mine, strict=True)))
 
 
 def overhead_section(results: str) -> list[str]:

@@ -3,7 +3,7 @@ import dataclasses
 import pytest
 
 from catsac_jax import learner
-from catsac_jax.config import Config, ConfigError, field_help, resolve
+from catsac_jax.config import Config, ConfigError, check_loop_sizes, field_help, resolve
 
 
 def test_defaults_are_table_2():
@@ -78,3 +78,20 @@ def test_spec_uses_minus_action_dim_by_default():
     assert spec.curiosity.hidden == (256,) * 4 and spec.hidden == (256, 256)
     spec = learner.LearnerSpec.from_config(Config(target_entropy=-2.5), obs_dim=27, act_dim=8)
     assert spec.num_levels == 3
+
+
+@pytest.mark.parametrize("eval_every, checkpoint_every", [
+    (1000, 10_000), (8192, 8192), (3000, 9000), (1024, 10_240), (50_000, 50_000)])
+def test_checkpoint_every_defaults_to_the_multiple_of_eval_every_nearest_10k(eval_every,
+                                                                             checkpoint_every):
+    cfg = resolve(Config(eval_every=eval_every, total_steps=eval_every * 10))
+    assert cfg.checkpoint_every == checkpoint_every
+    check_loop_sizes(cfg)  # the default always fits
+
+
+def test_an_explicit_checkpoint_every_is_kept_and_checked():
+    assert resolve(Config(checkpoint_every=5000)).checkpoint_every == 5000
+    with pytest.raises(ConfigError, match="checkpoint_every=10000 must be a multiple of "
+                                          "eval_every=8192"):
+        check_loop_sizes(resolve(Config(eval_every=8192, total_steps=8192 * 20,
+                                        checkpoint_every=10_000)))
