@@ -48,7 +48,8 @@ class Config:
     """A CAT-SAC / SAC training run. Defaults are the paper's Table 2 unless noted."""
 
     # What to train.
-    env: str = _doc("ant", "Brax environment name (any registered by brax.envs)")
+    env: str = _doc("ant", "a brax.envs name, dmc/<task> (MuJoCo Playground's DeepMind Control "
+                    "Suite), or module:callable (your own Brax or Playground env)")
     backend: str = _doc("mjx", "Brax physics backend: mjx, generalized, positional or spring")
     algo: str = _doc("catsac", "sac (one global temperature) or catsac (curiosity-aware table)")
     temperature: str = _doc(

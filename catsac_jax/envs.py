@@ -1,15 +1,24 @@
-"""Vectorised Brax environments with auto-reset that keep termination and truncation apart.
+"""Vectorised environments with auto-reset that keep termination and truncation apart.
 
-Brax's own wrappers replace the observation of a finished episode with the reset one, so the
-true s' of a time-limit truncation is lost. Here `step` returns the transition with the true
-next observation first, then resets the finished environments (from a fresh `reset` draw).
+Three families, told apart by the name (`env=`):
+- a `brax.envs` name (`ant`, `halfcheetah`, ...), on `backend=`;
+- `dmc/<Name>`: a MuJoCo Playground DeepMind Control Suite task (`dmc/CheetahRun`), run with
+  MJX's JAX implementation (`impl=jax`, which every device has);
+- `package.module:factory`: a user's callable returning a Brax or Playground env.
+All share one interface (`reset(key) -> state`, `step(state, action) -> state` with `obs`,
+`reward`, `done`; `action_size`). Their own training wrappers are never applied: Brax's
+replace the observation of a finished episode with the reset one, so the true s' of a
+time-limit truncation is lost. Here `step` returns the transition with the true next
+observation first, then resets the finished environments (from a fresh `reset` draw).
 """
 
 from __future__ import annotations
 
 import contextlib
+import importlib
 import io
 import warnings
+from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp
@@ -23,6 +32,7 @@ from catsac_jax.config import ConfigError
 from catsac_jax.transition import Transition
 
 BACKENDS = ("mjx", "generalized", "positional", "spring")
+DMC_PREFIX = "dmc/"
 
 
 def names() -> list[str]:
@@ -30,43 +40,133 @@ def names() -> list[str]:
     return sorted(brax_envs._envs)  # brax keeps its registry here; there is no public getter
 
 
+def _playground():
+    """mujoco_playground, or ConfigError saying how to install it."""
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            import mujoco_playground
+    except ImportError as err:
+        raise ConfigError(f"dmc/ envs need MuJoCo Playground ({err}): pip install "
+                          "'catsac_jax[dmc]', or make install") from None
+    return mujoco_playground
+
+
+def dmc_names() -> list[str]:
+    return sorted(_playground().dm_control_suite.ALL_ENVS)
+
+
+def _check_dmc(task: str) -> None:
+    pg = _playground()
+    if task in pg.dm_control_suite.ALL_ENVS:
+        return
+    if task in pg.locomotion.ALL_ENVS or task in pg.manipulation.ALL_ENVS:
+        raise ConfigError(f"env={DMC_PREFIX}{task}: Playground's locomotion and manipulation envs "
+                          "need MuJoCo Menagerie robot assets, which Playground clones from "
+                          "GitHub on first use (no package registry has them): not supported")
+    raise ConfigError(f"env={DMC_PREFIX}{task} is not a DeepMind Control Suite task of MuJoCo "
+                      f"Playground; choose one of: {', '.join(DMC_PREFIX + n for n in dmc_names())}")
+
+
+def _factory(name: str):
+    """The callable `module:attribute` names; ConfigError (one line) if there is none."""
+    module_name, _, attribute = name.partition(":")
+    if not module_name or not attribute:
+        raise ConfigError(f"env={name}: a user env is module:callable, e.g. my_envs:make_env")
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as err:  # ImportError, or anything the module raises on import
+        raise ConfigError(f"env={name}: module {module_name} cannot be imported "
+                          f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})"
+                          ) from None
+    factory = getattr(module, attribute, None)
+    if factory is None or not callable(factory):
+        raise ConfigError(f"env={name}: module {module_name} has no callable {attribute}")
+    return factory
+
+
 def check(name: str, backend: str) -> None:
-    """ConfigError (one line) unless `name` is a Brax environment and `backend` a backend."""
-    if name not in brax_envs._envs:
-        raise ConfigError(f"env={name} is not a Brax environment; choose one of: {', '.join(names())}")
+    """ConfigError (one line) unless `name` names an env of one of the families (a user env's
+    factory is found, not yet called) and `backend` fits it."""
     if backend not in BACKENDS:
         raise ConfigError(f"backend={backend} is not one of: {', '.join(BACKENDS)}")
+    if ":" in name:
+        _factory(name)
+    elif name.startswith(DMC_PREFIX):
+        if backend != "mjx":
+            raise ConfigError(f"backend={backend}: dmc/ envs run on MJX only (backend=mjx)")
+        _check_dmc(name[len(DMC_PREFIX):])
+    elif name not in brax_envs._envs:
+        raise ConfigError(f"env={name} is not a Brax environment; choose one of: "
+                          f"{', '.join(names())} (or dmc/<task>, or module:callable)")
 
 
 class _SizedEnv(brax_envs.Wrapper):
-    """A Brax environment whose observation size is worked out once, from shapes: Brax's own
-    property runs a whole reset each time it is read (eagerly outside a trace: ~40 s for
-    ant/mjx on a slow CPU; traced again inside every program that reads it)."""
+    """An env whose observation size is worked out once, from shapes: Brax's own property
+    runs a whole reset each time it is read (eagerly outside a trace: ~40 s for ant/mjx on a
+    slow CPU; traced again inside every program that reads it). Refuses (ConfigError) an env
+    whose observation is not one flat vector."""
 
-    def __init__(self, env: brax_envs.Env):
+    def __init__(self, env, name: str):
         super().__init__(env)
         key = jax.ShapeDtypeStruct((2,), jnp.uint32)
-        self._observation_size = jax.eval_shape(env.reset, key).obs.shape[-1]
+        obs = jax.eval_shape(env.reset, key).obs
+        if isinstance(obs, Mapping) or getattr(obs, "ndim", 0) != 1:
+            shape = ({k: tuple(v.shape) for k, v in obs.items()} if isinstance(obs, Mapping)
+                     else getattr(obs, "shape", type(obs).__name__))
+            raise ConfigError(f"env={name}: its observation is {shape}, not one flat vector "
+                              "(dict and image observations are not supported)")
+        self._observation_size = obs.shape[-1]
 
     @property
     def observation_size(self) -> int:
         return self._observation_size
 
 
-def make(name: str, backend: str) -> brax_envs.Env:
-    """A Brax environment, unbatched and without Brax's training wrappers (whose auto-reset
-    loses the true s' of a truncation); only its observation size is read once, from shapes."""
+def _user_env(name: str):
+    env = _factory(name)()
+    missing = [a for a in ("reset", "step", "action_size") if not hasattr(env, a)]
+    if missing:
+        raise ConfigError(f"env={name} returned a {type(env).__name__}, not a Brax or Playground "
+                          f"env (it has no {', '.join(missing)})")
+    return env
+
+
+def make(name: str, backend: str):
+    """The env `name` names, unbatched and without its suite's training wrappers (whose
+    auto-reset loses the true s' of a truncation); only its observation size is read once,
+    from shapes. ConfigError (one line) for a name or an object that is not a usable env."""
     check(name, backend)
-    with warnings.catch_warnings():  # brax warns on every load that it is unmaintained
-        warnings.filterwarnings("ignore", message="Brax System", category=UserWarning)
-        return _SizedEnv(brax_envs.get_environment(name, backend=backend))
+    if ":" in name:
+        env = _user_env(name)
+    elif name.startswith(DMC_PREFIX):
+        pg = _playground()
+        with contextlib.redirect_stdout(io.StringIO()):
+            env = pg.dm_control_suite.load(name[len(DMC_PREFIX):], config_overrides={"impl": "jax"})
+    else:
+        with warnings.catch_warnings():  # brax warns on every load that it is unmaintained
+            warnings.filterwarnings("ignore", message="Brax System", category=UserWarning)
+            env = brax_envs.get_environment(name, backend=backend)
+    return _SizedEnv(env, name)
+
+
+def physics(state):
+    """The simulator state inside an env state: Brax's pipeline state, Playground's MJX data."""
+    return state.pipeline_state if hasattr(state, "pipeline_state") else state.data
+
+
+def mj_model(env):
+    """The env's mujoco.MjModel (Brax keeps it in its System)."""
+    system = getattr(env, "sys", None)
+    return system.mj_model if system is not None else env.mj_model
 
 
 @struct.dataclass
 class EnvState:
     """N environments of one seed."""
 
-    brax: brax_envs.State  # batched [N]
+    brax: brax_envs.State  # batched [N]: the env's own state (Brax or Playground; the name is
+    # kept for checkpoints written before Playground envs)
     steps: jnp.ndarray  # int32 [N]: steps taken in the current episode
     episode_return: jnp.ndarray  # float32 [N]: reward summed over the current episode
 

@@ -16,6 +16,7 @@ import argparse
 import math
 import os
 import sys
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,7 +31,7 @@ GIF_MAX_FRAMES = 300  # longer rollouts are subsampled: a GIF for a README, not 
 
 @dataclass(frozen=True)
 class Rollout:
-    states: list  # per step, the Brax pipeline state (what a viewer draws)
+    states: list  # per step, the simulator state (`envs.physics`: what a viewer draws)
     episode_return: float
     steps: int
     done: bool  # the episode terminated before `steps`
@@ -79,7 +80,7 @@ def rollout(cfg: Config, params, steps: int, seed: int) -> Rollout:
         def step(state, _):
             mean, _ = actor.apply(params, state.obs)
             nxt = env.step(state, distributions.mode(mean))
-            return nxt, (nxt.pipeline_state, nxt.reward, nxt.done)
+            return nxt, (envs.physics(nxt), nxt.reward, nxt.done)
 
         return jax.lax.scan(step, state, None, length=steps)[1]
 
@@ -88,20 +89,36 @@ def rollout(cfg: Config, params, steps: int, seed: int) -> Rollout:
     pipeline, rewards, dones = jax.jit(episode)(params, reset)
     # On the host once, then sliced there: indexing device arrays leaf by leaf and step by
     # step would dispatch (and compile) thousands of tiny programs.
-    first, pipeline, rewards, dones = jax.device_get((reset.pipeline_state, pipeline, rewards, dones))
+    first, pipeline, rewards, dones = jax.device_get((envs.physics(reset), pipeline, rewards, dones))
     dones = dones > 0
     length = int(np.argmax(dones)) + 1 if dones.any() else steps
     states = [first] + [jax.tree.map(lambda x, i=i: x[i], pipeline) for i in range(length)]
     return Rollout(states, float(rewards[:length].sum()), length, bool(dones.any()))
 
 
+@dataclass(frozen=True)
+class _Bodies:
+    """What Brax's viewer reads of a state: `x`, the bodies' poses (world body left out)."""
+
+    x: object
+
+
 def write_html(cfg: Config, states, path: str, title: str) -> None:
+    from brax import base
     from brax.io import json as brax_json
+    from brax.io import mjcf
 
     from catsac_jax import envs, viewer
 
     env = envs.make(cfg.env, cfg.backend)
-    page = viewer.page(brax_json.dumps(env.sys, states), title)
+    system = getattr(env, "sys", None)
+    if system is None:  # a Playground env: its MJX data has the poses, not Brax's `x`
+        with warnings.catch_warnings():  # brax warns on every load that it is unmaintained
+            warnings.filterwarnings("ignore", message="Brax System", category=UserWarning)
+            system = mjcf.load_model(envs.mj_model(env))
+        states = [_Bodies(base.Transform(pos=np.asarray(s.xpos)[1:], rot=np.asarray(s.xquat)[1:]))
+                  for s in states]
+    page = viewer.page(brax_json.dumps(system, states), title)
     _write(path, page.encode("utf-8"))
 
 
@@ -112,7 +129,7 @@ def gif_frames(cfg: Config, states, width: int = 480, height: int = 360) -> tupl
     from catsac_jax import envs
 
     env = envs.make(cfg.env, cfg.backend)
-    model = env.sys.mj_model
+    model = envs.mj_model(env)
     data = mujoco.MjData(model)
     every = max(1, -(-len(states) // GIF_MAX_FRAMES))
     frames = []
@@ -125,8 +142,9 @@ def gif_frames(cfg: Config, states, width: int = 480, height: int = 360) -> tupl
             "EGL (Debian: libegl1 libgl1-mesa-dri) or OSMesa (libosmesa6) and set MUJOCO_GL") from None
     with renderer:
         for state in states[::every]:
-            data.qpos[:] = np.asarray(state.q)
-            data.qvel[:] = np.asarray(state.qd)
+            # Brax's states name them q, qd; MJX data (Playground) qpos, qvel
+            data.qpos[:] = np.asarray(state.q if hasattr(state, "q") else state.qpos)
+            data.qvel[:] = np.asarray(state.qd if hasattr(state, "qd") else state.qvel)
             mujoco.mj_forward(model, data)
             camera = mujoco.MjvCamera()
             mujoco.mjv_defaultFreeCamera(model, camera)

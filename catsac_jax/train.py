@@ -245,7 +245,7 @@ def prepare(cfg: Config, given: set[str] | None,
         raise ConfigError("a multi-process run needs run_dir= (one every host sees): the default "
                           "name holds each host's own clock")
     run_dir = cfg.run_dir or os.path.join(
-        "runs", f"{cfg.env}-{cfg.algo}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
+        "runs", f"{_path_safe(cfg.env)}-{cfg.algo}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
     if not cfg.resume and os.path.exists(run_dir):
         raise ConfigError(f"run_dir={run_dir} already exists: pick a new one, or resume={run_dir}")
     usable, skipped = [0], []
@@ -257,6 +257,11 @@ def prepare(cfg: Config, given: set[str] | None,
         if lock is not None:  # before anything is written; reading it was harmless
             distributed.on_every_process(lock.claim, run_dir, f"resume={run_dir}", lead_only=True)
     return dataclasses.replace(cfg, run_dir=run_dir), usable, skipped
+
+
+def _path_safe(env: str) -> str:
+    """An env name as one path component (`dmc/CheetahRun`, `my.module:make`)."""
+    return env.replace("/", "-").replace(":", "-")
 
 
 def _padding_description(progs: programs.Programs) -> str:

@@ -1,0 +1,21 @@
+"""Factories for the user-env tests (`env=tests.user_envs:<name>`)."""
+
+from brax import envs
+
+
+def make_fast():
+    """Brax's cheap test env, as a user would hand us their own."""
+    return envs.get_environment("fast")
+
+
+def make_not_an_env():
+    return {"reset": None}
+
+
+def make_dict_obs():
+    class DictObs(envs.Wrapper):
+        def reset(self, rng):
+            state = self.env.reset(rng)
+            return state.replace(obs={"state": state.obs})
+
+    return DictObs(envs.get_environment("fast"))
