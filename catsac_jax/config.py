@@ -110,6 +110,9 @@ class Config:
                               operational=True)
     memory_check: bool = _doc(True, "refuse to start a run whose estimated memory exceeds what is "
                               "available", operational=True)
+    wandb_project: str | None = _doc(None, "also send the metrics and the config to this Weights "
+                                     "& Biases project (the wandb extra; WANDB_MODE=offline works)",
+                                     operational=True)
     # Hyperparameter grids.
     sweep: dict[str, list[float]] = field(
         default_factory=dict, metadata={"help": "grid as sweep.<key>=v1,v2,... over "

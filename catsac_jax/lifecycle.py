@@ -30,7 +30,8 @@ from catsac_jax.stops import first_line
 
 # Keys a resume may change: the operational ones but the run directory itself (in the order
 # the refusal message names them).
-RESUME_OVERRIDABLE = ("total_steps", "checkpoint_every", "devices", "memory_check", "resume")
+RESUME_OVERRIDABLE = ("total_steps", "checkpoint_every", "devices", "memory_check",
+                      "wandb_project", "resume")
 assert set(RESUME_OVERRIDABLE) == set(OPERATIONAL) - {"run_dir"}
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import collections
 import csv
+import dataclasses
 import datetime
 import math
 import os
@@ -14,7 +15,7 @@ import time
 
 import numpy as np
 
-from catsac_jax.config import Config, grid, members, value_text
+from catsac_jax.config import Config, ConfigError, grid, members, value_text
 from catsac_jax.rundir import METRICS_FILE
 from catsac_jax.stops import RunStopped, first_line
 
@@ -79,6 +80,38 @@ def final_by_point(cfg: Config, rows: list[dict], step: int) -> list[dict]:
 
 
 TENSORBOARD_DIR = "tensorboard"
+WANDB_ID_FILE = "wandb_id"  # the W&B run a resume continues
+
+
+def check_wandb(cfg: Config) -> None:
+    """ConfigError (one line) if W&B logging is asked for but wandb is not installed."""
+    if not cfg.wandb_project:
+        return
+    try:
+        import wandb  # noqa: F401
+    except ImportError:
+        raise ConfigError(f"wandb_project={cfg.wandb_project} needs wandb: pip install "
+                          "'catsac_jax[wandb]' (or make install)") from None
+
+
+def _wandb_run(run_dir: str, cfg: Config):
+    """The W&B run of this run directory: created with a new id on first use (kept in
+    `wandb_id`), continued by every resume. Offline mode (WANDB_MODE=offline) needs no network."""
+    import uuid
+
+    import wandb
+
+    path = os.path.join(run_dir, WANDB_ID_FILE)
+    if os.path.exists(path):
+        with open(path) as fh:
+            run_id = fh.read().strip()
+    else:
+        run_id = uuid.uuid4().hex[:12]
+        with open(path, "w") as fh:
+            fh.write(run_id + "\n")
+    config = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+    return wandb.init(project=cfg.wandb_project, id=run_id, resume="allow", dir=run_dir,
+                      name=os.path.basename(os.path.abspath(run_dir)), config=config)
 
 
 def _events_file(directory: str, step: int) -> tuple[str, str]:
@@ -110,7 +143,7 @@ class MetricsLog:
         self._event, self._scalar, self._summary = Event, summary.scalar, summary.Summary
         self.run_dir, self.cols, self.tags = run_dir, cols, tags(cfg)
         self.first_value = 2 + len(cfg.sweep)  # columns before it: step, seed, swept keys
-        self.file = self.tb = None
+        self.file = self.tb = self.wandb = None
         path = os.path.join(run_dir, METRICS_FILE)
         try:
             with open(path + ".tmp", "w", newline="") as fh:
@@ -129,6 +162,14 @@ class MetricsLog:
         except OSError as err:
             self.close()
             raise self._failed(err, step) from err
+        if cfg.wandb_project:
+            try:
+                self.wandb = _wandb_run(run_dir, cfg)
+            except Exception as err:  # wandb raises its own types (login, network, usage)
+                self.close()
+                raise RunStopped(f"Weights & Biases could not start ({first_line(err)}); the "
+                                 f"run directory is intact: fix that (or set WANDB_MODE=offline), "
+                                 f"then resume={run_dir}", 1) from None
         self.writer = csv.DictWriter(self.file, fieldnames=cols)
 
     def _failed(self, err: OSError, latest) -> RunStopped:
@@ -153,8 +194,14 @@ class MetricsLog:
             self.tb.flush()
         except OSError as err:
             raise self._failed(err, checkpoints.latest()) from err
+        if self.wandb is not None:  # the same scalars as TensorBoard, under the same names
+            self.wandb.log({f"{name}/{tag}": row[name] for row, tag in zip(new_rows, self.tags, strict=True)
+                            for name in self.cols[self.first_value:]
+                            if row[name] != "" and math.isfinite(row[name])}, step=step)
 
     def close(self) -> None:
+        if self.wandb is not None:
+            self.wandb.finish()
         for closing in (self.tb, self.file):
             if closing is not None:
                 try:

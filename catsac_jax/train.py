@@ -227,6 +227,7 @@ def check_config(cfg: Config) -> Config:
     envs.check(cfg.env, cfg.backend)
     check_loop_sizes(cfg)
     programs.device_count(cfg)
+    metrics_log.check_wandb(cfg)
     return cfg
 
 
