@@ -27,7 +27,7 @@ def usage() -> str:
 def parse_args(argv: list[str]) -> tuple[Config, set[str]]:
     """`key=value` arguments -> (config, keys given). Raises ConfigError with one line."""
     names = [f.name for f in dataclasses.fields(Config)]
-    int_fields = {f.name for f in dataclasses.fields(Config) if f.type in ("int", int)}
+    int_fields = {f.name for f in dataclasses.fields(Config) if f.type in ("int", int, "int | None")}
     merged = OmegaConf.structured(Config)
     given = set()
     sweep: dict[str, list[float]] = {}

@@ -110,7 +110,11 @@ class _SizedEnv(brax_envs.Wrapper):
     def __init__(self, env, name: str):
         super().__init__(env)
         key = jax.ShapeDtypeStruct((2,), jnp.uint32)
-        obs = jax.eval_shape(env.reset, key).obs
+        try:
+            obs = jax.eval_shape(env.reset, key).obs
+        except Exception as err:  # a user env whose reset does not trace
+            raise ConfigError(f"env={name}: its reset(key) failed ({type(err).__name__}: "
+                              f"{str(err).splitlines()[0] if str(err) else ''})") from None
         if isinstance(obs, Mapping) or getattr(obs, "ndim", 0) != 1:
             shape = ({k: tuple(v.shape) for k, v in obs.items()} if isinstance(obs, Mapping)
                      else getattr(obs, "shape", type(obs).__name__))
@@ -124,7 +128,13 @@ class _SizedEnv(brax_envs.Wrapper):
 
 
 def _user_env(name: str):
-    env = _factory(name)()
+    try:
+        env = _factory(name)()
+    except ConfigError:
+        raise
+    except Exception as err:  # whatever the user's function raises
+        raise ConfigError(f"env={name}: calling it raised {type(err).__name__}: "
+                          f"{str(err).splitlines()[0] if str(err) else ''}") from None
     missing = [a for a in ("reset", "step", "action_size") if not hasattr(env, a)]
     if missing:
         raise ConfigError(f"env={name} returned a {type(env).__name__}, not a Brax or Playground "

@@ -248,13 +248,14 @@ def set_aside(run_dir: str, skipped: list, step: int) -> None:
 
 
 def record_resume(run_dir: str, cfg: Config, step: int) -> None:
-    """A resume that changes the run's length or checkpoint cadence rewrites config.yaml
+    """A resume that changes the run's length, checkpoint cadence or W&B project rewrites config.yaml
     (atomically), so that the file describes the run as it now is; a summary.json left by the
     shorter run is removed, because the run is not finished until it reaches the new length."""
     path = os.path.join(run_dir, CONFIG_FILE)
     saved = load_config(path)
     now = dataclasses.replace(saved, total_steps=cfg.total_steps,
-                              checkpoint_every=cfg.checkpoint_every)
+                              checkpoint_every=cfg.checkpoint_every,
+                              wandb_project=cfg.wandb_project)
     if now != saved:
         with open(path + ".tmp", "w") as fh:
             fh.write(config_yaml(now))

@@ -144,6 +144,7 @@ class MetricsLog:
         self.run_dir, self.cols, self.tags = run_dir, cols, tags(cfg)
         self.first_value = 2 + len(cfg.sweep)  # columns before it: step, seed, swept keys
         self.file = self.tb = self.wandb = None
+        self.failed = False  # set when the run stops by an error or a signal
         path = os.path.join(run_dir, METRICS_FILE)
         try:
             with open(path + ".tmp", "w", newline="") as fh:
@@ -201,7 +202,7 @@ class MetricsLog:
 
     def close(self) -> None:
         if self.wandb is not None:
-            self.wandb.finish()
+            self.wandb.finish(exit_code=1 if self.failed else 0)
         for closing in (self.tb, self.file):
             if closing is not None:
                 try:

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from catsac_jax import enable_compilation_cache, rundir
-from catsac_jax.config import Config, members, value_text
+from catsac_jax.config import Config, ConfigError, members, value_text
 from catsac_jax.viewer import AssetsMissing
 
 FORMATS = ("html", "gif")
@@ -118,7 +118,12 @@ def write_html(cfg: Config, states, path: str, title: str) -> None:
             system = mjcf.load_model(envs.mj_model(env))
         states = [_Bodies(base.Transform(pos=np.asarray(s.xpos)[1:], rot=np.asarray(s.xquat)[1:]))
                   for s in states]
-    page = viewer.page(brax_json.dumps(system, states), title)
+    try:
+        scene = brax_json.dumps(system, states)
+    except KeyError as err:  # a geom type Brax's viewer has no shape for (e.g. dmc/FishSwim's ellipsoids)
+        raise RendererUnavailable(f"Brax's HTML viewer cannot draw this model's geoms (type {err}): "
+                                  "use format=gif") from None
+    page = viewer.page(scene, title)
     _write(path, page.encode("utf-8"))
 
 
@@ -237,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
             write_html(cfg, result.states, out, title)
         else:
             write_gif(cfg, result.states, out)
-    except (rundir.RunDirError, AssetsMissing) as err:
+    except (rundir.RunDirError, AssetsMissing, ConfigError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except RendererUnavailable as err:

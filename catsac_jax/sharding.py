@@ -43,7 +43,8 @@ def one_cpu_device_per_core() -> bool:
 
 def device_count(requested: int, runs: int, what: str | None = None) -> int:
     """Devices to split `runs` runs over: `requested`, or with 0 one per run up to all of them.
-    In one process a count that does not divide the runs is met by padding (`padded_runs`).
+    On a CPU, in one process, a count that does not divide the runs is met by padding
+    (`padded_runs`); elsewhere it must divide them (0: the most that do).
     `what` names the runs in the error (default `seeds=<runs>`)."""
     available = jax.device_count()
     what = what or f"seeds={runs}"
@@ -53,6 +54,12 @@ def device_count(requested: int, runs: int, what: str | None = None) -> int:
                               f"devices: {what} must be a multiple of {available}"
                               + ("" if requested in (0, available) else f" (and devices=0 or {available})"))
         return available
+    if jax.default_backend() != "cpu":  # no padding: device 0 would gather every real run
+        if requested == 0:
+            return max(d for d in range(1, min(available, runs) + 1) if runs % d == 0)
+        if requested <= available and runs % requested:
+            raise ConfigError(f"{what} must be a multiple of devices={requested} (runs are padded "
+                              "over devices on a CPU only)")
     if requested == 0:
         return min(available, runs)
     if requested > available:
@@ -68,8 +75,16 @@ def padded_runs(runs: int, devices: int) -> int:
     """The run axis of the programs: `runs`, then copies of the last run up to a multiple of
     `devices`. Every device then holds as many runs, so that seeds=3 uses both cores of a
     2-core CPU (1.11x the speed of 3 seeds on one device in float32, 1.04x in bfloat16:
-    experiments/results/bench_chunks_seeds.md); the copies' results are dropped."""
+    experiments/results/bench_chunks_seeds.md); the copies' results are dropped. Checkpoints
+    gather the real runs on the first device: `memory_runs` counts that copy."""
     return -(-runs // devices) * devices
+
+
+def memory_runs(runs: int, devices: int) -> int:
+    """Runs' worth of memory a run needs at its peak: the padded runs, plus the real runs'
+    copy a checkpoint gathers when there is padding."""
+    padded = padded_runs(runs, devices)
+    return padded if padded == runs else padded + runs
 
 
 def seed_mesh(devices: int) -> Mesh:

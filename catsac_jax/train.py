@@ -131,6 +131,10 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
             if step % cfg.checkpoint_every == 0 or step >= cfg.total_steps:
                 checkpoints.save(step, p.progs.real_runs(state), cfg.run_dir)
                 last_saved = step
+    except BaseException:
+        if log is not None:
+            log.failed = True  # W&B shows the run as failed, not finished
+        raise
     finally:
         bar.close()
         if log is not None:
@@ -149,13 +153,13 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
     # Before anything that grows with the run count or a size is built: first from the sizes
     # alone (at once), then from one run's traced shapes.
     devices, phrase = programs.device_count(cfg), programs.runs_phrase(cfg)
-    padded = sharding.padded_runs(runs(cfg), devices)
+    peak_runs = sharding.memory_runs(runs(cfg), devices)
     if cfg.memory_check:
         sized = resources.from_sizes(cfg, programs.transition_bytes(env), env.observation_size,
                                      env.action_size)
         distributed.on_every_process(resources.check_fits,
-                                     resources.estimate(sized, padded, devices), phrase)
-    memory = resources.estimate(programs.footprint(cfg, env), padded, devices)
+                                     resources.estimate(sized, peak_runs, devices), phrase)
+    memory = resources.estimate(programs.footprint(cfg, env), peak_runs, devices)
     if cfg.memory_check:
         distributed.on_every_process(resources.check_fits, memory, phrase)
     progs = programs.build(cfg, env)

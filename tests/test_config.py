@@ -95,3 +95,10 @@ def test_an_explicit_checkpoint_every_is_kept_and_checked():
                                           "eval_every=8192"):
         check_loop_sizes(resolve(Config(eval_every=8192, total_steps=8192 * 20,
                                         checkpoint_every=10_000)))
+
+
+def test_checkpoint_every_takes_float_notation_like_every_integer_key():
+    from catsac_jax import cli
+
+    cfg, given = cli.parse_args(["checkpoint_every=2e4", "total_steps=1e5"])
+    assert (cfg.checkpoint_every, cfg.total_steps) == (20_000, 100_000) and "checkpoint_every" in given

@@ -13,7 +13,7 @@ import pytest
 from PIL import Image
 
 from catsac_jax import envs, render, rundir, train, viewer
-from catsac_jax.config import ConfigError
+from catsac_jax.config import Config, ConfigError
 from tests.helpers import REPO, cli_env, metrics, tiny_config
 
 pytestmark = pytest.mark.slow  # builds Playground envs and trains
@@ -41,6 +41,8 @@ def test_names_that_are_not_envs_are_one_line_errors(name, backend, message):
     ("tests.user_envs:make_not_an_env", "returned a dict, not a Brax or Playground env (it has "
                                         "no reset, step, action_size)"),
     ("tests.user_envs:make_dict_obs", "its observation is {'state': (2,)}, not one flat vector"),
+    ("tests.user_envs:make_raises", "env=tests.user_envs:make_raises: calling it raised "
+                                    "RuntimeError: no simulator here"),
 ])
 def test_objects_that_are_not_usable_envs_are_one_line_errors(name, message):
     with pytest.raises(ConfigError) as err:
@@ -55,7 +57,7 @@ def test_every_dmc_task_keeps_our_episode_length_and_no_action_repeat():
     assert len(envs.dmc_names()) >= 20
     for task in envs.dmc_names():
         cfg = suite.get_default_config(task)
-        assert (cfg.episode_length, cfg.action_repeat) == (1000, 1), task
+        assert (cfg.episode_length, cfg.action_repeat) == (Config().episode_length, 1), task
 
 
 def test_a_user_factory_trains_like_the_brax_env_it_returns(tmp_path):

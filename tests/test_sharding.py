@@ -84,6 +84,8 @@ def test_auto_takes_one_device_per_run_up_to_all_and_pads_the_rest():
     assert [sharding.device_count(0, s) for s in (1, 2, 3, 4, 5, 6)] == [1, 2, 2, 2, 2, 2]
     assert [sharding.padded_runs(s, 2) for s in (1, 2, 3, 4, 5, 6)] == [2, 2, 4, 4, 6, 6]
     assert [sharding.padded_runs(s, 1) for s in (1, 3, 5)] == [1, 3, 5]
+    # the padded runs, plus the real runs a checkpoint gathers when there are copies
+    assert [sharding.memory_runs(s, 2) for s in (2, 3, 4, 5)] == [2, 7, 4, 11]
 
 
 def test_padded_runs_equal_the_same_seeds_of_an_unpadded_run(runs, padded):

@@ -36,8 +36,8 @@ def test_the_scalars_and_config_reach_one_wandb_run_that_a_resume_continues(tmp_
         def log(self, values, step):
             calls.append(("log", step, values))
 
-        def finish(self):
-            calls.append(("finish",))
+        def finish(self, exit_code):
+            calls.append(("finish", exit_code))
 
     def init(**kwargs):
         calls.append(("init", kwargs))
@@ -53,7 +53,7 @@ def test_the_scalars_and_config_reach_one_wandb_run_that_a_resume_continues(tmp_
     assert inits[0]["config"]["algo"] == "sac" and inits[0]["config"]["hidden_size"] == 16
     logs = [c for c in calls if c[0] == "log"]
     assert [step for _, step, _ in logs] == [100, 200, 300]
-    assert [c[0] for c in calls].count("finish") == 2
+    assert [c for c in calls if c[0] == "finish"] == [("finish", 0), ("finish", 0)]
     with open(os.path.join(result.run_dir, "metrics.csv"), newline="") as fh:
         rows = list(csv.DictReader(fh))
     for (_, step, values), row in zip(logs, rows, strict=True):

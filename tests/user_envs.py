@@ -19,3 +19,7 @@ def make_dict_obs():
             return state.replace(obs={"state": state.obs})
 
     return DictObs(envs.get_environment("fast"))
+
+
+def make_raises():
+    raise RuntimeError("no simulator here")
