@@ -68,6 +68,12 @@ def _check_dmc(task: str) -> None:
                       f"Playground; choose one of: {', '.join(DMC_PREFIX + n for n in dmc_names())}")
 
 
+def _one_line(err: BaseException) -> str:
+    """An exception as `Type: first line` (stops.first_line's form; stops is a layer above)."""
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0] if text else ''}"
+
+
 def _factory(name: str):
     """The callable `module:attribute` names; ConfigError (one line) if there is none."""
     module_name, _, attribute = name.partition(":")
@@ -77,8 +83,7 @@ def _factory(name: str):
         module = importlib.import_module(module_name)
     except Exception as err:  # ImportError, or anything the module raises on import
         raise ConfigError(f"env={name}: module {module_name} cannot be imported "
-                          f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})"
-                          ) from None
+                          f"({_one_line(err)})") from None
     factory = getattr(module, attribute, None)
     if factory is None or not callable(factory):
         raise ConfigError(f"env={name}: module {module_name} has no callable {attribute}")
@@ -113,8 +118,7 @@ class _SizedEnv(brax_envs.Wrapper):
         try:
             obs = jax.eval_shape(env.reset, key).obs
         except Exception as err:  # a user env whose reset does not trace
-            raise ConfigError(f"env={name}: its reset(key) failed ({type(err).__name__}: "
-                              f"{str(err).splitlines()[0] if str(err) else ''})") from None
+            raise ConfigError(f"env={name}: its reset(key) failed ({_one_line(err)})") from None
         if isinstance(obs, Mapping) or getattr(obs, "ndim", 0) != 1:
             shape = ({k: tuple(v.shape) for k, v in obs.items()} if isinstance(obs, Mapping)
                      else getattr(obs, "shape", type(obs).__name__))
@@ -133,8 +137,7 @@ def _user_env(name: str):
     except ConfigError:
         raise
     except Exception as err:  # whatever the user's function raises
-        raise ConfigError(f"env={name}: calling it raised {type(err).__name__}: "
-                          f"{str(err).splitlines()[0] if str(err) else ''}") from None
+        raise ConfigError(f"env={name}: calling it raised {_one_line(err)}") from None
     missing = [a for a in ("reset", "step", "action_size") if not hasattr(env, a)]
     if missing:
         raise ConfigError(f"env={name} returned a {type(env).__name__}, not a Brax or Playground "

@@ -181,11 +181,11 @@ class MetricsLog:
     def append(self, new_rows: list[dict], step: int, checkpoints) -> None:
         """A chunk's rows in metrics.csv and TensorBoard, on disk (fsynced) before anything
         depends on them; RunStopped (exit 1) if either cannot be written."""
+        scalars = {f"{name}/{tag}": row[name] for row, tag in zip(new_rows, self.tags, strict=True)
+                   for name in self.cols[self.first_value:]
+                   if row[name] != "" and math.isfinite(row[name])}
         # tensorboardX's scalar() cleans the tags (TensorBoard allows no "=" or ",")
-        values = [value for row, tag in zip(new_rows, self.tags, strict=True)
-                  for name in self.cols[self.first_value:]
-                  if row[name] != "" and math.isfinite(row[name])
-                  for value in self._scalar(f"{name}/{tag}", row[name]).value]
+        values = [value for tag, x in scalars.items() for value in self._scalar(tag, x).value]
         try:
             self.writer.writerows(new_rows)
             self.file.flush()
@@ -195,10 +195,8 @@ class MetricsLog:
             self.tb.flush()
         except OSError as err:
             raise self._failed(err, checkpoints.latest()) from err
-        if self.wandb is not None:  # the same scalars as TensorBoard, under the same names
-            self.wandb.log({f"{name}/{tag}": row[name] for row, tag in zip(new_rows, self.tags, strict=True)
-                            for name in self.cols[self.first_value:]
-                            if row[name] != "" and math.isfinite(row[name])}, step=step)
+        if self.wandb is not None:  # the same scalars, with W&B's tags uncleaned
+            self.wandb.log(scalars, step=step)
 
     def close(self) -> None:
         if self.wandb is not None:

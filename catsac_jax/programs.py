@@ -65,12 +65,12 @@ def footprint(cfg: Config, env) -> resources.Footprint:
 
 def build(cfg: Config, env) -> Programs:
     spec = loop.LoopSpec.from_config(cfg)
-    devices = device_count(cfg)
-    padded = sharding.padded_runs(runs(cfg), devices)
+    devices, n = device_count(cfg), runs(cfg)
+    padded = sharding.padded_runs(n, devices)
     mesh = sharding.seed_mesh(devices)
     per_seed, shared = sharding.per_seed(mesh), sharding.shared(mesh)
     # Real runs that do not divide over the devices are kept whole on the first one.
-    stored = per_seed if padded == runs(cfg) else jax.sharding.SingleDeviceSharding(mesh.devices[0])
+    stored = per_seed if padded == n else jax.sharding.SingleDeviceSharding(mesh.devices[0])
     seed_fn = functools.partial(sharding.over_seeds, mesh=mesh)
     state_and_t = (sharding.PER_SEED, sharding.SHARED)
     init = seed_fn(jax.vmap(lambda k, hp: loop.init(cfg, env, k, hp)),
@@ -85,12 +85,12 @@ def build(cfg: Config, env) -> Programs:
                 out_specs=sharding.PER_SEED),
         in_shardings=(per_seed, shared), out_shardings=per_seed)
     real, pad = (lambda s: s), (lambda s: s)
-    if padded != runs(cfg):
-        n, index = runs(cfg), _padding_index(runs(cfg), padded)
+    if padded != n:
+        index = _padding_index(n, padded)
         # Leaf by leaf, so that only one leaf's copies exist at a time (the buffer is large).
         real = functools.partial(jax.tree.map, lambda x: jax.device_put(x, stored)[:n])
         pad = functools.partial(jax.tree.map, lambda x: jax.device_put(x[index], per_seed))
-    return Programs(devices, runs(cfg), padded, per_seed, shared, init, chunk, evaluate, stored,
+    return Programs(devices, n, padded, per_seed, shared, init, chunk, evaluate, stored,
                     real, pad)
 
 
