@@ -61,7 +61,8 @@ bench-memory: $(STAMP)
 swiss-roll: $(STAMP)
 	$(PY) experiments/swiss_roll.py $(ARGS)
 
-# The README's example curves (inverted_pendulum, SAC and CAT-SAC): experiments/results/curves/.
+# The README's example curves, SAC and CAT-SAC: inverted_pendulum into experiments/results/curves/;
+# ARGS="--preset dmc-cheetah": dmc/CheetahRun into experiments/results/dmc_curves/ (resumable).
 curves: $(STAMP)
 	$(PY) experiments/curves.py $(ARGS)
 

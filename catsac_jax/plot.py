@@ -11,14 +11,16 @@ learning_curves.{png,svg}, diagnostics.{png,svg}, summary.md.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from catsac_jax import rundir
-from catsac_jax.config import OPERATIONAL, Config, ConfigError, resolve, value_text
+from catsac_jax.config import OPERATIONAL, Config, ConfigError, default_of, resolve, value_text
 
 # Keys that say where or how a run ran, not what it trained, are never part of a label; a
 # sweep's values are, through each curve's grid point.
@@ -56,11 +58,15 @@ class Curve:
         return sorted(names, key=lambda c: int(c[len(prefix):]))
 
 
+_DEFAULTS = {f.name: default_of(f) for f in dataclasses.fields(Config)}
+
+
 def load(run_dirs: list[str]) -> list[Curve]:
     """The curves of the given run directories; RunDirError for one with no evaluation yet."""
     curves = []
     for run_dir in run_dirs:
-        config = rundir.read_config(run_dir)
+        # A run made before a key existed lacks it in config.yaml: it ran with its default.
+        config = {**_DEFAULTS, **rundir.read_config(run_dir)}
         rows = rundir.read_metrics(run_dir)
         if not rows:
             raise rundir.RunDirError(f"{run_dir} has no evaluations yet (metrics.csv is empty)")
@@ -216,7 +222,10 @@ def plot(run_dirs: list[str], out: str, formats=FORMATS) -> list[str]:
     os.makedirs(out, exist_ok=True)
     written = []
     for name, draw in (("learning_curves", learning_curves), ("diagnostics", diagnostics)):
-        fig = draw(curves, plt)
+        with warnings.catch_warnings():  # steps where no seed has a value yet are gaps, not news
+            warnings.filterwarnings("ignore", "Mean of empty slice", RuntimeWarning)
+            warnings.filterwarnings("ignore", "Degrees of freedom <= 0", RuntimeWarning)
+            fig = draw(curves, plt)
         written += _save(fig, out, name, formats)
         plt.close(fig)
     table = os.path.join(out, "summary.md")

@@ -1,0 +1,68 @@
+"""experiments/curves.py (the README's example curves) on a tiny preset of the `fast` env:
+trains each algorithm once, keeps its CSVs and draws from the copies, does not train a finished
+run again, and refuses a work directory made with other keys in one line."""
+
+import importlib.util
+import os
+import sys
+
+import pytest
+
+from catsac_jax import train as trainer
+from tests.helpers import REPO, TINY
+
+pytestmark = pytest.mark.slow  # trains (make test-fast skips)
+
+SCRIPT = os.path.join(REPO, "experiments", "curves.py")
+_spec = importlib.util.spec_from_file_location("curves", SCRIPT)
+curves = sys.modules["curves"] = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(curves)
+
+TINY_KEYS = dict(TINY, hidden_size=16, curiosity_hidden_size=16, curiosity_layers=2,
+                 curiosity_features=8, batch_size=32, seeds=1, total_steps=200)
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory):
+    """The tiny preset trained and drawn once through the command line's main()."""
+    root = tmp_path_factory.mktemp("curves")
+    work, out = str(root / "work"), str(root / "out")
+    curves.PRESETS["tiny"] = curves.Preset("tiny", TINY_KEYS)
+    try:
+        assert curves.main(["--preset", "tiny", "--work", work, "--out", out]) == 0
+    finally:
+        del curves.PRESETS["tiny"]
+    return work, out
+
+
+def test_kept_runs_and_figures(made):
+    work, out = made
+    for algo in curves.ALGOS:
+        assert sorted(os.listdir(os.path.join(out, "runs", algo))) == sorted(curves.KEPT)
+        assert os.path.isdir(os.path.join(work, algo, "checkpoints"))  # the work dir keeps them
+    assert {"learning_curves.png", "diagnostics.png", "summary.md"} <= set(os.listdir(out))
+    table = open(os.path.join(out, "summary.md")).read()
+    assert "fast/catsac" in table and "fast/sac" in table and "finished" in table
+
+
+def test_finished_runs_are_not_trained_again(made, monkeypatch, capsys):
+    work, out = made
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a finished run was trained again")
+
+    monkeypatch.setattr(trainer, "run", refuse)
+    curves.train(curves.Preset("tiny", TINY_KEYS), work, out)
+    assert capsys.readouterr().out.count("finished, not trained again") == len(curves.ALGOS)
+
+
+def test_work_dir_of_other_keys_is_refused(made, capsys):
+    work, out = made
+    other = curves.Preset("tiny", dict(TINY_KEYS, seeds=2, total_steps=400))
+    curves.PRESETS["other"] = other
+    try:
+        code = curves.main(["--preset", "other", "--work", work, "--out", out])
+    finally:
+        del curves.PRESETS["other"]
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err.startswith("error: seeds=2 differs") and "\n" not in err
