@@ -8,7 +8,7 @@ VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
 SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install system-deps test test-fast train lint bench bench-update bench-chunks bench-memory swiss-roll curves mujoco mujoco-plan mujoco-report clean
+.PHONY: install system-deps test test-fast train lint bench bench-update bench-chunks bench-memory swiss-roll curves mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report campaigns clean
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -76,6 +76,20 @@ mujoco-plan: $(STAMP)
 # Figures and tables from the results' CSVs alone (no training).
 mujoco-report: $(STAMP)
 	$(PY) experiments/mujoco_report.py $(ARGS)
+
+# Ablations and sparse rewards (issue 17): resumable, days of CPU; after the Table 1 campaign.
+ablations: $(STAMP)
+	$(PY) experiments/ablations_campaign.py $(ARGS)
+
+ablations-plan: $(STAMP)
+	$(PY) experiments/ablations_campaign.py --plan
+
+ablations-report: $(STAMP)
+	$(PY) experiments/ablations_report.py $(ARGS)
+
+# Both campaigns, one after the other (one heavy run at a time), committing each result.
+campaigns: $(STAMP)
+	$(PY) experiments/mujoco_campaign.py --commit && $(PY) experiments/ablations_campaign.py --commit
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -18,6 +18,7 @@ TEMPERATURES = ("global", "discrete", "real")
 CURIOSITIES = ("none", "rnd", "xrnd", "icm")
 BONUSES = ("none", "rnd", "icm")
 CURIOSITY_CACHES = ("batch", "buffer")
+REWARDS = ("dense", "anchors")  # the env's own reward, or the sparse anchor task (anchors.py)
 PRECISIONS = ("float32", "bfloat16")  # of the networks' matmuls (catsac_jax/precision.py)
 # `curiosity_cache=auto` picks `buffer` while the filled part of the buffer stays below this
 # many transitions: refreshing every stored state at each curiosity update then costs less,
@@ -51,6 +52,10 @@ class Config:
     env: str = _doc("ant", "a brax.envs name, dmc/<task> (MuJoCo Playground's DeepMind Control "
                     "Suite), or module:callable (your own Brax or Playground env)")
     backend: str = _doc("mjx", "Brax physics backend: mjx, generalized, positional or spring")
+    reward: str = _doc("dense", "dense (the env's own) or anchors: +1 per anchor the torso passes, "
+                       "its (x, z) appended to the observation (sparse; Brax locomotion envs)")
+    anchor_interval: float = _doc(1.0, "metres between anchors along x (reward=anchors); the "
+                                  "ablation campaign's mild interval")
     algo: str = _doc("catsac", "sac (one global temperature) or catsac (curiosity-aware table)")
     temperature: str = _doc(
         AUTO, "auto, global, discrete or real (ablation: interpolated levels); auto follows algo"
@@ -192,6 +197,7 @@ def resolve(cfg: Config) -> Config:
     _choice("bonus", cfg.bonus, BONUSES)
     _choice("curiosity_cache", cfg.curiosity_cache, CURIOSITY_CACHES + (AUTO,))
     _choice("precision", cfg.precision, PRECISIONS)
+    _choice("reward", cfg.reward, REWARDS)
     if cfg.algo == "sac":
         if cfg.temperature not in (AUTO, "global"):
             raise ConfigError(
@@ -276,7 +282,7 @@ def _check_ranges(cfg: Config) -> None:
     for name in positive_ints:
         if getattr(cfg, name) < 1:
             raise ConfigError(f"{name}={getattr(cfg, name)} must be a positive integer")
-    for name in ("lr", "margin", "init_alpha"):
+    for name in ("lr", "margin", "init_alpha", "anchor_interval"):
         if not getattr(cfg, name) > 0:
             raise ConfigError(f"{name}={getattr(cfg, name)} must be > 0")
     for name in ("beta", "bonus_scale"):

@@ -28,6 +28,7 @@ from flax import struct
 with contextlib.redirect_stdout(io.StringIO()):
     from brax import envs as brax_envs
 
+from catsac_jax.anchors import AnchorReward
 from catsac_jax.config import ConfigError
 from catsac_jax.transition import Transition
 
@@ -90,9 +91,12 @@ def _factory(name: str):
     return factory
 
 
-def check(name: str, backend: str) -> None:
+def check(name: str, backend: str, reward: str = "dense") -> None:
     """ConfigError (one line) unless `name` names an env of one of the families (a user env's
-    factory is found, not yet called) and `backend` fits it."""
+    factory is found, not yet called) and `backend` and `reward` fit it."""
+    if reward == "anchors" and (":" in name or name.startswith(DMC_PREFIX)):
+        raise ConfigError(f"reward=anchors needs a brax.envs locomotion env (it reads the torso "
+                          f"as Brax's body 0): env={name} is not one")
     if backend not in BACKENDS:
         raise ConfigError(f"backend={backend} is not one of: {', '.join(BACKENDS)}")
     if ":" in name:
@@ -145,11 +149,12 @@ def _user_env(name: str):
     return env
 
 
-def make(name: str, backend: str):
+def make(name: str, backend: str, reward: str = "dense", anchor_interval: float = 1.0):
     """The env `name` names, unbatched and without its suite's training wrappers (whose
-    auto-reset loses the true s' of a truncation); only its observation size is read once,
-    from shapes. ConfigError (one line) for a name or an object that is not a usable env."""
-    check(name, backend)
+    auto-reset loses the true s' of a truncation), with the anchor task's reward if `reward`
+    is anchors; only its observation size is read once, from shapes. ConfigError (one line)
+    for a name or an object that is not a usable env."""
+    check(name, backend, reward)
     if ":" in name:
         env = _user_env(name)
     elif name.startswith(DMC_PREFIX):
@@ -160,7 +165,14 @@ def make(name: str, backend: str):
         with warnings.catch_warnings():  # brax warns on every load that it is unmaintained
             warnings.filterwarnings("ignore", message="Brax System", category=UserWarning)
             env = brax_envs.get_environment(name, backend=backend)
+    if reward == "anchors":
+        env = AnchorReward(env, anchor_interval)
     return _SizedEnv(env, name)
+
+
+def from_config(cfg):
+    """The env of a run's config (`env`, `backend`, `reward`, `anchor_interval`)."""
+    return make(cfg.env, cfg.backend, cfg.reward, cfg.anchor_interval)
 
 
 def physics(state):

@@ -136,7 +136,7 @@ def resume_config(cfg: Config, given: set[str]) -> Config:
 def check_saved(saved: Config) -> None:
     """What a resumed run's own config.yaml must satisfy before any override applies."""
     cfg = resolve(saved)
-    envs.check(cfg.env, cfg.backend)
+    envs.check(cfg.env, cfg.backend, cfg.reward)
     check_loop_sizes(cfg)
 
 

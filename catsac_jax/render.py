@@ -71,7 +71,7 @@ def rollout(cfg: Config, params, steps: int, seed: int) -> Rollout:
     from catsac_jax import distributions, envs
     from catsac_jax.learner import LearnerSpec, networks
 
-    env = envs.make(cfg.env, cfg.backend)
+    env = envs.from_config(cfg)
     reset = jax.jit(env.reset)(jax.random.PRNGKey(seed))
     spec = LearnerSpec.from_config(cfg, env.observation_size, env.action_size)
     actor = networks(spec).actor
@@ -110,7 +110,7 @@ def write_html(cfg: Config, states, path: str, title: str) -> None:
 
     from catsac_jax import envs, viewer
 
-    env = envs.make(cfg.env, cfg.backend)
+    env = envs.from_config(cfg)
     system = getattr(env, "sys", None)
     if system is None:  # a Playground env: its MJX data has the poses, not Brax's `x`
         with warnings.catch_warnings():  # brax warns on every load that it is unmaintained
@@ -133,7 +133,7 @@ def gif_frames(cfg: Config, states, width: int = 480, height: int = 360) -> tupl
 
     from catsac_jax import envs
 
-    env = envs.make(cfg.env, cfg.backend)
+    env = envs.from_config(cfg)
     model = envs.mj_model(env)
     data = mujoco.MjData(model)
     every = max(1, -(-len(states) // GIF_MAX_FRAMES))

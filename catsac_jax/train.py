@@ -149,7 +149,7 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
     """Config, memory check, programs, compilation and the initial state (restored from the
     newest intact checkpoint for a resume): everything before the run writes anything."""
     cfg, usable, skipped = prepare(cfg, given, lock)
-    env = envs.make(cfg.env, cfg.backend)
+    env = envs.from_config(cfg)
     # Before anything that grows with the run count or a size is built: first from the sizes
     # alone (at once), then from one run's traced shapes.
     devices, phrase = programs.device_count(cfg), programs.runs_phrase(cfg)
@@ -228,7 +228,7 @@ def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints:
 def check_config(cfg: Config) -> Config:
     """Resolve and check everything that can be checked before allocating or writing."""
     cfg = resolve(cfg)
-    envs.check(cfg.env, cfg.backend)
+    envs.check(cfg.env, cfg.backend, cfg.reward)
     check_loop_sizes(cfg)
     programs.device_count(cfg)
     metrics_log.check_wandb(cfg)

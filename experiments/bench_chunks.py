@@ -32,7 +32,7 @@ from catsac_jax.config import Config, check_loop_sizes, resolve
 
 def _program(cfg: Config):
     """(compiled chunk, its initial state, its env-step counter) of a fresh run of `cfg`."""
-    env = envs.make(cfg.env, cfg.backend)
+    env = envs.from_config(cfg)
     progs = programs.build(cfg, env)
     inputs = programs.run_inputs(cfg, progs)
     chunk, _ = programs.compile_all(progs, programs.abstract_state(progs, inputs))

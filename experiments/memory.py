@@ -60,7 +60,7 @@ def main() -> None:
                                        "algo": args.algo, "seeds": args.seeds,
                                        "buffer_size": args.buffer_size, "learning_starts": 1000,
                                        "eval_every": 1000}))
-    env = envs.make(cfg.env, cfg.backend)
+    env = envs.from_config(cfg)
     progs = programs.build(cfg, env)
     mark("env made")
     inputs = programs.run_inputs(cfg, progs)

@@ -23,6 +23,7 @@ import argparse
 import csv
 import dataclasses
 import datetime
+import fcntl
 import json
 import math
 import os
@@ -39,6 +40,9 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(REPO, "experiments", "results", "mujoco")
 RUNS = os.environ.get("CATSAC_RUNS", os.path.join(os.path.expanduser("~"), "catsac_runs", "mujoco"))
 CAMPAIGN_FILE = "campaign.json"
+# Beside the run directories (in their parent): held while a campaign runs, so that a second
+# campaign (this one again, or the ablations) cannot share the two cores with it.
+LOCK_FILE = "campaign.lock"
 RESULT_FILES = ("config.yaml", "metrics.csv", "summary.json")
 
 ENVS = ("halfcheetah", "walker2d", "hopper", "ant")
@@ -180,46 +184,56 @@ def run_step(runs: str, run) -> int:
     return max(steps, default=0)
 
 
-def _algo(run) -> str:
-    return "brax" if run.kind == "brax" else dict(k.split("=", 1) for k in run.keys)["algo"]
+def _cost_kind(run) -> str:
+    """Which DEFAULT_S_PER_STEP a run costs: brax, sac, or catsac for any run that trains a
+    curiosity model (CAT-SAC and SAC with an intrinsic bonus)."""
+    if run.kind == "brax":
+        return "brax"
+    keys = dict(k.split("=", 1) for k in run.keys)
+    return "catsac" if keys["algo"] == "catsac" or keys.get("bonus", "none") != "none" else "sac"
 
 
 def _seed_share(run) -> float:
-    """The run's seeds relative to a 2-seed program (its wall time grows with them)."""
+    """The program's runs (seeds x sweep grid points) relative to a 2-seed program (its wall
+    time grows with them)."""
     if run.kind == "brax":
         return 1.0
-    return int(dict(k.split("=", 1) for k in run.keys)["seeds"]) / SEEDS_PER_PROGRAM
+    keys = dict(k.split("=", 1) for k in run.keys)
+    points = math.prod(len(v.split(",")) for k, v in keys.items() if k.startswith("sweep."))
+    return int(keys["seeds"]) * points / SEEDS_PER_PROGRAM
 
 
-def seconds_per_step(results: str, run) -> float:
-    """From finished runs of the same algorithm in the results, else DEFAULT_S_PER_STEP."""
+def seconds_per_step(results: str, run, tasks: list[Task] | None = None) -> float:
+    """From finished runs of the same cost kind among `tasks` (default: this campaign's) in
+    the results, else DEFAULT_S_PER_STEP."""
     rates = []
-    for task in TASKS:
+    for task in TASKS if tasks is None else tasks:
         other = task.run
         record = _read_json(os.path.join(results_dir(results, other), CAMPAIGN_FILE))
         step = result_step(results, other)
-        if record and step and _algo(other) == _algo(run) and record.get("wall_s"):
+        if record and step and _cost_kind(other) == _cost_kind(run) and record.get("wall_s"):
             rates.append(record["wall_s"] / step / _seed_share(other))
-    rate = sum(rates) / len(rates) if rates else DEFAULT_S_PER_STEP[_algo(run)]
+    rate = sum(rates) / len(rates) if rates else DEFAULT_S_PER_STEP[_cost_kind(run)]
     return rate * _seed_share(run)
 
 
 def plan(tasks: list[Task], results: str, runs: str) -> str:
     lines, left_s = [], 0.0
+    width = max((len(task.run.name) for task in tasks), default=0)
     planned: dict[str, int] = {}  # where an earlier task of the same run will have left it
     for task in tasks:
         run = task.run
         done, reached = result_step(results, run), run_step(runs, run)
         if done >= task.until:
-            lines.append(f"done   {run.name:24s} to {task.until:>7d}  (results at step {done})")
+            lines.append(f"done   {run.name:{width}s} to {task.until:>7d}  (results at step {done})")
             continue
         reached = max(reached, planned.get(run.name, 0))
         planned[run.name] = task.until
         start = reached if run.kind == "ours" and reached < task.until else 0
-        left = (task.until - start) * seconds_per_step(results, run)
+        left = (task.until - start) * seconds_per_step(results, run, tasks)
         left_s += left
         where = f"resumes at {start}" if start else "starts"
-        lines.append(f"left   {run.name:24s} to {task.until:>7d}  {where}, about "
+        lines.append(f"left   {run.name:{width}s} to {task.until:>7d}  {where}, about "
                      f"{datetime.timedelta(seconds=int(left))}")
     lines.append(f"left in all: about {datetime.timedelta(seconds=int(left_s))} "
                  f"(results: {results}, run directories: {runs})")
@@ -239,7 +253,8 @@ def _git(*args: str, cwd: str = REPO) -> str:
 def provenance() -> dict:
     """The code and the machine a segment runs on."""
     dirty = [line[3:] for line in _git("status", "--porcelain").splitlines()
-             if line[3:].startswith(("catsac_jax/", "experiments/mujoco_", "pyproject", "requirements"))]
+             if line[3:].startswith(("catsac_jax/", "experiments/mujoco_", "experiments/ablations_",
+                                     "pyproject", "requirements"))]
     cpu = ""
     try:
         with open("/proc/cpuinfo") as fh:
@@ -299,8 +314,10 @@ class Campaign:
     """Runs tasks one after the other; a SIGINT / SIGTERM goes to the running trainers once
     (they are in their own process group, so a terminal's Ctrl-C does not reach them twice)."""
 
-    def __init__(self, tasks: list[Task], results: str, runs: str, log=None, commit=False):
+    def __init__(self, tasks: list[Task], results: str, runs: str, log=None, commit=False,
+                 name: str = "mujoco", report: str = "make mujoco-report"):
         self.tasks, self.results, self.runs, self.commit = tasks, results, runs, commit
+        self.name, self.report = name, report  # in the log's last line and commit messages
         self.log = log
         self.children: list[subprocess.Popen] = []
         self.stop_signal = 0
@@ -320,6 +337,18 @@ class Campaign:
                 child.send_signal(signum if first else signal.SIGKILL)
 
     def run(self) -> int:
+        lock = open(os.path.join(os.path.dirname(os.path.abspath(self.runs)), LOCK_FILE), "a+")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.close()
+            self._say(f"another campaign is running (it holds {lock.name}): one heavy run at a "
+                      "time; start this one when it has finished")
+            return 1
+        with lock:
+            return self._run_tasks()
+
+    def _run_tasks(self) -> int:
         handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             for task in self.tasks:
@@ -341,7 +370,7 @@ class Campaign:
             self._say(f"stopped by {signal.Signals(self.stop_signal).name}: start the campaign "
                       "again to continue")
             return 128 + self.stop_signal
-        self._say("the campaign is complete: make mujoco-report draws the figures and tables")
+        self._say(f"the campaign is complete: {self.report} draws the figures and tables")
         return 0
 
     def _child(self, cmd: list[str], output=subprocess.PIPE) -> subprocess.Popen:
@@ -450,7 +479,7 @@ class Campaign:
         if not self.commit:
             return
         path = results_dir(self.results, run)
-        message = f"mujoco results: {run.name} at step {step}"
+        message = f"{self.name} results: {run.name} at step {step}"
         _git("add", "--", path, cwd=self.results)
         _git("commit", "-q", "-m", message, "--", path, cwd=self.results)
         done = _git("log", "-1", "--format=%s", cwd=self.results) == message

@@ -1,0 +1,131 @@
+"""The ablation campaign (issue 17): which part of CAT-SAC matters (the paper's Fig. 3, 4) and
+whether it helps where rewards are sparse (Fig. 5, and two DeepMind Control sparse tasks). One
+resumable command runs all of it, with the MuJoCo campaign's runner (same skipping, resuming,
+provenance, stops and commits; experiments/mujoco_campaign.py):
+
+    python experiments/ablations_campaign.py            # run, or continue (make ablations)
+    python experiments/ablations_campaign.py --plan     # what is done, what is left
+    python experiments/ablations_campaign.py --commit   # also `git commit` each finished run
+
+Results go to experiments/results/ablations/runs/, run directories to ~/catsac_runs/ablations
+(--runs / $CATSAC_ABLATION_RUNS). The full method's and SAC's hopper runs are Table 1's (same
+keys, same seeds), read from experiments/results/mujoco/runs/: they are not run again. Start
+it once the Table 1 campaign is complete (`make campaigns` runs the two in order): only one
+campaign runs at a time (a lock beside the run directories refuses a second). The figures
+and tables come from the copied CSVs alone: experiments/ablations_report.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.util
+import os
+import sys
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_spec = importlib.util.spec_from_file_location(
+    "mujoco_campaign", os.path.join(REPO, "experiments", "mujoco_campaign.py"))
+campaign = sys.modules.setdefault("mujoco_campaign", importlib.util.module_from_spec(_spec))
+if not hasattr(campaign, "TASKS"):
+    _spec.loader.exec_module(campaign)
+Run, Task = campaign.Run, campaign.Task
+
+RESULTS = os.path.join(REPO, "experiments", "results", "ablations")
+RUNS = os.environ.get("CATSAC_ABLATION_RUNS",
+                      os.path.join(os.path.expanduser("~"), "catsac_runs", "ablations"))
+
+# Fig. 3 and 4 on hopper (the paper's ablation env), 4 seeds, 200K steps, float32: each arm's
+# keys are Table 1's CAT-SAC or SAC keys plus these.
+ABLATION_ENV = "hopper"
+ABLATIONS = {
+    # Fig. 4a-b: the temperature table and the curiosity model.
+    "real": ("catsac", ("temperature=real",)),
+    "rnd": ("catsac", ("curiosity=rnd",)),
+    "icm": ("catsac", ("curiosity=icm",)),
+    "rev": ("catsac", ("rev=true",)),
+    # Fig. 3: X-RND's beta (0.1 in the full method) and margin (10), one varied at a time,
+    # each as one vmapped sweep of two grid points.
+    "beta": ("catsac", ("sweep.beta=0,0.5",)),
+    "margin": ("catsac", ("sweep.margin=1,30",)),
+    # Fig. 4c-d: intrinsic-reward baselines.
+    "bonus-rnd": ("sac", ("bonus=rnd",)),
+    "bonus-icm": ("sac", ("bonus=icm",)),
+}
+FIGURES = {"fig4ab": ("real", "rnd", "icm", "rev"), "fig3": ("beta", "margin"),
+           "fig4cd": ("bonus-rnd", "bonus-icm")}
+
+# Sparse rewards (Fig. 5): the same four arms on every task, 4 seeds, SPARSE_STEPS each.
+SPARSE_ARMS = {"sac": ("sac", ()), "catsac": ("catsac", ()),
+               "bonus-rnd": ("sac", ("bonus=rnd",)), "bonus-icm": ("sac", ("bonus=icm",))}
+SPARSE_STEPS = 100_000
+# The anchor task on halfcheetah: it never terminates, so a random policy's drift sets how
+# hard the first anchor is to find (experiments/results/ablations/anchors.md measures it).
+ANCHOR_ENV = "halfcheetah"
+ANCHOR_INTERVALS = {"mild": 1.0, "hard": 4.0}
+DMC_SPARSE = ("CartpoleSwingupSparse", "BallInCup")
+
+
+def _arm_runs(env: str, tag: str, algo: str, extra: tuple[str, ...], steps: int) -> list[Run]:
+    """An arm's programs (seeds 0-1 and 2-3): Table 1's keys for `algo` plus `extra`."""
+    runs = []
+    for run in campaign.table1_runs(env, algo):
+        seeds = run.name.rsplit("-seeds", 1)[1]
+        runs.append(dataclasses.replace(run, name=f"{tag}-seeds{seeds}", keys=run.keys + extra,
+                                        total_steps=steps))
+    return runs
+
+
+def ablation_runs(arm: str) -> list[Run]:
+    algo, extra = ABLATIONS[arm]
+    return _arm_runs(ABLATION_ENV, f"{ABLATION_ENV}-{arm}", algo, extra, campaign.STEPS)
+
+
+def sparse_tasks() -> dict[str, str]:
+    """{task tag: env key} of the sparse tasks, in campaign order."""
+    tasks = {f"{ANCHOR_ENV}-anchors-{level}": ANCHOR_ENV for level in ANCHOR_INTERVALS}
+    tasks.update({f"dmc-{name}": f"dmc/{name}" for name in DMC_SPARSE})
+    return tasks
+
+
+def sparse_runs(task: str, arm: str) -> list[Run]:
+    env = sparse_tasks()[task]
+    algo, extra = SPARSE_ARMS[arm]
+    if "-anchors-" in task:
+        extra += ("reward=anchors", f"anchor_interval={ANCHOR_INTERVALS[task.rsplit('-', 1)[1]]}")
+    return _arm_runs(env, f"{task}-{arm}", algo, extra, SPARSE_STEPS)
+
+
+def _paired(groups: list[list[Run]]) -> list[Task]:
+    """Every arm's seeds 0-1 before any arm's seeds 2-3, so that a partial campaign already
+    compares every arm on the same seeds."""
+    return [Task(run, run.total_steps) for program in zip(*groups, strict=True) for run in program]
+
+
+TASKS = [
+    *(task for arms in FIGURES.values() for task in _paired([ablation_runs(a) for a in arms])),
+    *(task for name in sparse_tasks() for task in _paired([sparse_runs(name, a) for a in SPARSE_ARMS])),
+]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--plan", action="store_true", help="print what is done and what is left")
+    parser.add_argument("--commit", action="store_true",
+                        help="git commit each run's results as soon as they are copied")
+    parser.add_argument("--runs", default=RUNS, help="where the run directories live "
+                        "(default $CATSAC_ABLATION_RUNS or ~/catsac_runs/ablations)")
+    parser.add_argument("--results", default=RESULTS, help="where results are copied (default "
+                        "experiments/results/ablations of this checkout)")
+    args = parser.parse_args(argv)
+    if args.plan:
+        print(campaign.plan(TASKS, args.results, args.runs))
+        return 0
+    os.makedirs(args.runs, exist_ok=True)
+    with open(os.path.join(args.runs, "campaign.log"), "a") as log:
+        return campaign.Campaign(TASKS, args.results, args.runs, log, args.commit,
+                                 name="ablations", report="make ablations-report").run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,225 @@
+"""Figures and tables of the ablation campaign from its copied CSVs alone (no training):
+
+    python experiments/ablations_report.py        # make ablations-report
+
+Reads experiments/results/ablations/runs/ (experiments/ablations_campaign.py copies runs there)
+and Table 1's hopper runs in experiments/results/mujoco/runs/ (the full method and SAC), and
+writes into experiments/results/ablations/: fig4ab.png, fig3.png, fig4cd.png (hopper) and
+ablations.md; fig5.png (the sparse tasks) and sparse.md. Each table: per arm, the seeds that
+reached the step, the mean ± std over them of the final evaluation return and of each seed's
+mean over its last 10 evaluations, the change over the reference arm (the full method,
+CAT-SAC) and a two-sided Welch t-test p-value against it. Arms not run yet are marked, so the
+report can be drawn at any point of the campaign.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import sys
+
+import numpy as np
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+
+
+def _load_module(name: str):
+    spec = importlib.util.spec_from_file_location(name, os.path.join(REPO, "experiments", f"{name}.py"))
+    module = sys.modules.setdefault(name, importlib.util.module_from_spec(spec))
+    if not hasattr(module, "main"):
+        spec.loader.exec_module(module)
+    return module
+
+
+ablations = _load_module("ablations_campaign")
+report = _load_module("mujoco_report")
+campaign = ablations.campaign
+
+FULL = "CAT-SAC (full)"
+# Fig. 3's grid points, and the full method's value of each swept key (Table 2).
+SWEPT = {"beta": (0.0, 0.5), "margin": (1.0, 30.0)}
+FULL_VALUE = {"beta": 0.1, "margin": 10.0}
+LABELS = {"real": "CAT-SAC real (interpolated levels)", "rnd": "CAT-SAC with RND curiosity",
+          "icm": "CAT-SAC with ICM curiosity", "rev": "CAT-SAC rev (h = H~ - k)",
+          "bonus-rnd": "SAC + RND bonus", "bonus-icm": "SAC + ICM bonus", "sac": "SAC",
+          "catsac": FULL}
+
+
+def program_rows(results: str, runs: list, point: dict | None = None) -> list[dict]:
+    """The rows of every seed of an arm's programs in `results`; a sweep's rows at `point`."""
+    rows = []
+    for run in runs:
+        loaded = report.load(results, run)
+        rows += loaded[0] if loaded else []
+    if point:
+        rows = [r for r in rows if all(r.get(k) == v for k, v in point.items())]
+    return rows
+
+
+def hopper_arms(results: str, mujoco_results: str, figure: str) -> list[tuple[str, list[dict]]]:
+    """(label, rows) of a hopper figure's arms: the full method and SAC (Table 1's runs), then
+    the figure's own."""
+    env = ablations.ABLATION_ENV
+    arms = [(FULL, report.cell_rows(mujoco_results, env, "catsac")),
+            ("SAC", report.cell_rows(mujoco_results, env, "sac"))]
+    for arm in ablations.FIGURES[figure]:
+        runs = ablations.ablation_runs(arm)
+        if arm in SWEPT:
+            arms += [(f"CAT-SAC {arm}={value:g}", program_rows(results, runs, {arm: value}))
+                     for value in SWEPT[arm]]
+        else:
+            arms.append((LABELS[arm], program_rows(results, runs)))
+    return arms
+
+
+def sparse_arms(results: str, task: str) -> list[tuple[str, list[dict]]]:
+    return [(LABELS[arm], program_rows(results, ablations.sparse_runs(task, arm)))
+            for arm in ("catsac", "sac", "bonus-rnd", "bonus-icm")]
+
+
+def reached(rows: list[dict], step: int) -> list[int]:
+    """The seeds whose evaluations reach `step`."""
+    last = {}
+    for r in rows:
+        last[r["seed"]] = max(last.get(r["seed"], 0), r["step"])
+    return sorted(s for s, at in last.items() if at >= step)
+
+
+def table(arms: list[tuple[str, list[dict]]], step: int) -> list[str]:
+    """Markdown rows comparing every arm with the first (the reference)."""
+    lines = [f"| arm | seeds at {step // 1000}K | return @{step // 1000}K | Δ | p | "
+             f"mean of last {report.LAST} evals | Δ | p |", "|---|---|---|---|---|---|---|---|"]
+    stats = {}
+    for label, rows in arms:
+        seeds = reached(rows, step)
+        stats[label] = report.final_stats(rows, step, set(seeds)) if seeds else None
+    ref = stats[arms[0][0]]
+    for label, rows in arms:
+        if stats[label] is None:
+            lines.append(f"| {label} | {report._progress(rows, {r['seed'] for r in rows}) if rows else 'not run yet'} "
+                         "| | | | | | |")
+            continue
+        final, last = stats[label]
+        cells = [label, str(len(final))]
+        for i, values in enumerate((final, last)):
+            cells.append(report._mean_std(values))
+            if ref is None or label == arms[0][0]:
+                cells += ["", ""]
+            else:
+                cells += [report.relative(values.mean(), ref[i].mean()), f"{report.welch_p(values, ref[i]):.3f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def ablations_md(results: str, mujoco_results: str) -> str:
+    step = campaign.STEPS
+    intro = {
+        "fig4ab": "Fig. 4a-b: the temperature table (real: interpolated levels; rev: the level "
+                  "subtracted from the target entropy) and the curiosity model (RND, ICM instead "
+                  "of X-RND).",
+        "fig3": f"Fig. 3: X-RND's importance weight beta (full method {FULL_VALUE['beta']:g}) and "
+                f"margin m (full method {FULL_VALUE['margin']:g}), one varied at a time (each a "
+                "vmapped sweep of two grid points).",
+        "fig4cd": "Fig. 4c-d: SAC with an intrinsic reward (RND or ICM curiosity, normalised, "
+                  "weight eta = bonus_scale) beside SAC and CAT-SAC.",
+    }
+    lines = [f"# Ablations on {ablations.ABLATION_ENV} (Brax, mjx), {step // 1000}K env steps, "
+             "float32", "",
+             "Seeds 0-3; the full method's and SAC's runs are Table 1's (experiments/results/"
+             "mujoco). Δ: relative change over the full method; p: two-sided Welch t-test "
+             "against it over the seeds (4 a side: only large differences reach p < 0.05).", ""]
+    for figure in ablations.FIGURES:
+        lines += [f"## {intro[figure]}", "", *table(hopper_arms(results, mujoco_results, figure), step), ""]
+    return "\n".join(lines)
+
+
+def sparse_md(results: str) -> str:
+    step = ablations.SPARSE_STEPS
+    lines = [f"# Sparse rewards, {step // 1000}K env steps, seeds 0-3", "",
+             f"The anchor task (`reward=anchors`) on {ablations.ANCHOR_ENV}: +1 per anchor the "
+             "torso passes, anchors every "
+             + " or ".join(f"{v:g} m ({k})" for k, v in ablations.ANCHOR_INTERVALS.items())
+             + "; and DeepMind Control's " + ", ".join(ablations.DMC_SPARSE) + " (MuJoCo "
+             "Playground). Δ and p against CAT-SAC.", ""]
+    for task in ablations.sparse_tasks():
+        lines += [f"## {task}", "", *table(sparse_arms(results, task), step), ""]
+    return "\n".join(lines)
+
+
+def _panel(ax, arms, title: str, steps_max: int) -> None:
+    from matplotlib.ticker import EngFormatter
+
+    for label, rows in arms:
+        if rows:
+            steps, values = report.series(rows)
+            if steps.size:
+                report._band(ax, steps, values, f"{label} ({values.shape[0]} seeds)")
+    ax.set_title(title)
+    ax.set_xlim(0, steps_max)
+    ax.xaxis.set_major_formatter(EngFormatter(sep=""))
+    ax.set_xlabel("env steps")
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+
+
+def figures(results: str, mujoco_results: str) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    env = ablations.ABLATION_ENV
+    for figure, title in (("fig4ab", "temperature table and curiosity model"),
+                          ("fig4cd", "intrinsic-reward baselines")):
+        fig, ax = plt.subplots(figsize=(7, 4.2))
+        _panel(ax, hopper_arms(results, mujoco_results, figure), f"{env} (mjx): {title}", campaign.STEPS)
+        ax.set_ylabel("evaluation return")
+        written.append(report._save(fig, results, f"{figure}.png"))
+        plt.close(fig)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    arms = hopper_arms(results, mujoco_results, "fig3")
+    for ax, key in zip(axes, SWEPT, strict=True):
+        mine = [(f"{FULL} {key}={FULL_VALUE[key]:g}" if label == FULL else label, rows)
+                for label, rows in arms if label in (FULL, "SAC") or f" {key}=" in label]
+        _panel(ax, mine, f"{env} (mjx): X-RND {key}", campaign.STEPS)
+    axes[0].set_ylabel("evaluation return")
+    fig.tight_layout()
+    written.append(report._save(fig, results, "fig3.png"))
+    plt.close(fig)
+    tasks = list(ablations.sparse_tasks())
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.6 * len(tasks), 4), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        _panel(ax, sparse_arms(results, task), task, ablations.SPARSE_STEPS)
+    axes[0][0].set_ylabel("evaluation return (anchors passed / DMC reward)")
+    fig.suptitle("Sparse rewards: mean ± 1 std over seeds (deterministic policy, 10 episodes)")
+    fig.tight_layout()
+    written.append(report._save(fig, results, "fig5.png"))
+    plt.close(fig)
+    return written
+
+
+def write_report(results: str, mujoco_results: str) -> list[str]:
+    os.makedirs(results, exist_ok=True)
+    return [report._write(os.path.join(results, "ablations.md"), ablations_md(results, mujoco_results)),
+            report._write(os.path.join(results, "sparse.md"), sparse_md(results)),
+            *figures(results, mujoco_results)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--results", default=ablations.RESULTS,
+                        help="the ablation campaign's results (default experiments/results/ablations)")
+    parser.add_argument("--mujoco-results", default=campaign.RESULTS,
+                        help="Table 1's results (default experiments/results/mujoco)")
+    args = parser.parse_args(argv)
+    for path in write_report(args.results, args.mujoco_results):
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
