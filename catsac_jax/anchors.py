@@ -48,5 +48,5 @@ class AnchorReward(brax_envs.Wrapper):
         return self._observe(inner, passed, (passed - before).astype(jnp.float32))
 
     @property
-    def observation_size(self) -> int:
+    def observation_size(self) -> int:  # envs.make's _SizedEnv answers without a reset
         return self.env.observation_size + 2

@@ -53,7 +53,7 @@ class Config:
                     "Suite), or module:callable (your own Brax or Playground env)")
     backend: str = _doc("mjx", "Brax physics backend: mjx, generalized, positional or spring")
     reward: str = _doc("dense", "dense (the env's own) or anchors: +1 per anchor the torso passes, "
-                       "its (x, z) appended to the observation (sparse; Brax locomotion envs)")
+                       "its (x, z) appended to the observation (sparse; brax.envs envs, body 0 as the torso)")
     anchor_interval: float = _doc(1.0, "metres between anchors along x (reward=anchors); the "
                                   "ablation campaign's mild interval")
     algo: str = _doc("catsac", "sac (one global temperature) or catsac (curiosity-aware table)")

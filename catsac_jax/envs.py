@@ -95,8 +95,8 @@ def check(name: str, backend: str, reward: str = "dense") -> None:
     """ConfigError (one line) unless `name` names an env of one of the families (a user env's
     factory is found, not yet called) and `backend` and `reward` fit it."""
     if reward == "anchors" and (":" in name or name.startswith(DMC_PREFIX)):
-        raise ConfigError(f"reward=anchors needs a brax.envs locomotion env (it reads the torso "
-                          f"as Brax's body 0): env={name} is not one")
+        raise ConfigError(f"reward=anchors needs a brax.envs env (it reads Brax's body 0 as the "
+                          f"torso): env={name} is not one")
     if backend not in BACKENDS:
         raise ConfigError(f"backend={backend} is not one of: {', '.join(BACKENDS)}")
     if ":" in name:

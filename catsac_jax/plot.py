@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from catsac_jax import rundir
-from catsac_jax.config import OPERATIONAL, Config, ConfigError, default_of, resolve, value_text
+from catsac_jax.config import AUTO, OPERATIONAL, Config, ConfigError, default_of, resolve, value_text
 
 # Keys that say where or how a run ran, not what it trained, are never part of a label; a
 # sweep's values are, through each curve's grid point.
@@ -58,7 +58,8 @@ class Curve:
         return sorted(names, key=lambda c: int(c[len(prefix):]))
 
 
-_DEFAULTS = {f.name: default_of(f) for f in dataclasses.fields(Config)}
+# ("auto" keys are left out: a saved config always holds their resolved value.)
+_DEFAULTS = {f.name: default_of(f) for f in dataclasses.fields(Config) if default_of(f) != AUTO}
 
 
 def load(run_dirs: list[str]) -> list[Curve]:

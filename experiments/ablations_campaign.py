@@ -11,7 +11,8 @@ Results go to experiments/results/ablations/runs/, run directories to ~/catsac_r
 (--runs / $CATSAC_ABLATION_RUNS). The full method's and SAC's hopper runs are Table 1's (same
 keys, same seeds), read from experiments/results/mujoco/runs/: they are not run again. Start
 it once the Table 1 campaign is complete (`make campaigns` runs the two in order): only one
-campaign runs at a time (a lock beside the run directories refuses a second). The figures
+campaign runs at a time (both hold ~/catsac_runs/campaign.lock, or $CATSAC_CAMPAIGN_LOCK,
+while they run: a second is refused). The figures
 and tables come from the copied CSVs alone: experiments/ablations_report.py.
 """
 
@@ -55,7 +56,9 @@ ABLATIONS = {
 FIGURES = {"fig4ab": ("real", "rnd", "icm", "rev"), "fig3": ("beta", "margin"),
            "fig4cd": ("bonus-rnd", "bonus-icm")}
 
-# Sparse rewards (Fig. 5): the same four arms on every task, 4 seeds, SPARSE_STEPS each.
+# Sparse rewards (Fig. 5): the same four arms on every task, 4 seeds, SPARSE_STEPS each, with
+# Table 2's MuJoCo values (the paper's BipedalWalker ones, 16 hidden units, batch 128, m 0.3,
+# are for a Box2D task; these are MuJoCo tasks like Table 1's).
 SPARSE_ARMS = {"sac": ("sac", ()), "catsac": ("catsac", ()),
                "bonus-rnd": ("sac", ("bonus=rnd",)), "bonus-icm": ("sac", ("bonus=icm",))}
 SPARSE_STEPS = 100_000
@@ -124,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     os.makedirs(args.runs, exist_ok=True)
     with open(os.path.join(args.runs, "campaign.log"), "a") as log:
         return campaign.Campaign(TASKS, args.results, args.runs, log, args.commit,
-                                 name="ablations", report="make ablations-report").run()
+                                 name="ablations", report="make ablations-report",
+                                 lock=campaign.LOCK).run()
 
 
 if __name__ == "__main__":

@@ -19,8 +19,6 @@ import importlib.util
 import os
 import sys
 
-import numpy as np
-
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
@@ -98,8 +96,8 @@ def table(arms: list[tuple[str, list[dict]]], step: int) -> list[str]:
     ref = stats[arms[0][0]]
     for label, rows in arms:
         if stats[label] is None:
-            lines.append(f"| {label} | {report._progress(rows, {r['seed'] for r in rows}) if rows else 'not run yet'} "
-                         "| | | | | | |")
+            status = report._progress(rows, set(range(campaign.SEEDS)))
+            lines.append(f"| {label} | {status} | | | | | | |")
             continue
         final, last = stats[label]
         cells = [label, str(len(final))]
@@ -108,7 +106,8 @@ def table(arms: list[tuple[str, list[dict]]], step: int) -> list[str]:
             if ref is None or label == arms[0][0]:
                 cells += ["", ""]
             else:
-                cells += [report.relative(values.mean(), ref[i].mean()), f"{report.welch_p(values, ref[i]):.3f}"]
+                cells += [report.relative(values.mean(), ref[i].mean()),
+                          f"{report.welch_p(values, ref[i]):.3f}"]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 

@@ -21,13 +21,14 @@ OUT = os.path.join(REPO, "experiments", "results", "ablations", "anchors.md")
 
 
 def furthest_x(env_name: str, episodes: int, length: int, seed: int):
-    """[episodes] furthest torso x of each random-action episode (episodes that terminate stop
-    counting there)."""
+    """([episodes] start x, [episodes] furthest torso x) of random-action episodes (episodes
+    that terminate stop counting there)."""
     import jax
     import jax.numpy as jnp
 
     from catsac_jax import anchors, envs
 
+    envs.check(env_name, "mjx", "anchors")
     env = envs.make(env_name, "mjx")
 
     def rollout(key):
@@ -45,7 +46,7 @@ def furthest_x(env_name: str, episodes: int, length: int, seed: int):
         start = jax.vmap(anchors.torso_xz)(state.pipeline_state)[:, 0]
         init = (state, start, jnp.ones((episodes,), bool))
         (_, furthest, _), _ = jax.lax.scan(one, init, jax.random.split(action_key, length))
-        return furthest
+        return start, furthest
 
     return jax.jit(rollout)(jax.random.PRNGKey(seed))
 
@@ -61,19 +62,27 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=OUT)
     args = parser.parse_args(argv)
-    start = time.time()
-    furthest = np.asarray(furthest_x(args.env, args.episodes, args.length, args.seed))
+    from catsac_jax.anchors import anchors_behind
+    from catsac_jax.config import ConfigError
+
+    began = time.time()
+    try:
+        start, furthest = map(np.asarray, furthest_x(args.env, args.episodes, args.length, args.seed))
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     lines = [f"# The anchor task on {args.env}: what a random policy reaches", "",
              f"`python experiments/anchor_drift.py --env {args.env} --episodes {args.episodes} "
              f"--length {args.length} --seed {args.seed}`: uniform random actions (a run's first "
              f"learning_starts steps) for {args.episodes} episodes of {args.length} steps. "
              f"Furthest torso x per episode: median {np.median(furthest):.2f} m, 90th percentile "
              f"{np.percentile(furthest, 90):.2f} m, max {furthest.max():.2f} m "
-             f"({time.time() - start:.0f} s here).", "",
+             f"({time.time() - began:.0f} s here).", "",
              "| anchor interval (m) | episodes passing >= 1 anchor | mean anchors passed |",
              "|---|---|---|"]
     for interval in args.intervals:
-        passed = np.maximum(np.floor(furthest / interval), 0)
+        # as the wrapper counts: anchors at or behind the start pay nothing
+        passed = np.asarray(anchors_behind(furthest, interval) - anchors_behind(start, interval))
         lines.append(f"| {interval:g} | {np.mean(passed >= 1):.1%} | {passed.mean():.2f} |")
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as fh:

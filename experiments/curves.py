@@ -43,12 +43,26 @@ PRESETS = {
 }
 
 
-def _finished(run_dir: str, total_steps: int) -> bool:
+def _finished(run_dir: str, keys: dict) -> bool:
+    """Whether `run_dir` is a finished run of `keys`; ConfigError (one line) if it is a finished
+    run of other keys (an unfinished one is checked by the resume itself)."""
     path = os.path.join(run_dir, "summary.json")
     if not os.path.isfile(path):
         return False
+    from catsac_jax import rundir
+    from catsac_jax.config import ConfigError
+
+    saved = rundir.load_config(os.path.join(run_dir, rundir.CONFIG_FILE))
+    for key, value in keys.items():  # total_steps may grow: the run then resumes
+        if key not in ("run_dir", "total_steps") and getattr(saved, key) != value:
+            raise ConfigError(f"{run_dir} is a finished run with {key}={getattr(saved, key)}, not "
+                              f"{key}={value}: give another --work")
     with open(path) as fh:
-        return json.load(fh)["step"] >= total_steps
+        step = json.load(fh)["step"]
+    if step > keys["total_steps"]:
+        raise ConfigError(f"{run_dir} is a finished run of {step} steps, not "
+                          f"total_steps={keys['total_steps']}: give another --work")
+    return step == keys["total_steps"]
 
 
 def train(preset: Preset, work: str, out: str) -> None:
@@ -59,10 +73,10 @@ def train(preset: Preset, work: str, out: str) -> None:
     enable_compilation_cache()
     for algo in ALGOS:
         run_dir = os.path.join(work, algo)
-        if _finished(run_dir, preset.keys["total_steps"]):
+        keys = dict(preset.keys, algo=algo, run_dir=run_dir)
+        if _finished(run_dir, keys):
             print(f"{run_dir}: finished, not trained again")
             continue
-        keys = dict(preset.keys, algo=algo, run_dir=run_dir)
         if os.path.exists(os.path.join(run_dir, "config.yaml")):
             # Every preset key is given, so a resume refuses a directory made with other values.
             keys["resume"] = run_dir

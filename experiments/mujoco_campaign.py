@@ -40,9 +40,12 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(REPO, "experiments", "results", "mujoco")
 RUNS = os.environ.get("CATSAC_RUNS", os.path.join(os.path.expanduser("~"), "catsac_runs", "mujoco"))
 CAMPAIGN_FILE = "campaign.json"
-# Beside the run directories (in their parent): held while a campaign runs, so that a second
-# campaign (this one again, or the ablations) cannot share the two cores with it.
+# Held while a campaign runs, so that a second one (this one again, or the ablations) cannot
+# share the two cores with it: both commands use LOCK; a Campaign made without a lock path
+# (tests) uses the parent of its run directories.
 LOCK_FILE = "campaign.lock"
+LOCK = os.environ.get("CATSAC_CAMPAIGN_LOCK",
+                      os.path.join(os.path.expanduser("~"), "catsac_runs", LOCK_FILE))
 RESULT_FILES = ("config.yaml", "metrics.csv", "summary.json")
 
 ENVS = ("halfcheetah", "walker2d", "hopper", "ant")
@@ -315,8 +318,9 @@ class Campaign:
     (they are in their own process group, so a terminal's Ctrl-C does not reach them twice)."""
 
     def __init__(self, tasks: list[Task], results: str, runs: str, log=None, commit=False,
-                 name: str = "mujoco", report: str = "make mujoco-report"):
+                 name: str = "mujoco", report: str = "make mujoco-report", lock: str | None = None):
         self.tasks, self.results, self.runs, self.commit = tasks, results, runs, commit
+        self.lock = lock or os.path.join(os.path.dirname(os.path.abspath(runs)), LOCK_FILE)
         self.name, self.report = name, report  # in the log's last line and commit messages
         self.log = log
         self.children: list[subprocess.Popen] = []
@@ -337,7 +341,8 @@ class Campaign:
                 child.send_signal(signum if first else signal.SIGKILL)
 
     def run(self) -> int:
-        lock = open(os.path.join(os.path.dirname(os.path.abspath(self.runs)), LOCK_FILE), "a+")
+        os.makedirs(os.path.dirname(self.lock), exist_ok=True)
+        lock = open(self.lock, "a+")
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -565,7 +570,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     os.makedirs(args.runs, exist_ok=True)
     with open(os.path.join(args.runs, "campaign.log"), "a") as log:
-        return Campaign(TASKS, args.results, args.runs, log, args.commit).run()
+        return Campaign(TASKS, args.results, args.runs, log, args.commit, lock=LOCK).run()
 
 
 if __name__ == "__main__":

@@ -152,7 +152,7 @@ def test_ablation_rows_match_a_hand_computation(made):
         last = arm - 200.0 + 195.5  # each seed's mean over 191K..200K
         assert cells[5] == f"{last.mean():.1f} ± {last.std():.1f}"
     assert _row(text, "CAT-SAC (full)")[2] == f"{full.mean():.1f} ± {full.std():.1f}"
-    assert "at 50K" in _row(text, "CAT-SAC with RND curiosity")[1]
+    assert _row(text, "CAT-SAC with RND curiosity")[1] == "at 50K (2 of 4 seeds run)"
     assert _row(text, "CAT-SAC rev (h = H~ - k)")[1] == "not run yet"
 
 

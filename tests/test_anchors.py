@@ -11,7 +11,7 @@ from flax import struct
 
 from catsac_jax import anchors, envs
 from catsac_jax.config import Config, ConfigError, resolve
-from tests.helpers import cli, metrics, tiny_args, tiny_config
+from tests.helpers import cli, metrics, tiny_args
 
 
 @struct.dataclass
@@ -92,7 +92,8 @@ def test_each_anchor_pays_once_per_episode_across_auto_resets():
     step = jax.jit(lambda s, a, k: envs.step(env, s, a, k, episode_length=4))
     rewards = []
     for i, move in enumerate(MOVES + MOVES[:4]):
-        state, transition, done, _ = step(state, jnp.full((2, 1), move), jax.random.split(jax.random.PRNGKey(i), 2))
+        keys = jax.random.split(jax.random.PRNGKey(i), 2)
+        state, transition, _, _ = step(state, jnp.full((2, 1), move), keys)
         rewards.append(np.asarray(transition.reward))
     # Episodes of 4 steps, each from x = 0 with no anchor passed.
     # x: 0.25 0.75 0.25 1.0 | 1.25 0.5 1.0 1.25 | 0.5 0.0 0.75 (anchors every 0.5 m)
@@ -129,18 +130,18 @@ def test_bad_anchor_configs_are_refused():
         resolve(Config(reward="sparse"))
     with pytest.raises(ConfigError, match="anchor_interval=0.0 must be > 0"):
         resolve(Config(reward="anchors", anchor_interval=0.0))
-    with pytest.raises(ConfigError, match="reward=anchors needs a brax.envs locomotion env"):
+    with pytest.raises(ConfigError, match="reward=anchors needs a brax.envs env"):
         envs.check("dmc/CheetahRun", "mjx", "anchors")
-    with pytest.raises(ConfigError, match="reward=anchors needs a brax.envs locomotion env"):
+    with pytest.raises(ConfigError, match="reward=anchors needs a brax.envs env"):
         envs.check("tests.user_envs:make_fast", "mjx", "anchors")
 
 
 @pytest.mark.slow
 def test_a_run_trains_on_anchors(tmp_path):
     done = cli(*tiny_args(env="inverted_pendulum", reward="anchors", anchor_interval=0.05,
-                          algo="sac", total_steps=200, run_dir=tmp_path / "run"))
+                          algo="sac", total_steps=200, eval_episodes=1, run_dir=tmp_path / "run"))
     assert done.returncode == 0, done.stderr
     config = (tmp_path / "run" / "config.yaml").read_text()
     assert "reward: anchors" in config and "anchor_interval: 0.05" in config
     returns = [float(r["eval_return"]) for r in metrics(tmp_path / "run")]
-    assert returns and all(r == int(r) >= 0 for r in returns)  # whole anchors per episode
+    assert returns and all(r == int(r) >= 0 for r in returns)  # one episode: whole anchors

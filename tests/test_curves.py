@@ -56,13 +56,16 @@ def test_finished_runs_are_not_trained_again(made, monkeypatch, capsys):
     assert capsys.readouterr().out.count("finished, not trained again") == len(curves.ALGOS)
 
 
-def test_work_dir_of_other_keys_is_refused(made, capsys):
+@pytest.mark.parametrize("keys, message", [
+    (dict(seeds=2), "is a finished run with seeds=1, not seeds=2: give another --work"),
+    (dict(total_steps=100), "is a finished run of 200 steps, not total_steps=100"),
+])
+def test_work_dir_of_other_keys_is_refused(made, capsys, keys, message):
     work, out = made
-    other = curves.Preset("tiny", dict(TINY_KEYS, seeds=2, total_steps=400))
-    curves.PRESETS["other"] = other
+    curves.PRESETS["other"] = curves.Preset("tiny", dict(TINY_KEYS, **keys))
     try:
         code = curves.main(["--preset", "other", "--work", work, "--out", out])
     finally:
         del curves.PRESETS["other"]
     err = capsys.readouterr().err.strip()
-    assert code == 2 and err.startswith("error: seeds=2 differs") and "\n" not in err
+    assert code == 2 and err.startswith("error: ") and message in err and "\n" not in err

@@ -60,7 +60,8 @@ BAD_INPUTS = [
     (["buffer_size=5e8"], "the run does not fit: it needs at least ~"),  # ant: over 100 GiB
     (["reward=sparse"], "reward=sparse is not one of: dense, anchors"),
     (["reward=anchors", "anchor_interval=-1"], "anchor_interval=-1.0 must be > 0"),
-    (["env=dmc/CartpoleBalance", "reward=anchors"], "reward=anchors needs a brax.envs locomotion env"),
+    (["env=dmc/CartpoleBalance", "reward=anchors"],
+     "reward=anchors needs a brax.envs env (it reads Brax's body 0 as the torso)"),
     (["sweep.hidden_size=16,32"], "sweep.hidden_size is not sweepable: hidden_size sets a shape"),
     (["sweep.bta=0.1,0.2"], "unknown key 'sweep.bta' (did you mean sweep.beta?)"),
     (["sweep.beta=0.1,x"], "sweep.beta=0.1,x is not a comma-separated list of numbers"),
