@@ -12,8 +12,8 @@ Results go to experiments/results/ablations/runs/, run directories to ~/catsac_r
 keys, same seeds), read from experiments/results/mujoco/runs/: they are not run again. Start
 it once the Table 1 campaign is complete (`make campaigns` runs the two in order): only one
 campaign runs at a time (both hold ~/catsac_runs/campaign.lock, or $CATSAC_CAMPAIGN_LOCK,
-while they run: a second is refused). The figures
-and tables come from the copied CSVs alone: experiments/ablations_report.py.
+while they run: a second is refused). The figures and tables come from the copied CSVs
+alone: experiments/ablations_report.py.
 """
 
 from __future__ import annotations
