@@ -32,7 +32,7 @@ system-deps:
 	fi
 
 test: $(STAMP) $(VIEWER) system-deps
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
 
 # The unit tests only: nothing that trains or launches a process (those are marked `slow`).
 test-fast: $(STAMP)
