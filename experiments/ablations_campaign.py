@@ -18,7 +18,6 @@ alone: experiments/ablations_report.py.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import importlib.util
 import os
@@ -112,23 +111,8 @@ TASKS = [
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--plan", action="store_true", help="print what is done and what is left")
-    parser.add_argument("--commit", action="store_true",
-                        help="git commit each run's results as soon as they are copied")
-    parser.add_argument("--runs", default=RUNS, help="where the run directories live "
-                        "(default $CATSAC_ABLATION_RUNS or ~/catsac_runs/ablations)")
-    parser.add_argument("--results", default=RESULTS, help="where results are copied (default "
-                        "experiments/results/ablations of this checkout)")
-    args = parser.parse_args(argv)
-    if args.plan:
-        print(campaign.plan(TASKS, args.results, args.runs))
-        return 0
-    os.makedirs(args.runs, exist_ok=True)
-    with open(os.path.join(args.runs, "campaign.log"), "a") as log:
-        return campaign.Campaign(TASKS, args.results, args.runs, log, args.commit,
-                                 name="ablations", report="make ablations-report",
-                                 lock=campaign.LOCK).run()
+    return campaign.command_line(sys.argv[1:] if argv is None else argv, __doc__, TASKS, RESULTS,
+                                 RUNS, "$CATSAC_ABLATION_RUNS", "ablations", "make ablations-report")
 
 
 if __name__ == "__main__":

@@ -556,21 +556,29 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["--brax-worker"]:
         env_name, seed, steps, out = argv[1:5]
         return brax_worker(env_name, int(seed), int(steps), out)
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    return command_line(argv, __doc__, TASKS, RESULTS, RUNS, "$CATSAC_RUNS", "mujoco",
+                        "make mujoco-report")
+
+
+def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, runs_variable: str,
+                 name: str, report: str) -> int:
+    """A campaign's command line (--plan, --commit, --runs, --results), for this campaign and
+    the ablations alike."""
+    parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     parser.add_argument("--plan", action="store_true", help="print what is done and what is left")
     parser.add_argument("--commit", action="store_true",
                         help="git commit each run's results as soon as they are copied")
-    parser.add_argument("--runs", default=RUNS, help="where the run directories live "
-                        "(default $CATSAC_RUNS or ~/catsac_runs/mujoco)")
-    parser.add_argument("--results", default=RESULTS, help="where results are copied (default "
-                        "experiments/results/mujoco of this checkout)")
+    parser.add_argument("--runs", default=runs, help="where the run directories live "
+                        f"(default {runs_variable} or {runs})")
+    parser.add_argument("--results", default=results, help=f"where results are copied (default {results})")
     args = parser.parse_args(argv)
     if args.plan:
-        print(plan(TASKS, args.results, args.runs))
+        print(plan(tasks, args.results, args.runs))
         return 0
     os.makedirs(args.runs, exist_ok=True)
     with open(os.path.join(args.runs, "campaign.log"), "a") as log:
-        return Campaign(TASKS, args.results, args.runs, log, args.commit, lock=LOCK).run()
+        return Campaign(tasks, args.results, args.runs, log, args.commit, name=name,
+                        report=report, lock=LOCK).run()
 
 
 if __name__ == "__main__":
