@@ -19,16 +19,12 @@ alone: experiments/ablations_report.py.
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import os
 import sys
 
+import mujoco_campaign as campaign  # a sibling script: experiments/ is on sys.path
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-_spec = importlib.util.spec_from_file_location(
-    "mujoco_campaign", os.path.join(REPO, "experiments", "mujoco_campaign.py"))
-campaign = sys.modules.setdefault("mujoco_campaign", importlib.util.module_from_spec(_spec))
-if not hasattr(campaign, "TASKS"):
-    _spec.loader.exec_module(campaign)
 Run, Task = campaign.Run, campaign.Task
 
 RESULTS = os.path.join(REPO, "experiments", "results", "ablations")

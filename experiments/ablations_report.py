@@ -15,24 +15,15 @@ report can be drawn at any point of the campaign.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import sys
+
+import ablations_campaign as ablations  # sibling scripts: experiments/ is on sys.path
+import mujoco_report as report
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
-
-def _load_module(name: str):
-    spec = importlib.util.spec_from_file_location(name, os.path.join(REPO, "experiments", f"{name}.py"))
-    module = sys.modules.setdefault(name, importlib.util.module_from_spec(spec))
-    if not hasattr(module, "main"):
-        spec.loader.exec_module(module)
-    return module
-
-
-ablations = _load_module("ablations_campaign")
-report = _load_module("mujoco_report")
 campaign = ablations.campaign
 
 FULL = "CAT-SAC (full)"

@@ -573,7 +573,10 @@ def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, run
     parser.add_argument("--results", default=results, help=f"where results are copied (default {results})")
     args = parser.parse_args(argv)
     if args.plan:
-        print(plan(tasks, args.results, args.runs))
+        try:
+            print(plan(tasks, args.results, args.runs), flush=True)
+        except BrokenPipeError:  # `--plan | head`: the reader has what it wanted
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     os.makedirs(args.runs, exist_ok=True)
     with open(os.path.join(args.runs, "campaign.log"), "a") as log:

@@ -15,20 +15,15 @@ the campaign.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import math
 import os
 import sys
 
+import mujoco_campaign as campaign  # a sibling script: experiments/ is on sys.path
 import numpy as np
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-_spec = importlib.util.spec_from_file_location(
-    "mujoco_campaign", os.path.join(REPO, "experiments", "mujoco_campaign.py"))
-campaign = sys.modules.setdefault("mujoco_campaign", importlib.util.module_from_spec(_spec))
-if not hasattr(campaign, "TASKS"):
-    _spec.loader.exec_module(campaign)
 
 from catsac_jax import plot, rundir  # noqa: E402
 

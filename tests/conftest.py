@@ -1,13 +1,19 @@
-"""Shared test setup: two host devices, a persistent compilation cache, the `slow` marker and
-the shared fixtures (helpers: tests/helpers.py)."""
+"""Shared test setup: two host devices, experiments/ importable, a persistent compilation
+cache, the `slow` marker and the shared fixtures (helpers: tests/helpers.py)."""
 
 import os
+import sys
 
 # Two CPU devices on any machine, so that the seed-axis sharding is tested everywhere; must
 # precede the first import of jax.
 if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
                                + " --xla_force_host_platform_device_count=2").strip()
+
+# The experiment scripts import each other as siblings (experiments/ is their sys.path[0]);
+# the tests import them the same way.
+sys.path.append(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                             "experiments"))
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -4,11 +4,11 @@ full method not run again, paired seeds), the one-campaign-at-a-time lock; and i
 
 import csv
 import fcntl
-import importlib.util
 import json
 import os
-import sys
 
+import ablations_campaign as ablations
+import ablations_report as report
 import numpy as np
 import pytest
 from scipy import stats
@@ -17,18 +17,6 @@ from catsac_jax import cli, envs
 from catsac_jax.config import resolve
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, os.path.join(REPO, "experiments", f"{name}.py"))
-    module = sys.modules.setdefault(name, importlib.util.module_from_spec(spec))
-    if not hasattr(module, "main"):
-        spec.loader.exec_module(module)
-    return module
-
-
-ablations = _load("ablations_campaign")
-report = _load("ablations_report")
 campaign = ablations.campaign
 
 

@@ -1,14 +1,10 @@
 """experiments/bench.py rewrites only the sections it measured in bench.md, keeping the rest."""
 
-import importlib.util
 import os
-import sys
+
+import bench
 
 from tests.helpers import REPO
-
-_spec = importlib.util.spec_from_file_location("bench", os.path.join(REPO, "experiments", "bench.py"))
-bench = sys.modules["bench"] = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bench)
 
 
 def test_a_run_of_some_sections_keeps_the_others(tmp_path):

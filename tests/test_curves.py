@@ -2,10 +2,9 @@
 trains each algorithm once, keeps its CSVs and draws from the copies, does not train a finished
 run again, and refuses a work directory made with other keys in one line."""
 
-import importlib.util
 import os
-import sys
 
+import curves
 import pytest
 
 from catsac_jax import train as trainer
@@ -14,9 +13,6 @@ from tests.helpers import REPO, TINY
 pytestmark = pytest.mark.slow  # trains (make test-fast skips)
 
 SCRIPT = os.path.join(REPO, "experiments", "curves.py")
-_spec = importlib.util.spec_from_file_location("curves", SCRIPT)
-curves = sys.modules["curves"] = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(curves)
 
 TINY_KEYS = dict(TINY, hidden_size=16, curiosity_hidden_size=16, curiosity_layers=2,
                  curiosity_features=8, batch_size=32, seeds=1, total_steps=200)

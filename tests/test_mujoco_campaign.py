@@ -3,7 +3,6 @@ stages, skipping, resuming, provenance, stops; and that buffer_size = total_step
 result (what lets the campaign's runs use the smaller buffer)."""
 
 import csv
-import importlib.util
 import json
 import os
 import signal
@@ -11,6 +10,7 @@ import subprocess
 import sys
 import time
 
+import mujoco_campaign as campaign
 import pytest
 
 from catsac_jax import cli, loop, rundir, train
@@ -19,9 +19,6 @@ from tests.helpers import REPO, TINY_ARGS, comparable, tiny_config
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
 SCRIPT = os.path.join(REPO, "experiments", "mujoco_campaign.py")
-_spec = importlib.util.spec_from_file_location("mujoco_campaign", SCRIPT)
-campaign = sys.modules["mujoco_campaign"] = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(campaign)
 
 TINY_RUN = campaign.Run("fast-catsac", tuple(TINY_ARGS) + ("algo=catsac", "seeds=2"), 400)
 TASKS = [campaign.Task(TINY_RUN, 200), campaign.Task(TINY_RUN, 400)]
@@ -105,10 +102,19 @@ def test_plan_says_what_is_done_and_what_is_left(staged, tmp_path):
     assert fresh[0].startswith("left") and "starts" in fresh[0]
 
 
+def test_plan_into_a_closed_pipe_exits_quietly(tmp_path):
+    """`--plan | head`: the reader leaves before the plan is written; no traceback."""
+    args = [sys.executable, SCRIPT, "--plan", "--results", str(tmp_path / "r"), "--runs", str(tmp_path / "d")]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()  # long before the interpreter has started
+    assert proc.wait(timeout=60) == 0
+    assert proc.stderr.read() == ""
+
+
 DRIVER = """
-import importlib.util, sys
-spec = importlib.util.spec_from_file_location("c", sys.argv[1])
-c = sys.modules["c"] = importlib.util.module_from_spec(spec); spec.loader.exec_module(c)
+import os, sys
+sys.path.insert(0, os.path.dirname(sys.argv[1]))
+import mujoco_campaign as c
 run = c.Run("fast-sac", tuple(sys.argv[4:]) + ("algo=sac", "seeds=2"), 1200)
 sys.exit(c.Campaign([c.Task(run, 1200)], sys.argv[2], sys.argv[3]).run())
 """

@@ -2,11 +2,10 @@
 Table 1's cells against hand computations, the baseline table, partial campaigns, figures."""
 
 import csv
-import importlib.util
 import json
 import os
-import sys
 
+import mujoco_report as report
 import numpy as np
 import pytest
 from scipy import stats
@@ -15,10 +14,6 @@ from catsac_jax import rundir
 from catsac_jax.config import Config
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-_spec = importlib.util.spec_from_file_location(
-    "mujoco_report", os.path.join(REPO, "experiments", "mujoco_report.py"))
-report = sys.modules["mujoco_report"] = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(report)
 campaign = report.campaign
 
 STEPS = [1000, 50_000] + list(range(91_000, 100_001, 1000)) + list(range(191_000, 200_001, 1000))
