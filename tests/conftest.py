@@ -10,21 +10,21 @@ if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
                                + " --xla_force_host_platform_device_count=2").strip()
 
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# One persistent compilation cache for this process and every process it launches (JAX reads
+# its flags from the environment at import): a program compiled once in the suite is loaded,
+# not compiled, by the next test or command line that builds it.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(REPO, ".jax_cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
 # The experiment scripts import each other as siblings (experiments/ is their sys.path[0]);
 # the tests import them the same way.
-sys.path.append(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                             "experiments"))
+sys.path.append(os.path.join(REPO, "experiments"))
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
 from tests.helpers import SWEPT_BETAS, TINY, random_batch, tiny_config  # noqa: E402
-
-jax.config.update(
-    "jax_compilation_cache_dir",
-    os.environ.get("CATSAC_JAX_CACHE", os.path.join(os.path.dirname(__file__), "..", ".jax_cache")),
-)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def pytest_configure(config):

@@ -53,9 +53,10 @@ def random_batch(key, batch=BATCH, obs_dim=OBS_DIM, act_dim=ACT_DIM) -> Transiti
 
 
 def cli_env():
-    """This checkout's package even from another working directory, and the tests' cache."""
+    """This checkout's package even from another working directory (the tests' compilation
+    cache comes with os.environ: conftest.py)."""
     path = os.pathsep.join(p for p in (REPO, os.environ.get("PYTHONPATH")) if p)
-    return dict(os.environ, PYTHONPATH=path, JAX_COMPILATION_CACHE_DIR=os.path.join(REPO, ".jax_cache"))
+    return dict(os.environ, PYTHONPATH=path)
 
 
 def cli(*args, cwd=REPO):

@@ -124,8 +124,7 @@ def test_sigint_stops_the_run_with_a_checkpoint_and_the_next_start_finishes_it(t
     results, runs = str(tmp_path / "results"), str(tmp_path / "runs")
     keys = [k for k in TINY_ARGS if not k.startswith("checkpoint_every=")] + ["checkpoint_every=1000"]
     args = [sys.executable, "-c", DRIVER, SCRIPT, results, runs, *keys]
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=os.path.join(REPO, ".jax_cache"))
-    proc = subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, text=True)
     for line in proc.stdout:  # stop once the run is training
         if "step 300/1200" in line:
             proc.send_signal(signal.SIGINT)
@@ -138,7 +137,7 @@ def test_sigint_stops_the_run_with_a_checkpoint_and_the_next_start_finishes_it(t
     assert 300 <= stopped_at < 1200  # the trainer checkpointed where it stopped, not killed
     assert campaign.result_step(results, run) == 0  # nothing published for an unfinished run
     start = time.time()
-    assert subprocess.run(args, cwd=REPO, env=env, capture_output=True, timeout=600).returncode == 0
+    assert subprocess.run(args, cwd=REPO, capture_output=True, timeout=600).returncode == 0
     assert time.time() - start < 600
     assert campaign.result_step(results, run) == 1200
     record = json.load(open(os.path.join(campaign.results_dir(results, run), "campaign.json")))
