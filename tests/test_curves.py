@@ -8,11 +8,9 @@ import curves
 import pytest
 
 from catsac_jax import train as trainer
-from tests.helpers import REPO, TINY
+from tests.helpers import TINY
 
 pytestmark = pytest.mark.slow  # trains (make test-fast skips)
-
-SCRIPT = os.path.join(REPO, "experiments", "curves.py")
 
 TINY_KEYS = dict(TINY, hidden_size=16, curiosity_hidden_size=16, curiosity_layers=2,
                  curiosity_features=8, batch_size=32, seeds=1, total_steps=200)
