@@ -1,14 +1,19 @@
-"""Shared test setup: two host devices, experiments/ importable, a persistent compilation
-cache, the `slow` marker and the shared fixtures (helpers: tests/helpers.py)."""
+"""Shared test setup: two host devices, cheap compilation, experiments/ importable, a
+persistent compilation cache, the `slow` marker and the shared fixtures (helpers:
+tests/helpers.py)."""
 
 import os
 import sys
 
-# Two CPU devices on any machine, so that the seed-axis sharding is tested everywhere; must
-# precede the first import of jax.
-if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + " --xla_force_host_platform_device_count=2").strip()
+# Two CPU devices on any machine, so that the seed-axis sharding is tested everywhere; and
+# LLVM's least optimisation of the compiled code, because the suite spends most of its time
+# compiling tiny programs that then run for a few hundred steps (a third less CPU time to
+# compile and run the tiny CAT-SAC run; results move only in float32's last bits, the same
+# for every test and every process it launches). Must precede the first import of jax.
+for flag, value in (("--xla_force_host_platform_device_count", "2"),
+                    ("--xla_backend_optimization_level", "0")):
+    if flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flag}={value}".strip()
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # One persistent compilation cache for this process and every process it launches (JAX reads

@@ -2,7 +2,9 @@
 the environment for launching the command line, and metrics rows without timing columns.
 (Fixtures live in conftest.py; test modules import helpers from here, never from each other.)"""
 
+import contextlib
 import csv
+import io
 import os
 import subprocess
 import sys
@@ -63,6 +65,16 @@ def cli(*args, cwd=REPO):
     """`python -m catsac_jax.train *args` as a user runs it; the finished process."""
     return subprocess.run([sys.executable, "-m", "catsac_jax.train", *args], capture_output=True,
                           text=True, cwd=cwd, env=cli_env(), timeout=600)
+
+
+def main_in_process(main, args):
+    """(exit code, stdout, stderr) of a command line's `main(args)` run in this process: the
+    same code path as the command without its ~8 s of imports, for the many inputs that are
+    refused; a few of each kind still go through the real command line."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(list(args))
+    return code, out.getvalue(), err.getvalue()
 
 
 def comparable(rows):

@@ -4,6 +4,7 @@ with two devices, and a checkpoint that one process can resume."""
 
 import csv
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -14,7 +15,9 @@ from tests.helpers import REPO, cli_env, tiny_args
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
-ONE_DEVICE = "--xla_force_host_platform_device_count=1"
+# The suite's XLA flags (conftest.py), with one CPU device a process.
+ONE_DEVICE = re.sub(r"--xla_force_host_platform_device_count=\d+",
+                    "--xla_force_host_platform_device_count=1", os.environ["XLA_FLAGS"])
 
 
 def _free_port() -> int:
@@ -52,9 +55,14 @@ def _rows(run_dir):
 def two_process_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("multihost")
     args = tiny_args(algo="catsac", seeds=2, total_steps=300, checkpoint_every=100)
-    processes = _two_processes([*args, f"run_dir={tmp / 'multi'}"])
-    single = _train([*args, f"run_dir={tmp / 'single'}"])  # two devices in one process
-    single_out = single.communicate(timeout=600)
+    # two devices in one process, started first: it compiles while the two processes do (the
+    # three are mostly single-threaded compilers on the two cores)
+    single = _train([*args, f"run_dir={tmp / 'single'}"])
+    try:
+        processes = _two_processes([*args, f"run_dir={tmp / 'multi'}"])
+        single_out = single.communicate(timeout=600)
+    finally:
+        single.kill()
     return tmp, processes, single, single_out
 
 

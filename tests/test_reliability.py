@@ -18,7 +18,7 @@ import pytest
 
 from catsac_jax import loop, rundir, stops, train
 from catsac_jax.config import Config
-from tests.helpers import REPO, cli, cli_env, metrics, tiny_args
+from tests.helpers import REPO, cli, cli_env, main_in_process, metrics, tiny_args
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
@@ -118,46 +118,90 @@ def _cli_with_cpu_time(args, cwd):
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err), usage.ru_utime + usage.ru_stime
 
 
+# The command line itself (`python -m catsac_jax.train`: ~8 s of imports a process) refuses a
+# few inputs, one per layer that checks them (the parser, the env, its sizes, the resume) and
+# two huge ones, timed as a user waits for them; `train.main` refuses the rest in this process.
+THROUGH_THE_COMMAND_LINE = [["lerning_starts=10"], ["env=antt"], ["buffer_size=5e8"],
+                            ["resume={run}", "hidden_size=32"], HUGE_INPUTS[0][0], HUGE_INPUTS[-1][0]]
+
+
 @pytest.fixture(scope="module")
-def bad_input_results(tmp_path_factory, complete_run):
-    """Every bad input through the real command line, four processes at a time."""
+def bad_input_dirs(tmp_path_factory, complete_run):
+    """(the test's directory, a run directory with config.yaml and no checkpoint, the complete
+    run, the complete run's files and modification times before any bad input)."""
     tmp = tmp_path_factory.mktemp("bad")
     bare = tmp / "bare"
     bare.mkdir()
     (bare / "config.yaml").write_text(rundir.config_yaml(Config(env="fast")))
     snapshot = {p: os.path.getmtime(p) for p in complete_run.rglob("*")}
-
-    def one(i_args):
-        i, args = i_args
-        cwd = tmp / f"cwd{i}"
-        cwd.mkdir()
-        args = [a.format(run=complete_run, bare=bare, tmp=tmp) for a in args]
-        if not any(a.startswith(("run_dir=", "resume=")) for a in args):
-            args.append(f"run_dir={cwd / 'run'}")
-        return (cwd, *_cli_with_cpu_time(args, cwd))
-
-    with concurrent.futures.ThreadPoolExecutor(4) as pool:
-        results = list(pool.map(one, enumerate(args for args, _ in BAD_INPUTS)))
-    return results, snapshot, complete_run, bare
+    return tmp, bare, complete_run, snapshot
 
 
-@pytest.mark.parametrize("index", range(len(BAD_INPUTS)),
-                         ids=[" ".join(args) for args, _ in BAD_INPUTS])
-def test_bad_input_is_one_line_exit_2_and_writes_nothing(bad_input_results, index):
-    results, _, _, _ = bad_input_results
-    cwd, proc, _ = results[index]
-    lines = proc.stderr.strip().splitlines()
-    assert proc.returncode == 2, proc.stderr
-    assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
-    assert BAD_INPUTS[index][1] in lines[0]
-    assert "Traceback" not in proc.stderr + proc.stdout
+def _bad_args(args, cwd, dirs):
+    """The arguments with their placeholders filled in and, unless they name one, a run
+    directory in `cwd` (so that nothing written would go unseen)."""
+    tmp, bare, complete_run, _ = dirs
+    args = [a.format(run=complete_run, bare=bare, tmp=tmp) for a in args]
+    if not any(a.startswith(("run_dir=", "resume=")) for a in args):
+        args.append(f"run_dir={cwd / 'run'}")
+    return args
+
+
+def _assert_refused(returncode, out, err, cwd, fragment):
+    lines = err.strip().splitlines()
+    assert returncode == 2, err
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    assert fragment in lines[0]
+    assert "Traceback" not in err + out
     assert os.listdir(cwd) == []  # no run directory, no runs/
 
 
-def test_huge_inputs_are_refused_at_once(bad_input_results):
-    results, _, _, _ = bad_input_results
-    huge = results[len(BAD_INPUTS) - len(HUGE_INPUTS):]
-    seconds = [round(cpu, 1) for _, _, cpu in huge]
+@pytest.fixture(scope="module")
+def command_line_refusals(bad_input_dirs):
+    """{arguments: (cwd, finished process, CPU seconds)} for THROUGH_THE_COMMAND_LINE, four
+    processes at a time."""
+    tmp = bad_input_dirs[0]
+
+    def one(i_args):
+        i, args = i_args
+        cwd = tmp / f"cli{i}"
+        cwd.mkdir()
+        return (cwd, *_cli_with_cpu_time(_bad_args(args, cwd, bad_input_dirs), cwd))
+
+    with concurrent.futures.ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(one, enumerate(THROUGH_THE_COMMAND_LINE)))
+    return {" ".join(args): result for args, result in zip(THROUGH_THE_COMMAND_LINE, results, strict=True)}
+
+
+def _bad_input_id(args):
+    return " ".join(args)[:120]
+
+
+@pytest.mark.parametrize("args,fragment", BAD_INPUTS, ids=[_bad_input_id(a) for a, _ in BAD_INPUTS])
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(bad_input_dirs, command_line_refusals,
+                                                         args, fragment, tmp_path, monkeypatch):
+    if args in THROUGH_THE_COMMAND_LINE:
+        cwd, proc, _ = command_line_refusals[" ".join(args)]
+        _assert_refused(proc.returncode, proc.stdout, proc.stderr, cwd, fragment)
+        return
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)  # where a default run directory (runs/...) would go
+    cpu_start = time.process_time()
+    code, out, err = main_in_process(train.main, _bad_args(args, cwd, bad_input_dirs))
+    cpu = time.process_time() - cpu_start
+    _assert_refused(code, out, err, cwd, fragment)
+    assert cpu < REFUSAL_LIMIT_S, cpu  # at once: from the sizes, before anything grows
+
+
+def test_each_command_line_input_is_checked_against_its_message():
+    assert all(args in [a for a, _ in BAD_INPUTS] for args in THROUGH_THE_COMMAND_LINE)
+
+
+def test_huge_inputs_are_refused_at_once(command_line_refusals):
+    huge = [args for args in THROUGH_THE_COMMAND_LINE if args in [a for a, _ in HUGE_INPUTS]]
+    assert len(huge) == 2
+    seconds = [round(command_line_refusals[" ".join(args)][2], 1) for args in huge]
     print(f"refused after {seconds} CPU seconds")
     assert max(seconds) < REFUSAL_LIMIT_S, seconds
 
@@ -172,8 +216,11 @@ def test_one_key_with_100000_values_is_refused_at_once(tmp_path, capsys):
     assert os.listdir(tmp_path) == []
 
 
-def test_bad_inputs_leave_existing_runs_untouched(bad_input_results):
-    _, snapshot, complete_run, bare = bad_input_results
+def test_bad_inputs_leave_existing_runs_untouched(bad_input_dirs, command_line_refusals, tmp_path):
+    _, bare, complete_run, snapshot = bad_input_dirs
+    for args, _ in BAD_INPUTS:  # again, so that this test holds whatever ran before it
+        if any("{run}" in a or "{bare}" in a for a in args):
+            assert main_in_process(train.main, _bad_args(args, tmp_path, bad_input_dirs))[0] == 2
     assert {p: os.path.getmtime(p) for p in complete_run.rglob("*")} == snapshot
     assert sorted(os.listdir(bare)) == ["config.yaml"]
 
@@ -384,8 +431,9 @@ KILL_ARGS = tiny_args(algo="catsac", seeds=2, checkpoint_every=100, total_steps=
 def reference_runs(tmp_path_factory):
     """The uninterrupted run, twice (same config and seed: identical metrics.csv on CPU)."""
     tmp = tmp_path_factory.mktemp("reference")
-    for name in ("a", "b"):
-        proc = cli(*KILL_ARGS, f"run_dir={tmp / name}", cwd=REPO)
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:  # side by side: still identical
+        procs = list(pool.map(lambda name: cli(*KILL_ARGS, f"run_dir={tmp / name}", cwd=REPO), "ab"))
+    for proc in procs:
         assert proc.returncode == 0, proc.stderr
     return metrics(tmp / "a"), metrics(tmp / "b")
 
@@ -493,8 +541,11 @@ DAMAGE = {
 
 @pytest.fixture(scope="module")
 def damaged_resumes(tmp_path_factory, intact_run):
-    """Each damage on its own copy of the intact run, then `resume=` (two at a time)."""
+    """Each damage on its own copy of the intact run, then `resume=`: through the command line
+    (two at a time) where it trains on, and for the refusals but one, in this process."""
     tmp = tmp_path_factory.mktemp("damaged")
+    refused = [name for name, (_, code, _, _) in DAMAGE.items() if code]
+    in_process = refused[1:]
 
     def one(name):
         run = tmp / name.replace(" ", "-").replace(":", "").replace(".", "-")
@@ -502,11 +553,16 @@ def damaged_resumes(tmp_path_factory, intact_run):
         DAMAGE[name][0](run)
         before = _tree_checksums(run)
         start = time.time()
-        proc = cli(f"resume={run}", cwd=REPO)
-        return run, before, proc, time.time() - start
+        if name in in_process:
+            proc = subprocess.CompletedProcess(["resume"], *main_in_process(train.main, [f"resume={run}"]))
+        else:
+            proc = cli(f"resume={run}", cwd=REPO)
+        return name, (run, before, proc, time.time() - start)
 
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
-        return dict(zip(DAMAGE, pool.map(one, DAMAGE), strict=True))
+        results = dict(pool.map(one, [name for name in DAMAGE if name not in in_process]))
+    results.update(one(name) for name in in_process)  # (stdout and stderr are the process's)
+    return results
 
 
 @pytest.mark.parametrize("name", list(DAMAGE))
