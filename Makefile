@@ -31,12 +31,15 @@ system-deps:
 	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $(SYSTEM_DEPS) >/dev/null; \
 	fi
 
+# Two workers (pytest-xdist), each module whole on one: the suite keeps about one core busy
+# when run in one process. TEST_WORKERS=0 runs it in one process.
+TEST_WORKERS ?= 2
 test: $(STAMP) $(VIEWER) system-deps
-	$(PY) -m pytest -q --durations=15
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 # The unit tests only: nothing that trains or launches a process (those are marked `slow`).
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m "not slow"
 
 train: $(STAMP)
 	$(PY) -m catsac_jax.train env=ant $(ARGS)

@@ -257,20 +257,31 @@ def step(env: brax_envs.Env, state: EnvState, action: jnp.ndarray, reset_keys: j
     return next_state, transition, done, episode_return
 
 
-def evaluate(env: brax_envs.Env, policy, key: jax.Array, episodes: int,
-             episode_length: int) -> jnp.ndarray:
-    """Returns [episodes] of full episodes (up to `episode_length` steps, stopping at
-    termination) of the deterministic `policy(obs [E, obs_dim]) -> action [E, act_dim]`,
-    run in parallel."""
-    start = reset(env, key, episodes).brax
+def evaluate(env: brax_envs.Env, policy, keys: jax.Array, episodes: int,
+             episode_length: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(returns [S, episodes], env steps taken) of S policies' deterministic episodes, all run
+    in parallel: `policy(obs [S, episodes, obs_dim]) -> action [S, episodes, act_dim]`, keys
+    [S, 2] (one per policy). Each episode runs up to `episode_length` steps and is counted
+    until it terminates. The loop ends as soon as every episode has ended: evaluation takes
+    ~10x the training's env steps (10 episodes per 1000 steps), and the steps after the last
+    termination add nothing to any return. One loop over all S (not a vmapped loop per
+    policy), so that its body is the fixed-length loop's and the returns are the same to the
+    bit."""
+    start = jax.vmap(lambda k: reset(env, k, episodes).brax)(keys)
+    step_all = jax.vmap(jax.vmap(env.step))
 
-    def one_step(carry, _):
-        brax_state, total, alive = carry
-        nxt = _strong(jax.vmap(env.step)(brax_state, policy(_obs(brax_state))))
+    def running(carry):
+        steps, _, _, alive = carry
+        return (steps < episode_length) & jnp.any(alive)
+
+    def one_step(carry):
+        steps, brax_state, total, alive = carry
+        nxt = _strong(step_all(brax_state, policy(_obs(brax_state))))
         total = total + jnp.where(alive, nxt.reward, 0.0)
         alive = alive & (nxt.done < 0.5)
-        return (nxt, total, alive), None
+        return steps + 1, nxt, total, alive
 
-    init = (start, jnp.zeros((episodes,), jnp.float32), jnp.ones((episodes,), jnp.bool_))
-    (_, total, _), _ = jax.lax.scan(one_step, init, None, length=episode_length)
-    return total
+    shape = (keys.shape[0], episodes)
+    init = (jnp.int32(0), start, jnp.zeros(shape, jnp.float32), jnp.ones(shape, jnp.bool_))
+    steps, _, total, _ = jax.lax.while_loop(running, one_step, init)
+    return total, steps

@@ -322,9 +322,8 @@ def train_chunk(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray):
 
 def evaluate(spec: LoopSpec, env, ts: TrainState, t: jnp.ndarray) -> jnp.ndarray:
     """Returns [seeds, eval_episodes] of the deterministic policy, all run in parallel."""
-    def one_seed(ts):
-        key = jax.random.fold_in(ts.eval_key, t)
-        return envs.evaluate(env, lambda obs: learner.policy_action(ts.learner, obs), key,
-                             spec.eval_episodes, spec.episode_length)
-
-    return jax.vmap(one_seed)(ts)
+    keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(ts.eval_key)
+    policies = jax.vmap(learner.policy_action)  # each seed's policy on its own episodes
+    returns, _ = envs.evaluate(env, lambda obs: policies(ts.learner, obs), keys,
+                               spec.eval_episodes, spec.episode_length)
+    return returns

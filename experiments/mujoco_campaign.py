@@ -24,6 +24,7 @@ import csv
 import dataclasses
 import datetime
 import fcntl
+import io
 import json
 import math
 import os
@@ -32,6 +33,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tarfile
 import time
 from dataclasses import dataclass
 from importlib import metadata
@@ -72,6 +74,7 @@ class Run:
     keys: tuple[str, ...]
     total_steps: int
     kind: str = "ours"
+    code: str = ""  # a commit whose catsac_jax/ trains this run ("": the campaign's checkout)
 
 
 @dataclass(frozen=True)
@@ -131,12 +134,24 @@ def bf16_run(env: str) -> Run:
     return dataclasses.replace(run, keys=run.keys + ("precision=bfloat16",))
 
 
+# Each env's programs are evaluated by one program, so that a cell's seeds and its bf16 check
+# are measured alike. Since 2026-12-17 an evaluation ends after its last episode has ended
+# (envs.evaluate): the same returns in exact arithmetic, but XLA compiles the new loop
+# differently, so float32 rounds differently and a chaotic 1000-step rollout drifts (a trained
+# halfcheetah's episodes moved by up to 476, their mean by 0.3%). halfcheetah's first
+# programs were evaluated before that change, so its others train with that code too
+# (halfcheetah never terminates: the early end would save nothing there).
+PINNED_CODE = {"halfcheetah": "3880e6bf4e0ac9de16696e2809ad354204d5ed8f"}
+
+
 def _env_tasks(env: str) -> list[Task]:
     """One env's Table 1 cell, SAC and CAT-SAC programs side by side (so that a partial
     campaign already pairs them), then its bf16 check if it has one."""
     cell = [Task(run, STEPS)
             for pair in zip(*(table1_runs(env, a) for a in ALGOS), strict=True) for run in pair]
-    return cell + ([Task(bf16_run(env), BF16_STEPS)] if env in BF16_ENVS else [])
+    tasks = cell + ([Task(bf16_run(env), BF16_STEPS)] if env in BF16_ENVS else [])
+    code = PINNED_CODE.get(env, "")
+    return [dataclasses.replace(t, run=dataclasses.replace(t.run, code=code)) for t in tasks]
 
 
 # The campaign, in order: the baseline check first, before the long runs; then each env.
@@ -253,11 +268,40 @@ def _git(*args: str, cwd: str = REPO) -> str:
         return ""
 
 
-def provenance() -> dict:
-    """The code and the machine a segment runs on."""
+def code_tree(commit: str, runs: str) -> tuple[str, str]:
+    """(full commit, a directory holding catsac_jax/ as of `commit`): extracted from this
+    repository once, under the run directories, so that a pinned run trains with that code
+    whatever the checkout holds (`python -m catsac_jax.train` imports from its working
+    directory first). ValueError if the commit is not in the repository."""
+    full = _git("rev-parse", "--verify", "--quiet", f"{commit}^{{commit}}")
+    if not full:
+        raise ValueError(f"commit {commit} is not in this repository (git fetch it)")
+    tree = os.path.join(runs, ".code", full)
+    if not os.path.isdir(tree):
+        staging = tree + ".incomplete"
+        shutil.rmtree(staging, ignore_errors=True)
+        os.makedirs(staging)
+        archive = subprocess.run(["git", "archive", full, "catsac_jax"], cwd=REPO,
+                                 capture_output=True, check=True).stdout
+        with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+            tar.extractall(staging, filter="data")
+        os.rename(staging, tree)
+    return full, tree
+
+
+def provenance(cwd: str = REPO) -> dict:
+    """The code (of the checkout at `cwd`, or the pinned commit extracted there) and the
+    machine a segment runs on."""
+    if cwd != REPO:
+        return {"commit": os.path.basename(cwd), "uncommitted_changes": [], "machine": _machine()}
     dirty = [line[3:] for line in _git("status", "--porcelain").splitlines()
              if line[3:].startswith(("catsac_jax/", "experiments/mujoco_", "experiments/ablations_",
                                      "pyproject", "requirements"))]
+    return {"commit": _git("rev-parse", "HEAD"), "uncommitted_changes": dirty,
+            "machine": _machine()}
+
+
+def _machine() -> dict:
     cpu = ""
     try:
         with open("/proc/cpuinfo") as fh:
@@ -274,10 +318,8 @@ def provenance() -> dict:
             versions[package] = metadata.version(package)
         except metadata.PackageNotFoundError:
             pass
-    return {"commit": _git("rev-parse", "HEAD"), "uncommitted_changes": dirty,
-            "machine": {"host": platform.node(), "cpu": cpu, "cores": os.cpu_count(),
-                        "memory_gib": round(mem_gib, 1), "python": platform.python_version(),
-                        **versions}}
+    return {"host": platform.node(), "cpu": cpu, "cores": os.cpu_count(),
+            "memory_gib": round(mem_gib, 1), "python": platform.python_version(), **versions}
 
 
 def _now() -> str:
@@ -319,7 +361,9 @@ class Campaign:
 
     def __init__(self, tasks: list[Task], results: str, runs: str, log=None, commit=False,
                  name: str = "mujoco", report: str = "make mujoco-report", lock: str | None = None):
-        self.tasks, self.results, self.runs, self.commit = tasks, results, runs, commit
+        # Absolute: a pinned run's trainer works in its code's directory.
+        self.tasks, self.results, self.commit = tasks, results, commit
+        self.runs = os.path.abspath(runs)
         self.lock = lock or os.path.join(os.path.dirname(os.path.abspath(runs)), LOCK_FILE)
         self.name, self.report = name, report  # in the log's last line and commit messages
         self.log = log
@@ -378,8 +422,8 @@ class Campaign:
         self._say(f"the campaign is complete: {self.report} draws the figures and tables")
         return 0
 
-    def _child(self, cmd: list[str], output=subprocess.PIPE) -> subprocess.Popen:
-        proc = subprocess.Popen(cmd, cwd=REPO, stdout=output, stderr=subprocess.STDOUT,
+    def _child(self, cmd: list[str], output=subprocess.PIPE, cwd: str = REPO) -> subprocess.Popen:
+        proc = subprocess.Popen(cmd, cwd=cwd, stdout=output, stderr=subprocess.STDOUT,
                                 text=True, start_new_session=True)
         self.children.append(proc)
         return proc
@@ -397,6 +441,14 @@ class Campaign:
     def _ours(self, task: Task) -> int:
         run, run_dir = task.run, os.path.join(self.runs, task.run.name)
         if run_step(self.runs, run) < task.until:
+            cwd = REPO
+            if run.code:
+                try:
+                    commit, cwd = code_tree(run.code, self.runs)
+                except (ValueError, OSError, subprocess.CalledProcessError, tarfile.TarError) as err:
+                    self._say(f"{run.name}: its code could not be set up: {err}")
+                    return 1
+                self._say(f"{run.name}: trains with catsac_jax/ of commit {commit} ({cwd})")
             base = [sys.executable, "-m", "catsac_jax.train"]
             if os.path.isdir(run_dir):
                 cmd = base + [f"resume={run_dir}", f"total_steps={task.until}"]
@@ -405,8 +457,8 @@ class Campaign:
                 cmd = base + list(run.keys) + [f"total_steps={task.until}", f"run_dir={run_dir}"]
             from_step = run_step(self.runs, run)
             self._say(f"{run.name}: {' '.join(cmd[1:])}")
-            started, start, code_and_machine = _now(), time.time(), provenance()
-            code = self._relay(self._child(cmd))
+            started, start, code_and_machine = _now(), time.time(), provenance(cwd)
+            code = self._relay(self._child(cmd, cwd=cwd))
             if not os.path.isdir(run_dir):  # stopped before the run directory was born
                 return code
             _add_segment(os.path.join(run_dir, CAMPAIGN_FILE), {

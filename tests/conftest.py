@@ -36,6 +36,21 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "slow: trains or launches processes (make test-fast skips them)")
 
 
+# `make test` runs two workers (pytest-xdist, `--dist loadfile`): each module runs whole on one
+# worker, so its module-scoped runs are built once, and modules are handed out in collection
+# order as workers free up. The costliest go first (2026-12-17, seconds of the suite's
+# ~4400 in all), so that no long module starts last while the other worker idles.
+COSTLIEST_FIRST = ("test_reliability.py",  # 1200
+                   "test_env_families.py", "test_anchors.py", "test_render.py",  # ~340 each
+                   "test_loop.py", "test_learner.py", "test_mujoco_campaign.py",  # 210-280
+                   "test_train.py", "test_swiss_roll.py", "test_multihost.py", "test_envs.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(COSTLIEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest as collected
+
+
 @pytest.fixture
 def batch():
     return random_batch(jax.random.PRNGKey(42))

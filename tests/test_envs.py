@@ -2,6 +2,7 @@
 
 import functools
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -61,21 +62,60 @@ def test_termination_from_inverted_pendulum():
     assert not (data.terminated & data.truncated).any()
 
 
-def test_evaluate_stops_counting_at_termination():
+def test_evaluate_stops_counting_at_termination_and_stepping_after_the_last():
     env = envs.make("inverted_pendulum", "mjx")
-    def policy(obs):
-        return jnp.ones((obs.shape[0], 1))
+    def policy(obs):  # [1 policy, 3 episodes, obs_dim]
+        return jnp.ones(obs.shape[:2] + (1,))
 
-    returns = jax.jit(lambda k: envs.evaluate(env, policy, k, 3, 200))(jax.random.PRNGKey(0))
+    returns, steps = jax.jit(lambda k: envs.evaluate(env, policy, k[None], 3, 200))(
+        jax.random.PRNGKey(0))
     # Reward is 1 per step alive: each return is the step at which that episode terminated.
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 3))
     step = jax.jit(jax.vmap(env.step))
-    alive, total = np.ones(3, bool), np.zeros(3)
+    alive, total, taken = np.ones(3, bool), np.zeros(3), 0
     for _ in range(200):
         state = step(state, jnp.ones((3, 1)))
+        taken += 1
         total += np.where(alive, np.asarray(state.reward), 0.0)
         alive &= np.asarray(state.done) < 0.5
         if not alive.any():
             break
-    np.testing.assert_allclose(returns, total)
+    chex.assert_shape(returns, (1, 3))
+    np.testing.assert_allclose(returns[0], total)
     assert np.all(returns < 200)
+    assert int(steps) == taken == int(returns.max())  # no step after the last termination
+
+
+def _full_length_returns(env, policy, key, episodes, episode_length):
+    """One policy's evaluation as a fixed-length scan that steps every episode
+    `episode_length` times (how it was computed before the early end): the reference."""
+    start = envs.reset(env, key, episodes).brax
+
+    def one_step(carry, _):
+        state, total, alive = carry
+        nxt = envs._strong(jax.vmap(env.step)(state, policy(state.obs.astype(jnp.float32))))
+        total = total + jnp.where(alive, nxt.reward, 0.0)
+        return (nxt, total, alive & (nxt.done < 0.5)), None
+
+    init = (start, jnp.zeros((episodes,), jnp.float32), jnp.ones((episodes,), jnp.bool_))
+    return jax.lax.scan(one_step, init, None, length=episode_length)[0][1]
+
+
+def test_evaluation_of_several_policies_equals_each_full_length_rollout():
+    env = envs.make("inverted_pendulum", "mjx")
+    weights = jax.random.normal(jax.random.PRNGKey(3), (2, env.observation_size, env.action_size))
+
+    def policy(w, obs):  # depends on the state, so that every episode ends at its own step
+        return jnp.tanh(obs @ w)
+
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)  # two policies, as two seeds are
+    returns, steps = jax.jit(lambda k: envs.evaluate(
+        env, lambda obs: jax.vmap(policy)(weights, obs), k, 4, 300))(keys)
+    reference = jax.jit(jax.vmap(lambda w, k: _full_length_returns(
+        env, lambda obs: policy(w, obs), k, 4, 300)))(weights, keys)
+    chex.assert_shape(returns, (2, 4))
+    # The same returns (XLA compiles the two loops apart, so float32 may round differently).
+    np.testing.assert_allclose(returns, reference, rtol=1e-5)
+    assert len(np.unique(np.asarray(returns).round())) > 2  # the episodes ended at different steps
+    # One loop for all: it ends with the last episode of either policy, and no later.
+    assert int(steps) == int(np.asarray(reference).max()) < 300

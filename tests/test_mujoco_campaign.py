@@ -145,6 +145,27 @@ def test_sigint_stops_the_run_with_a_checkpoint_and_the_next_start_finishes_it(t
     assert record["segments"][1]["from_step"] == stopped_at
 
 
+def test_a_pinned_run_trains_with_its_commits_code(tmp_path, staged):
+    """A run pinned to a commit trains with catsac_jax/ extracted from it (here HEAD, into the
+    run directories' .code/, once), whatever the checkout holds, and records that commit; a
+    commit not in the repository stops the campaign with one line before anything is written."""
+    pinned = campaign.dataclasses.replace(TINY_RUN, name="fast-pinned", code=staged["head"][:7])
+    results, runs = str(tmp_path / "r"), str(tmp_path / "d")
+    commit, tree = campaign.code_tree(pinned.code, runs)
+    assert (commit, tree) == (staged["head"], os.path.join(runs, ".code", staged["head"]))
+    with open(os.path.join(tree, "catsac_jax", "__init__.py"), "a") as fh:  # proof of import
+        fh.write("\nimport pathlib\npathlib.Path(__file__).with_name('imported').touch()\n")
+    assert campaign.Campaign([campaign.Task(pinned, 200)], results, runs).run() == 0
+    assert os.path.exists(os.path.join(tree, "catsac_jax", "imported"))  # the extracted tree ran
+    record = json.load(open(os.path.join(campaign.results_dir(results, pinned), "campaign.json")))
+    assert record["commits"] == [staged["head"]]
+    assert campaign.result_step(results, pinned) == 200
+    bogus = campaign.dataclasses.replace(pinned, name="fast-bogus", code="0" * 40)
+    assert campaign.Campaign([campaign.Task(bogus, 200)], results, runs).run() == 1
+    assert not os.path.exists(os.path.join(runs, "fast-bogus"))
+    assert not os.path.exists(os.path.join(runs, ".code", "0" * 40))
+
+
 def test_a_failing_run_stops_the_campaign(tmp_path):
     bad = campaign.Run("bad", ("env=fast", "lr=-1"), 100)
     never = campaign.Run("never", tuple(TINY_ARGS), 100)
@@ -165,6 +186,10 @@ def test_table1_programs_cover_seeds_0_to_3_and_differ_only_in_algo():
     assert seeds == [0, 1, 2, 3]
     names = [t.run.name for t in campaign.TASKS]
     assert len(names) == len(set(names)) == 3 + 4 * 2 * 2 + 2  # baseline, Brax, te3, 16, bf16
+    # halfcheetah's programs, all of them, keep the evaluation its first ones had; no others.
+    pinned = {t.run.name: t.run.code for t in campaign.TASKS if getattr(t.run, "code", "")}
+    assert set(pinned) == {n for n in names if n.startswith("halfcheetah-")}
+    assert set(pinned.values()) == {campaign.PINNED_CODE["halfcheetah"]}
     te3 = campaign.BASELINE_TE3
     assert set(te3.keys) ^ set(campaign.BASELINE.keys) == {"target_entropy=-3"}
     assert cli.parse_args(list(te3.keys))[0].target_entropy == -3.0
