@@ -264,9 +264,10 @@ def evaluate(env: brax_envs.Env, policy, keys: jax.Array, episodes: int,
     [S, 2] (one per policy). Each episode runs up to `episode_length` steps and is counted
     until it terminates. The loop ends as soon as every episode has ended: evaluation takes
     ~10x the training's env steps (10 episodes per 1000 steps), and the steps after the last
-    termination add nothing to any return. One loop over all S (not a vmapped loop per
-    policy), so that its body is the fixed-length loop's and the returns are the same to the
-    bit."""
+    termination add nothing to any return. One loop over all S, not a vmapped loop per
+    policy: that would step every policy until the slowest ends anyway, and select each
+    step's results. The returns equal a fixed-length loop's up to float32 rounding (XLA
+    compiles the two loops apart; experiments/results/mujoco/README.md)."""
     start = jax.vmap(lambda k: reset(env, k, episodes).brax)(keys)
     step_all = jax.vmap(jax.vmap(env.step))
 
