@@ -196,7 +196,7 @@ def test_table1_programs_cover_seeds_0_to_3_and_differ_only_in_algo():
 
 
 def test_bf16_checks_differ_from_table1_only_in_precision_and_seeds():
-    """Each bf16 run follows its env's Table 1 cell and trains the same experiment as seeds 0-2
+    """Each bf16 run follows its env's Table 1 cell and trains the same experiment as seeds 0-3
     of the float32 CAT-SAC programs (seed i of a program is the 1-seed run of seed i)."""
     names = [t.run.name for t in campaign.TASKS]
     for env in campaign.BF16_ENVS:
@@ -205,7 +205,8 @@ def test_bf16_checks_differ_from_table1_only_in_precision_and_seeds():
                                             for r in campaign.table1_runs(env, a)) + 1
         table1 = campaign.table1_runs(env, "catsac")[0]
         differ = set(run.keys) ^ set(table1.keys)
-        assert differ == {"precision=bfloat16", "seeds=3", "seeds=2"}
+        assert differ == {"precision=bfloat16", "seeds=4", "seeds=2"}
         cfg, _ = cli.parse_args(list(run.keys))
-        assert (cfg.precision, cfg.seed, cfg.seeds, cfg.buffer_size) == ("bfloat16", 0, 3, 200_000)
+        assert (cfg.precision, cfg.seed, cfg.seeds, cfg.buffer_size) == ("bfloat16", 0, 4, 200_000)
+        assert run.name == f"{env}-catsac-bf16-seeds0-3"
         assert run.total_steps == 100_000

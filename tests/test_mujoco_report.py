@@ -61,9 +61,9 @@ def results(tmp_path_factory):
     _write_run(results, campaign.BASELINE_TE3, -3.0, range(4),
                [1000, 50_000] + list(range(91_000, 100_001, 1000)))
     _write_run(results, campaign.BRAX, 5.0, range(3), [0, 6000, 50_000] + list(range(91_000, 100_001, 1000)))
-    # bf16, seeds 0-2 to 100K: hopper 3 above the float32 CAT-SAC runs, halfcheetah 20 above
+    # bf16, seeds 0-3 to 100K: hopper 3 above the float32 CAT-SAC runs, halfcheetah 20 above
     for env, offset in (("hopper", 103.0), ("halfcheetah", 120.0)):
-        _write_run(results, campaign.bf16_run(env), offset, range(3),
+        _write_run(results, campaign.bf16_run(env), offset, range(4),
                    [1000, 50_000] + list(range(91_000, 100_001, 1000)), algo="catsac")
     written = report.report(results)
     return results, written
@@ -129,29 +129,29 @@ def test_precision_check_compares_the_same_seeds_at_100k(results):
     text = open(os.path.join(results[0], "precision.md")).read()
     rows = {line.split("|")[1].strip(): [c.strip() for c in line.strip("|").split("|")]
             for line in text.splitlines() if line.startswith("| h")}
-    # float32: seeds 0-2 of the CAT-SAC cell at 100K: 200, 210, 220; bf16 3 above each
-    f32, bf16 = np.array([200.0, 210, 220]), np.array([203.0, 213, 223])
+    # float32: seeds 0-3 of the CAT-SAC cell at 100K: 200, 210, 220, 230; bf16 3 above each
+    f32, bf16 = np.array([200.0, 210, 220, 230]), np.array([203.0, 213, 223, 233])
     f32_last = np.array([np.mean([_value(100, s, t) for t in range(91_000, 100_001, 1000)])
-                         for s in range(3)])
-    assert rows["hopper"][1:7] == ["210.0 ± 8.2", "213.0 ± 8.2", "+1%", "yes",
+                         for s in range(4)])
+    assert rows["hopper"][1:7] == ["215.0 ± 11.2", "218.0 ± 11.2", "+1%", "yes",
                                    f"{f32_last.mean():.1f} ± {f32_last.std():.1f}",
                                    f"{f32_last.mean() + 3:.1f} ± {f32_last.std():.1f}"]
     assert rows["hopper"][7] == f"{stats.ttest_ind(f32_last + 3, f32_last, equal_var=False).pvalue:.3f}"
     assert abs(bf16.mean() - f32.mean()) <= f32.std()  # the hand check behind "yes"
-    # 20 above: outside the float32 spread (std 8.2), though the ratio is small
-    assert rows["halfcheetah"][1:5] == ["210.0 ± 8.2", "230.0 ± 8.2", "+10%", "no"]
+    # 20 above: outside the float32 spread (std 11.2), though the ratio is small
+    assert rows["halfcheetah"][1:5] == ["215.0 ± 11.2", "235.0 ± 11.2", "+9%", "no"]
 
 
 def test_precision_check_of_runs_not_finished(tmp_path):
     results = str(tmp_path)
     text, _ = report.precision_check(results)
     assert text.count("| not run yet | not run yet |") == 2
-    # float32: only the program of seeds 0-1 at 50K; bf16 seeds 0-2 at 50K
+    # float32: only the program of seeds 0-1 at 50K; bf16 seeds 0-3 at 50K
     _write_run(results, campaign.table1_runs("hopper", "catsac")[0], 100.0, range(2),
                [1000, 50_000], algo="catsac")
-    _write_run(results, campaign.bf16_run("hopper"), 100.0, range(3), [1000, 50_000], algo="catsac")
+    _write_run(results, campaign.bf16_run("hopper"), 100.0, range(4), [1000, 50_000], algo="catsac")
     text, _ = report.precision_check(results)
-    assert "| hopper | at 50K (2 of 3 seeds run) | at 50K |" in text
+    assert "| hopper | at 50K (2 of 4 seeds run) | at 50K |" in text
 
 
 def test_figures_are_pngs(results):
