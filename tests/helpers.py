@@ -11,6 +11,7 @@ import sys
 
 import jax
 import jax.numpy as jnp
+from brax import envs as brax_envs
 
 from catsac_jax import metrics_log
 from catsac_jax.config import Config
@@ -52,6 +53,38 @@ def random_batch(key, batch=BATCH, obs_dim=OBS_DIM, act_dim=ACT_DIM) -> Transiti
         terminated=jax.random.bernoulli(k[4], 0.2, (batch,)),
         truncated=jnp.zeros((batch,), jnp.bool_),
     )
+
+
+class FallingPoint(brax_envs.Env):
+    """A 1-D point that an action pushes and its own position pulls away from 0: reward 1 per
+    step alive, terminated once |x| > 1, the start drawn from the reset key. Pure JAX, so it
+    compiles in a fraction of a second: for tests of episode bookkeeping that need episodes
+    to end at their own, state-dependent steps (an MJX env takes ~20 s per program)."""
+
+    def reset(self, rng):
+        x = jax.random.uniform(rng, (), jnp.float32, -0.5, 0.5)
+        zero = jnp.zeros((), jnp.float32)
+        return brax_envs.State(pipeline_state=None, obs=jnp.stack([x, zero]), reward=zero,
+                               done=zero)
+
+    def step(self, state, action):
+        x, v = state.obs
+        v = v + 0.1 * (x + action[0])
+        x = x + 0.1 * v
+        return state.replace(obs=jnp.stack([x, v]), reward=jnp.ones((), jnp.float32),
+                             done=(jnp.abs(x) > 1.0).astype(jnp.float32))
+
+    @property
+    def observation_size(self):
+        return 2
+
+    @property
+    def action_size(self):
+        return 1
+
+    @property
+    def backend(self):
+        return "jax"
 
 
 def cli_env():

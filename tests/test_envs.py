@@ -1,4 +1,5 @@
-"""Termination and truncation from real Brax environments, through the loop into the buffer."""
+"""Termination and truncation from real Brax environments, through the loop into the buffer;
+the evaluation's episode bookkeeping on a pure-JAX toy env (tests/helpers.py: FallingPoint)."""
 
 import functools
 
@@ -10,7 +11,7 @@ import pytest
 
 from catsac_jax import envs, loop
 from catsac_jax.config import resolve
-from tests.helpers import tiny_config
+from tests.helpers import FallingPoint, tiny_config
 
 
 def _random_phase_buffer(env_name, episode_length, num_envs, steps):
@@ -63,7 +64,8 @@ def test_termination_from_inverted_pendulum():
 
 
 def test_evaluate_stops_counting_at_termination_and_stepping_after_the_last():
-    env = envs.make("inverted_pendulum", "mjx")
+    env = FallingPoint()
+
     def policy(obs):  # [1 policy, 3 episodes, obs_dim]
         return jnp.ones(obs.shape[:2] + (1,))
 
@@ -102,7 +104,7 @@ def _full_length_returns(env, policy, key, episodes, episode_length):
 
 
 def test_evaluation_of_several_policies_equals_each_full_length_rollout():
-    env = envs.make("inverted_pendulum", "mjx")
+    env = FallingPoint()
     weights = jax.random.normal(jax.random.PRNGKey(3), (2, env.observation_size, env.action_size))
 
     def policy(w, obs):  # depends on the state, so that every episode ends at its own step

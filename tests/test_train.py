@@ -63,9 +63,11 @@ def test_cli_run_reproduces_the_recorded_metrics(cli_run):
 
 def test_cli_asks_for_one_cpu_device_per_core(tmp_path):
     """Importing the package sets no XLA flag; the command line asks XLA for one host device
-    per core itself (here with no XLA_FLAGS from the test setup)."""
+    per core itself (here with the test setup's device count taken out of XLA_FLAGS; its
+    cheap-compile flag stays, or this one run would compile fully optimised: ~1 min more)."""
     cores = len(os.sched_getaffinity(0))
-    env = {k: v for k, v in cli_env().items() if k != "XLA_FLAGS"}
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f]
+    env = dict(cli_env(), XLA_FLAGS=" ".join(flags))
     proc = subprocess.run([sys.executable, "-m", "catsac_jax.train", *TINY_ARGS, "algo=sac",
                            f"seeds={cores}", "total_steps=100", f"run_dir={tmp_path / 'run'}"],
                           capture_output=True, text=True, cwd=REPO, env=env, timeout=600)
