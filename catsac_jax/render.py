@@ -13,6 +13,7 @@ buffers are never loaded.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -103,9 +104,54 @@ class _Bodies:
     x: object
 
 
+ELLIPSOID = 4  # mjtGeom.mjGEOM_ELLIPSOID: Brax's viewer has no shape for it
+SPHERE = 2  # mjtGeom.mjGEOM_SPHERE
+
+
+def _unit_sphere(rings: int = 12, segments: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices [V, 3] on the unit sphere, triangles [F, 3] facing out): a UV sphere."""
+    polar = np.linspace(0.0, np.pi, rings + 1)[1:-1]
+    azimuth = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
+    p, a = np.meshgrid(polar, azimuth, indexing="ij")
+    ring = np.stack([np.sin(p) * np.cos(a), np.sin(p) * np.sin(a), np.cos(p)], -1).reshape(-1, 3)
+    vert = np.concatenate([[[0.0, 0.0, 1.0]], ring, [[0.0, 0.0, -1.0]]])
+    top, bottom = 0, len(vert) - 1
+    at = lambda r, k: 1 + r * segments + k % segments  # noqa: E731
+    faces = [(top, at(0, k), at(0, k + 1)) for k in range(segments)]
+    for r in range(rings - 2):
+        for k in range(segments):
+            faces += [(at(r, k), at(r + 1, k), at(r + 1, k + 1)),
+                      (at(r, k), at(r + 1, k + 1), at(r, k + 1))]
+    faces += [(bottom, at(rings - 2, k + 1), at(rings - 2, k)) for k in range(segments)]
+    return vert, np.asarray(faces, np.int64)
+
+
+def scene_json(system, states) -> str:
+    """Brax's viewer scene of `states`, with each ellipsoid geom (which Brax's viewer cannot
+    draw) as a mesh: the unit sphere scaled by its three semi-axes, at the geom's pose."""
+    from brax.io import json as brax_json
+
+    types = np.asarray(system.geom_type)
+    ellipsoids = np.flatnonzero(types == ELLIPSOID)
+    if not ellipsoids.size:
+        return brax_json.dumps(system, states)
+    # Brax lists each body's geoms in geom order: dump the ellipsoids as spheres, then
+    # replace each with its mesh at the same place.
+    scene = json.loads(brax_json.dumps(
+        system.replace(geom_type=np.where(types == ELLIPSOID, SPHERE, types)), states))
+    bodies = np.asarray(system.geom_bodyid)
+    links = [n or f"link {i}" for i, n in enumerate(system.link_names)] + ["world"]
+    vert, face = _unit_sphere()
+    for g in ellipsoids:
+        same_body = np.flatnonzero(bodies == bodies[g])
+        geom = scene["geoms"][links[bodies[g] - 1]][int(np.searchsorted(same_body, g))]
+        geom.update(name="Mesh", vert=(vert * np.asarray(system.geom_size[g])).tolist(),
+                    face=face.tolist())
+    return json.dumps(scene)
+
+
 def write_html(cfg: Config, states, path: str, title: str) -> None:
     from brax import base
-    from brax.io import json as brax_json
     from brax.io import mjcf
 
     from catsac_jax import envs, viewer
@@ -119,8 +165,8 @@ def write_html(cfg: Config, states, path: str, title: str) -> None:
         states = [_Bodies(base.Transform(pos=np.asarray(s.xpos)[1:], rot=np.asarray(s.xquat)[1:]))
                   for s in states]
     try:
-        scene = brax_json.dumps(system, states)
-    except KeyError as err:  # a geom type Brax's viewer has no shape for (e.g. dmc/FishSwim's ellipsoids)
+        scene = scene_json(system, states)
+    except KeyError as err:  # a geom type Brax's viewer has no shape for (a height field)
         raise RendererUnavailable(f"Brax's HTML viewer cannot draw this model's geoms (type {err}): "
                                   "use format=gif") from None
     page = viewer.page(scene, title)

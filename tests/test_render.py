@@ -1,6 +1,7 @@
 """`python -m catsac_jax.render`: the policy of the latest checkpoint as a self-contained HTML
 viewer (checked in headless Chromium) and as a GIF from MuJoCo's renderer."""
 
+import json
 import os
 import re
 import shutil
@@ -157,3 +158,41 @@ def test_missing_viewer_libraries_are_a_clear_error(monkeypatch, tmp_path):
     monkeypatch.setenv(viewer.ASSETS_ENV, str(tmp_path / "none"))
     with pytest.raises(viewer.AssetsMissing, match="python -m catsac_jax.viewer fetch"):
         viewer.check_assets()
+
+
+ELLIPSOID_MODEL = """<mujoco><worldbody>
+  <geom type="plane" size="1 1 0.1"/>
+  <body name="torso" pos="0 0 1"><freejoint/>
+    <geom type="sphere" size="0.1"/>
+    <geom type="ellipsoid" size="0.3 0.2 0.1" pos="0.5 0 0" euler="0 0 30"/>
+    <geom type="box" size="0.1 0.1 0.1" pos="0 0.4 0"/>
+  </body></worldbody></mujoco>"""
+
+
+def test_ellipsoids_are_drawn_as_meshes_of_their_surface():
+    """Brax's viewer has no ellipsoid (dmc/FishSwim, dmc/Swimmer*): the scene draws each as a
+    closed mesh on its surface, outward-facing, at its pose; every other geom as Brax does."""
+    from brax import base
+    from brax.io import json as brax_json
+    from brax.io import mjcf
+
+    system = mjcf.loads(ELLIPSOID_MODEL)
+    states = [render._Bodies(base.Transform(pos=np.zeros((1, 3)), rot=np.array([[1.0, 0, 0, 0]])))]
+    with pytest.raises(KeyError):  # what the HTML format refused before
+        brax_json.dumps(system, states)
+    scene = json.loads(render.scene_json(system, states))
+    torso = scene["geoms"]["torso"]
+    assert [g["name"] for g in torso] == ["Sphere", "Mesh", "Box"]
+    egg = torso[1]
+    vert, face = np.asarray(egg["vert"]), np.asarray(egg["face"])
+    np.testing.assert_allclose(np.sum((vert / [0.3, 0.2, 0.1]) ** 2, axis=1), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(egg["pos"], [0.5, 0, 0], atol=1e-7)
+    np.testing.assert_allclose(egg["rot"], system.geom_quat[2], atol=1e-7)
+    a, b, c = (vert[face[:, i]] for i in range(3))
+    assert np.all(np.einsum("ij,ij->i", np.cross(b - a, c - a), a + b + c) > 0)  # outward
+    edges = np.sort(np.concatenate([face[:, [0, 1]], face[:, [1, 2]], face[:, [2, 0]]]), axis=1)
+    assert np.all(np.unique(edges, axis=0, return_counts=True)[1] == 2)  # closed surface
+    # The rest is Brax's own scene of the same model with the ellipsoid as a sphere.
+    as_sphere = json.loads(brax_json.dumps(system.replace(geom_type=np.array([0, 2, 2, 6])), states))
+    as_sphere["geoms"]["torso"][1] = egg
+    assert scene == as_sphere
