@@ -166,7 +166,7 @@ def write_html(cfg: Config, states, path: str, title: str) -> None:
                   for s in states]
     try:
         scene = scene_json(system, states)
-    except KeyError as err:  # a geom type Brax's viewer has no shape for (a height field)
+    except KeyError as err:  # a geom type Brax's viewer has no entry for (an SDF)
         raise RendererUnavailable(f"Brax's HTML viewer cannot draw this model's geoms (type {err}): "
                                   "use format=gif") from None
     page = viewer.page(scene, title)
