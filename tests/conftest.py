@@ -46,6 +46,34 @@ COSTLIEST_FIRST = ("test_reliability.py",  # 1200
                    "test_train.py", "test_swiss_roll.py", "test_multihost.py", "test_envs.py")
 
 
+# CATSAC_TEST_CPU=<file>: append one JSON line per test with its wall and CPU seconds (this
+# process and the command lines it waited for), to find what the suite spends its CPU on
+# while other work shares the cores (wall times then mislead).
+CPU_LOG = os.environ.get("CATSAC_TEST_CPU")
+
+
+def _cpu_seconds() -> float:
+    import resource
+
+    return sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
+                                                 resource.getrusage(resource.RUSAGE_CHILDREN)))
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    if not CPU_LOG:
+        yield
+        return
+    import json
+    import time
+
+    wall, cpu = time.perf_counter(), _cpu_seconds()
+    yield  # setup (module fixtures built for this test count here), call and teardown
+    with open(CPU_LOG, "a") as fh:
+        fh.write(json.dumps({"test": item.nodeid, "wall_s": round(time.perf_counter() - wall, 2),
+                             "cpu_s": round(_cpu_seconds() - cpu, 2)}) + "\n")
+
+
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(COSTLIEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest as collected
