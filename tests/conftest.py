@@ -49,7 +49,7 @@ COSTLIEST_FIRST = ("test_reliability.py",  # 1200
 # CATSAC_TEST_CPU=<file>: append one JSON line per test with its wall and CPU seconds (this
 # process and the command lines it waited for), to find what the suite spends its CPU on
 # while other work shares the cores (wall times then mislead).
-CPU_LOG = os.environ.get("CATSAC_TEST_CPU")
+CPU_LOG = os.environ.get("CATSAC_TEST_CPU") and os.path.abspath(os.environ["CATSAC_TEST_CPU"])
 
 
 def _cpu_seconds() -> float:

@@ -83,6 +83,7 @@ def test_evaluate_stops_counting_at_termination_and_stepping_after_the_last():
         if not alive.any():
             break
     chex.assert_shape(returns, (1, 3))
+    assert len(set(np.asarray(returns[0]))) > 1  # the episodes end at different steps
     np.testing.assert_allclose(returns[0], total)
     assert np.all(returns < 200)
     assert int(steps) == taken == int(returns.max())  # no step after the last termination

@@ -142,6 +142,22 @@ def test_precision_check_compares_the_same_seeds_at_100k(results):
     assert rows["halfcheetah"][1:5] == ["215.0 ± 11.2", "235.0 ± 11.2", "+9%", "no"]
 
 
+def test_precision_check_leaves_out_the_float32_seeds_bf16_did_not_run(tmp_path, monkeypatch):
+    """With fewer bf16 seeds than the cell has, only the same seeds are compared."""
+    monkeypatch.setattr(campaign, "BF16_SEEDS", (0, 1, 2))
+    results = str(tmp_path)
+    for half, seeds in zip(campaign.table1_runs("hopper", "catsac"), (range(2), range(2, 4)),
+                           strict=True):
+        _write_run(results, half, 100.0, seeds, [1000, 100_000], algo="catsac")
+    _write_run(results, campaign.bf16_run("hopper"), 103.0, range(3), [1000, 100_000],
+               algo="catsac")
+    text, _ = report.precision_check(results)
+    row = next(line for line in text.splitlines() if line.startswith("| hopper |"))
+    # seeds 0-2 at 100K: 200, 210, 220 (seed 3's 230 left out), bf16 3 above each
+    assert [c.strip() for c in row.strip("|").split("|")][1:5] == [
+        "210.0 ± 8.2", "213.0 ± 8.2", "+1%", "yes"]
+
+
 def test_precision_check_of_runs_not_finished(tmp_path):
     results = str(tmp_path)
     text, _ = report.precision_check(results)

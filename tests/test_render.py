@@ -160,13 +160,18 @@ def test_missing_viewer_libraries_are_a_clear_error(monkeypatch, tmp_path):
         viewer.check_assets()
 
 
-ELLIPSOID_MODEL = """<mujoco><worldbody>
+# Ellipsoids on the world body, on a named and on an unnamed body, among other geoms (no
+# contacts: MJX has no ellipsoid-box collision).
+ELLIPSOID_MODEL = """<mujoco><default><geom contype="0" conaffinity="0"/></default><worldbody>
   <geom type="plane" size="1 1 0.1"/>
+  <geom type="ellipsoid" size="0.05 0.1 0.2" pos="0 0 2"/>
   <body name="torso" pos="0 0 1"><freejoint/>
     <geom type="sphere" size="0.1"/>
     <geom type="ellipsoid" size="0.3 0.2 0.1" pos="0.5 0 0" euler="0 0 30"/>
     <geom type="box" size="0.1 0.1 0.1" pos="0 0.4 0"/>
-  </body></worldbody></mujoco>"""
+  </body>
+  <body pos="1 0 1"><freejoint/><geom type="ellipsoid" size="0.2 0.1 0.1"/></body>
+</worldbody></mujoco>"""
 
 
 def test_ellipsoids_are_drawn_as_meshes_of_their_surface():
@@ -177,22 +182,28 @@ def test_ellipsoids_are_drawn_as_meshes_of_their_surface():
     from brax.io import mjcf
 
     system = mjcf.loads(ELLIPSOID_MODEL)
-    states = [render._Bodies(base.Transform(pos=np.zeros((1, 3)), rot=np.array([[1.0, 0, 0, 0]])))]
+    states = [render._Bodies(base.Transform(pos=np.zeros((2, 3)), rot=np.tile([1.0, 0, 0, 0], (2, 1))))]
     with pytest.raises(KeyError):  # what the HTML format refused before
         brax_json.dumps(system, states)
     scene = json.loads(render.scene_json(system, states))
-    torso = scene["geoms"]["torso"]
-    assert [g["name"] for g in torso] == ["Sphere", "Mesh", "Box"]
-    egg = torso[1]
-    vert, face = np.asarray(egg["vert"]), np.asarray(egg["face"])
-    np.testing.assert_allclose(np.sum((vert / [0.3, 0.2, 0.1]) ** 2, axis=1), 1.0, rtol=1e-6)
-    np.testing.assert_allclose(egg["pos"], [0.5, 0, 0], atol=1e-7)
-    np.testing.assert_allclose(egg["rot"], system.geom_quat[2], atol=1e-7)
-    a, b, c = (vert[face[:, i]] for i in range(3))
-    assert np.all(np.einsum("ij,ij->i", np.cross(b - a, c - a), a + b + c) > 0)  # outward
-    edges = np.sort(np.concatenate([face[:, [0, 1]], face[:, [1, 2]], face[:, [2, 0]]]), axis=1)
-    assert np.all(np.unique(edges, axis=0, return_counts=True)[1] == 2)  # closed surface
-    # The rest is Brax's own scene of the same model with the ellipsoid as a sphere.
-    as_sphere = json.loads(brax_json.dumps(system.replace(geom_type=np.array([0, 2, 2, 6])), states))
-    as_sphere["geoms"]["torso"][1] = egg
-    assert scene == as_sphere
+    assert {k: [g["name"] for g in v] for k, v in scene["geoms"].items()} == {
+        "world": ["Plane", "Mesh"], "torso": ["Sphere", "Mesh", "Box"], "link 1": ["Mesh"]}
+    meshes = {1: scene["geoms"]["world"][1], 3: scene["geoms"]["torso"][1],
+              5: scene["geoms"]["link 1"][0]}  # geom id: its place in the scene
+    for geom_id, mesh in meshes.items():
+        vert, face = np.asarray(mesh["vert"]), np.asarray(mesh["face"])
+        np.testing.assert_allclose(np.sum((vert / system.geom_size[geom_id]) ** 2, axis=1), 1.0,
+                                   rtol=1e-6)
+        np.testing.assert_allclose(mesh["pos"], system.geom_pos[geom_id], atol=1e-7)
+        np.testing.assert_allclose(mesh["rot"], system.geom_quat[geom_id], atol=1e-7)
+        a, b, c = (vert[face[:, i]] for i in range(3))
+        assert np.all(np.einsum("ij,ij->i", np.cross(b - a, c - a), a + b + c) > 0)  # outward
+        edges = np.sort(np.concatenate([face[:, [0, 1]], face[:, [1, 2]], face[:, [2, 0]]]), axis=1)
+        assert np.all(np.unique(edges, axis=0, return_counts=True)[1] == 2)  # closed surface
+    # The rest is Brax's own scene of the same model with the ellipsoids as spheres.
+    types = np.asarray(system.geom_type)
+    as_spheres = json.loads(brax_json.dumps(system.replace(geom_type=np.where(types == 4, 2, types)),
+                                            states))
+    as_spheres["geoms"]["world"][1], as_spheres["geoms"]["torso"][1] = meshes[1], meshes[3]
+    as_spheres["geoms"]["link 1"][0] = meshes[5]
+    assert scene == as_spheres
