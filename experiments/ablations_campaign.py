@@ -41,7 +41,7 @@ ABLATIONS = {
     "icm": ("catsac", ("curiosity=icm",)),
     "rev": ("catsac", ("rev=true",)),
     # Fig. 3: X-RND's beta (0.1 in the full method) and margin (10), one varied at a time,
-    # each as one vmapped sweep of two grid points.
+    # each as a vmapped sweep of two grid points (one program per seed: `_sweep_runs`).
     "beta": ("catsac", ("sweep.beta=0,0.5",)),
     "margin": ("catsac", ("sweep.margin=1,30",)),
     # Fig. 4c-d: intrinsic-reward baselines.
@@ -74,9 +74,22 @@ def _arm_runs(env: str, tag: str, algo: str, extra: tuple[str, ...], steps: int)
     return runs
 
 
+def _sweep_runs(env: str, tag: str, algo: str, extra: tuple[str, ...], steps: int) -> list[Run]:
+    """A sweep arm's programs: one seed each, its grid points vmapped. A sweep of 2 points
+    over 2 seeds would be twice a Table 1 program's work (~5 h here: more than a session, so
+    a fresh machine at every session would never finish it); 2 points x 1 seed is one run per
+    core, as a Table 1 program is. Seed s trains as in any other program (`loop.seed_keys`)."""
+    runs = []
+    for seed in range(campaign.SEEDS):
+        run = campaign._run(f"{tag}-seed{seed}", env, algo, seed, 1, steps)
+        runs.append(dataclasses.replace(run, keys=run.keys + extra))
+    return runs
+
+
 def ablation_runs(arm: str) -> list[Run]:
     algo, extra = ABLATIONS[arm]
-    return _arm_runs(ABLATION_ENV, f"{ABLATION_ENV}-{arm}", algo, extra, campaign.STEPS)
+    make = _sweep_runs if any(k.startswith("sweep.") for k in extra) else _arm_runs
+    return make(ABLATION_ENV, f"{ABLATION_ENV}-{arm}", algo, extra, campaign.STEPS)
 
 
 def sparse_tasks() -> dict[str, str]:
@@ -95,8 +108,8 @@ def sparse_runs(task: str, arm: str) -> list[Run]:
 
 
 def _paired(groups: list[list[Run]]) -> list[Task]:
-    """Every arm's seeds 0-1 before any arm's seeds 2-3, so that a partial campaign already
-    compares every arm on the same seeds."""
+    """Every arm's first program (seeds 0-1, or seed 0 of a sweep) before any arm's second,
+    and so on, so that a partial campaign already compares every arm on the same seeds."""
     return [Task(run, run.total_steps) for program in zip(*groups, strict=True) for run in program]
 
 

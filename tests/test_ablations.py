@@ -14,7 +14,7 @@ import pytest
 from scipy import stats
 
 from catsac_jax import cli, envs
-from catsac_jax.config import resolve
+from catsac_jax.config import resolve, runs
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 campaign = ablations.campaign
@@ -24,7 +24,18 @@ def _keys(run):
     return dict(k.split("=", 1) for k in run.keys)
 
 
-def test_every_run_is_a_valid_config_of_four_seeds_in_two_programs():
+def _arm(run):
+    return run.name.rsplit("-seed", 1)[0]
+
+
+def _seeds(run):
+    cfg, _ = cli.parse_args(list(run.keys))
+    return list(range(cfg.seed, cfg.seed + cfg.seeds))
+
+
+def test_every_run_is_a_valid_config_and_each_arm_has_seeds_0_to_3_two_runs_a_program():
+    """Two runs a program, one per core, as in Table 1: 2 seeds, or a sweep's 2 grid points
+    of one seed (2 x 2 would take more than a session)."""
     names = [task.run.name for task in ablations.TASKS]
     assert len(names) == len(set(names))
     arms = {}
@@ -32,9 +43,10 @@ def test_every_run_is_a_valid_config_of_four_seeds_in_two_programs():
         cfg, _ = cli.parse_args(list(task.run.keys) + [f"total_steps={task.until}"])
         cfg = resolve(cfg)
         envs.check(cfg.env, cfg.backend, cfg.reward)
-        assert task.until == task.run.total_steps and cfg.seeds == 2
-        arms.setdefault(task.run.name.rsplit("-seeds", 1)[0], []).append(cfg.seed)
-    assert all(sorted(seeds) == [0, 2] for seeds in arms.values())
+        assert task.until == task.run.total_steps and runs(cfg) == 2
+        assert cfg.seeds == (1 if cfg.sweep else 2)
+        arms.setdefault(_arm(task.run), []).extend(_seeds(task.run))
+    assert all(sorted(seeds) == [0, 1, 2, 3] for seeds in arms.values())
     assert len(arms) == len(ablations.ABLATIONS) + len(ablations.sparse_tasks()) * len(ablations.SPARSE_ARMS)
 
 
@@ -43,23 +55,30 @@ def test_ablations_are_table1_keys_plus_the_arm_and_never_table1_runs():
     for task in ablations.TASKS:
         assert frozenset(task.run.keys) not in table1  # the full method and SAC are reused
     for arm, (algo, extra) in ablations.ABLATIONS.items():
-        for run, base in zip(ablations.ablation_runs(arm), campaign.table1_runs("hopper", algo), strict=True):
-            assert run.keys == base.keys + extra and run.total_steps == campaign.STEPS
+        base = campaign.table1_runs("hopper", algo)[0]
+        for run in ablations.ablation_runs(arm):  # Table 1's keys (but the seeds), then the arm's
+            assert run.keys[-len(extra):] == extra and run.total_steps == campaign.STEPS
+            ours, table1 = (dict(k.split("=", 1) for k in keys if not k.startswith("seed"))
+                            for keys in (run.keys[:-len(extra)], base.keys))
+            assert ours == table1
     sparse = ablations.sparse_runs("halfcheetah-anchors-hard", "catsac")[0]
     assert _keys(sparse)["reward"] == "anchors"
     assert float(_keys(sparse)["anchor_interval"]) == ablations.ANCHOR_INTERVALS["hard"]
     assert _keys(ablations.sparse_runs("dmc-BallInCup", "bonus-icm")[1])["env"] == "dmc/BallInCup"
 
 
-def test_every_arm_of_a_group_has_seeds_0_1_before_any_has_seeds_2_3():
-    names = [task.run.name for task in ablations.TASKS]
-    groups = [list(arms) for arms in ablations.FIGURES.values()]
+def test_every_arm_of_a_group_has_its_first_seeds_before_any_has_the_next():
+    tasks = ablations.TASKS
+    groups = [[f"{ablations.ABLATION_ENV}-{a}" for a in arms] for arms in ablations.FIGURES.values()]
     groups += [[f"{t}-{a}" for a in ablations.SPARSE_ARMS] for t in ablations.sparse_tasks()]
     for group in groups:
-        prefix = ablations.ABLATION_ENV + "-" if group[0] in ablations.ABLATIONS else ""
-        first = [names.index(f"{prefix}{arm}-seeds0-1") for arm in group]
-        second = [names.index(f"{prefix}{arm}-seeds2-3") for arm in group]
-        assert max(first) < min(second) and max(first) - min(first) == len(group) - 1
+        at = [i for i, task in enumerate(tasks) if _arm(task.run) in group]
+        assert at == list(range(at[0], at[0] + len(at)))  # the group's programs run together
+        # ... in rounds of one program per arm, each round on the same seeds
+        rounds = [[tasks[i].run for i in at[r:r + len(group)]] for r in range(0, len(at), len(group))]
+        for programs in rounds:
+            assert sorted(_arm(run) for run in programs) == sorted(group)
+            assert len({tuple(_seeds(run)) for run in programs}) == 1
 
 
 def test_a_second_campaign_is_refused_while_one_runs(tmp_path, capsys):
@@ -112,8 +131,8 @@ def made(tmp_path_factory):
             _write(mujoco, run, {None: offset}, seeds, STEPS)
     for run, seeds in zip(ablations.ablation_runs("real"), halves, strict=True):
         _write(results, run, {None: 120.0}, seeds, STEPS)
-    for run, seeds in zip(ablations.ablation_runs("beta"), halves, strict=True):
-        _write(results, run, {("beta", 0.0): 90.0, ("beta", 0.5): 130.0}, seeds, STEPS)
+    for run in ablations.ablation_runs("beta"):  # a program per seed
+        _write(results, run, {("beta", 0.0): 90.0, ("beta", 0.5): 130.0}, _seeds(run), STEPS)
     # rnd: only seeds 0-1, half way; the sparse tasks: CAT-SAC on the mild anchors only
     _write(results, ablations.ablation_runs("rnd")[0], {None: 100.0}, range(2), [1000, 50_000])
     for run, seeds in zip(ablations.sparse_runs("halfcheetah-anchors-mild", "catsac"), halves, strict=True):
