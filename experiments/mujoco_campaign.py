@@ -222,17 +222,25 @@ def _seed_share(run) -> float:
     return int(keys["seeds"]) * points / SEEDS_PER_PROGRAM
 
 
-def seconds_per_step(results: str, run, tasks: list[Task] | None = None) -> float:
-    """From finished runs of the same cost kind among `tasks` (default: this campaign's) in
-    the results, else DEFAULT_S_PER_STEP."""
+def _rates(results: str, tasks: list[Task], kind: str) -> list[float]:
+    """Seconds per env step of a 2-run program, of each finished run of cost `kind`."""
     rates = []
-    for task in TASKS if tasks is None else tasks:
+    for task in tasks:
         other = task.run
         record = _read_json(os.path.join(results_dir(results, other), CAMPAIGN_FILE))
         step = result_step(results, other)
-        if record and step and _cost_kind(other) == _cost_kind(run) and record.get("wall_s"):
+        if record and step and _cost_kind(other) == kind and record.get("wall_s"):
             rates.append(record["wall_s"] / step / _seed_share(other))
-    rate = sum(rates) / len(rates) if rates else DEFAULT_S_PER_STEP[_cost_kind(run)]
+    return rates
+
+
+def seconds_per_step(results: str, run, tasks: list[Task] | None = None) -> float:
+    """From finished runs of the same cost kind among `tasks` (default: this campaign's) in
+    `results`, else among this campaign's own (what the ablations start from), else
+    DEFAULT_S_PER_STEP."""
+    kind = _cost_kind(run)
+    rates = _rates(results, TASKS if tasks is None else tasks, kind) or _rates(RESULTS, TASKS, kind)
+    rate = sum(rates) / len(rates) if rates else DEFAULT_S_PER_STEP[kind]
     return rate * _seed_share(run)
 
 

@@ -102,6 +102,20 @@ def test_plan_says_what_is_done_and_what_is_left(staged, tmp_path):
     assert fresh[0].startswith("left") and "starts" in fresh[0]
 
 
+def test_a_campaign_with_nothing_finished_estimates_from_this_ones_runs(staged, tmp_path,
+                                                                        monkeypatch):
+    """The ablations' plan, before any of their runs finished, uses Table 1's rates."""
+    monkeypatch.setattr(campaign, "RESULTS", staged["results"])
+    monkeypatch.setattr(campaign, "TASKS", TASKS)
+    own = campaign.seconds_per_step(staged["results"], TINY_RUN, TASKS)
+    other = campaign.dataclasses.replace(TINY_RUN, name="fast-other")
+    estimate = campaign.seconds_per_step(str(tmp_path), other, [campaign.Task(other, 200)])
+    assert estimate == own != campaign.DEFAULT_S_PER_STEP["catsac"]
+    monkeypatch.setattr(campaign, "RESULTS", str(tmp_path / "none"))  # nothing finished anywhere
+    assert campaign.seconds_per_step(str(tmp_path), other, [campaign.Task(other, 200)]) == \
+        campaign.DEFAULT_S_PER_STEP["catsac"]
+
+
 def test_plan_into_a_closed_pipe_exits_quietly(tmp_path):
     """`--plan | head`: the reader leaves before the plan is written; no traceback."""
     args = [sys.executable, SCRIPT, "--plan", "--results", str(tmp_path / "r"), "--runs", str(tmp_path / "d")]
