@@ -62,6 +62,10 @@ SPARSE_STEPS = 100_000
 ANCHOR_ENV = "halfcheetah"
 ANCHOR_INTERVALS = {"mild": 1.0, "hard": 4.0}
 DMC_SPARSE = ("CartpoleSwingupSparse", "BallInCup")
+# Every run trains with the catsac_jax/ that Table 1's hopper cell trains with (its full
+# method and SAC are compared with the hopper arms), the sparse tasks too: one version of the
+# trainer for the whole campaign, whatever the checkout holds when it runs.
+CODE = campaign.PINNED_CODE[ABLATION_ENV]
 
 
 def _arm_runs(env: str, tag: str, algo: str, extra: tuple[str, ...], steps: int) -> list[Run]:
@@ -70,7 +74,7 @@ def _arm_runs(env: str, tag: str, algo: str, extra: tuple[str, ...], steps: int)
     for run in campaign.table1_runs(env, algo):
         seeds = run.name.rsplit("-seeds", 1)[1]
         runs.append(dataclasses.replace(run, name=f"{tag}-seeds{seeds}", keys=run.keys + extra,
-                                        total_steps=steps))
+                                        total_steps=steps, code=CODE))
     return runs
 
 
@@ -82,7 +86,7 @@ def _sweep_runs(env: str, tag: str, algo: str, extra: tuple[str, ...], steps: in
     runs = []
     for seed in range(campaign.SEEDS):
         run = campaign._run(f"{tag}-seed{seed}", env, algo, seed, 1, steps)
-        runs.append(dataclasses.replace(run, keys=run.keys + extra))
+        runs.append(dataclasses.replace(run, keys=run.keys + extra, code=CODE))
     return runs
 
 

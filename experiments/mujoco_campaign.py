@@ -141,8 +141,14 @@ def bf16_run(env: str) -> Run:
 # differently, so float32 rounds differently and a chaotic 1000-step rollout drifts (a trained
 # halfcheetah's episodes moved by up to 476, their mean by 0.3%). halfcheetah's first
 # programs were evaluated before that change, so its others train with that code too
-# (halfcheetah never terminates: the early end would save nothing there).
-PINNED_CODE = {"halfcheetah": "3880e6bf4e0ac9de16696e2809ad354204d5ed8f"}
+# (halfcheetah never terminates: the early end would save nothing there). The other envs are
+# pinned before their first program to the code as of 2026-12-17 (the early end included), so
+# that no later change to catsac_jax/ can split a cell, its bf16 check or the ablations
+# beside hopper's cell (ablations_campaign.py) between two versions: a change meant for them
+# re-pins an env before its first program starts.
+PINNED_CODE = {"halfcheetah": "3880e6bf4e0ac9de16696e2809ad354204d5ed8f",
+               **dict.fromkeys(("walker2d", "hopper", "ant"),
+                               "43bd9b055cff780593ab631376ce401dbd5bb6bb")}
 
 
 def _env_tasks(env: str) -> list[Task]:

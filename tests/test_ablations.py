@@ -47,6 +47,8 @@ def test_every_run_is_a_valid_config_and_each_arm_has_seeds_0_to_3_two_runs_a_pr
         assert cfg.seeds == (1 if cfg.sweep else 2)
         arms.setdefault(_arm(task.run), []).extend(_seeds(task.run))
     assert all(sorted(seeds) == [0, 1, 2, 3] for seeds in arms.values())
+    # the code of Table 1's hopper cell, which the hopper arms are compared with
+    assert {task.run.code for task in ablations.TASKS} == {campaign.PINNED_CODE["hopper"]}
     assert len(arms) == len(ablations.ABLATIONS) + len(ablations.sparse_tasks()) * len(ablations.SPARSE_ARMS)
 
 

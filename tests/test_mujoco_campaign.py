@@ -200,10 +200,16 @@ def test_table1_programs_cover_seeds_0_to_3_and_differ_only_in_algo():
     assert seeds == [0, 1, 2, 3]
     names = [t.run.name for t in campaign.TASKS]
     assert len(names) == len(set(names)) == 3 + 4 * 2 * 2 + 2  # baseline, Brax, te3, 16, bf16
-    # halfcheetah's programs, all of them, keep the evaluation its first ones had; no others.
+    # Every program of an env trains with its env's code (halfcheetah's keep the evaluation its
+    # first ones had); the baseline check runs the checkout.
     pinned = {t.run.name: t.run.code for t in campaign.TASKS if getattr(t.run, "code", "")}
-    assert set(pinned) == {n for n in names if n.startswith("halfcheetah-")}
-    assert set(pinned.values()) == {campaign.PINNED_CODE["halfcheetah"]}
+    assert set(pinned) == {n for n in names if n.split("-")[0] in campaign.ENVS}
+    for name, code in pinned.items():
+        assert code == campaign.PINNED_CODE[name.split("-")[0]]
+    assert set(campaign.PINNED_CODE) == set(campaign.ENVS)
+    shallow = campaign._git("rev-parse", "--is-shallow-repository") == "true"
+    for code in set(campaign.PINNED_CODE.values()):  # whole commits of this repository
+        assert shallow or campaign._git("rev-parse", "--verify", "--quiet", f"{code}^{{commit}}") == code
     te3 = campaign.BASELINE_TE3
     assert set(te3.keys) ^ set(campaign.BASELINE.keys) == {"target_entropy=-3"}
     assert cli.parse_args(list(te3.keys))[0].target_entropy == -3.0
