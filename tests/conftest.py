@@ -38,12 +38,14 @@ def pytest_configure(config):
 
 # `make test` runs two workers (pytest-xdist, `--dist loadfile`): each module runs whole on one
 # worker, so its module-scoped runs are built once, and modules are handed out in collection
-# order as workers free up. The costliest go first (2026-12-17, seconds of the suite's
-# ~4400 in all), so that no long module starts last while the other worker idles.
-COSTLIEST_FIRST = ("test_reliability.py",  # 1200
-                   "test_env_families.py", "test_anchors.py", "test_render.py",  # ~340 each
-                   "test_loop.py", "test_learner.py", "test_mujoco_campaign.py",  # 210-280
-                   "test_train.py", "test_swiss_roll.py", "test_multihost.py", "test_envs.py")
+# order as workers free up. The costliest go first (CPU seconds of the suite's ~2150 in all,
+# CATSAC_TEST_CPU below, 2026-12-17), so that no long module starts last while the other
+# worker idles.
+COSTLIEST_FIRST = ("test_reliability.py",  # 520
+                   "test_render.py", "test_anchors.py",  # 210, 180
+                   "test_mujoco_campaign.py", "test_loop.py", "test_multihost.py",  # ~150 each
+                   "test_env_families.py", "test_learner.py", "test_train.py",  # 100-125
+                   "test_envs.py", "test_sharding.py", "test_swiss_roll.py")  # 50-75
 
 
 # CATSAC_TEST_CPU=<file>: append one JSON line per test with its wall and CPU seconds (this
