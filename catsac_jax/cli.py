@@ -5,11 +5,36 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import sys
 
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from catsac_jax.config import SWEEPABLE, Config, ConfigError, field_help
+from catsac_jax.config import SWEEPABLE, Config, ConfigError, check_loop_sizes, field_help, resolve
+
+HELP_FLAGS = ("-h", "--help", "help")
+
+
+def wants_help(argv: list[str]) -> bool:
+    return any(a in HELP_FLAGS for a in argv)
+
+
+def answer_at_once(argv: list[str]) -> None:
+    """The command line's `--help`, and the refusals the arguments alone decide (the parser,
+    ranges, combinations, loop sizes: the first checks a run makes, in the same order, with
+    the same one-line errors), before `train` imports JAX, Brax and MuJoCo (~8 s). Exits 0
+    after the help, 2 on a bad argument; returns if the run may go on. A resume's config is
+    its run directory's, so only its arguments' syntax is checked here."""
+    if wants_help(argv):
+        print(usage())
+        sys.exit(0)
+    try:
+        cfg, _ = parse_args(argv)
+        if not cfg.resume:
+            check_loop_sizes(resolve(cfg))
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
 
 
 def usage() -> str:

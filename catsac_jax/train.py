@@ -8,11 +8,17 @@ directory. `run(cfg)` is the same from Python. How a run stops early: `stops`.
 
 from __future__ import annotations
 
+import sys
+
+if __name__ == "__main__":  # before the imports below: --help and bad arguments answered at once
+    from catsac_jax.cli import answer_at_once
+
+    answer_at_once(sys.argv[1:])
+
 import dataclasses
 import datetime
 import json
 import os
-import sys
 import time
 from dataclasses import dataclass
 
@@ -34,7 +40,7 @@ from catsac_jax import (
     stops,
 )
 from catsac_jax.checkpoints import Checkpoints
-from catsac_jax.cli import parse_args, usage
+from catsac_jax.cli import parse_args, usage, wants_help
 from catsac_jax.config import (
     Config,
     ConfigError,
@@ -228,8 +234,8 @@ def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints:
 def check_config(cfg: Config) -> Config:
     """Resolve and check everything that can be checked before allocating or writing."""
     cfg = resolve(cfg)
+    check_loop_sizes(cfg)  # before the env: `cli.answer_at_once` checks these in this order
     envs.check(cfg.env, cfg.backend, cfg.reward)
-    check_loop_sizes(cfg)
     programs.device_count(cfg)
     metrics_log.check_wandb(cfg)
     return cfg
@@ -313,7 +319,7 @@ def _finish(cfg: Config, state, step: int, rows: list[dict], devices: int, compi
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if any(a in ("-h", "--help", "help") for a in argv):
+    if wants_help(argv):
         print(usage())
         return 0
     try:

@@ -118,9 +118,10 @@ def _cli_with_cpu_time(args, cwd):
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err), usage.ru_utime + usage.ru_stime
 
 
-# The command line itself (`python -m catsac_jax.train`: ~8 s of imports a process) refuses a
-# few inputs, one per layer that checks them (the parser, the env, its sizes, the resume) and
-# two huge ones, timed as a user waits for them; `train.main` refuses the rest in this process.
+# The command line itself refuses a few inputs, one per layer that checks them (the parser,
+# answered before the imports: test_train.py; then, after ~8 s of importing JAX and Brax, the
+# env, its sizes, the resume) and two huge ones, timed as a user waits for them; `train.main`
+# refuses the rest in this process.
 THROUGH_THE_COMMAND_LINE = [["lerning_starts=10"], ["env=antt"], ["buffer_size=5e8"],
                             ["resume={run}", "hidden_size=32"], HUGE_INPUTS[0][0], HUGE_INPUTS[-1][0]]
 

@@ -87,6 +87,43 @@ def test_help_lists_every_key():
         assert f"  {shown}" in proc.stdout, f.name
 
 
+def _imported_modules(importtime_stderr: str) -> set[str]:
+    """The modules a `python -X importtime` process imported (its stderr's report)."""
+    return {line.rsplit("|", 1)[1].strip() for line in importtime_stderr.splitlines()
+            if line.startswith("import time:")}
+
+
+@pytest.mark.parametrize("args,answer", [
+    (["--help"], "usage: python -m catsac_jax.train"),
+    (["lerning_starts=10"], "error: unknown key 'lerning_starts' (did you mean learning_starts?)"),
+    (["lr=-1"], "error: lr=-1.0 must be > 0"),
+    (["algo=sac", "rev=true"], "error: rev=true needs algo=catsac"),
+    (["total_steps=150"], "error: total_steps=150 must be a multiple of eval_every=1000"),
+])
+def test_help_and_bad_arguments_are_answered_before_importing_jax(args, answer, tmp_path):
+    proc = subprocess.run([sys.executable, "-X", "importtime", "-m", "catsac_jax.train", *args],
+                          capture_output=True, text=True, cwd=tmp_path, env=cli_env(), timeout=120)
+    assert proc.returncode == (0 if args == ["--help"] else 2)
+    assert answer in proc.stdout + proc.stderr
+    imported = _imported_modules(proc.stderr)
+    assert "catsac_jax.cli" in imported  # the report was read
+    assert not {"jax", "brax", "mujoco", "numpy"} & imported
+    assert os.listdir(tmp_path) == []
+
+
+def test_arguments_answered_at_once_get_the_run_s_own_answer(tmp_path, monkeypatch, capsys):
+    """The early answer and the one a run gives (`train.main`, in this process) agree, also on
+    which of two bad arguments is named."""
+    monkeypatch.chdir(tmp_path)
+    for args in (["total_steps=150", "env=antt"], ["lr=0", "gamma=2"], ["seeds=1", "seeds=2"]):
+        assert train.main(args) == 2
+        in_run = capsys.readouterr().err
+        proc = subprocess.run([sys.executable, "-m", "catsac_jax.train", *args], capture_output=True,
+                              text=True, cwd=tmp_path, env=cli_env(), timeout=120)
+        assert proc.returncode == 2 and proc.stderr == in_run, args
+    assert os.listdir(tmp_path) == []
+
+
 @pytest.fixture(scope="module")
 def resumed_pair(tmp_path_factory):
     """An uninterrupted 500-step run, and the same run stopped at 300 and resumed."""
