@@ -109,17 +109,19 @@ def test_agrees_with_the_physics_of_a_brax_env():
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
     actions = jnp.ones((30, 4, 1))  # push the cart (its body 0) towards +x
 
-    def rollout(env):
+    def rollout(env):  # (start x of body 0, then per step: obs, reward, body 0's position)
         def one(state, action):
             state = jax.vmap(env.step)(state, action)
             return state, (state.obs, state.reward, state.pipeline_state.x.pos[:, 0])
-        return jax.lax.scan(one, jax.vmap(env.reset)(keys), actions)[1]
+        first = jax.vmap(env.reset)(keys)
+        return first.pipeline_state.x.pos[:, 0, 0], jax.lax.scan(one, first, actions)[1]
 
-    plain_obs, _, _ = jax.jit(lambda: rollout(plain))()
-    obs, reward, torso = map(np.asarray, jax.jit(lambda: rollout(sparse))())
+    # Both jitted: MJX run op by op compiles every op on its own (~25 CPU-s for one reset).
+    start, (plain_obs, _, _) = jax.jit(lambda: rollout(plain))()
+    _, (obs, reward, torso) = jax.tree.map(np.asarray, jax.jit(lambda: rollout(sparse))())
     np.testing.assert_allclose(obs[..., :-2], plain_obs, atol=1e-6)
     np.testing.assert_allclose(obs[..., -2:], torso[..., [0, 2]], atol=1e-6)
-    start = np.asarray(jax.vmap(plain.reset)(keys).pipeline_state.x.pos[:, 0, 0])
+    start = np.asarray(start)
     passed = np.maximum.accumulate(np.maximum(np.floor(np.vstack([start, torso[..., 0]]) / interval), 0), 0)
     np.testing.assert_array_equal(reward, np.diff(passed, axis=0))
     assert reward.sum() > 0
