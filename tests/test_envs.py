@@ -1,5 +1,6 @@
-"""Termination and truncation from real Brax environments, through the loop into the buffer;
-the evaluation's episode bookkeeping on a pure-JAX toy env (tests/helpers.py: FallingPoint)."""
+"""Termination and truncation through the loop into the buffer (Brax's `fast` env and a
+pure-JAX toy env, tests/helpers.py: FallingPoint), termination from a real MJX env, and the
+evaluation's episode bookkeeping on the toy env."""
 
 import functools
 
@@ -14,12 +15,14 @@ from catsac_jax.config import resolve
 from tests.helpers import FallingPoint, tiny_config
 
 
-def _random_phase_buffer(env_name, episode_length, num_envs, steps):
-    """Run `steps` loop steps of uniform random actions; return the seed-0 buffer data."""
-    cfg = resolve(tiny_config(env=env_name, algo="sac", num_envs=num_envs, buffer_size=1000,
+def _random_phase_buffer(env, episode_length, num_envs, steps):
+    """Run `steps` loop steps of uniform random actions on `env` (a name or an env); return
+    the seed-0 buffer data."""
+    name = env if isinstance(env, str) else "fast"  # the config's env is not built from here
+    cfg = resolve(tiny_config(env=name, algo="sac", num_envs=num_envs, buffer_size=1000,
                               episode_length=episode_length, learning_starts=10_000,
                               eval_every=steps * num_envs))
-    env = envs.make(cfg.env, cfg.backend)
+    env = envs.make(cfg.env, cfg.backend) if isinstance(env, str) else env
     spec = loop.LoopSpec.from_config(cfg)
     state = jax.jit(jax.vmap(lambda k: loop.init(cfg, env, k)))(loop.seed_keys(0, 1))
     state, t, _ = jax.jit(functools.partial(loop.train_chunk, spec, env))(state, jnp.int32(0))
@@ -55,8 +58,38 @@ def test_truncation_keeps_the_true_next_obs_and_bootstraps():
     np.testing.assert_array_equal(data.next_obs[cont], data.obs[cont + n])
 
 
+def test_termination_goes_through_the_loop_into_the_buffer():
+    n = 2
+    data = _random_phase_buffer(FallingPoint(), 1000, n, steps=150)
+    terminated = data.terminated
+    assert terminated.sum() >= 3
+    # FallingPoint terminates exactly when |x| leaves [-1, 1]; no truncation at 1000 steps.
+    np.testing.assert_array_equal(terminated, np.abs(data.next_obs[:, 0]) > 1.0)
+    assert not data.truncated.any()
+    # The stored s' is the terminal state; the env's next step starts from a reset (|x| <= 0.5).
+    after = np.nonzero(terminated)[0] + n
+    after = after[after < len(terminated)]
+    assert np.all(np.abs(data.obs[after, 0]) <= 0.5) and np.all(data.obs[after, 1] == 0.0)
+
+
 def test_termination_from_inverted_pendulum():
-    data = _random_phase_buffer("inverted_pendulum", 1000, 2, steps=60)
+    """A Brax env's own `done` is a termination (the loop stores what `envs.step` returns: the
+    test above): one jitted program of env steps, not a whole training chunk (~5x the CPU)."""
+    env, num_envs, steps = envs.make("inverted_pendulum", "mjx"), 3, 60
+
+    @jax.jit
+    def transitions(key):
+        def one(state, key):
+            act_key, reset_key = jax.random.split(key)
+            action = jax.random.uniform(act_key, (num_envs, env.action_size), minval=-1, maxval=1)
+            state, transition, _, _ = envs.step(env, state, action,
+                                                jax.random.split(reset_key, num_envs), 1000)
+            return state, transition
+        start_key, key = jax.random.split(key)
+        return jax.lax.scan(one, envs.reset(env, start_key, num_envs), jax.random.split(key, steps))[1]
+
+    data = jax.tree.map(lambda x: np.asarray(x).reshape(steps * num_envs, *x.shape[2:]),
+                        transitions(jax.random.PRNGKey(0)))
     assert data.terminated.sum() >= 2
     # The pendulum terminates exactly when the pole angle leaves [-0.2, 0.2].
     np.testing.assert_array_equal(data.terminated, np.abs(data.next_obs[:, 1]) > 0.2)
