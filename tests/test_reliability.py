@@ -96,11 +96,18 @@ BAD_INPUTS += HUGE_INPUTS
 REFUSAL_LIMIT_S = 60  # the issue asks for 10 s; generous for a loaded CI machine
 
 
+# A finished run, shared by the bad-input, signal, damaged-directory and second-process tests
+# (a test changes only its own copy of it, or nothing).
+DAMAGE_ARGS = tiny_args(algo="sac", checkpoint_every=100, total_steps=400)
+
+
 @pytest.fixture(scope="module")
-def complete_run(tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("complete") / "run"
-    proc = cli(*tiny_args(algo="sac", total_steps=200, run_dir=run_dir), cwd=REPO)
+def intact_run(tmp_path_factory):
+    """A finished run with checkpoints at 200, 300 and 400."""
+    run_dir = tmp_path_factory.mktemp("intact") / "run"
+    proc = cli(*DAMAGE_ARGS, f"run_dir={run_dir}", cwd=REPO)
     assert proc.returncode == 0, proc.stderr
+    assert on_disk_checkpoints(run_dir) == [200, 300, 400]
     return run_dir
 
 
@@ -127,22 +134,22 @@ THROUGH_THE_COMMAND_LINE = [["lerning_starts=10"], ["env=antt"], ["buffer_size=5
 
 
 @pytest.fixture(scope="module")
-def bad_input_dirs(tmp_path_factory, complete_run):
-    """(the test's directory, a run directory with config.yaml and no checkpoint, the complete
-    run, the complete run's files and modification times before any bad input)."""
+def bad_input_dirs(tmp_path_factory, intact_run):
+    """(the test's directory, a run directory with config.yaml and no checkpoint, the intact
+    run, the intact run's files and modification times before any bad input)."""
     tmp = tmp_path_factory.mktemp("bad")
     bare = tmp / "bare"
     bare.mkdir()
     (bare / "config.yaml").write_text(rundir.config_yaml(Config(env="fast")))
-    snapshot = {p: os.path.getmtime(p) for p in complete_run.rglob("*")}
-    return tmp, bare, complete_run, snapshot
+    snapshot = {p: os.path.getmtime(p) for p in intact_run.rglob("*")}
+    return tmp, bare, intact_run, snapshot
 
 
 def _bad_args(args, cwd, dirs):
     """The arguments with their placeholders filled in and, unless they name one, a run
     directory in `cwd` (so that nothing written would go unseen)."""
-    tmp, bare, complete_run, _ = dirs
-    args = [a.format(run=complete_run, bare=bare, tmp=tmp) for a in args]
+    tmp, bare, intact_run, _ = dirs
+    args = [a.format(run=intact_run, bare=bare, tmp=tmp) for a in args]
     if not any(a.startswith(("run_dir=", "resume=")) for a in args):
         args.append(f"run_dir={cwd / 'run'}")
     return args
@@ -218,11 +225,11 @@ def test_one_key_with_100000_values_is_refused_at_once(tmp_path, capsys):
 
 
 def test_bad_inputs_leave_existing_runs_untouched(bad_input_dirs, command_line_refusals, tmp_path):
-    _, bare, complete_run, snapshot = bad_input_dirs
+    _, bare, intact_run, snapshot = bad_input_dirs
     for args, _ in BAD_INPUTS:  # again, so that this test holds whatever ran before it
         if any("{run}" in a or "{bare}" in a for a in args):
             assert main_in_process(train.main, _bad_args(args, tmp_path, bad_input_dirs))[0] == 2
-    assert {p: os.path.getmtime(p) for p in complete_run.rglob("*")} == snapshot
+    assert {p: os.path.getmtime(p) for p in intact_run.rglob("*")} == snapshot
     assert sorted(os.listdir(bare)) == ["config.yaml"]
 
 
@@ -349,13 +356,13 @@ def _tree_checksums(path):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 @pytest.mark.parametrize("resume", [False, True], ids=["new run", "resume"])
-def test_a_signal_while_compiling_stops_at_once_and_writes_nothing(tmp_path, complete_run, sig,
+def test_a_signal_while_compiling_stops_at_once_and_writes_nothing(tmp_path, intact_run, sig,
                                                                    resume):
     """With an empty compilation cache the programs compile for seconds after the first line;
     the signal arrives then and the process ends at once (the compile thread is abandoned)."""
     if resume:
         run_dir = tmp_path / "run"
-        shutil.copytree(complete_run, run_dir)
+        shutil.copytree(intact_run, run_dir)
         before = _tree_checksums(run_dir)
         args = [f"resume={run_dir}", "total_steps=100000"]
     else:
@@ -474,19 +481,6 @@ def test_kill_9_anywhere_then_resume_equals_the_uninterrupted_run(tmp_path, refe
 
 
 # ---------------------------------------------------------------- damaged run directories
-
-DAMAGE_ARGS = tiny_args(algo="sac", checkpoint_every=100, total_steps=400)
-
-
-@pytest.fixture(scope="module")
-def intact_run(tmp_path_factory):
-    """A finished run with checkpoints at 200, 300 and 400, and its checksums."""
-    run_dir = tmp_path_factory.mktemp("intact") / "run"
-    proc = cli(*DAMAGE_ARGS, f"run_dir={run_dir}", cwd=REPO)
-    assert proc.returncode == 0, proc.stderr
-    assert on_disk_checkpoints(run_dir) == [200, 300, 400]
-    return run_dir
-
 
 def _largest_file(directory):
     return max((p for p in directory.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
