@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import os
 import sys
 
 from omegaconf import OmegaConf
@@ -26,7 +27,10 @@ def answer_at_once(argv: list[str]) -> None:
     after the help, 2 on a bad argument; returns if the run may go on. A resume's config is
     its run directory's, so only its arguments' syntax is checked here."""
     if wants_help(argv):
-        print(usage())
+        try:
+            print(usage(), flush=True)
+        except BrokenPipeError:  # `--help | head`: the reader has what it wanted
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no error at exit
         sys.exit(0)
     try:
         cfg, _ = parse_args(argv)

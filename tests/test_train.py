@@ -111,6 +111,18 @@ def test_help_and_bad_arguments_are_answered_before_importing_jax(args, answer, 
     assert os.listdir(tmp_path) == []
 
 
+def test_help_into_a_closed_pipe_is_no_error():
+    """`--help | head -1`: the reader may leave before the help is written."""
+    read, write = os.pipe()
+    os.close(read)  # every write now fails with EPIPE
+    try:
+        proc = subprocess.run([sys.executable, "-m", "catsac_jax.train", "--help"], stdout=write,
+                              stderr=subprocess.PIPE, text=True, env=cli_env(), timeout=120)
+    finally:
+        os.close(write)
+    assert proc.returncode == 0 and proc.stderr == ""
+
+
 def test_arguments_answered_at_once_get_the_run_s_own_answer(tmp_path, monkeypatch, capsys):
     """The early answer and the one a run gives (`train.main`, in this process) agree, also on
     which of two bad arguments is named."""
