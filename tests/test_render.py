@@ -14,7 +14,8 @@ import pytest
 from PIL import Image
 
 from catsac_jax import checkpoints, render, rundir, train, viewer
-from tests.helpers import REPO, cli_env, tiny_config
+from catsac_jax.config import resolve
+from tests.helpers import REPO, SWEPT_BETAS, TINY, cli_env, tiny_config
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
@@ -143,9 +144,9 @@ def test_default_output_path_and_bad_options(pendulum_run, tmp_path):
     assert not os.path.exists(os.path.join(run_dir, "render"))  # nothing written by bad calls
 
 
-def test_grid_point_and_seed_pick_the_run_index(sweep_runs):
-    swept, _ = sweep_runs
-    cfg = swept.config
+def test_grid_point_and_seed_pick_the_run_index():
+    # a pure function of the config: that of conftest's `sweep_runs` grid, built without training
+    cfg = resolve(tiny_config(**TINY, algo="catsac", seeds=2, sweep={"beta": SWEPT_BETAS}))
     assert render.run_index(cfg, 1, {"beta": 0.5}) == 3
     assert render.run_index(cfg, 0, {"beta": 0.1 + 1e-12}) == 0  # as typed from a printed value
     with pytest.raises(rundir.RunDirError, match="no grid point has beta=0.3"):
