@@ -316,6 +316,13 @@ def _band(ax, steps, values, label, **style):
     ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2, lw=0)
 
 
+def _not_run_yet(ax) -> None:
+    """An empty panel says so, instead of showing the default 0..1 axes."""
+    ax.text(0.5, 0.5, "not run yet", transform=ax.transAxes, ha="center", va="center",
+            color="0.5", fontsize=11)
+    ax.set_yticks([])
+
+
 def figures(results: str, out: str, baseline_curves: dict, precision_curves: dict) -> list[str]:
     import matplotlib
 
@@ -331,6 +338,8 @@ def figures(results: str, out: str, baseline_curves: dict, precision_curves: dic
             if rows:
                 steps, values = series(rows)
                 _band(ax, steps, values, f"{ALGO_NAMES[algo]} ({values.shape[0]} seeds)", color=color)
+        if not ax.lines:
+            _not_run_yet(ax)
         ax.set_title(f"{env} (Brax, mjx)")
         ax.set_xlim(0, campaign.STEPS)
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))
@@ -367,7 +376,10 @@ def figures(results: str, out: str, baseline_curves: dict, precision_curves: dic
             for p, (steps, values) in precision_curves[env].items():
                 color = {"float32": "tab:red", "bfloat16": "tab:purple"}[p]
                 _band(ax, steps, values, f"CAT-SAC {p} ({values.shape[0]} seeds)", color=color)
+            if not ax.lines:
+                _not_run_yet(ax)
             ax.set_title(f"{env} (Brax, mjx)")
+            ax.set_xlim(0, campaign.BF16_STEPS)
             ax.xaxis.set_major_formatter(EngFormatter(sep=""))
             ax.set_xlabel("env steps")
             ax.grid(alpha=0.3)
