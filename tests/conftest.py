@@ -38,14 +38,15 @@ def pytest_configure(config):
 
 # `make test` runs two workers (pytest-xdist, `--dist loadfile`): each module runs whole on one
 # worker, so its module-scoped runs are built once, and modules are handed out in collection
-# order as workers free up. The costliest go first (CPU seconds of the suite's ~2150 in all,
+# order as workers free up. The costliest go first (CPU seconds of the suite's ~2300 in all,
 # CATSAC_TEST_CPU below, 2026-12-17), so that no long module starts last while the other
 # worker idles.
-COSTLIEST_FIRST = ("test_reliability.py",  # 520
-                   "test_render.py", "test_anchors.py",  # 210, 180
-                   "test_mujoco_campaign.py", "test_loop.py", "test_multihost.py",  # ~150 each
-                   "test_env_families.py", "test_learner.py", "test_train.py",  # 100-125
-                   "test_envs.py", "test_sharding.py", "test_swiss_roll.py")  # 50-75
+COSTLIEST_FIRST = ("test_reliability.py",  # 570
+                   "test_render.py", "test_env_families.py",  # 205, 174
+                   "test_loop.py", "test_multihost.py", "test_mujoco_campaign.py",  # 150-165
+                   "test_anchors.py", "test_train.py", "test_learner.py",  # 120-130
+                   "test_sharding.py", "test_swiss_roll.py", "test_resources.py",  # 50-90
+                   "test_envs.py", "test_sweep.py")  # 40-50
 
 
 # CATSAC_TEST_CPU=<file>: append one JSON line per test with its wall and CPU seconds (this
