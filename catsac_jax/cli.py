@@ -1,5 +1,6 @@
 """The command line's `key=value` arguments as a typed Config (and `--help`): one line of error
-for an unknown key (with a did-you-mean), a wrong type, a repeated key or a bad sweep."""
+for an unknown key (with a did-you-mean), a wrong type, a repeated key or a bad sweep; and
+`answer_at_once`, which gives the help and these refusals before the trainer's imports."""
 
 from __future__ import annotations
 
@@ -21,11 +22,14 @@ def wants_help(argv: list[str]) -> bool:
 
 
 def answer_at_once(argv: list[str]) -> None:
-    """The command line's `--help`, and the refusals the arguments alone decide (the parser,
-    ranges, combinations, loop sizes: the first checks a run makes, in the same order, with
-    the same one-line errors), before `train` imports JAX, Brax and MuJoCo (~8 s). Exits 0
-    after the help, 2 on a bad argument; returns if the run may go on. A resume's config is
-    its run directory's, so only its arguments' syntax is checked here."""
+    """The command line's `--help`, and the refusals the arguments alone decide (the parser;
+    for a new run also the ranges and combinations of `config.resolve` and the loop sizes:
+    the first checks a run makes, in the same order, with the same one-line errors), before
+    `train` imports JAX, Brax and MuJoCo (~7 CPU-s). Exits 0 after the help, 2 on a bad
+    argument; returns if the run may go on. A resume's config is its run directory's, so
+    only its arguments' syntax is checked here. In a multi-process launch every process
+    refuses a bad argument before it joins the others (`train.main` would first check the
+    launch variables)."""
     if wants_help(argv):
         try:
             print(usage(), flush=True)

@@ -136,8 +136,8 @@ def resume_config(cfg: Config, given: set[str]) -> Config:
 def check_saved(saved: Config) -> None:
     """What a resumed run's own config.yaml must satisfy before any override applies."""
     cfg = resolve(saved)
+    check_loop_sizes(cfg)  # before the env, as `train.check_config` does
     envs.check(cfg.env, cfg.backend, cfg.reward)
-    check_loop_sizes(cfg)
 
 
 def metrics_coverage(rows: list[dict], runs: int, eval_every: int) -> int:

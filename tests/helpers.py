@@ -102,8 +102,10 @@ def cli(*args, cwd=REPO):
 
 def main_in_process(main, args):
     """(exit code, stdout, stderr) of a command line's `main(args)` run in this process: the
-    same code path as the command without its ~8 s of imports, for the many inputs that are
-    refused; a few of each kind still go through the real command line."""
+    command's checks without its ~8 s of imports, for the many inputs that are refused (the
+    command itself answers the argument-only ones before its imports, `cli.answer_at_once`,
+    with the same message: test_reliability checks each); a few of each kind still go through
+    the real command line."""
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         code = main(list(args))

@@ -1,7 +1,9 @@
 """Nothing a user has is lost: bad input, divergence, signals, kill -9, failed writes, memory."""
 
 import concurrent.futures
+import contextlib
 import csv
+import io
 import os
 import random
 import shutil
@@ -16,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from catsac_jax import cli as command_line
 from catsac_jax import loop, rundir, stops, train
 from catsac_jax.config import Config
 from tests.helpers import REPO, cli, cli_env, main_in_process, metrics, tiny_args
@@ -200,6 +203,41 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(bad_input_dirs, command
     cpu = time.process_time() - cpu_start
     _assert_refused(code, out, err, cwd, fragment)
     assert cpu < REFUSAL_LIMIT_S, cpu  # at once: from the sizes, before anything grows
+
+
+def _answer_at_once(args):
+    """(exit code, or None where the run may go on; stderr) of `cli.answer_at_once`, the
+    command line's checks before its imports."""
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        try:
+            command_line.answer_at_once(args)
+        except SystemExit as stop:
+            return stop.code, err.getvalue()
+    return None, err.getvalue()
+
+
+def test_what_the_command_line_refuses_before_its_imports_train_main_refuses_alike(
+        bad_input_dirs, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    early = set()
+    for args, _ in BAD_INPUTS:
+        full = _bad_args(args, tmp_path, bad_input_dirs)
+        code, err = _answer_at_once(full)
+        if code is None:  # refused after the imports (the test above covers it)
+            assert err == "", args
+            continue
+        early.add(" ".join(args))
+        assert code == 2 and err == main_in_process(train.main, full)[2], args
+    assert {"lerning_starts=10", "lr=abc", "seeds=1 seeds=2", "gamma=1.5", "total_steps=150",
+            "algo=sac rev=true", "sweep.bta=0.1,0.2", "sweep.lr=0.001,-1"} <= early
+    assert not {"env=antt", "seeds=1 devices=2", "seeds=1000000", "resume={run} hidden_size=32",
+                "resume={run} total_steps=100", "run_dir={run}"} & early
+    assert len(early) >= 30, sorted(early)  # 31 of the 49 on 2026-12-17
+    # and what a run accepts goes on: a new run, a sweep, a resume
+    for args in (tiny_args(), tiny_args(algo="catsac") + ["sweep.beta=0.1,0.5"],
+                 [f"resume={bad_input_dirs[2]}", "total_steps=500"]):
+        assert _answer_at_once(args) == (None, ""), args
 
 
 def test_each_command_line_input_is_checked_against_its_message():
