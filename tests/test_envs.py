@@ -74,7 +74,7 @@ def test_termination_goes_through_the_loop_into_the_buffer():
 
 def test_termination_from_inverted_pendulum():
     """A Brax env's own `done` is a termination (the loop stores what `envs.step` returns: the
-    test above): one jitted program of env steps, not a whole training chunk (~5x the CPU)."""
+    test above): one jitted program of env steps, not a whole training chunk (~2.7x the CPU)."""
     env, num_envs, steps = envs.make("inverted_pendulum", "mjx"), 3, 60
 
     @jax.jit
