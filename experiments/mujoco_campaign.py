@@ -228,26 +228,66 @@ def _seed_share(run) -> float:
     return int(keys["seeds"]) * points / SEEDS_PER_PROGRAM
 
 
-def _rates(results: str, tasks: list[Task], kind: str) -> list[float]:
-    """Seconds per env step of a 2-run program, of each finished run of cost `kind`."""
+def _env(run) -> str:
+    return run.env if run.kind == "brax" else dict(k.split("=", 1) for k in run.keys)["env"]
+
+
+def _rates(results: str, tasks: list[Task]) -> list[tuple[str, str, float]]:
+    """(env, cost kind, seconds per env step of a 2-run program) of each finished run."""
     rates = []
     for task in tasks:
         other = task.run
         record = _read_json(os.path.join(results_dir(results, other), CAMPAIGN_FILE))
         step = result_step(results, other)
-        if record and step and _cost_kind(other) == kind and record.get("wall_s"):
-            rates.append(record["wall_s"] / step / _seed_share(other))
+        if record and step and record.get("wall_s"):
+            rates.append((_env(other), _cost_kind(other),
+                          record["wall_s"] / step / _seed_share(other)))
     return rates
 
 
-def seconds_per_step(results: str, run, tasks: list[Task] | None = None) -> float:
-    """From finished runs of the same cost kind among `tasks` (default: this campaign's) in
-    `results`, else among this campaign's own (what the ablations start from), else
-    DEFAULT_S_PER_STEP."""
-    kind = _cost_kind(run)
-    rates = _rates(results, TASKS if tasks is None else tasks, kind) or _rates(RESULTS, TASKS, kind)
-    rate = sum(rates) / len(rates) if rates else DEFAULT_S_PER_STEP[kind]
-    return rate * _seed_share(run)
+# A run's own segments say how fast it goes once they cover this many env steps (fewer are
+# mostly compilation).
+OWN_RATE_STEPS = 20_000
+
+
+def _own_rate(runs: str | None, run) -> float | None:
+    """Seconds per env step of a 2-run program from the run directory's finished segments."""
+    record = _read_json(os.path.join(runs, run.name, CAMPAIGN_FILE)) if runs else None
+    segments = (record or {}).get("segments", [])
+    steps = sum(s["to_step"] - s["from_step"] for s in segments)
+    if steps < OWN_RATE_STEPS:
+        return None
+    return sum(s["wall_s"] for s in segments) / steps / _seed_share(run)
+
+
+def _estimates(rates: list[tuple[str, str, float]], env: str, kind: str) -> list[float | None]:
+    """From `rates`, best first: the same env and cost kind; the same env's other kind times
+    the two kinds' mean ratio on the envs that have both (an env's speed is mostly its physics
+    and how long its episodes last); the same kind on any env."""
+    def mean(env_, kind_):
+        values = [r for e, k, r in rates if k == kind_ and env_ in (None, e)]
+        return sum(values) / len(values) if values else None
+
+    other = {"sac": "catsac", "catsac": "sac"}.get(kind)
+    ratios = [mean(e, kind) / mean(e, other) for e in sorted({e for e, _, _ in rates})
+              if mean(e, kind) and mean(e, other)]
+    same_env_other = mean(env, other)
+    scaled = (same_env_other * sum(ratios) / len(ratios)
+              if same_env_other is not None and ratios else None)
+    return [mean(env, kind), scaled, mean(None, kind)]
+
+
+def seconds_per_step(results: str, run, tasks: list[Task] | None = None,
+                     runs: str | None = None) -> float:
+    """Wall seconds per env step of `run`: from the finished runs among `tasks` (default: this
+    campaign's) in `results` if they have the same env and cost kind, else from the run's own
+    segments so far (in `runs`), else the rest of `_estimates` over `tasks`, then over this
+    campaign's own runs (what the ablations start from), else DEFAULT_S_PER_STEP."""
+    env, kind = _env(run), _cost_kind(run)
+    same, *others = _estimates(_rates(results, TASKS if tasks is None else tasks), env, kind)
+    fallback = _estimates(_rates(RESULTS, TASKS), env, kind)
+    chain = [same, _own_rate(runs, run), *others, *fallback, DEFAULT_S_PER_STEP[kind]]
+    return next(rate for rate in chain if rate is not None) * _seed_share(run)
 
 
 def plan(tasks: list[Task], results: str, runs: str) -> str:
@@ -263,7 +303,7 @@ def plan(tasks: list[Task], results: str, runs: str) -> str:
         reached = max(reached, planned.get(run.name, 0))
         planned[run.name] = task.until
         start = reached if run.kind == "ours" and reached < task.until else 0
-        left = (task.until - start) * seconds_per_step(results, run, tasks)
+        left = (task.until - start) * seconds_per_step(results, run, tasks, runs)
         left_s += left
         where = f"resumes at {start}" if start else "starts"
         lines.append(f"left   {run.name:{width}s} to {task.until:>7d}  {where}, about "

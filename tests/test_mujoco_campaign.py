@@ -116,6 +116,44 @@ def test_a_campaign_with_nothing_finished_estimates_from_this_ones_runs(staged, 
         campaign.DEFAULT_S_PER_STEP["catsac"]
 
 
+def _finished(results, run, wall_s, steps=200):
+    out = campaign.results_dir(str(results), run)
+    os.makedirs(out)
+    with open(os.path.join(out, "summary.json"), "w") as fh:
+        json.dump({"step": steps}, fh)
+    with open(os.path.join(out, campaign.CAMPAIGN_FILE), "w") as fh:
+        json.dump({"wall_s": wall_s}, fh)
+
+
+def test_estimates_prefer_the_same_env_then_the_run_itself_then_scale_the_other_kind(tmp_path,
+                                                                                     monkeypatch):
+    """Seconds per step, best first: finished runs of the same env and kind; the run's own
+    segments; the same env's other kind times the kinds' ratio; the same kind anywhere."""
+    monkeypatch.setattr(campaign, "RESULTS", str(tmp_path / "none"))
+    results, runs = tmp_path / "r", tmp_path / "d"
+    run = {(env, algo): campaign._run(f"{env}-{algo}", env, algo, 0, 2, 200)
+           for env in ("a", "b") for algo in ("sac", "catsac")}
+    tasks = [campaign.Task(r, 200) for r in run.values()]
+    rate = lambda env, algo: campaign.seconds_per_step(str(results), run[env, algo], tasks, str(runs))
+    _finished(results, run["a", "sac"], 200.0)  # 1 s per step
+    _finished(results, run["a", "catsac"], 300.0)  # 1.5
+    assert rate("b", "catsac") == 1.5  # only env a has finished runs: the same kind
+    _finished(results, run["b", "sac"], 100.0)  # 0.5
+    assert rate("b", "catsac") == 0.75  # b's SAC x (CAT-SAC over SAC on a)
+    os.makedirs(runs / "b-catsac")
+    with open(runs / "b-catsac" / campaign.CAMPAIGN_FILE, "w") as fh:
+        json.dump({"segments": [{"from_step": 0, "to_step": campaign.OWN_RATE_STEPS, "wall_s": 7.0},
+                                {"from_step": campaign.OWN_RATE_STEPS,
+                                 "to_step": 2 * campaign.OWN_RATE_STEPS, "wall_s": 1.0}]}, fh)
+    assert rate("b", "catsac") == 8.0 / (2 * campaign.OWN_RATE_STEPS)  # its own segments
+    sibling = campaign._run("b-catsac-seeds2-3", "b", "catsac", 2, 2, 200)
+    _finished(results, sibling, 400.0)
+    tasks.append(campaign.Task(sibling, 200))
+    assert rate("b", "catsac") == 2.0  # a finished run of the same env and kind
+    four = campaign._run("b-catsac-seeds0-3", "b", "catsac", 0, 4, 200)
+    assert campaign.seconds_per_step(str(results), four, tasks) == 4.0  # twice the runs
+
+
 def test_plan_into_a_closed_pipe_exits_quietly(tmp_path):
     """`--plan | head`: the reader leaves before the plan is written; no traceback."""
     args = [sys.executable, SCRIPT, "--plan", "--results", str(tmp_path / "r"), "--runs", str(tmp_path / "d")]
