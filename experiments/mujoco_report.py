@@ -58,6 +58,11 @@ def welch_p(a, b) -> float:
     return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
 
 
+# Every "mean ± std" here (np.std's default, as in the figures' shading).
+STD_NOTE = ("std: the seeds' population standard deviation (ddof = 0; the n - 1 estimate is "
+            "1.15x as large for 4 seeds, 1.22x for 3).")
+
+
 def relative(new: float, old: float) -> str:
     return f"{(new - old) / abs(old):+.0%}" if old else "n/a"
 
@@ -163,6 +168,7 @@ def table1(results: str) -> str:
         "Mean ± std over seeds 0-3 (4 seeds) of the deterministic-policy return (10 episodes) "
         "at step 200K, and of each seed's mean over the last 10 evaluations (191K-200K). "
         "Δ: CAT-SAC's relative change over SAC; p: two-sided Welch t-test over the seeds. "
+        + STD_NOTE + " "
         "Paper: Table 1 of the CAT-SAC paper, **Gym's** MuJoCo tasks (6 runs), not Brax's: "
         "the environments differ (physics, rewards, observations), so only the direction of "
         "the comparison carries over, not the numbers.",
@@ -228,7 +234,8 @@ def baseline(results: str) -> tuple[str, dict]:
              "then from 6000 on), seeds 0-2. Brax's replay buffer holds 1e6 transitions, ours "
              "200K (= the run's length: never full, so it samples exactly as a 1e6 one would; "
              "tests/test_mujoco_campaign.py). "
-             "Brax's SAC fixes its target entropy at -0.5|A|, ours uses the paper's -|A|.", "",
+             "Brax's SAC fixes its target entropy at -0.5|A|, ours uses the paper's -|A|. "
+             + STD_NOTE, "",
              "| trainer | seeds | return @50K | return @100K | mean of last 10 evals | per seed @100K |",
              "|---|---|---|---|---|---|"]
     stats = {}
@@ -278,7 +285,8 @@ def precision_check(results: str) -> tuple[str, dict]:
              "`precision=bfloat16` (every network's matmul inputs in bf16, float32 accumulation, "
              "parameters and losses) against the float32 Table 1 programs' first "
              f"{step // 1000}K steps of the same seeds; all other keys equal. Within spread: "
-             "|bf16 mean - float32 mean| <= the float32 seeds' std.", "",
+             "|bf16 mean - float32 mean| <= the float32 seeds' std. "
+             + STD_NOTE, "",
              f"| env | float32 @{step // 1000}K | bfloat16 @{step // 1000}K | Δ | within spread "
              "| float32 last 10 | bfloat16 last 10 | p (last 10) |",
              "|---|---|---|---|---|---|---|---|"]
