@@ -83,7 +83,7 @@ def table(arms: list[tuple[str, list[dict]]], step: int) -> list[str]:
     stats = {}
     for label, rows in arms:
         seeds = reached(rows, step)
-        stats[label] = report.final_stats(rows, step, set(seeds)) if seeds else None
+        stats[label] = report.final_stats(rows, step, set(seeds), label) if seeds else None
     ref = stats[arms[0][0]]
     for label, rows in arms:
         if stats[label] is None:
@@ -194,8 +194,8 @@ def figures(results: str, mujoco_results: str) -> list[str]:
 
 def write_report(results: str, mujoco_results: str) -> list[str]:
     os.makedirs(results, exist_ok=True)
-    return [report._write(os.path.join(results, "ablations.md"), ablations_md(results, mujoco_results)),
-            report._write(os.path.join(results, "sparse.md"), sparse_md(results)),
+    texts = {"ablations.md": ablations_md(results, mujoco_results), "sparse.md": sparse_md(results)}
+    return [*(report._write(os.path.join(results, name), text) for name, text in texts.items()),
             *figures(results, mujoco_results)]
 
 
@@ -206,7 +206,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mujoco-results", default=campaign.RESULTS,
                         help="Table 1's results (default experiments/results/mujoco)")
     args = parser.parse_args(argv)
-    for path in write_report(args.results, args.mujoco_results):
+    try:
+        written = write_report(args.results, args.mujoco_results)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    for path in written:
         print(f"wrote {path}")
     return 0
 

@@ -26,8 +26,11 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 from catsac_jax import plot, rundir  # noqa: E402
+from catsac_jax.config import Config  # noqa: E402
 
 LAST = 10  # "the mean over the last 10 evaluations"
+EVAL_EVERY = Config().eval_every  # every run of both campaigns, and Brax's as we ran it
+RANDOM_STEPS = Config().learning_starts  # uniform random actions, no updates
 # The paper's Table 1 (Gym's MuJoCo tasks, v2-era, 6 runs, 200K steps): mean, std.
 PAPER = {"halfcheetah": {"sac": (5470.9, 600.8), "catsac": (6159.7, 865.6)},
          "walker2d": {"sac": (1419.3, 364.8), "catsac": (2666.2, 633.0)},
@@ -92,30 +95,45 @@ def cell_rows(results: str, env: str, algo: str) -> list[dict]:
     return rows
 
 
-def final_stats(rows, step: int, seeds=None):
+def final_stats(rows, step: int, seeds=None, what: str = "the run"):
     """Per seed: the return of the evaluation at `step`, and the mean of the last LAST
     evaluations up to it; None if some seed has not reached `step` (or no rows)."""
     steps, values = series(rows, seeds=seeds, last_step=step)
     if not steps.size or steps[-1] != step:
         return None
-    return values[:, -1], values[:, -LAST:].mean(axis=1)
+    return values[:, -1], last_mean(steps, values, what)
+
+
+def last_mean(steps, values, what: str):
+    """Each seed's mean over the last LAST evaluations, which must be every EVAL_EVERY steps
+    up to the last (what the tables say they are): ValueError if one is missing."""
+    want = list(range(int(steps[-1]) - (LAST - 1) * EVAL_EVERY, int(steps[-1]) + 1, EVAL_EVERY))
+    if [int(s) for s in steps[-LAST:]] != want:
+        raise ValueError(f"{what}: the last {LAST} evaluations up to step {int(steps[-1])} are "
+                         f"not every {EVAL_EVERY} steps: {[int(s) for s in steps[-LAST:]]}")
+    return values[:, -LAST:].mean(axis=1)
+
+
+def _chunks(rows) -> list[tuple[int, int, float]]:
+    """(first step, last step, seconds) of each training chunk of one seed (compilation and
+    evaluations left out): each evaluation's step gap over the env-steps/s of its chunk."""
+    mine = sorted((r["step"], r["env_steps_per_s"]) for r in rows
+                  if r["seed"] == rows[0]["seed"] and r["env_steps_per_s"] != "")
+    starts = [0] + [step for step, _ in mine[:-1]]
+    return [(a, b, (b - a) / sps) for a, (b, sps) in zip(starts, mine, strict=True)]
 
 
 def run_cost(rows, record, seeds: int) -> tuple[float, float]:
-    """(whole-run wall hours over all segments, mean env-steps/s of the program: per-seed
-    steps/s of the training chunks past the random phase, times the seeds)."""
-    learning = [r["env_steps_per_s"] for r in rows
-                if r["seed"] == rows[0]["seed"] and r["step"] > 5000 and r["env_steps_per_s"] != ""]
-    return record.get("wall_s", math.nan) / 3600, (np.mean(learning) * seeds if learning else math.nan)
+    """(whole-run wall hours over all segments, mean env-steps/s of the program: the env steps
+    of the training chunks past the random phase over their time, times the seeds)."""
+    learning = [(b - a, t) for a, b, t in _chunks(rows) if a >= RANDOM_STEPS]
+    rate = sum(n for n, _ in learning) / sum(t for _, t in learning) * seeds if learning else math.nan
+    return record.get("wall_s", math.nan) / 3600, rate
 
 
 def training_seconds(rows) -> float:
-    """Seconds the training chunks of one seed took (compilation and evaluations left out):
-    each evaluation's step gap over the env-steps/s of the chunk before it."""
-    mine = sorted((r["step"], r["env_steps_per_s"]) for r in rows
-                  if r["seed"] == rows[0]["seed"] and r["env_steps_per_s"] != "")
-    steps = [0] + [step for step, _ in mine]
-    return float(sum((b - a) / sps for a, b, (_, sps) in zip(steps[:-1], steps[1:], mine, strict=True)))
+    """Seconds the training chunks of one seed took (compilation and evaluations left out)."""
+    return float(sum(t for _, _, t in _chunks(rows)))
 
 
 def overhead_section(results: str) -> list[str]:
@@ -149,11 +167,11 @@ def overhead_section(results: str) -> list[str]:
     return lines
 
 
-def _cell(rows: list[dict], step: int):
+def _cell(rows: list[dict], step: int, what: str):
     """A cell's per-seed (final, last-10 mean), or a short status text."""
     if not rows:
         return "not run yet"
-    stats = final_stats(rows, step)
+    stats = final_stats(rows, step, what=what)
     seeds = {r["seed"] for r in rows}
     if stats is None or len(seeds) < campaign.SEEDS:
         reached = min(max(r["step"] for r in rows if r["seed"] == s) for s in seeds)
@@ -178,10 +196,14 @@ def table1(results: str) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     cost = ["", f"## Cost of each program ({campaign.SEEDS_PER_PROGRAM} seeds each, one per core)",
-            "", "| program | status | wall time (h, all segments) | mean env-steps/s (program) | "
+            "", "env-steps/s: the env steps of the training chunks past the random phase over "
+            "the chunks' time (compilation and evaluations left out), for the program (all its "
+            "seeds) and per seed.", "",
+            "| program | status | wall time (h, all segments) | env-steps/s (program) | "
             "per seed | commits |", "|---|---|---|---|---|---|"]
     for env in campaign.ENVS:
-        cells = {algo: _cell(cell_rows(results, env, algo), campaign.STEPS) for algo in campaign.ALGOS}
+        cells = {algo: _cell(cell_rows(results, env, algo), campaign.STEPS, f"{env} {algo}")
+                 for algo in campaign.ALGOS}
         for algo in campaign.ALGOS:
             for run in campaign.table1_runs(env, algo):
                 loaded = load(results, run)
@@ -243,7 +265,7 @@ def baseline(results: str) -> tuple[str, dict]:
         if not steps.size:
             continue
         final, half = _at(steps, values, step), _at(steps, values, 50_000)
-        last = values[:, -LAST:].mean(axis=1) if final is not None else None
+        last = last_mean(steps, values, name) if final is not None else None
         stats[name] = (final, last)
         per_seed = ", ".join(f"{v:.0f}" for v in final) if final is not None else "—"
         lines.append(f"| {name} | {values.shape[0]} | "
@@ -297,7 +319,8 @@ def precision_check(results: str) -> tuple[str, dict]:
         runs = {"float32": f32_rows, "bfloat16": loaded[0] if loaded else []}
         curves[env] = {p: series(rows, seeds=seeds, last_step=step) for p, rows in runs.items()
                        if rows}
-        stats = {p: final_stats(rows, step, seeds) if rows else None for p, rows in runs.items()}
+        stats = {p: final_stats(rows, step, seeds, f"{env} {p}") if rows else None
+                 for p, rows in runs.items()}
         done = {p: s is not None and len(s[0]) == len(seeds) for p, s in stats.items()}
         if not all(done.values()):
             cells = [_mean_std(stats[p][0]) if done[p] else _progress(runs[p], seeds)
@@ -432,11 +455,12 @@ def _write(path: str, text: str) -> str:
 
 def report(results: str) -> list[str]:
     os.makedirs(results, exist_ok=True)
-    base_text, base_curves = baseline(results)
-    precision_text, precision_curves = precision_check(results)
-    written = [_write(os.path.join(results, "table1.md"), table1(results)),
-               _write(os.path.join(results, "baseline.md"), base_text),
-               _write(os.path.join(results, "precision.md"), precision_text)]
+    # Every table is made before any file is written: a run that cannot be reported leaves
+    # the last report whole.
+    texts = {"table1.md": table1(results)}
+    texts["baseline.md"], base_curves = baseline(results)
+    texts["precision.md"], precision_curves = precision_check(results)
+    written = [_write(os.path.join(results, name), text) for name, text in texts.items()]
     return written + figures(results, results, base_curves, precision_curves)
 
 
@@ -445,7 +469,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--results", default=campaign.RESULTS, help="the campaign's results "
                         "directory (default experiments/results/mujoco)")
     args = parser.parse_args(argv)
-    for path in report(args.results):
+    try:
+        written = report(args.results)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    for path in written:
         print(f"wrote {path}")
     return 0
 

@@ -17,6 +17,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 campaign = report.campaign
 
 STEPS = [1000, 50_000] + list(range(91_000, 100_001, 1000)) + list(range(191_000, 200_001, 1000))
+LAST_10_TO_100K = [1000] + list(range(91_000, 100_001, 1000))
 
 
 def _value(algo_offset, seed, step):
@@ -98,6 +99,30 @@ def test_cost_table_has_wall_time_and_program_rate(results):
     assert "| ant-sac-seeds2-3 | not run yet |" in text
 
 
+def test_program_rate_is_steps_over_time_when_chunks_differ():
+    """A chunk at 10 env-steps/s and one at 30 take 100 s and 33.3 s for 2000 steps: 15
+    env-steps/s per seed, not the 20 of averaging the speeds; the random phase is left out."""
+    rows = [{"step": step, "seed": seed, "env_steps_per_s": sps}
+            for step, sps in ((5000, 500.0), (6000, 10.0), (7000, 30.0)) for seed in (0, 1)]
+    hours, rate = report.run_cost(rows, {"wall_s": 1800.0}, 2)
+    assert hours == 0.5 and rate == pytest.approx(2 * 2000 / (100 + 1000 / 30)) == 30.0
+    assert report.training_seconds(rows) == pytest.approx(10 + 100 + 1000 / 30)
+
+
+def test_a_missing_evaluation_in_the_last_10_is_refused_and_writes_nothing(tmp_path, capsys):
+    """The tables say the last 10 evaluations are 191K..200K: a gap is an error, not a
+    quietly wider window, and the report already there is kept whole."""
+    run = campaign.table1_runs("walker2d", "sac")[0]
+    _write_run(str(tmp_path), run, 0.0, range(2), [s for s in STEPS if s != 195_000])
+    (tmp_path / "table1.md").write_text("the last report")
+    assert report.main(["--results", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: walker2d sac: the last 10 evaluations up to step 200000") and \
+        err.count("\n") == 1
+    assert (tmp_path / "table1.md").read_text() == "the last report"
+    assert sorted(os.listdir(tmp_path)) == ["runs", "table1.md"]
+
+
 def test_overhead_of_finished_envs_matches_a_hand_computation(results):
     text = open(os.path.join(results[0], "table1.md")).read()
     row = next(line for line in text.splitlines()
@@ -148,8 +173,8 @@ def test_precision_check_leaves_out_the_float32_seeds_bf16_did_not_run(tmp_path,
     results = str(tmp_path)
     for half, seeds in zip(campaign.table1_runs("hopper", "catsac"), (range(2), range(2, 4)),
                            strict=True):
-        _write_run(results, half, 100.0, seeds, [1000, 100_000], algo="catsac")
-    _write_run(results, campaign.bf16_run("hopper"), 103.0, range(3), [1000, 100_000],
+        _write_run(results, half, 100.0, seeds, LAST_10_TO_100K, algo="catsac")
+    _write_run(results, campaign.bf16_run("hopper"), 103.0, range(3), LAST_10_TO_100K,
                algo="catsac")
     text, _ = report.precision_check(results)
     row = next(line for line in text.splitlines() if line.startswith("| hopper |"))
