@@ -12,6 +12,7 @@ import sys
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from catsac_jax import launch
 from catsac_jax.config import SWEEPABLE, Config, ConfigError, check_loop_sizes, field_help, resolve
 
 HELP_FLAGS = ("-h", "--help", "help")
@@ -27,9 +28,9 @@ def answer_at_once(argv: list[str]) -> None:
     the first checks a run makes, in the same order, with the same one-line errors), before
     `train` imports JAX, Brax and MuJoCo (~7 CPU-s). Exits 0 after the help, 2 on a bad
     argument; returns if the run may go on. A resume's config is its run directory's, so
-    only its arguments' syntax is checked here. In a multi-process launch every process
-    refuses a bad argument before it joins the others (`train.main` would first check the
-    launch variables)."""
+    only its arguments' syntax is checked here. The launch variables of a multi-process run
+    come first, as in `train.main`; every process refuses a bad argument before it joins the
+    others."""
     if wants_help(argv):
         try:
             print(usage(), flush=True)
@@ -37,10 +38,11 @@ def answer_at_once(argv: list[str]) -> None:
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no error at exit
         sys.exit(0)
     try:
+        launch.coordinator()  # JAX's launch variables, all or none
         cfg, _ = parse_args(argv)
         if not cfg.resume:
             check_loop_sizes(resolve(cfg))
-    except ConfigError as err:
+    except (ConfigError, launch.LaunchError) as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
 

@@ -1,63 +1,32 @@
 """Several processes (hosts) as one run: `jax.distributed.initialize` when a multi-process launch
-is detected, and the few host-side helpers the trainer needs then.
+is detected (`launch`), and the few host-side helpers the trainer needs then.
 
-Detected launches: JAX's own variables (JAX_COORDINATOR_ADDRESS, with JAX_NUM_PROCESSES and
-JAX_PROCESS_ID), or a SLURM job step (`srun`) or Open MPI job of more than one task, whose
-variables JAX reads itself. Every process runs the same command; the seed axis spans all their
-devices; process 0 writes metrics, TensorBoard and summaries; every process writes its shards
-of each checkpoint (orbax), so `run_dir` must be on a filesystem all hosts share.
+Every process runs the same command; the seed axis spans all their devices; process 0 writes
+metrics, TensorBoard and summaries; every process writes its shards of each checkpoint
+(orbax), so `run_dir` must be on a filesystem all hosts share.
 """
 
 from __future__ import annotations
-
-import os
 
 import jax
 import numpy as np
 from jax.experimental import multihost_utils
 
+from catsac_jax import launch
 from catsac_jax.stops import RunStopped
-
-COORDINATOR = "JAX_COORDINATOR_ADDRESS"
-NUM_PROCESSES = "JAX_NUM_PROCESSES"
-PROCESS_ID = "JAX_PROCESS_ID"
-
-
-class LaunchError(ValueError):
-    """Inconsistent launch variables; the message is one line."""
-
-
-def _tasks(variable: str) -> int:
-    try:
-        return int(os.environ.get(variable, "1"))
-    except ValueError:
-        return 1
-
-
-def launched() -> bool:
-    """Whether this process is one of several of a launch JAX can join. For SLURM, a job step of
-    several tasks (`srun`): the batch script of a many-task job is a single process."""
-    return (COORDINATOR in os.environ or _tasks("SLURM_STEP_NUM_TASKS") > 1
-            or _tasks("OMPI_COMM_WORLD_SIZE") > 1)
 
 
 def initialize_if_launched() -> bool:
     """`jax.distributed.initialize()` for a detected multi-process launch (before anything else
-    touches JAX's backends); returns whether it did. CPU processes exchange data over gloo."""
-    if not launched():
+    touches JAX's backends); returns whether it did. CPU processes exchange data over gloo.
+    LaunchError, before JAX is touched, if the launch variables are inconsistent."""
+    if not launch.launched():
         return False
+    joined = launch.coordinator()
     jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU only; GPUs use NCCL
-    if COORDINATOR in os.environ:
-        missing = [v for v in (NUM_PROCESSES, PROCESS_ID) if v not in os.environ]
-        if missing:
-            verb = "is" if len(missing) == 1 else "are"
-            raise LaunchError(f"{COORDINATOR} is set but {' and '.join(missing)} {verb} not: set all "
-                              "three (or none, to train in one process)")
-        try:
-            count, index = int(os.environ[NUM_PROCESSES]), int(os.environ[PROCESS_ID])
-        except ValueError:
-            raise LaunchError(f"{NUM_PROCESSES} and {PROCESS_ID} must be integers") from None
-        jax.distributed.initialize(os.environ[COORDINATOR], num_processes=count, process_id=index)
+    if joined:
+        address, count, index = joined
+        jax.distributed.initialize(address, num_processes=count, process_id=index)
     else:
         jax.distributed.initialize()  # SLURM / Open MPI: JAX reads the launcher's variables
     return True

@@ -30,6 +30,7 @@ from catsac_jax import (
     distributed,
     enable_compilation_cache,
     envs,
+    launch,
     lifecycle,
     loop,
     metrics_log,
@@ -328,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg, given = parse_args(argv)
         enable_compilation_cache()
         result = run(cfg, given)
-    except (ConfigError, distributed.LaunchError) as err:
+    except (ConfigError, launch.LaunchError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except RunStopped as err:

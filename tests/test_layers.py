@@ -17,7 +17,7 @@ LAYERS = {
     "anchors": 2, "envs": 2, "loop": 2, "sharding": 2, "swiss_roll": 2,
     # 3: the host side of a run
     "stops": 3, "rundir": 3, "checkpoints": 3, "metrics_log": 3, "resources": 3,
-    "distributed": 3, "programs": 3, "lifecycle": 3, "cli": 3, "train": 3,
+    "launch": 3, "distributed": 3, "programs": 3, "lifecycle": 3, "cli": 3, "train": 3,
     # 4: tools on top of finished or running runs
     "plot": 4, "viewer": 4, "render": 4,
 }

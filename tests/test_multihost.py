@@ -11,7 +11,8 @@ import sys
 
 import pytest
 
-from tests.helpers import REPO, cli_env, tiny_args
+from catsac_jax import train
+from tests.helpers import REPO, cli_env, main_in_process, tiny_args
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
@@ -98,11 +99,26 @@ def test_runs_that_leave_a_process_idle_are_refused(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-def test_incomplete_launch_variables_are_a_one_line_error(tmp_path):
-    proc = _train(tiny_args(run_dir=tmp_path / "run"), JAX_COORDINATOR_ADDRESS="127.0.0.1:1")
-    out, err = proc.communicate(timeout=300)
-    assert proc.returncode == 2
-    assert err.strip().splitlines() == ["error: JAX_COORDINATOR_ADDRESS is set but JAX_NUM_PROCESSES "
-                                        "and JAX_PROCESS_ID are not: set all three (or none, to train "
-                                        "in one process)"]
+@pytest.mark.parametrize("variables,args,answer", [
+    ({"JAX_COORDINATOR_ADDRESS": "127.0.0.1:1"}, [],
+     "JAX_COORDINATOR_ADDRESS is set but JAX_NUM_PROCESSES and JAX_PROCESS_ID are not: set all "
+     "three (or none, to train in one process)"),
+    # the launch is checked first, as in train.main, even with a bad argument too
+    ({"JAX_COORDINATOR_ADDRESS": "127.0.0.1:1", "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "one"},
+     ["lerning_starts=10"], "JAX_NUM_PROCESSES and JAX_PROCESS_ID must be integers"),
+])
+def test_bad_launch_variables_are_one_line_before_importing_jax(variables, args, answer, tmp_path,
+                                                                monkeypatch):
+    run_args = tiny_args(run_dir=tmp_path / "run") + args
+    proc = subprocess.run([sys.executable, "-X", "importtime", "-m", "catsac_jax.train", *run_args],
+                          capture_output=True, text=True, cwd=REPO, env={**cli_env(), **variables},
+                          timeout=120)
+    errors = [line for line in proc.stderr.splitlines() if not line.startswith("import time:")]
+    assert proc.returncode == 2 and errors == [f"error: {answer}"]
+    imported = {line.rsplit("|", 1)[1].strip() for line in proc.stderr.splitlines()
+                if line.startswith("import time:")}
+    assert "catsac_jax.launch" in imported and not {"jax", "numpy"} & imported
+    for name, value in variables.items():  # and train.main says the same, in this process
+        monkeypatch.setenv(name, value)
+    assert main_in_process(train.main, run_args)[::2] == (2, f"error: {answer}\n")
     assert not (tmp_path / "run").exists()
