@@ -125,7 +125,8 @@ TASKS = [
 
 def main(argv: list[str] | None = None) -> int:
     return campaign.command_line(sys.argv[1:] if argv is None else argv, __doc__, TASKS, RESULTS,
-                                 RUNS, "$CATSAC_ABLATION_RUNS", "ablations", "make ablations-report")
+                                 RUNS, "$CATSAC_ABLATION_RUNS", "ablations", "make ablations-report",
+                                 os.path.join(REPO, "experiments", "ablations_report.py"))
 
 
 if __name__ == "__main__":

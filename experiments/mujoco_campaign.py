@@ -14,7 +14,9 @@ copied into the results, never its checkpoints. Ctrl-C or SIGTERM stops the curr
 the end of its chunk with a checkpoint (so a stop costs at most one chunk) and exits 130 / 143;
 the next start continues it. Brax's SAC runs cannot resume: a stopped one starts again (its
 seeds run at once, one process each, about 20 minutes in all). The figures and tables come
-from the copied CSVs alone: `python experiments/mujoco_report.py` (make mujoco-report).
+from the copied CSVs alone: `python experiments/mujoco_report.py` (make mujoco-report), which
+the campaign also runs after each finished program (and, with --commit, commits what it
+wrote), so that the committed tables never lag the committed runs.
 """
 
 from __future__ import annotations
@@ -415,9 +417,14 @@ class Campaign:
     (they are in their own process group, so a terminal's Ctrl-C does not reach them twice)."""
 
     def __init__(self, tasks: list[Task], results: str, runs: str, log=None, commit=False,
-                 name: str = "mujoco", report: str = "make mujoco-report", lock: str | None = None):
+                 name: str = "mujoco", report: str = "make mujoco-report", lock: str | None = None,
+                 report_argv: list[str] | None = None):
         # Absolute: a pinned run's trainer works in its code's directory.
         self.tasks, self.results, self.commit = tasks, results, commit
+        # The command that rewrites the report from the results after each finished program
+        # (its "wrote <path>" lines name the files), so that the committed tables and figures
+        # are never behind the committed runs.
+        self.report_argv = report_argv
         self.runs = os.path.abspath(runs)
         self.lock = lock or os.path.join(os.path.dirname(os.path.abspath(runs)), LOCK_FILE)
         self.name, self.report = name, report  # in the log's last line and commit messages
@@ -527,6 +534,8 @@ class Campaign:
         self._say(f"{run.name}: results at step {result_step(self.results, run)} in "
                   f"{results_dir(self.results, run)}")
         self._commit(run, task.until)
+        if result_step(self.results, run) >= run.total_steps:
+            self._refresh_report(run)
         return 0
 
     def _brax(self, task: Task) -> int:
@@ -583,7 +592,31 @@ class Campaign:
                  results_dir(self.results, run))
         self._say(f"{run.name}: results in {results_dir(self.results, run)}")
         self._commit(run, task.until)
+        self._refresh_report(run)
         return 0
+
+    def _refresh_report(self, run) -> None:
+        """The report rewritten (and committed with --commit); a failure is said and the
+        campaign goes on: the report can be made by hand at any time."""
+        if not self.report_argv:
+            return
+        proc = self._child(self.report_argv)
+        lines = [line.rstrip("\n") for line in proc.stdout or ()]
+        code = proc.wait()
+        self.children.remove(proc)
+        written = [line[len("wrote "):] for line in lines if line.startswith("wrote ")]
+        if code != 0:
+            self._say(f"the report failed (exit {code}): {lines[-1] if lines else ''}; run "
+                      f"`{self.report}` by hand")
+            return
+        self._say(f"report rewritten after {run.name}: {len(written)} files")
+        if not self.commit or not written:
+            return
+        message = f"{self.name} report after {run.name}"
+        _git("add", "--", *written, cwd=self.results)
+        _git("commit", "-q", "-m", message, "--", *written, cwd=self.results)
+        if _git("log", "-1", "--format=%s", cwd=self.results) != message:
+            self._say("the report is unchanged or could not be committed: check `git status`")
 
     def _commit(self, run, step: int) -> None:
         """In the repository that holds the results (which may not be the one whose code runs:
@@ -664,11 +697,11 @@ def main(argv: list[str] | None = None) -> int:
         env_name, seed, steps, out = argv[1:5]
         return brax_worker(env_name, int(seed), int(steps), out)
     return command_line(argv, __doc__, TASKS, RESULTS, RUNS, "$CATSAC_RUNS", "mujoco",
-                        "make mujoco-report")
+                        "make mujoco-report", os.path.join(REPO, "experiments", "mujoco_report.py"))
 
 
 def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, runs_variable: str,
-                 name: str, report: str) -> int:
+                 name: str, report: str, report_script: str) -> int:
     """A campaign's command line (--plan, --commit, --runs, --results), for this campaign and
     the ablations alike."""
     parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
@@ -687,8 +720,9 @@ def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, run
         return 0
     os.makedirs(args.runs, exist_ok=True)
     with open(os.path.join(args.runs, "campaign.log"), "a") as log:
+        report_argv = [sys.executable, report_script, "--results", args.results]
         return Campaign(tasks, args.results, args.runs, log, args.commit, name=name,
-                        report=report, lock=LOCK).run()
+                        report=report, lock=LOCK, report_argv=report_argv).run()
 
 
 if __name__ == "__main__":

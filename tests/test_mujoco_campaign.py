@@ -218,6 +218,45 @@ def test_a_pinned_run_trains_with_its_commits_code(tmp_path, staged):
     assert not os.path.exists(os.path.join(runs, ".code", "0" * 40))
 
 
+FAKE_REPORT = """
+import os, sys
+out = os.path.join(sys.argv[1], "table.md")
+if os.path.exists(os.path.join(sys.argv[1], "fail")):
+    sys.exit("error: no table today")
+with open(out, "a") as fh:
+    fh.write("a row\\n")
+print("wrote", out)
+"""
+
+
+def test_each_finished_program_rewrites_and_commits_the_report(tmp_path, monkeypatch):
+    """After a program finishes, the report command runs on the results and the files it
+    wrote are committed with them; a failing report is said and the campaign goes on."""
+    results = tmp_path / "results"
+    results.mkdir()
+    git = lambda *args: subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args],
+                                       cwd=results, capture_output=True, text=True, check=True).stdout
+    git("init", "-q")
+    git("commit", "-q", "--allow-empty", "-m", "start")
+    (tmp_path / "report.py").write_text(FAKE_REPORT)
+    report = [sys.executable, str(tmp_path / "report.py"), str(results)]
+    for who in ("AUTHOR", "COMMITTER"):  # the campaign's own commits, on any machine
+        monkeypatch.setenv(f"GIT_{who}_NAME", "t")
+        monkeypatch.setenv(f"GIT_{who}_EMAIL", "t@t")
+    log = tmp_path / "log"
+    with open(log, "w") as fh:
+        one = campaign.Campaign([], str(results), str(tmp_path / "d"), fh, commit=True,
+                                report_argv=report)
+        one._refresh_report(TINY_RUN)
+        (results / "fail").write_text("")
+        one._refresh_report(TINY_RUN)
+    assert git("log", "--format=%s").splitlines() == ["mujoco report after fast-catsac", "start"]
+    assert git("show", "--format=", "--name-only", "HEAD").split() == ["table.md"]
+    said = log.read_text()
+    assert "report rewritten after fast-catsac: 1 files" in said
+    assert "the report failed (exit 1): error: no table today; run `make mujoco-report` by hand" in said
+
+
 def test_a_failing_run_stops_the_campaign(tmp_path):
     bad = campaign.Run("bad", ("env=fast", "lr=-1"), 100)
     never = campaign.Run("never", tuple(TINY_ARGS), 100)
