@@ -490,11 +490,14 @@ class Campaign:
         self.children.append(proc)
         return proc
 
-    def _relay(self, proc: subprocess.Popen) -> int:
-        """The child's output into the log, line by line, until it exits; its exit code."""
+    def _relay(self, proc: subprocess.Popen, lines: list[str] | None = None) -> int:
+        """The child's output into the log (or into `lines`), line by line, until it exits;
+        its exit code."""
         for line in proc.stdout or ():
             line = line.rstrip("\n")
-            if line and "settotalmass" not in line:  # MuJoCo's deprecation note on every start
+            if lines is not None:
+                lines.append(line)
+            elif line and "settotalmass" not in line:  # MuJoCo's deprecation note on every start
                 self._say(line)
         code = proc.wait()
         self.children.remove(proc)
@@ -600,10 +603,8 @@ class Campaign:
         campaign goes on: the report can be made by hand at any time."""
         if not self.report_argv:
             return
-        proc = self._child(self.report_argv)
-        lines = [line.rstrip("\n") for line in proc.stdout or ()]
-        code = proc.wait()
-        self.children.remove(proc)
+        lines: list[str] = []
+        code = self._relay(self._child(self.report_argv), lines)
         written = [line[len("wrote "):] for line in lines if line.startswith("wrote ")]
         if code != 0:
             self._say(f"the report failed (exit {code}): {lines[-1] if lines else ''}; run "
@@ -612,11 +613,14 @@ class Campaign:
         self._say(f"report rewritten after {run.name}: {len(written)} files")
         if not self.commit or not written:
             return
-        message = f"{self.name} report after {run.name}"
-        _git("add", "--", *written, cwd=self.results)
-        _git("commit", "-q", "-m", message, "--", *written, cwd=self.results)
-        if _git("log", "-1", "--format=%s", cwd=self.results) != message:
+        if not self._git_commit(written, f"{self.name} report after {run.name}"):
             self._say("the report is unchanged or could not be committed: check `git status`")
+
+    def _git_commit(self, paths: list[str], message: str) -> bool:
+        """`paths` committed in the results' repository; whether the commit was made."""
+        _git("add", "--", *paths, cwd=self.results)
+        _git("commit", "-q", "-m", message, "--", *paths, cwd=self.results)
+        return _git("log", "-1", "--format=%s", cwd=self.results) == message
 
     def _commit(self, run, step: int) -> None:
         """In the repository that holds the results (which may not be the one whose code runs:
@@ -624,10 +628,7 @@ class Campaign:
         if not self.commit:
             return
         path = results_dir(self.results, run)
-        message = f"{self.name} results: {run.name} at step {step}"
-        _git("add", "--", path, cwd=self.results)
-        _git("commit", "-q", "-m", message, "--", path, cwd=self.results)
-        done = _git("log", "-1", "--format=%s", cwd=self.results) == message
+        done = self._git_commit([path], f"{self.name} results: {run.name} at step {step}")
         self._say(f"committed {path}" if done else f"could not commit {path}: commit it by hand")
 
 
