@@ -123,6 +123,12 @@ def _chunks(rows) -> list[tuple[int, int, float]]:
     return [(a, b, (b - a) / sps) for a, (b, sps) in zip(starts, mine, strict=True)]
 
 
+def cpu_models(record: dict) -> str:
+    """The processor models of a program's segments, each once, in the order they ran."""
+    models = [seg.get("machine", {}).get("cpu", "?") for seg in record.get("segments", [])]
+    return ", ".join(dict.fromkeys(models)) or "?"
+
+
 def run_cost(rows, record, seeds: int) -> tuple[float, float]:
     """(whole-run wall hours over all segments, mean env-steps/s of the program: the env steps
     of the training chunks past the random phase over their time, times the seeds)."""
@@ -198,9 +204,11 @@ def table1(results: str) -> str:
     cost = ["", f"## Cost of each program ({campaign.SEEDS_PER_PROGRAM} seeds each, one per core)",
             "", "env-steps/s: the env steps of the training chunks past the random phase over "
             "the chunks' time (compilation and evaluations left out), for the program (all its "
-            "seeds) and per seed.", "",
+            "seeds) and per seed. CPU: the processor model of each segment's machine "
+            "(`campaign.json`), as the machine under this campaign has changed between "
+            "sessions: compare rates only between programs on the same model.", "",
             "| program | status | wall time (h, all segments) | env-steps/s (program) | "
-            "per seed | commits |", "|---|---|---|---|---|---|"]
+            "per seed | CPU | commits |", "|---|---|---|---|---|---|---|"]
     for env in campaign.ENVS:
         cells = {algo: _cell(cell_rows(results, env, algo), campaign.STEPS, f"{env} {algo}")
                  for algo in campaign.ALGOS}
@@ -208,7 +216,7 @@ def table1(results: str) -> str:
             for run in campaign.table1_runs(env, algo):
                 loaded = load(results, run)
                 if not loaded:
-                    cost.append(f"| {run.name} | not run yet | | | | |")
+                    cost.append(f"| {run.name} | not run yet | | | | | |")
                     continue
                 rows, summary, record = loaded
                 hours, sps = run_cost(rows, record, campaign.SEEDS_PER_PROGRAM)
@@ -216,7 +224,8 @@ def table1(results: str) -> str:
                 status = "finished" if done >= run.total_steps else f"at step {done}"
                 commits = ", ".join(c[:7] for c in record.get("commits", []))
                 cost.append(f"| {run.name} | {status} | {hours:.2f} | {sps:.1f} | "
-                            f"{sps / campaign.SEEDS_PER_PROGRAM:.1f} | {commits} |")
+                            f"{sps / campaign.SEEDS_PER_PROGRAM:.1f} | {cpu_models(record)} | "
+                            f"{commits} |")
         paper = PAPER[env]
         paper_cells = (f"{paper['sac'][0]:.1f} ± {paper['sac'][1]:.1f} | "
                        f"{paper['catsac'][0]:.1f} ± {paper['catsac'][1]:.1f} | "

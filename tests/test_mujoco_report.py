@@ -24,7 +24,8 @@ def _value(algo_offset, seed, step):
     return algo_offset + 10.0 * seed + step / 1000.0
 
 
-def _write_run(results, run, offset, seeds, steps, algo="sac", wall_s=3600.0, sps=20.0):
+def _write_run(results, run, offset, seeds, steps, algo="sac", wall_s=3600.0, sps=20.0,
+               cpus=("Xeon",)):
     out = campaign.results_dir(results, run)
     os.makedirs(out)
     columns = ["step", "seed", "eval_return", "env_steps_per_s", "level_0", "alpha_level_0",
@@ -44,7 +45,8 @@ def _write_run(results, run, offset, seeds, steps, algo="sac", wall_s=3600.0, sp
     with open(os.path.join(out, "summary.json"), "w") as fh:
         json.dump({"step": max(steps)}, fh)
     with open(os.path.join(out, "campaign.json"), "w") as fh:
-        json.dump({"wall_s": wall_s, "commits": ["abcdef0123"], "segments": []}, fh)
+        json.dump({"wall_s": wall_s, "commits": ["abcdef0123"],
+                   "segments": [{"machine": {"cpu": cpu}} for cpu in cpus]}, fh)
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +57,8 @@ def results(tmp_path_factory):
             _write_run(results, half, 0.0, seeds, STEPS)
         for half, seeds in zip(campaign.table1_runs(env, "catsac"), (range(2), range(2, 4)),
                                strict=True):
-            _write_run(results, half, 100.0, seeds, STEPS, algo="catsac", wall_s=7200.0, sps=16.0)
+            _write_run(results, half, 100.0, seeds, STEPS, algo="catsac", wall_s=7200.0, sps=16.0,
+                       cpus=("Xeon", "EPYC", "Xeon"))  # resumed on another machine and back
     # ant: only the first SAC program, half way
     _write_run(results, campaign.table1_runs("ant", "sac")[0], 0.0, range(2), [1000, 50_000])
     _write_run(results, campaign.BASELINE, 0.0, range(4), [1000, 50_000] + list(range(91_000, 100_001, 1000)))
@@ -94,7 +97,7 @@ def test_cost_table_has_wall_time_and_program_rate(results):
     row = next(line for line in text.splitlines() if line.startswith("| hopper-catsac-seeds2-3 |"))
     # 2 h; 16 env-steps/s per seed in the learning chunks (the random phase left out) x 2 seeds
     assert [c.strip() for c in row.strip("|").split("|")] == [
-        "hopper-catsac-seeds2-3", "finished", "2.00", "32.0", "16.0", "abcdef0"]
+        "hopper-catsac-seeds2-3", "finished", "2.00", "32.0", "16.0", "Xeon, EPYC", "abcdef0"]
     assert "| ant-sac-seeds0-1 | at step 50000 |" in text
     assert "| ant-sac-seeds2-3 | not run yet |" in text
 
