@@ -5,10 +5,10 @@
 Reads experiments/results/mujoco/runs/ (what experiments/mujoco_campaign.py copies there) and
 writes, next to it: fig1_learning_curves.png (Fig. 1's style: mean +- 1 std over seeds per env),
 diagnostics.png (CAT-SAC's temperature per curiosity level, the fraction of update states at
-each level, entropy against target), table1.md (Table 1 and each run's cost), baseline.png and
-baseline.md (our SAC, with our and with Brax's target entropy, beside Brax's SAC on
-halfcheetah), precision.png and precision.md (CAT-SAC in bfloat16 beside the same seeds in
-float32). Cells not run yet are marked as such, so the report can be drawn at any point of
+each level, entropy against target), table1.md (Table 1, CAT-SAC minus SAC seed by seed,
+each run's cost), baseline.png and baseline.md (our SAC, with our and with Brax's target
+entropy, beside Brax's SAC on halfcheetah), precision.png and precision.md (CAT-SAC in
+bfloat16 beside the same seeds in float32). Cells not run yet are marked as such, so the report can be drawn at any point of
 the campaign.
 """
 
@@ -173,6 +173,54 @@ def overhead_section(results: str) -> list[str]:
     return lines
 
 
+def paired_t_p(a, b) -> float:
+    """Two-sided paired t-test p-value of a against b (same seeds, same order)."""
+    from scipy import stats
+
+    return float(stats.ttest_rel(a, b).pvalue) if len(a) >= 2 else math.nan
+
+
+def welch_interval(a, b, level: float = 0.95) -> tuple[float, float]:
+    """The Welch confidence interval of mean(a) - mean(b): the n - 1 variances, and the
+    Welch-Satterthwaite degrees of freedom."""
+    from scipy import stats
+
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
+    dof = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
+    half = stats.t.ppf((1 + level) / 2, dof) * math.sqrt(va + vb)
+    diff = a.mean() - b.mean()
+    return diff - half, diff + half
+
+
+def paired_section(cells_by_env: dict[str, dict]) -> list[str]:
+    """CAT-SAC minus SAC seed by seed (seed s of both shares initial networks and random-phase
+    data), per env whose two cells are complete."""
+    lines = ["", "## CAT-SAC minus SAC, seed by seed", "",
+             "Seed s of both algorithms starts from the same networks and random-phase data, so "
+             "the seeds pair up. Differences in seed order (0-3); p: two-sided paired t-test; "
+             "interval: the Welch 95% confidence interval of the difference of the cells' means "
+             "(unpaired, as the table's p).", "",
+             "| env | @200K, per seed | paired p | last 10, per seed | paired p | "
+             "last 10: Welch 95% interval |", "|---|---|---|---|---|---|"]
+    reported = 0
+    for env, cells in cells_by_env.items():
+        sac, cat = cells["sac"], cells["catsac"]
+        if isinstance(sac, str) or isinstance(cat, str):
+            continue
+        row = [env]
+        for i in (0, 1):  # final, last-10 mean
+            diff = cat[i] - sac[i]
+            row += [", ".join(f"{d:+.0f}" for d in diff), f"{paired_t_p(cat[i], sac[i]):.3f}"]
+        low, high = welch_interval(cat[1], sac[1])
+        row.append(f"{low:+.0f} to {high:+.0f}")
+        lines.append("| " + " | ".join(row) + " |")
+        reported += 1
+    if not reported:
+        lines.append("| (no env has both cells complete yet) | | | | | |")
+    return lines
+
+
 def _cell(rows: list[dict], step: int, what: str):
     """A cell's per-seed (final, last-10 mean), or a short status text."""
     if not rows:
@@ -209,9 +257,11 @@ def table1(results: str) -> str:
             "sessions: compare rates only between programs on the same model.", "",
             "| program | status | wall time (h, all segments) | env-steps/s (program) | "
             "per seed | CPU | commits |", "|---|---|---|---|---|---|---|"]
+    cells_by_env = {}
     for env in campaign.ENVS:
         cells = {algo: _cell(cell_rows(results, env, algo), campaign.STEPS, f"{env} {algo}")
                  for algo in campaign.ALGOS}
+        cells_by_env[env] = cells
         for algo in campaign.ALGOS:
             for run in campaign.table1_runs(env, algo):
                 loaded = load(results, run)
@@ -241,7 +291,7 @@ def table1(results: str) -> str:
             else:
                 row += ["", ""]
         lines.append("| " + " | ".join(row) + f" | {paper_cells} |")
-    return "\n".join(lines + cost + overhead_section(results)) + "\n"
+    return "\n".join(lines + paired_section(cells_by_env) + cost + overhead_section(results)) + "\n"
 
 
 BRAX_CURVE = "Brax SAC (target entropy -0.5|A| = -3)"

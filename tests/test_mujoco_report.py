@@ -213,3 +213,29 @@ def test_an_empty_campaign_reports_nothing_run(tmp_path):
     assert {os.path.basename(p) for p in written} == {"table1.md", "baseline.md", "precision.md",
                                                       "fig1_learning_curves.png"}
     assert open(tmp_path / "table1.md").read().count("not run yet") == 4 * 4 + 16
+
+
+def test_seed_by_seed_differences_match_a_hand_computation():
+    """Differences in seed order, the paired p from the differences alone, and the Welch
+    interval against scipy's own; an env with a cell not complete is left out."""
+    sac = (np.array([100.0, 200.0, 300.0, 400.0]), np.array([110.0, 190.0, 310.0, 390.0]))
+    cat = (sac[0] + [50.0, -20.0, 10.0, 40.0], sac[1] + [30.0, 60.0, -10.0, 20.0])
+    lines = report.paired_section({"hopper": {"sac": sac, "catsac": cat},
+                                   "ant": {"sac": "not run yet", "catsac": "2 seeds, at 50K"}})
+    rows = [line for line in lines if line.startswith("| hopper |") or line.startswith("| ant |")]
+    assert len(rows) == 1
+    cells = [c.strip() for c in rows[0].strip("|").split("|")]
+    d = np.array([30.0, 60.0, -10.0, 20.0])  # the last-10 differences
+    t = d.mean() / (d.std(ddof=1) / 2)
+    assert cells[1:4] == ["+50, -20, +10, +40", f"{stats.ttest_1samp([50, -20, 10, 40], 0).pvalue:.3f}",
+                          "+30, +60, -10, +20"]
+    assert cells[4] == f"{2 * stats.t.sf(abs(t), 3):.3f}"
+    ci = stats.ttest_ind(cat[1], sac[1], equal_var=False).confidence_interval(0.95)
+    assert cells[5] == f"{ci.low:+.0f} to {ci.high:+.0f}"
+    assert report.welch_interval(cat[1], sac[1]) == pytest.approx((ci.low, ci.high))
+
+
+def test_seed_by_seed_section_says_when_no_env_is_complete(tmp_path):
+    report.report(str(tmp_path))
+    text = (tmp_path / "table1.md").read_text()
+    assert "| (no env has both cells complete yet) |" in text
