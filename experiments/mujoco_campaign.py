@@ -412,6 +412,12 @@ def _publish(files: dict[str, str], out: str) -> None:
 
 # ---------------------------------------------------------------- running
 
+# What a trainer prints once it has heard a stop signal (catsac_jax.stops), and how long after
+# the signal its next progress line may still have been on its way.
+STOP_HEARD = ("SIGINT: stopping", "SIGTERM: stopping", "stopped:")
+LOST_STOP_AFTER_S = 2.0
+
+
 class Campaign:
     """Runs tasks one after the other; a SIGINT / SIGTERM goes to the running trainers once
     (they are in their own process group, so a terminal's Ctrl-C does not reach them twice)."""
@@ -431,6 +437,7 @@ class Campaign:
         self.log = log
         self.children: list[subprocess.Popen] = []
         self.stop_signal = 0
+        self.stop_asked_at = 0.0  # time.monotonic() of the first signal
 
     def _say(self, text: str) -> None:
         line = f"[{_now()}] {text}"
@@ -442,6 +449,8 @@ class Campaign:
     def _on_signal(self, signum, _frame) -> None:
         first = not self.stop_signal
         self.stop_signal = self.stop_signal or signum
+        if first:
+            self.stop_asked_at = time.monotonic()
         for child in self.children:
             if child.poll() is None:  # a second signal also reaches the trainers: they die
                 child.send_signal(signum if first else signal.SIGKILL)
@@ -492,9 +501,18 @@ class Campaign:
 
     def _relay(self, proc: subprocess.Popen, lines: list[str] | None = None) -> int:
         """The child's output into the log (or into `lines`), line by line, until it exits;
-        its exit code."""
+        its exit code. A stop signal that a trainer did not hear is sent again, once
+        (`_stop_was_lost`)."""
+        stop_heard = resent = False
         for line in proc.stdout or ():
             line = line.rstrip("\n")
+            if self.stop_signal and not (stop_heard or resent):
+                stop_heard = line.startswith(STOP_HEARD)
+                if not stop_heard and self._stop_was_lost(line):
+                    resent = True
+                    self._say(f"the trainer goes on as if it had not heard the "
+                              f"{signal.Signals(self.stop_signal).name}: sent again")
+                    proc.send_signal(self.stop_signal)
             if lines is not None:
                 lines.append(line)
             elif line and "settotalmass" not in line:  # MuJoCo's deprecation note on every start
@@ -502,6 +520,15 @@ class Campaign:
         code = proc.wait()
         self.children.remove(proc)
         return code
+
+    def _stop_was_lost(self, line: str) -> bool:
+        """Whether a trainer's output line shows that the stop signal did not reach it: a
+        progress line well after the signal, with no word of stopping before it. A signal in
+        a trainer's start-up, before its own handler is set, can be lost: Python drops the
+        KeyboardInterrupt when it is raised inside a garbage-collector callback (JAX has one).
+        A trainer that did hear it says so at once, and a second signal would kill it."""
+        return (line.startswith("step ")
+                and time.monotonic() - self.stop_asked_at > LOST_STOP_AFTER_S)
 
     def _ours(self, task: Task) -> int:
         run, run_dir = task.run, os.path.join(self.runs, task.run.name)

@@ -8,8 +8,8 @@ diagnostics.png (CAT-SAC's temperature per curiosity level, the fraction of upda
 each level, entropy against target), table1.md (Table 1, CAT-SAC minus SAC seed by seed,
 each run's cost), baseline.png and baseline.md (our SAC, with our and with Brax's target
 entropy, beside Brax's SAC on halfcheetah), precision.png and precision.md (CAT-SAC in
-bfloat16 beside the same seeds in float32). Cells not run yet are marked as such, so the report can be drawn at any point of
-the campaign.
+bfloat16 beside the same seeds in float32). Cells not run yet are marked as such, so the
+report can be drawn at any point of the campaign.
 """
 
 from __future__ import annotations

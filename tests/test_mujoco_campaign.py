@@ -197,6 +197,53 @@ def test_sigint_stops_the_run_with_a_checkpoint_and_the_next_start_finishes_it(t
     assert record["segments"][1]["from_step"] == stopped_at
 
 
+# A trainer's stop protocol (catsac_jax.stops) in miniature: "lose" drops the first SIGINT
+# silently, as a KeyboardInterrupt raised inside a garbage-collector callback in a real
+# trainer's start-up is dropped; "hear" says it is stopping at once and prints one more
+# progress line (its chunk's end) well after the signal. A second SIGINT to one that heard
+# the first kills it (137), as it would a real trainer.
+FAKE_TRAINER = """
+import signal, sys, time
+mode, heard = sys.argv[1], []
+def handle(signum, frame):
+    heard.append(signum)
+    if mode == "lose" and len(heard) == 1:
+        return
+    if mode == "hear" and len(heard) == 2:
+        print("killed", flush=True)
+        sys.exit(137)
+    print("SIGINT: stopping after the current chunk with a checkpoint", flush=True)
+signal.signal(signal.SIGINT, handle)
+start = time.monotonic()
+while time.monotonic() - start < 30:
+    stopping = len(heard) == (2 if mode == "lose" else 1)
+    if stopping and mode == "hear":
+        time.sleep(3)
+    print(f"step {int(1000 * (time.monotonic() - start))}/30000", flush=True)
+    if stopping:
+        print("stopped: SIGINT at step 1: checkpoint saved", flush=True)
+        sys.exit(130)
+    time.sleep(0.2)
+sys.exit(1)
+"""
+
+
+@pytest.mark.parametrize("mode, resent", [("lose", True), ("hear", False)])
+def test_a_stop_signal_the_trainer_did_not_hear_is_sent_again_once(tmp_path, capsys, mode, resent):
+    """The runner sends the signal again only to a trainer that goes on training without a
+    word of stopping; one that heard it is left to finish its chunk (a second would kill it)."""
+    import threading
+
+    runner = campaign.Campaign([], str(tmp_path / "results"), str(tmp_path / "runs"))
+    proc = runner._child([sys.executable, "-c", FAKE_TRAINER, mode])
+    threading.Timer(1.0, runner._on_signal, (signal.SIGINT, None)).start()
+    lines: list[str] = []
+    assert runner._relay(proc, lines) == 130, lines
+    assert lines[-1].startswith("stopped: SIGINT") and "killed" not in lines
+    assert ("as if it had not heard the SIGINT: sent again" in capsys.readouterr().out) == resent
+    assert lines.count("SIGINT: stopping after the current chunk with a checkpoint") == 1
+
+
 def test_a_pinned_run_trains_with_its_commits_code(tmp_path, staged):
     """A run pinned to a commit trains with catsac_jax/ extracted from it (here HEAD, into the
     run directories' .code/, once), whatever the checkout holds, and records that commit; a
