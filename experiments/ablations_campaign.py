@@ -6,6 +6,7 @@ provenance, stops and commits; experiments/mujoco_campaign.py):
     python experiments/ablations_campaign.py            # run, or continue (make ablations)
     python experiments/ablations_campaign.py --plan     # what is done, what is left
     python experiments/ablations_campaign.py --commit   # also `git commit` each finished run
+    python experiments/ablations_campaign.py --finish-by 12:45  # only what fits, then stop
 
 Results go to experiments/results/ablations/runs/, run directories to ~/catsac_runs/ablations
 (--runs / $CATSAC_ABLATION_RUNS). The full method's and SAC's hopper runs are Table 1's (same

@@ -4,6 +4,7 @@ baseline check against Brax's own SAC trainer. One resumable command runs all of
     python experiments/mujoco_campaign.py            # run, or continue, whatever is left (make mujoco)
     python experiments/mujoco_campaign.py --plan     # what is done, what is left, the estimated time
     python experiments/mujoco_campaign.py --commit   # also `git commit` each finished run's results
+    python experiments/mujoco_campaign.py --finish-by 12:45  # only what fits before, then stop
 
 `TASKS` below is the list of runs, in order. A task whose results are already in
 experiments/results/mujoco/runs/ is skipped; a run whose run directory exists (under
@@ -283,19 +284,48 @@ def seconds_per_step(results: str, run, tasks: list[Task] | None = None,
                      runs: str | None = None) -> float:
     """Wall seconds per env step of `run`: from the finished runs among `tasks` (default: this
     campaign's) in `results` if they have the same env and cost kind, else from the run's own
-    segments so far (in `runs`), else the rest of `_estimates` over `tasks`, then over this
-    campaign's own runs (what the ablations start from), else DEFAULT_S_PER_STEP."""
+    segments so far (in `runs`), else from this campaign's own finished runs of the same env
+    and kind (what the ablations start from), else the rest of `_estimates`, over `tasks` then
+    over this campaign's runs at each rung, else DEFAULT_S_PER_STEP. A measurement on the
+    same env beats one on another env wherever it was made."""
     env, kind = _env(run), _cost_kind(run)
-    same, *others = _estimates(_rates(results, TASKS if tasks is None else tasks), env, kind)
+    ours = _estimates(_rates(results, TASKS if tasks is None else tasks), env, kind)
     fallback = _estimates(_rates(RESULTS, TASKS), env, kind)
-    chain = [same, _own_rate(runs, run), *others, *fallback, DEFAULT_S_PER_STEP[kind]]
+    chain = [ours[0], _own_rate(runs, run), fallback[0], ours[1], fallback[1], ours[2],
+             fallback[2], DEFAULT_S_PER_STEP[kind]]
     return next(rate for rate in chain if rate is not None) * _seed_share(run)
 
 
-def plan(tasks: list[Task], results: str, runs: str) -> str:
+def seconds_left(task: Task, results: str, runs: str, tasks: list[Task] | None = None,
+                 reached: int | None = None) -> float:
+    """Estimated wall seconds to train `task` from where its run directory is (or `reached`)."""
+    run = task.run
+    reached = run_step(runs, run) if reached is None else reached
+    start = reached if run.kind == "ours" and reached < task.until else 0
+    return (task.until - start) * seconds_per_step(results, run, tasks, runs)
+
+
+# A program is started before a --finish-by time only if its estimate, stretched by this
+# factor and a start-up allowance (imports, compilation, the first evaluation; not in a
+# resumed run's per-step rate), ends before it: the estimates come from whole-run wall times
+# on machines whose speed varies by some 10% from day to day.
+FIT_FACTOR = 1.1
+FIT_START_S = 180.0
+
+
+def fits(left_s: float, now: float, finish_by: float) -> bool:
+    return now + left_s * FIT_FACTOR + FIT_START_S <= finish_by
+
+
+def plan(tasks: list[Task], results: str, runs: str, finish_by: float | None = None,
+         now: float | None = None) -> str:
+    """What is done and what is left; with `finish_by` (a time.time()), also which tasks a
+    campaign started `now` would run before it (those marked "fits")."""
     lines, left_s = [], 0.0
     width = max((len(task.run.name) for task in tasks), default=0)
     planned: dict[str, int] = {}  # where an earlier task of the same run will have left it
+    clock = time.time() if now is None else now  # when a --finish-by campaign would be
+    fitting, deferred = [], set()
     for task in tasks:
         run = task.run
         done, reached = result_step(results, run), run_step(runs, run)
@@ -305,14 +335,50 @@ def plan(tasks: list[Task], results: str, runs: str) -> str:
         reached = max(reached, planned.get(run.name, 0))
         planned[run.name] = task.until
         start = reached if run.kind == "ours" and reached < task.until else 0
-        left = (task.until - start) * seconds_per_step(results, run, tasks, runs)
+        left = seconds_left(task, results, runs, tasks, reached)
         left_s += left
         where = f"resumes at {start}" if start else "starts"
+        mark = ""
+        if finish_by is not None:
+            if run.name not in deferred and fits(left, clock, finish_by):
+                clock += left
+                fitting.append(left)
+                mark = "  fits"
+            else:
+                deferred.add(run.name)  # its later stages wait for it
         lines.append(f"left   {run.name:{width}s} to {task.until:>7d}  {where}, about "
-                     f"{datetime.timedelta(seconds=int(left))}")
+                     f"{datetime.timedelta(seconds=int(left))}{mark}")
     lines.append(f"left in all: about {datetime.timedelta(seconds=int(left_s))} "
                  f"(results: {results}, run directories: {runs})")
+    if finish_by is not None:
+        lines.append(f"before {_clock(finish_by)}: {len(fitting)} task(s) fit (\"fits\"), about "
+                     f"{datetime.timedelta(seconds=int(sum(fitting)))}; then the campaign stops")
     return "\n".join(lines)
+
+
+def _clock(when: float) -> str:
+    """A time.time() as the local date and time to the minute."""
+    return datetime.datetime.fromtimestamp(when).isoformat(" ", timespec="minutes")
+
+
+def finish_by_time(text: str, now: float | None = None) -> float:
+    """--finish-by's value as a time.time(): HH:MM (today, local time) or an ISO 8601 date and
+    time (local unless it names a zone). ValueError says what is wrong in one line."""
+    now = time.time() if now is None else now
+    today = datetime.datetime.fromtimestamp(now)
+    try:
+        if len(text) <= 5 and ":" in text:
+            hour, minute = (int(part) for part in text.split(":"))
+            when = today.replace(hour=hour, minute=minute, second=0, microsecond=0)
+        else:
+            when = datetime.datetime.fromisoformat(text)
+    except ValueError:
+        raise ValueError(f"{text!r} is not a time: give HH:MM (today) or an ISO date and time, "
+                         "e.g. 2026-12-18T12:50") from None
+    stamp = when.timestamp()
+    if stamp <= now:
+        raise ValueError(f"{text!r} is already past ({_clock(now)} now)")
+    return stamp
 
 
 # ---------------------------------------------------------------- provenance
@@ -424,7 +490,7 @@ class Campaign:
 
     def __init__(self, tasks: list[Task], results: str, runs: str, log=None, commit=False,
                  name: str = "mujoco", report: str = "make mujoco-report", lock: str | None = None,
-                 report_argv: list[str] | None = None):
+                 report_argv: list[str] | None = None, finish_by: float | None = None):
         # Absolute: a pinned run's trainer works in its code's directory.
         self.tasks, self.results, self.commit = tasks, results, commit
         # The command that rewrites the report from the results after each finished program
@@ -438,6 +504,13 @@ class Campaign:
         self.children: list[subprocess.Popen] = []
         self.stop_signal = 0
         self.stop_asked_at = 0.0  # time.monotonic() of the first signal
+        # A time.time() by which the campaign stops (--finish-by): it starts only tasks whose
+        # estimate fits before it (`fits`), the first in order, and at that time it stops the
+        # running one as a SIGINT would, so that nothing is left half-done when a session (or
+        # the machine's loan) ends.
+        self.finish_by = finish_by
+        self.reached_finish_by = False
+        self.reporting = False  # while the report command runs
 
     def _say(self, text: str) -> None:
         line = f"[{_now()}] {text}"
@@ -468,13 +541,41 @@ class Campaign:
         with lock:
             return self._run_tasks()
 
+    def _on_finish_by(self, _signum, frame) -> None:
+        if self.stop_signal:  # a stop was already asked for: a second signal would kill
+            return
+        self.reached_finish_by = True
+        if self.reporting:  # the report takes seconds: it finishes, then the campaign stops
+            self.stop_signal, self.stop_asked_at = signal.SIGINT, time.monotonic()
+        else:
+            self._on_signal(signal.SIGINT, frame)
+
+    def _fits(self, task: Task, deferred: list[tuple[str, float]]) -> bool:
+        """Whether `task` may start now under --finish-by; one that may not goes to
+        `deferred` (run name, estimate), and so do its run's later stages."""
+        if self.finish_by is None:
+            return True
+        if task.run.name in dict(deferred):
+            return False
+        left = seconds_left(task, self.results, self.runs, self.tasks)
+        if fits(left, time.time(), self.finish_by):
+            return True
+        deferred.append((task.run.name, left))
+        return False
+
     def _run_tasks(self) -> int:
         handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        if self.finish_by is not None:
+            handlers[signal.SIGALRM] = signal.signal(signal.SIGALRM, self._on_finish_by)
+            signal.setitimer(signal.ITIMER_REAL, max(self.finish_by - time.time(), 0.001))
+            self._say(f"runs until {_clock(self.finish_by)} (--finish-by): starts only what "
+                      "fits before it, and stops what runs at that time with a checkpoint")
+        deferred: list[tuple[str, float]] = []
         try:
             for task in self.tasks:
                 if self.stop_signal:
                     break
-                if result_step(self.results, task.run) >= task.until:
+                if result_step(self.results, task.run) >= task.until or not self._fits(task, deferred):
                     continue
                 code = (self._ours if task.run.kind == "ours" else self._brax)(task)
                 if self.stop_signal:
@@ -484,12 +585,25 @@ class Campaign:
                               "see the log above, fix it, and start the campaign again")
                     return 1
         finally:
+            if self.finish_by is not None:
+                signal.setitimer(signal.ITIMER_REAL, 0)
             for s, handler in handlers.items():
                 signal.signal(s, handler)
+        if self.reached_finish_by:
+            self._say(f"reached {_clock(self.finish_by)} (--finish-by): stopped with a "
+                      "checkpoint; start the campaign again to continue")
+            return 0
         if self.stop_signal:
             self._say(f"stopped by {signal.Signals(self.stop_signal).name}: start the campaign "
                       "again to continue")
             return 128 + self.stop_signal
+        if deferred:
+            name, left = deferred[0]
+            self._say(f"nothing else fits before {_clock(self.finish_by)} (--finish-by): "
+                      f"{len(deferred)} program(s) left, the first {name} (about "
+                      f"{datetime.timedelta(seconds=int(left))}); start the campaign again to "
+                      "continue")
+            return 0
         self._say(f"the campaign is complete: {self.report} draws the figures and tables")
         return 0
 
@@ -631,7 +745,11 @@ class Campaign:
         if not self.report_argv:
             return
         lines: list[str] = []
-        code = self._relay(self._child(self.report_argv), lines)
+        self.reporting = True
+        try:
+            code = self._relay(self._child(self.report_argv), lines)
+        finally:
+            self.reporting = False
         written = [line[len("wrote "):] for line in lines if line.startswith("wrote ")]
         if code != 0:
             self._say(f"the report failed (exit {code}): {lines[-1] if lines else ''}; run "
@@ -739,10 +857,14 @@ def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, run
     parser.add_argument("--runs", default=runs, help="where the run directories live "
                         f"(default {runs_variable} or {runs})")
     parser.add_argument("--results", default=results, help=f"where results are copied (default {results})")
+    parser.add_argument("--finish-by", metavar="TIME", type=_finish_by_arg,
+                        help="HH:MM (today) or an ISO date and time: start only programs whose "
+                        "estimate fits before it, the first in order, and stop the running "
+                        "one at that time with a checkpoint (with --plan: which fit)")
     args = parser.parse_args(argv)
     if args.plan:
         try:
-            print(plan(tasks, args.results, args.runs), flush=True)
+            print(plan(tasks, args.results, args.runs, args.finish_by), flush=True)
         except BrokenPipeError:  # `--plan | head`: the reader has what it wanted
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
@@ -750,7 +872,15 @@ def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, run
     with open(os.path.join(args.runs, "campaign.log"), "a") as log:
         report_argv = [sys.executable, report_script, "--results", args.results]
         return Campaign(tasks, args.results, args.runs, log, args.commit, name=name,
-                        report=report, lock=LOCK, report_argv=report_argv).run()
+                        report=report, lock=LOCK, report_argv=report_argv,
+                        finish_by=args.finish_by).run()
+
+
+def _finish_by_arg(text: str) -> float:
+    try:
+        return finish_by_time(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 if __name__ == "__main__":

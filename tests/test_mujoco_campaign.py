@@ -154,6 +154,82 @@ def test_estimates_prefer_the_same_env_then_the_run_itself_then_scale_the_other_
     assert campaign.seconds_per_step(str(results), four, tasks) == 4.0  # twice the runs
 
 
+def test_a_same_env_rate_from_the_table1_campaign_beats_another_envs_from_this_one(tmp_path,
+                                                                                    monkeypatch):
+    """An ablation on env b, before any of its own kind finished: Table 1's b runs say more
+    about it than this campaign's finished runs on env a."""
+    table1, results = tmp_path / "table1", tmp_path / "r"
+    a = campaign._run("a-catsac", "a", "catsac", 0, 2, 200)
+    b1 = campaign._run("b-catsac", "b", "catsac", 0, 2, 200)
+    ablation = campaign.dataclasses.replace(b1, name="b-ablation", keys=b1.keys + ("rev=true",))
+    _finished(table1, b1, 600.0)  # 3 s per step
+    _finished(results, a, 200.0)  # 1
+    monkeypatch.setattr(campaign, "RESULTS", str(table1))
+    monkeypatch.setattr(campaign, "TASKS", [campaign.Task(b1, 200)])
+    tasks = [campaign.Task(a, 200), campaign.Task(ablation, 200)]
+    assert campaign.seconds_per_step(str(results), ablation, tasks, str(tmp_path / "d")) == 3.0
+
+
+def test_finish_by_reads_a_clock_time_or_an_iso_time_and_refuses_the_past():
+    now = campaign.datetime.datetime(2026, 12, 18, 10, 0).timestamp()  # local time
+    at = lambda *hm: campaign.datetime.datetime(2026, 12, 18, *hm).timestamp()
+    assert campaign.finish_by_time("12:50", now) == at(12, 50)
+    assert campaign.finish_by_time("2026-12-18T10:30", now) == at(10, 30)
+    with pytest.raises(ValueError, match="already past"):
+        campaign.finish_by_time("9:59", now)
+    for bad in ("25:00", "noon", "12:xx"):
+        with pytest.raises(ValueError, match="is not a time"):
+            campaign.finish_by_time(bad, now)
+
+
+def test_finish_by_starts_only_what_fits_the_first_in_order(tmp_path, monkeypatch):
+    """Tasks whose estimate does not fit are left (with their run's later stages); the rest
+    run in order; the campaign then says what is left and exits 0."""
+    long, short, other = (campaign.Run(n, (), 400) for n in ("long", "short", "other"))
+    tasks = [campaign.Task(long, 200), campaign.Task(short, 400), campaign.Task(long, 400),
+             campaign.Task(other, 400)]
+    estimate = {"long": 3600.0, "short": 60.0, "other": 120.0}
+    monkeypatch.setattr(campaign, "seconds_left", lambda task, *a, **k: estimate[task.run.name])
+    ran = []
+    monkeypatch.setattr(campaign.Campaign, "_ours", lambda self, task: ran.append(task) or 0)
+    log = tmp_path / "log"
+    with open(log, "w") as fh:
+        runner = campaign.Campaign(tasks, str(tmp_path / "r"), str(tmp_path / "d"), fh,
+                                   finish_by=time.time() + 1800)
+        assert runner.run() == 0
+    assert ran == [tasks[1], tasks[3]]
+    said = log.read_text()
+    assert "nothing else fits before" in said and "1 program(s) left, the first long (about 1:00:00)" in said
+    assert "campaign is complete" not in said
+    text = campaign.plan(tasks, str(tmp_path / "r"), str(tmp_path / "d"), time.time() + 1800)
+    assert [line.endswith("fits") for line in text.splitlines()[:4]] == [False, True, False, True]
+    assert '2 task(s) fit ("fits"), about 0:03:00' in text
+
+
+def test_finish_by_stops_the_running_trainer_with_a_checkpoint(tmp_path, monkeypatch):
+    """At the --finish-by time the running trainer gets a SIGINT (it checkpoints and exits
+    130); the campaign says so and exits 0, since it did what was asked."""
+    monkeypatch.setattr(campaign, "seconds_left", lambda *a, **k: 0.0)
+    monkeypatch.setattr(campaign, "FIT_START_S", 0.0)
+    codes = []
+
+    def fake_train(self, task):
+        codes.append(self._relay(self._child([sys.executable, "-c", FAKE_TRAINER, "hear"])))
+        return codes[-1]
+
+    monkeypatch.setattr(campaign.Campaign, "_ours", fake_train)
+    log = tmp_path / "log"
+    with open(log, "w") as fh:
+        runner = campaign.Campaign([campaign.Task(TINY_RUN, 200)], str(tmp_path / "r"),
+                                   str(tmp_path / "d"), fh, finish_by=time.time() + 1.5)
+        assert runner.run() == 0
+    assert codes == [130]
+    said = log.read_text()
+    assert "stopped: SIGINT at step 1: checkpoint saved" in said
+    assert "(--finish-by): stopped with a checkpoint; start the campaign again" in said
+    assert signal.getitimer(signal.ITIMER_REAL) == (0.0, 0.0)  # no alarm left behind
+
+
 def test_plan_into_a_closed_pipe_exits_quietly(tmp_path):
     """`--plan | head`: the reader leaves before the plan is written; no traceback."""
     args = [sys.executable, SCRIPT, "--plan", "--results", str(tmp_path / "r"), "--runs", str(tmp_path / "d")]
@@ -302,6 +378,25 @@ def test_each_finished_program_rewrites_and_commits_the_report(tmp_path, monkeyp
     said = log.read_text()
     assert "report rewritten after fast-catsac: 1 files" in said
     assert "the report failed (exit 1): error: no table today; run `make mujoco-report` by hand" in said
+
+
+def test_finish_by_lets_a_running_report_finish(tmp_path):
+    """The --finish-by time during the report (seconds long) stops the campaign after it, not
+    the report: the committed tables stay in step with the committed runs."""
+    import threading
+
+    results = tmp_path / "results"
+    results.mkdir()
+    (tmp_path / "report.py").write_text("import time\ntime.sleep(1.0)\n" + FAKE_REPORT)
+    log = tmp_path / "log"
+    with open(log, "w") as fh:
+        runner = campaign.Campaign([], str(results), str(tmp_path / "d"), fh, finish_by=time.time(),
+                                   report_argv=[sys.executable, str(tmp_path / "report.py"), str(results)])
+        threading.Timer(0.3, runner._on_finish_by, (signal.SIGALRM, None)).start()
+        runner._refresh_report(TINY_RUN)
+    assert "report rewritten after fast-catsac: 1 files" in log.read_text()
+    assert (results / "table.md").read_text() == "a row\n"
+    assert runner.reached_finish_by and runner.stop_signal == signal.SIGINT
 
 
 def test_a_failing_run_stops_the_campaign(tmp_path):
