@@ -550,17 +550,17 @@ class Campaign:
         else:
             self._on_signal(signal.SIGINT, frame)
 
-    def _fits(self, task: Task, deferred: list[tuple[str, float]]) -> bool:
+    def _fits(self, task: Task, deferred: dict[str, float]) -> bool:
         """Whether `task` may start now under --finish-by; one that may not goes to
-        `deferred` (run name, estimate), and so do its run's later stages."""
+        `deferred` ({run name: estimate}), and so do its run's later stages."""
         if self.finish_by is None:
             return True
-        if task.run.name in dict(deferred):
+        if task.run.name in deferred:
             return False
         left = seconds_left(task, self.results, self.runs, self.tasks)
         if fits(left, time.time(), self.finish_by):
             return True
-        deferred.append((task.run.name, left))
+        deferred[task.run.name] = left
         return False
 
     def _run_tasks(self) -> int:
@@ -570,7 +570,7 @@ class Campaign:
             signal.setitimer(signal.ITIMER_REAL, max(self.finish_by - time.time(), 0.001))
             self._say(f"runs until {_clock(self.finish_by)} (--finish-by): starts only what "
                       "fits before it, and stops what runs at that time with a checkpoint")
-        deferred: list[tuple[str, float]] = []
+        deferred: dict[str, float] = {}
         try:
             for task in self.tasks:
                 if self.stop_signal:
@@ -598,7 +598,7 @@ class Campaign:
                       "again to continue")
             return 128 + self.stop_signal
         if deferred:
-            name, left = deferred[0]
+            name, left = next(iter(deferred.items()))
             self._say(f"nothing else fits before {_clock(self.finish_by)} (--finish-by): "
                       f"{len(deferred)} program(s) left, the first {name} (about "
                       f"{datetime.timedelta(seconds=int(left))}); start the campaign again to "
