@@ -98,7 +98,7 @@ def table(arms: list[tuple[str, list[dict]]], step: int) -> list[str]:
                 cells += ["", ""]
             else:
                 cells += [report.relative(values.mean(), ref[i].mean()),
-                          f"{report.welch_p(values, ref[i]):.3f}"]
+                          report.p_text(report.welch_p(values, ref[i]))]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 

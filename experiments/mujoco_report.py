@@ -61,6 +61,12 @@ def welch_p(a, b) -> float:
     return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
 
 
+def p_text(p: float) -> str:
+    """A p-value for a table: "n/a" where it is undefined (too few seeds, or both sides
+    without spread, as when every seed of a sparse task scores 0)."""
+    return "n/a" if math.isnan(p) else f"{p:.3f}"
+
+
 # Every "mean ± std" here (np.std's default, as in the figures' shading).
 STD_NOTE = ("std: the seeds' population standard deviation (ddof = 0; the n - 1 estimate is "
             "1.15x as large for 4 seeds, 1.22x for 3).")
@@ -287,7 +293,7 @@ def table1(results: str) -> str:
             b = None if isinstance(cat, str) else cat[i]
             row += [sac if a is None else _mean_std(a), cat if b is None else _mean_std(b)]
             if a is not None and b is not None:
-                row += [relative(b.mean(), a.mean()), f"{welch_p(b, a):.3f}"]
+                row += [relative(b.mean(), a.mean()), p_text(welch_p(b, a))]
             else:
                 row += ["", ""]
         lines.append("| " + " | ".join(row) + f" | {paper_cells} |")
@@ -340,8 +346,8 @@ def baseline(results: str) -> tuple[str, dict]:
         spread = max(a_last.std(), b_last.std())
         lines += ["", f"{name} vs Brax: difference of the last-10 means: {gap:.1f}; the larger "
                   f"seed std: {spread:.1f}; Welch p (last-10 means) = "
-                  f"{welch_p(a_last, b_last):.3f}, (return @100K) = "
-                  f"{welch_p(a_final, b_final):.3f}. "
+                  f"{p_text(welch_p(a_last, b_last))}, (return @100K) = "
+                  f"{p_text(welch_p(a_final, b_final))}. "
                   + ("The curves differ by more than the seed spread."
                      if gap > spread else "The curves agree within the seed spread.")]
     return "\n".join(lines) + "\n", curves
@@ -390,7 +396,7 @@ def precision_check(results: str) -> tuple[str, dict]:
         within = abs(b_final.mean() - f_final.mean()) <= f_final.std()
         lines.append(f"| {env} | {_mean_std(f_final)} | {_mean_std(b_final)} | "
                      f"{relative(b_final.mean(), f_final.mean())} | {'yes' if within else 'no'} | "
-                     f"{_mean_std(f_last)} | {_mean_std(b_last)} | {welch_p(b_last, f_last):.3f} |")
+                     f"{_mean_std(f_last)} | {_mean_std(b_last)} | {p_text(welch_p(b_last, f_last))} |")
     return "\n".join(lines) + "\n", curves
 
 

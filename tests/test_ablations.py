@@ -178,3 +178,13 @@ def test_sparse_table_and_every_figure(made):
     for path in written:
         if path.endswith(".png"):
             assert open(path, "rb").read(8) == b"\x89PNG\r\n\x1a\n" and os.path.getsize(path) > 10_000
+
+
+def test_a_p_value_without_spread_on_either_side_reads_n_a():
+    # a sparse task where every seed of both arms scores 0: scipy's Welch p is NaN
+    rows = [{"step": step, "seed": seed, "eval_return": 0.0}
+            for step in range(91_000, 100_001, 1000) for seed in range(4)]
+    lines = report.table([("CAT-SAC (full)", rows), ("SAC", rows)], 100_000)
+    cells = _row("\n".join(lines), "SAC")
+    assert cells[2] == "0.0 ± 0.0" and cells[3] == "n/a" and cells[4] == "n/a"
+    assert cells[6] == "n/a" and cells[7] == "n/a |"
