@@ -1,0 +1,47 @@
+env: hopper
+backend: mjx
+reward: dense
+anchor_interval: 1.0
+algo: catsac
+temperature: discrete
+curiosity: xrnd
+rev: false
+bonus: none
+seed: 3
+seeds: 1
+devices: 0
+total_steps: 200000
+num_envs: 1
+updates_per_step: 1
+episode_length: 1000
+learning_starts: 5000
+batch_size: 256
+buffer_size: 200000
+lr: 0.0003
+gamma: 0.99
+tau: 0.005
+hidden_size: 256
+hidden_layers: 2
+init_alpha: 1.0
+target_entropy: null
+precision: float32
+beta: 0.1
+margin: 10.0
+curiosity_hidden_size: 256
+curiosity_layers: 4
+curiosity_features: 128
+curiosity_batches: 100
+curiosity_update_every: 1000
+bonus_scale: 0.1
+curiosity_cache: buffer
+eval_every: 1000
+eval_episodes: 10
+checkpoint_every: 10000
+run_dir: /root/catsac_runs/ablations/hopper-margin-seed3
+resume: null
+memory_check: true
+wandb_project: null
+sweep:
+  margin:
+  - 1.0
+  - 30.0
