@@ -4,6 +4,7 @@ Table 1's cells against hand computations, the baseline table, partial campaigns
 import csv
 import json
 import os
+import warnings
 
 import mujoco_report as report
 import numpy as np
@@ -69,7 +70,12 @@ def results(tmp_path_factory):
     for env, offset in (("hopper", 103.0), ("halfcheetah", 120.0)):
         _write_run(results, campaign.bf16_run(env), offset, range(4),
                    [1000, 50_000] + list(range(91_000, 100_001, 1000)), algo="catsac")
-    written = report.report(results)
+    with warnings.catch_warnings():
+        # CAT-SAC is SAC + 100 at every seed here, so the paired differences have no spread and
+        # scipy warns of precision loss; no real pair of runs does that, and the paired section
+        # has its own test on varied data.
+        warnings.filterwarnings("ignore", "Precision loss", RuntimeWarning)
+        written = report.report(results)
     return results, written
 
 
