@@ -8,7 +8,7 @@ VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
 SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install system-deps test test-fast train lint bench bench-update bench-chunks bench-memory swiss-roll curves mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report campaigns clean
+.PHONY: install system-deps test test-fast train lint docs bench bench-update bench-chunks bench-memory swiss-roll curves mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report campaigns clean
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -46,6 +46,10 @@ train: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check catsac_jax tests experiments
+
+# docs/config.md from the typed Config (a test fails when it is stale).
+docs: $(STAMP)
+	$(PY) -m catsac_jax.cli docs/config.md
 
 bench: $(STAMP)
 	$(PY) experiments/bench.py $(ARGS)

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from catsac_jax import rundir
-from catsac_jax.stops import RunStopped, first_line
+from catsac_jax.stops import RunStopped, first_line, resume_arg
 
 KEPT = 3  # the newest checkpoints kept on disk
 ACTOR_PREFIX = "learner.actor.params."
@@ -105,7 +105,9 @@ def stored_arrays(step_dir: str) -> dict:
 
     try:
         with _orbax_quiet():
-            metadata = ocp.PyTreeCheckpointer().metadata(os.path.join(step_dir, "default"))
+            # orbax reads no metadata from a relative path (it returns None)
+            path = os.path.join(os.path.abspath(step_dir), "default")
+            metadata = ocp.PyTreeCheckpointer().metadata(path)
         tree = getattr(metadata, "item_metadata", metadata)
         return {name: (tuple(m.shape), np.dtype(m.dtype)) for name, m in tree.items()}
     except Exception as err:  # orbax and tensorstore wrap the OSError in their own types
@@ -161,7 +163,7 @@ class Checkpoints:
             raise RunStopped(
                 f"the checkpoint at step {step} could not be written ({first_line(err)}); the "
                 f"previous one (step {previous}) is intact: free space or fix "
-                f"permissions, then resume={run_dir}", 1) from err
+                f"permissions, then {resume_arg(run_dir)}", 1) from err
 
     def restore(self, step: int, abstract_state):
         """The checkpoint at `step`, each leaf placed as its abstract leaf's sharding says (the
@@ -180,12 +182,12 @@ class Checkpoints:
         self.manager.close()
 
 
-def load_actor(run_dir: str, index: int):
-    """(actor params of run `index` on the run axis, checkpoint step) from the latest
-    checkpoint, reading only the actor's leaves (never the replay buffers)."""
+def load_actor(run_dir: str, index: int, step: int | None = None):
+    """(actor params of run `index` on the run axis, checkpoint step) from the checkpoint at
+    `step` (default: the latest), reading only the actor's leaves (never the replay buffers)."""
     import orbax.checkpoint as ocp
 
-    step = rundir.latest_checkpoint(run_dir)
+    step = rundir.latest_checkpoint(run_dir) if step is None else step
     if step is None:
         raise rundir.RunDirError(f"{run_dir} has no complete checkpoint")
     path = os.path.join(os.path.abspath(run_dir), rundir.CHECKPOINT_DIR, str(step), "default")

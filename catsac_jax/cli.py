@@ -13,7 +13,15 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from catsac_jax import launch
-from catsac_jax.config import SWEEPABLE, Config, ConfigError, check_loop_sizes, field_help, resolve
+from catsac_jax.config import (
+    OPERATIONAL,
+    SWEEPABLE,
+    Config,
+    ConfigError,
+    check_loop_sizes,
+    field_help,
+    resolve,
+)
 
 HELP_FLAGS = ("-h", "--help", "help")
 
@@ -51,12 +59,37 @@ def usage() -> str:
     lines = ["usage: python -m catsac_jax.train [key=value ...]", "",
              "Trains CAT-SAC or SAC on a Brax environment. Keys (default: doc):"]
     for name, (default, doc) in field_help().items():
-        shown = "" if default is None else str(default).lower() if isinstance(default, bool) else default
         if name == "sweep":
             lines.append("  sweep.<key>=v1,v2,...".ljust(34) + f" {doc}")
             continue
-        lines.append(f"  {name}={shown}".ljust(34) + f" {doc}")
+        lines.append(f"  {name}={_shown(default)}".ljust(34) + f" {doc}")
     return "\n".join(lines)
+
+
+def _shown(default) -> str:
+    return "" if default is None else str(default).lower() if isinstance(default, bool) else str(default)
+
+
+def reference() -> str:
+    """docs/config.md: every key with its default and doc, from the Config itself (a test
+    checks that the file is this text, so it cannot drift from the code)."""
+    resumable = set(OPERATIONAL) - {"run_dir", "resume"}  # lifecycle.RESUME_OVERRIDABLE
+    lines = ["# Every configuration key", "",
+             "Generated from `catsac_jax/config.py` by `make docs`; do not edit by hand.",
+             "Give each as `key=value` to `python -m catsac_jax.train` (or as a field of "
+             "`catsac_jax.config.Config` from Python). Integer keys also take `1e6` or "
+             "`200_000`. The defaults are the paper's Table 2 unless noted.", "",
+             "Sweepable: a grid over the key (`sweep.<key>=v1,v2,...`) trains as one program. "
+             "On resume: the key may be given with `resume=` (every other key is the run's own).",
+             "", "| key | default | doc | sweepable | on resume |", "|---|---|---|---|---|"]
+    for name, (default, doc) in field_help().items():
+        if name == "sweep":
+            lines.append(f"| `sweep.<key>` | | {doc} | | |")
+            continue
+        lines.append(f"| `{name}` | `{_shown(default)}` | {doc.replace('|', '/')} | "
+                     f"{'yes' if name in SWEEPABLE else ''} | "
+                     f"{'yes' if name in resumable else ''} |")
+    return "\n".join(lines) + "\n"
 
 
 def parse_args(argv: list[str]) -> tuple[Config, set[str]]:
@@ -116,3 +149,8 @@ def _parse_sweep(key: str, values: str, names: list[str], sweep: dict) -> None:
         sweep[key] = [float(v) for v in values.split(",")]
     except ValueError:
         raise ConfigError(f"sweep.{key}={values} is not a comma-separated list of numbers") from None
+
+
+if __name__ == "__main__":  # `make docs`: python -m catsac_jax.cli docs/config.md
+    with open(sys.argv[1], "w") as fh:
+        fh.write(reference())

@@ -29,6 +29,11 @@ CACHE_AUTO_MAX_FILL = 750_000
 AUTO = "auto"
 # Checkpoints land on evaluation steps; by default every ~10K env steps.
 CHECKPOINT_EVERY_NEAR = 10_000
+# The most env steps one evaluation may take per run (eval_episodes x episode_length, stepped
+# in parallel over the episodes): 1000x the paper's 10 x 1000. The memory check bounds what an
+# evaluation holds; this bounds how long it may run (an env without termination steps every
+# episode to its time limit).
+EVAL_STEPS_LIMIT = 10_000_000
 # Keys a sweep may grid over in one program: the learner's traced `Hyper` leaves. Every other
 # key sets a shape, a branch or the env, so a grid over it needs separate runs.
 SWEEPABLE = ("lr", "gamma", "tau", "beta", "margin", "bonus_scale")
@@ -242,6 +247,18 @@ def check_loop_sizes(cfg: Config) -> None:
     if cfg.checkpoint_every % cfg.eval_every:
         raise ConfigError(f"checkpoint_every={cfg.checkpoint_every} must be a multiple of "
                           f"eval_every={cfg.eval_every}")
+    if cfg.total_steps <= cfg.learning_starts:
+        raise ConfigError(f"total_steps={cfg.total_steps} must be > learning_starts="
+                          f"{cfg.learning_starts}: no update would run (the first learning_starts "
+                          "env steps take random actions)")
+    if cfg.episode_length > cfg.total_steps:
+        raise ConfigError(f"episode_length={cfg.episode_length} exceeds total_steps="
+                          f"{cfg.total_steps}: no episode of the run would reach its time limit")
+    if cfg.eval_episodes * cfg.episode_length > EVAL_STEPS_LIMIT:
+        raise ConfigError(f"eval_episodes={cfg.eval_episodes} x episode_length="
+                          f"{cfg.episode_length} = {cfg.eval_episodes * cfg.episode_length:,} env "
+                          f"steps per evaluation and run, over the bound of {EVAL_STEPS_LIMIT:,}: "
+                          "lower one of them")
     if cfg.learning_starts < cfg.batch_size:
         raise ConfigError(f"learning_starts={cfg.learning_starts} must be >= batch_size={cfg.batch_size}")
     if cfg.batch_size > cfg.buffer_size:

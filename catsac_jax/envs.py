@@ -54,7 +54,8 @@ def _playground():
 
 
 def dmc_names() -> list[str]:
-    return sorted(_playground().dm_control_suite.ALL_ENVS)
+    """Every DeepMind Control Suite task as `env=` takes it (`dmc/CheetahRun`, ...)."""
+    return sorted(DMC_PREFIX + n for n in _playground().dm_control_suite.ALL_ENVS)
 
 
 def _check_dmc(task: str) -> None:
@@ -66,7 +67,7 @@ def _check_dmc(task: str) -> None:
                           "need MuJoCo Menagerie robot assets, which Playground clones from "
                           "GitHub on first use (no package registry has them): not supported")
     raise ConfigError(f"env={DMC_PREFIX}{task} is not a DeepMind Control Suite task of MuJoCo "
-                      f"Playground; choose one of: {', '.join(DMC_PREFIX + n for n in dmc_names())}")
+                      f"Playground; choose one of: {', '.join(dmc_names())}")
 
 
 def _one_line(err: BaseException) -> str:
@@ -135,9 +136,19 @@ class _SizedEnv(brax_envs.Wrapper):
         return self._observation_size
 
 
+@contextlib.contextmanager
+def _brax_quiet():
+    """Brax warns on every model load that it is no longer maintained: news to no one here,
+    and two lines before the run's own output. Also when a user's factory builds a Brax env."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Brax System", category=UserWarning)
+        yield
+
+
 def _user_env(name: str):
     try:
-        env = _factory(name)()
+        with _brax_quiet():
+            env = _factory(name)()
     except ConfigError:
         raise
     except Exception as err:  # whatever the user's function raises
@@ -162,8 +173,7 @@ def make(name: str, backend: str, reward: str = "dense", anchor_interval: float 
         with contextlib.redirect_stdout(io.StringIO()):
             env = pg.dm_control_suite.load(name[len(DMC_PREFIX):], config_overrides={"impl": "jax"})
     else:
-        with warnings.catch_warnings():  # brax warns on every load that it is unmaintained
-            warnings.filterwarnings("ignore", message="Brax System", category=UserWarning)
+        with _brax_quiet():
             env = brax_envs.get_environment(name, backend=backend)
     if reward == "anchors":
         env = AnchorReward(env, anchor_interval)

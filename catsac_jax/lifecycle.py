@@ -21,12 +21,13 @@ from catsac_jax.rundir import (
     METRICS_FILE,
     SKIPPED_DIR,
     SUMMARY_FILE,
+    cannot_create,
     checkpoint_steps,
     config_yaml,
     load_config,
     read_metrics,
 )
-from catsac_jax.stops import first_line
+from catsac_jax.stops import RunStopped, first_line, resume_arg
 
 # Keys a resume may change: the operational ones but the run directory itself (in the order
 # the refusal message names them).
@@ -77,7 +78,9 @@ def create(run_dir: str, cfg: Config, state, lock: RunLock) -> Checkpoints:
     """The run directory appears resumable or not at all: config.yaml and the step-0
     checkpoint are written into `<run_dir>.incomplete`, which is then renamed. A staging
     directory left by a start that was killed holds nothing else and is replaced (one that
-    another start of the same run_dir still holds is not)."""
+    another start of the same run_dir still holds is not). A write that fails (permissions, a
+    read-only filesystem, a full disk) is one line (ConfigError) and leaves no staging
+    directory."""
     staging = run_dir.rstrip(os.sep) + ".incomplete"
     what = f"run_dir={run_dir}"
 
@@ -86,22 +89,36 @@ def create(run_dir: str, cfg: Config, state, lock: RunLock) -> Checkpoints:
             with RunLock() as probe:
                 probe.claim(staging, f"{staging} (another start of {what})")
             shutil.rmtree(staging)
-        os.makedirs(staging)
-        lock.claim(staging, what)
-        with open(os.path.join(staging, CONFIG_FILE), "w") as fh:
-            fh.write(config_yaml(cfg))
+        try:
+            os.makedirs(staging)
+            lock.claim(staging, what)
+            with open(os.path.join(staging, CONFIG_FILE), "w") as fh:
+                fh.write(config_yaml(cfg))
+        except OSError as err:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise cannot_create(what, err) from None
+
+    def write_step0():
+        ckpts = Checkpoints(os.path.join(staging, CHECKPOINT_DIR))
+        try:
+            ckpts.save(0, state, staging)  # every process writes its shards
+        except RunStopped as err:
+            if distributed.is_lead():
+                shutil.rmtree(staging, ignore_errors=True)
+            raise ConfigError(f"{what} cannot be written: its step-0 checkpoint failed "
+                              f"({first_line(err.__cause__ or err)})") from None
+        finally:
+            ckpts.close()
 
     def move_in():
         if os.path.exists(run_dir):
             shutil.rmtree(staging)
             raise ConfigError(f"{what} was created by another process while this run started: "
-                              f"pick a new one, or resume={run_dir}")
+                              f"pick a new one, or {resume_arg(run_dir)}")
         os.rename(staging, run_dir)
 
     distributed.on_every_process(make_staging, lead_only=True)  # also the barrier before the shards
-    ckpts = Checkpoints(os.path.join(staging, CHECKPOINT_DIR))
-    ckpts.save(0, state, staging)  # every process writes its shards
-    ckpts.close()
+    distributed.on_every_process(write_step0)
     distributed.barrier("step-0 checkpoint written")
     distributed.on_every_process(move_in, lead_only=True)
     return Checkpoints(os.path.join(run_dir, CHECKPOINT_DIR))
@@ -223,8 +240,8 @@ def restore_newest(run_dir: str, fit: list[int], skipped: list, abstract_state):
                 if os.path.exists(os.path.join(checkpoint_dir(run_dir, step), checkpoints.FILES)):
                     # its files are as written: not damage, so nothing is set aside
                     raise ConfigError(f"the checkpoint at step {step} is intact but could not be "
-                                      f"read ({first_line(err)}); resume=... again once that "
-                                      "is fixed") from None
+                                      f"read ({first_line(err)}); {resume_arg(run_dir)} again once "
+                                      "that is fixed") from None
                 skipped.append((step, f"it cannot be read ({first_line(err)})"))
     finally:
         ckpts.close()

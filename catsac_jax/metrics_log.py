@@ -11,13 +11,14 @@ import math
 import os
 import socket
 import sys
+import threading
 import time
 
 import numpy as np
 
 from catsac_jax.config import Config, ConfigError, grid, members, value_text
 from catsac_jax.rundir import METRICS_FILE
-from catsac_jax.stops import RunStopped, first_line
+from catsac_jax.stops import RunStopped, first_line, resume_arg
 
 # Columns every metrics.csv starts with, in this order (the public part of the format).
 BASE_COLUMNS = (
@@ -77,6 +78,24 @@ def final_by_point(cfg: Config, rows: list[dict], step: int) -> list[dict]:
         out.append({**point, "final_eval_return_mean": float(np.mean(final)),
                     "final_eval_return_std": float(np.std(final))})
     return out
+
+
+SHOWN_POINTS = 4  # a progress line names every grid point up to this many, else the best and worst
+
+
+def eval_text(cfg: Config, rows: list[dict]) -> str:
+    """One evaluation's mean return for a progress line: over the seeds, and for a sweep per
+    grid point (a mean over different hyperparameters would mean nothing)."""
+    if not cfg.sweep:
+        return f"{np.mean([r['eval_return'] for r in rows]):.2f}"
+    points = final_by_point(cfg, rows, rows[0]["step"])
+    named = [(", ".join(f"{k}={value_text(p[k])}" for k in cfg.sweep), p["final_eval_return_mean"])
+             for p in points]
+    if len(named) > SHOWN_POINTS:
+        ranked = sorted(named, key=lambda n: n[1])
+        return (f"best {ranked[-1][0]}: {ranked[-1][1]:.2f}, worst {ranked[0][0]}: "
+                f"{ranked[0][1]:.2f} (of {len(named)} grid points)")
+    return "; ".join(f"{name}: {mean:.2f}" for name, mean in named)
 
 
 TENSORBOARD_DIR = "tensorboard"
@@ -170,13 +189,13 @@ class MetricsLog:
                 self.close()
                 raise RunStopped(f"Weights & Biases could not start ({first_line(err)}); the "
                                  f"run directory is intact: fix that (or set WANDB_MODE=offline), "
-                                 f"then resume={run_dir}", 1) from None
+                                 f"then {resume_arg(run_dir)}", 1) from None
         self.writer = csv.DictWriter(self.file, fieldnames=cols)
 
     def _failed(self, err: OSError, latest) -> RunStopped:
         return RunStopped(f"the metrics could not be written ({first_line(err)}); the checkpoint "
                           f"at step {latest} and the rows up to it are intact: free space, then "
-                          f"resume={self.run_dir}", 1)
+                          f"{resume_arg(self.run_dir)}", 1)
 
     def append(self, new_rows: list[dict], step: int, checkpoints) -> None:
         """A chunk's rows in metrics.csv and TensorBoard, on disk (fsynced) before anything
@@ -231,16 +250,53 @@ class Progress:
         (t0, step0), (t1, step1) = self.recent[0], self.recent[-1]
         return (self.total - step1) * (t1 - t0) / max(step1 - step0, 1)
 
-    def update(self, step: int, steps: int, sps: float, eval_mean: float) -> None:
+    def update(self, step: int, steps: int, sps: float, evaluation: str) -> None:
+        """`evaluation`: the mean return as `eval_text` puts it."""
         self.recent.append((self.clock(), step))
         if self.bar is not None:
             self.bar.update(steps)
-            self.bar.set_postfix(sps=f"{sps:.0f}", eval=f"{eval_mean:.1f}")
+            self.bar.set_postfix_str(f"sps={sps:.0f}, eval_return {evaluation}")
         elif self.enabled:
             eta = datetime.timedelta(seconds=int(self.eta_seconds()))
-            print(f"step {step}/{self.total}  eval_return {eval_mean:.2f}  env-steps/s {sps:.0f}  "
+            print(f"step {step}/{self.total}  eval_return {evaluation}  env-steps/s {sps:.0f}  "
                   f"ETA {eta}", flush=True)
 
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+
+
+class Phase:
+    """A stretch with nothing else to show (compiling): a line as it starts and one with its
+    time as it ends; on a terminal a tqdm line whose clock runs meanwhile, as the training's
+    bar will after it."""
+
+    def __init__(self, what: str, done: str, enabled: bool = True):
+        self.what, self.done, self.enabled = what, done, enabled
+        self.bar, self.seconds = None, 0.0
+        self._stop = threading.Event()
+
+    def __enter__(self):
+        self.start = time.time()
+        if self.enabled and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(desc=self.what, bar_format="{desc} {elapsed}")
+            self._clock = threading.Thread(target=self._tick, daemon=True)
+            self._clock.start()
+        elif self.enabled:
+            print(f"{self.what} ...", flush=True)
+        return self
+
+    def _tick(self):
+        while not self._stop.wait(0.5):
+            self.bar.refresh()
+
+    def __exit__(self, exc_type, *exc_info):
+        self.seconds = time.time() - self.start
+        if self.bar is not None:
+            self._stop.set()
+            self._clock.join()
+            self.bar.close()
+        if self.enabled and exc_type is None:
+            print(f"{self.done} in {self.seconds:.1f} s", flush=True)

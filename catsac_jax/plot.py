@@ -126,6 +126,19 @@ def _band(ax, steps, values, label, **style):
     return line
 
 
+def _seeds(n: int) -> str:
+    return f"{n} seed{'' if n == 1 else 's'}"
+
+
+def _level_colors(cmap, n: int, middle=None) -> list:
+    """One colour per level k = -K..K from a diverging map; `middle` replaces k = 0's (the
+    map's middle is a pale grey: fine for an area, too faint for a line)."""
+    colors = [cmap(i / max(n - 1, 1)) for i in range(n)]
+    if middle is not None:
+        colors[n // 2] = middle
+    return colors
+
+
 def _steps_axis(ax) -> None:
     from matplotlib.ticker import EngFormatter
 
@@ -137,10 +150,11 @@ def learning_curves(curves: list[Curve], plt):
     fig, ax = plt.subplots(figsize=(7, 4.2))
     for curve in curves:
         steps, values = curve.series("eval_return")
-        _band(ax, steps, values, f"{curve.label} ({len(curve.seeds)} seeds)")
+        _band(ax, steps, values, f"{curve.label} ({_seeds(len(curve.seeds))})")
     _steps_axis(ax)
     ax.set_ylabel("evaluation return (deterministic policy)")
-    ax.set_title("learning curves: mean +- std over seeds")
+    several = any(len(c.seeds) > 1 for c in curves)
+    ax.set_title("learning curves: mean ± std over seeds" if several else "learning curves")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return fig
@@ -153,11 +167,9 @@ def diagnostics(curves: list[Curve], plt):
     for (ax_alpha, ax_levels, ax_entropy), curve in zip(axes, curves, strict=True):
         alphas = curve.columns("alpha_level_")
         cmap = plt.get_cmap("coolwarm")
-        for i, column in enumerate(alphas):
+        for column, color in zip(alphas, _level_colors(cmap, len(alphas), "black"), strict=True):
             steps, values = curve.series(column)
-            k = int(column[len("alpha_level_"):])
-            _band(ax_alpha, steps, values, f"k={k}",
-                  color=cmap(i / max(len(alphas) - 1, 1)) if len(alphas) > 1 else "k")
+            _band(ax_alpha, steps, values, f"k={column[len('alpha_level_'):]}", color=color)
         ax_alpha.set_yscale("log")
         ax_alpha.set_title(f"{curve.label}\ntemperature alpha per curiosity level", fontsize=9)
 
@@ -166,9 +178,8 @@ def diagnostics(curves: list[Curve], plt):
         if series and series[0][0].size:
             steps = series[0][0]
             means = np.nan_to_num(np.array([np.nanmean(v, axis=0) for _, v in series]))
-            colors = [cmap(i / max(len(levels) - 1, 1)) for i in range(len(levels))]
             ax_levels.stackplot(steps, means, labels=[f"k={c[len('level_'):]}" for c in levels],
-                                colors=colors)
+                                colors=_level_colors(cmap, len(levels)))
         ax_levels.set_ylim(0, 1)
         ax_levels.set_title("fraction of update states at each level k", fontsize=9)
 
@@ -245,9 +256,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--format", nargs="+", choices=FORMATS, default=list(FORMATS),
                         dest="formats")
     args = parser.parse_args(argv)
-    out = args.out or (os.path.join(args.run_dirs[0], "plots") if len(args.run_dirs) == 1 else "plots")
+    run_dirs = [rundir.user_path(r) for r in args.run_dirs]
+    out = rundir.user_path(args.out) or (os.path.join(run_dirs[0], "plots") if len(run_dirs) == 1
+                                         else "plots")
     try:
-        written = plot(args.run_dirs, out, args.formats)
+        if os.path.exists(out) and not os.path.isdir(out):
+            raise rundir.RunDirError(f"--out {out} is a file, not a directory")
+        rundir.check_writable(out, f"--out {out}")
+        try:
+            written = plot(run_dirs, out, args.formats)
+        except OSError as err:
+            raise rundir.cannot_create(f"--out {out}", err) from None
     except rundir.RunDirError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -13,6 +13,7 @@ buffers are never loaded.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -221,9 +222,14 @@ def write_gif(cfg: Config, states, path: str) -> None:
 def _write(path: str, content: bytes) -> None:
     """Into a temporary name, then renamed: never half a file under the final name."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path + ".tmp", "wb") as fh:
-        fh.write(content)
-    os.replace(path + ".tmp", path)
+    try:
+        with open(path + ".tmp", "wb") as fh:
+            fh.write(content)
+        os.replace(path + ".tmp", path)
+    except OSError:  # a full disk: no half file left under either name
+        with contextlib.suppress(OSError):
+            os.remove(path + ".tmp")
+        raise
 
 
 def _parse(argv: list[str]):
@@ -249,7 +255,7 @@ def _parse(argv: list[str]):
                 raise _error(f"format={value} is not one of: {', '.join(FORMATS)}")
             options[key] = value
         elif key == "out":
-            options[key] = value
+            options[key] = os.path.expanduser(value)
         else:
             try:
                 point[key] = float(value)
@@ -258,7 +264,7 @@ def _parse(argv: list[str]):
                              "with a number)") from None
     if options.get("steps", 1) < 1:
         raise _error(f"steps={options['steps']} must be >= 1")
-    return args.run_dir, options, point
+    return rundir.user_path(args.run_dir), options, point
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -278,17 +284,28 @@ def main(argv: list[str] | None = None) -> int:
             # Before mujoco is first imported (by brax): it picks its GL backend then.
             os.environ.setdefault("MUJOCO_GL", "egl")
         from catsac_jax.checkpoints import load_actor
+        from catsac_jax.metrics_log import Phase
 
-        params, step = load_actor(run_dir, index)
-        result = rollout(cfg, params, options.get("steps", cfg.episode_length), seed)
+        step = rundir.latest_checkpoint(run_dir)
+        if step is None:
+            raise _error(f"{run_dir} has no complete checkpoint")
         chosen = "".join(f"_{k}{value_text(v)}" for k, v in members(cfg)[index][0].items())
         out = options.get("out") or os.path.join(run_dir, "render", f"seed{seed}{chosen}_step{step}.{fmt}")
+        if os.path.isdir(out):
+            raise _error(f"out={out} is a directory: name the file to write")
+        rundir.check_writable(os.path.dirname(os.path.abspath(out)), f"out={out}")  # before the rollout
+        params, step = load_actor(run_dir, index, step)
+        with Phase("compiling and rolling out the policy", "rolled out"):
+            result = rollout(cfg, params, options.get("steps", cfg.episode_length), seed)
         title = f"{cfg.env} {cfg.algo}, seed {seed}{chosen.replace('_', ' ')}, step {step}"
-        if fmt == "html":
-            write_html(cfg, result.states, out, title)
-        else:
-            write_gif(cfg, result.states, out)
-    except (rundir.RunDirError, AssetsMissing, ConfigError) as err:
+        try:
+            if fmt == "html":
+                write_html(cfg, result.states, out, title)
+            else:
+                write_gif(cfg, result.states, out)
+        except OSError as err:
+            raise rundir.cannot_create(f"out={out}", err) from None
+    except (AssetsMissing, ConfigError) as err:  # RunDirError is a ConfigError
         print(f"error: {err}", file=sys.stderr)
         return 2
     except RendererUnavailable as err:

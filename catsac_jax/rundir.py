@@ -10,11 +10,12 @@ from __future__ import annotations
 import csv
 import io
 import os
+import tempfile
 
 import yaml
 from omegaconf import OmegaConf
 
-from catsac_jax.config import Config
+from catsac_jax.config import Config, ConfigError
 
 METRICS_FILE = "metrics.csv"
 CONFIG_FILE = "config.yaml"
@@ -24,8 +25,42 @@ SKIPPED_DIR = "skipped-checkpoints"  # where a resume sets aside the checkpoints
 INT_COLUMNS = ("step", "seed")
 
 
-class RunDirError(ValueError):
-    """A path that is not a usable run directory; the message is one line."""
+class RunDirError(ConfigError):
+    """A path that is not a usable run directory, or an output that cannot be written: bad
+    input, so one line (and exit 2) like every ConfigError."""
+
+
+def user_path(path: str | None) -> str | None:
+    """A directory as a user may type it (`~/runs/a`, `runs/a/`) in the one form every reader
+    and every printed hint uses: `~` expanded, no trailing separator; relative paths stay
+    relative (to the working directory, which a run never changes)."""
+    if path is None:
+        return None
+    path = os.path.expanduser(path)
+    return path.rstrip(os.sep) or os.sep
+
+
+def check_writable(path: str, what: str) -> None:
+    """RunDirError naming `what` unless this process can write in the directory `path` or, if it
+    does not exist yet, create it: tried by making and removing a directory in it (or in its
+    nearest existing ancestor), so that a read-only filesystem, missing permission or a full
+    disk show before a run compiles for minutes. Nothing is left behind."""
+    parent = os.path.abspath(path)
+    while not os.path.lexists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise RunDirError(f"{what} cannot be written: {parent} is not a directory")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".catsac_jax-probe-", dir=parent))
+    except OSError as err:
+        raise RunDirError(f"{what} cannot be written: making a directory in {parent} fails "
+                          f"({err.strerror or err})") from None
+
+
+def cannot_create(what: str, err: OSError) -> RunDirError:
+    """The one-line error for a run directory or output whose write failed (`err`)."""
+    where = f" ({err.filename})" if getattr(err, "filename", None) else ""
+    return RunDirError(f"{what} cannot be written: {err.strerror or err}{where}")
 
 
 def config_yaml(cfg: Config) -> str:

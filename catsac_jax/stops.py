@@ -3,6 +3,7 @@ exit code), SIGINT / SIGTERM handling, and the message for non-finite values (di
 
 from __future__ import annotations
 
+import shlex
 import signal
 import sys
 import threading
@@ -51,8 +52,8 @@ class StopSignals:
         signal.signal(signum, signal.SIG_DFL)
         name = signal.Signals(signum).name
         if not self.started:
-            how = ("the run directory is as it was; continue with python -m catsac_jax.train "
-                   f"resume={self.resume}" if self.resume
+            how = (f"the run directory is as it was; continue with {resume_command(self.resume)}"
+                   if self.resume
                    else "nothing was written; start it again with the same command")
             raise RunStopped(f"{name} before the run started: {how}", 128 + signum,
                              before_start=True)
@@ -89,7 +90,17 @@ def interruptible(fn, *args):
 def interrupted(signum: int, step: int, run_dir: str) -> RunStopped:
     name = signal.Signals(signum).name
     return RunStopped(f"{name} at step {step}: checkpoint saved; continue with "
-                      f"python -m catsac_jax.train resume={run_dir}", 128 + signum)
+                      f"{resume_command(run_dir)}", 128 + signum)
+
+
+def resume_arg(run_dir: str) -> str:
+    """`resume=<run_dir>` as a shell word: every hint's command runs as printed, also for a
+    path with spaces or quotes."""
+    return f"resume={shlex.quote(run_dir)}"
+
+
+def resume_command(run_dir: str) -> str:
+    return f"python -m catsac_jax.train {resume_arg(run_dir)}"
 
 
 def first_line(err: BaseException) -> str:
@@ -110,5 +121,5 @@ def divergence(nonfinite: dict, names: list[str], step: int, last_checkpoint,
     kind = "seed(s)" if all(names[i].isdigit() for i in bad) else "run(s)"
     return (f"non-finite values in {kind} {'; '.join(names[i] for i in bad)} from env step "
             f"{min(first.values())}: {what}; the chunk ending at step {step} was not saved; "
-            f"metrics.csv and the checkpoint at step {last_checkpoint} are intact (resume={run_dir} "
-            "continues from there)")
+            f"metrics.csv and the checkpoint at step {last_checkpoint} are intact "
+            f"({resume_arg(run_dir)} continues from there)")

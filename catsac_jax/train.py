@@ -128,13 +128,13 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
                 if last_saved != step:
                     checkpoints.save(step, p.progs.real_runs(state), cfg.run_dir)
                 raise stops.interrupted(signum, step, cfg.run_dir)
-            state, t, new_rows, sps, eval_mean = _chunk(cfg, p.chunk, p.evaluate, state, t,
-                                                        p.cols, checkpoints, p.progs.runs)
+            state, t, new_rows, sps = _chunk(cfg, p.chunk, p.evaluate, state, t, p.cols,
+                                             checkpoints, p.progs.runs)
             step = int(t)
             distributed.on_every_process(  # only the lead process has a log
                 lambda rows=new_rows, at=step: log.append(rows, at, checkpoints), lead_only=True)
             rows.extend(new_rows)
-            bar.update(step, cfg.eval_every, sps, eval_mean)
+            bar.update(step, cfg.eval_every, sps, metrics_log.eval_text(cfg, new_rows))
             if step % cfg.checkpoint_every == 0 or step >= cfg.total_steps:
                 checkpoints.save(step, p.progs.real_runs(state), cfg.run_dir)
                 last_saved = step
@@ -183,9 +183,10 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
     # Compiled ahead of time, once each, before the state exists: compilation is the run's
     # memory peak, which then does not stack on the replay buffer; a later call with other
     # shapes fails instead of silently recompiling.
-    compile_start = time.time()
-    chunk, evaluate = programs.compile_all(progs, shapes)
-    compile_s = time.time() - compile_start
+    with metrics_log.Phase("compiling the training and evaluation programs", "compiled",
+                           progress) as compiling:
+        chunk, evaluate = programs.compile_all(progs, shapes)
+    compile_s = compiling.seconds
     cols = metrics_log.columns([n for n in chunk.out_info[2] if n != loop.NONFINITE],
                                shapes.learner.temperature.params.shape[1],
                                shapes.learner.spec.num_levels, cfg.sweep)
@@ -208,9 +209,9 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
 
 def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints: Checkpoints,
            real_runs: int):
-    """One compiled chunk and its evaluation; (state, t, metrics rows, env-steps/s, mean
-    evaluation return) of the first `real_runs` runs (the rest are padding). Stops the run
-    (nothing of the chunk saved) if any value was not finite."""
+    """One compiled chunk and its evaluation; (state, t, metrics rows, env-steps/s) of the
+    first `real_runs` runs (the rest are padding). Stops the run (nothing of the chunk saved)
+    if any value was not finite."""
     chunk_start = time.time()
     state, t, summary = chunk(state, t)
     jax.block_until_ready(t)
@@ -227,7 +228,7 @@ def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints:
         raise RunStopped(diverged, 1)
     rows = metrics_log.rows(cfg, cols, state.learner.spec.num_levels, int(t), summary, returns,
                             table, stats, sps)
-    return state, t, rows, sps, float(np.mean(returns))
+    return state, t, rows, sps
 
 
 # ---------------------------------------------------------------- before and after the loop
@@ -250,6 +251,8 @@ def prepare(cfg: Config, given: set[str] | None,
     ConfigError before anything is allocated or written."""
     if given is None:
         given = {f.name for f in dataclasses.fields(Config) if getattr(cfg, f.name) != default_of(f)}
+    cfg = dataclasses.replace(cfg, resume=rundir.user_path(cfg.resume),
+                              run_dir=rundir.user_path(cfg.run_dir))
     if cfg.resume:
         cfg = lifecycle.resume_config(cfg, given)
     cfg = check_config(cfg)
@@ -258,8 +261,12 @@ def prepare(cfg: Config, given: set[str] | None,
                           "name holds each host's own clock")
     run_dir = cfg.run_dir or os.path.join(
         "runs", f"{_path_safe(cfg.env)}-{cfg.algo}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
-    if not cfg.resume and os.path.exists(run_dir):
-        raise ConfigError(f"run_dir={run_dir} already exists: pick a new one, or resume={run_dir}")
+    if not cfg.resume and os.path.lexists(run_dir):
+        raise ConfigError(f"run_dir={run_dir} already exists: pick a new one, or "
+                          f"{stops.resume_arg(run_dir)}")
+    # Before minutes of compiling: a place the run could not write in is refused now.
+    distributed.on_every_process(rundir.check_writable, run_dir,
+                                 f"{'resume' if cfg.resume else 'run_dir'}={run_dir}", lead_only=True)
     usable, skipped = [0], []
     if cfg.resume:
         usable, skipped = lifecycle.resume_candidates(run_dir, runs(cfg), cfg.eval_every)
@@ -267,7 +274,8 @@ def prepare(cfg: Config, given: set[str] | None,
             raise ConfigError(f"total_steps={cfg.total_steps} is below the step of the run's "
                               f"latest checkpoint ({usable[0]}): a resume can only go on")
         if lock is not None:  # before anything is written; reading it was harmless
-            distributed.on_every_process(lock.claim, run_dir, f"resume={run_dir}", lead_only=True)
+            distributed.on_every_process(lock.claim, run_dir, stops.resume_arg(run_dir),
+                                         lead_only=True)
     return dataclasses.replace(cfg, run_dir=run_dir), usable, skipped
 
 
@@ -305,13 +313,14 @@ def _open_log(cfg: Config, step: int, cols: list[str], kept: list[dict]):
 def _finish(cfg: Config, state, step: int, rows: list[dict], devices: int, compile_s: float,
             wall_s: float) -> RunResult:
     """summary.json (its presence marks a finished run) and the result."""
-    final = [float(r["eval_return"]) for r in rows if int(r["step"]) == step]
-    summary = {"step": step, "seeds": cfg.seeds, "devices": devices,
-               "final_eval_return_mean": float(np.mean(final)),
-               "final_eval_return_std": float(np.std(final)), "compile_s": compile_s,
-               "wall_s": wall_s}
-    if cfg.sweep:
+    summary = {"step": step, "seeds": cfg.seeds, "devices": devices}
+    if cfg.sweep:  # per grid point: a mean over different hyperparameters would mean nothing
         summary["points"] = metrics_log.final_by_point(cfg, rows, step)
+    else:
+        final = [float(r["eval_return"]) for r in rows if int(r["step"]) == step]
+        summary.update(final_eval_return_mean=float(np.mean(final)),
+                       final_eval_return_std=float(np.std(final)))
+    summary.update(compile_s=compile_s, wall_s=wall_s)
     if distributed.is_lead():
         with open(os.path.join(cfg.run_dir, SUMMARY_FILE), "w") as fh:
             json.dump(summary, fh, indent=2)
@@ -347,8 +356,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0  # the lead process reports
     cfg = result.config
     final = [float(r["eval_return"]) for r in result.rows if int(r["step"]) == result.step]
-    print(f"done: step {result.step}, eval_return {np.mean(final):.2f} +- {np.std(final):.2f} "
-          f"over {len(final)} {'run(s)' if cfg.sweep else 'seed(s)'}, compile {result.compile_s:.1f} s, "
+    outcome = (f"{_runs_description(cfg)}" if cfg.sweep else  # each point's return below
+               f"eval_return {np.mean(final):.2f} +- {np.std(final):.2f} over {len(final)} seed(s)")
+    print(f"done: step {result.step}, {outcome}, compile {result.compile_s:.1f} s, "
           f"wall {result.wall_s:.1f} s, run_dir {result.run_dir}")
     if cfg.sweep:
         for point in metrics_log.final_by_point(cfg, result.rows, result.step):

@@ -102,3 +102,43 @@ def test_checkpoint_every_takes_float_notation_like_every_integer_key():
 
     cfg, given = cli.parse_args(["checkpoint_every=2e4", "total_steps=1e5"])
     assert (cfg.checkpoint_every, cfg.total_steps) == (20_000, 100_000) and "checkpoint_every" in given
+
+
+@pytest.mark.parametrize("total_steps", [2000, 5000])
+def test_a_run_that_would_never_update_is_refused_naming_both_keys(total_steps):
+    with pytest.raises(ConfigError, match=f"total_steps={total_steps} must be > "
+                                          "learning_starts=5000: no update would run"):
+        check_loop_sizes(resolve(Config(total_steps=total_steps)))
+    check_loop_sizes(resolve(Config(total_steps=6000)))  # the first update at step 5000
+
+
+def test_an_episode_longer_than_the_run_is_refused():
+    with pytest.raises(ConfigError, match="episode_length=1000000000 exceeds total_steps=200000"):
+        check_loop_sizes(resolve(Config(episode_length=10**9)))
+    check_loop_sizes(resolve(Config(episode_length=200_000, eval_episodes=10)))
+
+
+def test_the_work_of_one_evaluation_is_bounded():
+    from catsac_jax.config import EVAL_STEPS_LIMIT
+
+    at_bound = Config(episode_length=1000, eval_episodes=EVAL_STEPS_LIMIT // 1000)
+    check_loop_sizes(resolve(at_bound))
+    with pytest.raises(ConfigError, match=r"eval_episodes=10001 x episode_length=1000 = "
+                                          r"10,001,000 env steps per evaluation and run, over "
+                                          r"the bound of 10,000,000"):
+        check_loop_sizes(resolve(dataclasses.replace(at_bound, eval_episodes=10_001)))
+
+
+def test_the_key_reference_is_generated_from_the_config():
+    """docs/config.md is `make docs`' output: a key added, renamed or redocumented in the
+    Config without `make docs` fails here."""
+    import os
+
+    from catsac_jax import cli
+
+    path = os.path.join(os.path.dirname(os.path.dirname(__file__)), "docs", "config.md")
+    with open(path) as fh:
+        assert fh.read() == cli.reference(), "docs/config.md is stale: run make docs"
+    for name in field_help():
+        key = "sweep.<key>" if name == "sweep" else name
+        assert f"| `{key}` |" in cli.reference()

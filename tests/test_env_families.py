@@ -7,6 +7,7 @@ import json
 import shutil
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -50,14 +51,27 @@ def test_objects_that_are_not_usable_envs_are_one_line_errors(name, message):
     assert message in str(err.value) and "\n" not in str(err.value)
 
 
+def test_a_user_factory_that_builds_a_brax_model_brings_no_brax_warning():
+    """Brax warns on every MJCF load that it is unmaintained; a user's factory that loads one
+    must not put those two lines before the run's one-line error or its progress."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with pytest.raises(ConfigError, match="not one flat vector"):
+            envs.make("tests.user_envs:make_pendulum_dict_obs", "mjx")
+    # (JAX's and MJX's DeprecationWarnings, hidden outside tests, are not ours to filter)
+    assert [str(w.message) for w in caught if w.category is UserWarning] == []
+
+
 def test_every_dmc_task_keeps_our_episode_length_and_no_action_repeat():
     """DMC's own defaults (1000 steps, action repeat 1) are the trainer's: if Playground ever
     changes one, this fails and the default must follow."""
     suite = envs._playground().dm_control_suite
     assert len(envs.dmc_names()) >= 20
-    for task in envs.dmc_names():
-        cfg = suite.get_default_config(task)
-        assert (cfg.episode_length, cfg.action_repeat) == (Config().episode_length, 1), task
+    for name in envs.dmc_names():  # as env= takes them
+        assert name.startswith("dmc/")
+        envs.check(name, "mjx")
+        cfg = suite.get_default_config(name.removeprefix("dmc/"))
+        assert (cfg.episode_length, cfg.action_repeat) == (Config().episode_length, 1), name
 
 
 def test_a_user_factory_trains_like_the_brax_env_it_returns(tmp_path):

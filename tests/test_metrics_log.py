@@ -1,6 +1,9 @@
-"""The plain progress line (no terminal): its ETA follows the recent rate."""
+"""The plain progress lines (no terminal): the ETA follows the recent rate, a sweep's return
+is given per grid point, and a phase with nothing else to show says what it does and how long
+it took."""
 
 from catsac_jax import metrics_log
+from catsac_jax.config import Config
 
 
 def test_plain_eta_uses_the_recent_rate_not_the_whole_run(capsys):
@@ -8,7 +11,7 @@ def test_plain_eta_uses_the_recent_rate_not_the_whole_run(capsys):
     bar = metrics_log.Progress(total=20_000, initial=0, enabled=True, clock=lambda: now[0])
     for chunk in range(1, 11):  # 5 random-phase chunks of 0.1 s, then 5 learning ones of 10 s
         now[0] += 0.1 if chunk <= 5 else 10.0
-        bar.update(chunk * 1000, 1000, 100.0, 1.0)
+        bar.update(chunk * 1000, 1000, 100.0, "1.00")
     last = capsys.readouterr().out.strip().splitlines()[-1]
     # 10K steps left at the last 5 chunks' 10 s per 1000 (the whole run's average: 50 s)
     assert last.startswith("step 10000/20000") and last.endswith("ETA 0:01:40")
@@ -19,5 +22,35 @@ def test_eta_before_a_full_window_uses_every_chunk_since_the_start():
     now = [100.0]
     bar = metrics_log.Progress(total=5000, initial=2000, enabled=False, clock=lambda: now[0])
     now[0] += 4.0
-    bar.update(3000, 1000, 250.0, 0.0)  # a resume at 2000: 1000 steps in 4 s, 2000 left
+    bar.update(3000, 1000, 250.0, "0.00")  # a resume at 2000: 1000 steps in 4 s, 2000 left
     assert bar.eta_seconds() == 8.0
+
+
+def _rows(cfg, returns):
+    """Rows of one evaluation at step 1000 with the given eval_return per run (run-axis order)."""
+    from catsac_jax.config import members
+
+    return [{"step": 1000, "seed": seed, **point, "eval_return": r}
+            for (point, seed), r in zip(members(cfg), returns, strict=True)]
+
+
+def test_a_sweep_s_progress_gives_each_grid_point_its_own_mean():
+    plain = Config(seeds=2)
+    assert metrics_log.eval_text(plain, _rows(plain, [1.0, 4.0])) == "2.50"
+    swept = Config(seeds=2, sweep={"lr": [3e-4, 1e-3]})
+    # runs: lr=3e-4 seeds 0, 1; then lr=1e-3 seeds 0, 1
+    assert metrics_log.eval_text(swept, _rows(swept, [1.0, 3.0, 10.0, 20.0])) == (
+        "lr=0.0003: 2.00; lr=0.001: 15.00")
+    wide = Config(sweep={"lr": [1e-4, 2e-4, 3e-4, 4e-4, 5e-4]})
+    assert metrics_log.eval_text(wide, _rows(wide, [5.0, 9.0, 1.0, 7.0, 3.0])) == (
+        "best lr=0.0002: 9.00, worst lr=0.0003: 1.00 (of 5 grid points)")
+
+
+def test_a_phase_says_what_it_does_then_how_long_it_took(capsys):
+    with metrics_log.Phase("compiling the programs", "compiled") as phase:
+        assert capsys.readouterr().out == "compiling the programs ...\n"  # before the wait
+    assert phase.seconds >= 0
+    assert capsys.readouterr().out == f"compiled in {phase.seconds:.1f} s\n"
+    with metrics_log.Phase("compiling", "compiled", enabled=False):
+        pass
+    assert capsys.readouterr().out == ""

@@ -72,12 +72,21 @@ BAD_INPUTS = [
     (["sweep.lr=0.001,0.001"], "sweep.lr=0.001,0.001 repeats a value"),
     (["beta=0.2", "sweep.beta=0.1,0.5"], "beta is both set and swept"),
     (["algo=sac", "sweep.beta=0.1,0.5"], "sweep.beta has no effect in this run: only X-RND"),
+    (["total_steps=2000", "learning_starts=5000"],
+     "total_steps=2000 must be > learning_starts=5000: no update would run"),
+    (["total_steps=5000"], "total_steps=5000 must be > learning_starts=5000"),
+    (["episode_length=1000000000"], "episode_length=1000000000 exceeds total_steps=200000"),
+    (["eval_episodes=20000"], "eval_episodes=20000 x episode_length=1000 = 20,000,000 env steps "
+                              "per evaluation and run, over the bound of 10,000,000"),
+    (["run_dir={tmp}/file/run"], "file/run cannot be written: "),  # a file where a folder must be
+    (["run_dir=/proc/catsac_jax/run"], "run_dir=/proc/catsac_jax/run cannot be written: making a "
+                                       "directory in /proc fails"),
     (["run_dir={run}"], "already exists: pick a new one, or resume="),
     (["resume={tmp}/nowhere"], "has no config.yaml: not a catsac_jax run directory"),
     (["resume={bare}"], "has no complete checkpoint to continue from"),
     (["resume={run}", "hidden_size=32"], "hidden_size=32 differs from the resumed run's hidden_size=16"),
     (["resume={run}", "run_dir={tmp}/elsewhere"], "run_dir and resume name different directories"),
-    (["resume={run}", "total_steps=100"], "total_steps=100 is below the step of the run's latest"),
+    (["resume={run}", "total_steps=300"], "total_steps=300 is below the step of the run's latest"),
 ]
 # Typos that ask for astronomical sizes (ant: ~0.28 GiB a run): refused from the sizes alone,
 # or from one run's traced shapes, times the run count, before anything grows with them. (A
@@ -89,8 +98,8 @@ HUGE_INPUTS = [
     (["num_envs=10000000", "buffer_size=10000000", "eval_every=10000000", "total_steps=10000000",
       "checkpoint_every=10000000"], "num_envs sets"),
     (["hidden_size=100000"], "hidden_size sets 100% of each run's"),
-    (["eval_episodes=10000000"], "eval_episodes sets 100% of each run's"),
-    (["batch_size=1000000", "learning_starts=1000000"], "batch_size sets"),
+    (["eval_episodes=10000000", "episode_length=1"], "eval_episodes sets 100% of each run's"),
+    (["batch_size=1000000", "learning_starts=1000000", "total_steps=2000000"], "batch_size sets"),
     ([f"sweep.lr={','.join(str(v / 1e6) for v in range(1, 1001))}",
       f"sweep.tau={','.join(str(v / 1e3) for v in range(1, 101))}"],
      "times the 100000 runs (100000 grid points x 1 seeds)"),
@@ -144,6 +153,7 @@ def bad_input_dirs(tmp_path_factory, intact_run):
     bare = tmp / "bare"
     bare.mkdir()
     (bare / "config.yaml").write_text(rundir.config_yaml(Config(env="fast")))
+    (tmp / "file").write_text("not a directory")
     snapshot = {p: os.path.getmtime(p) for p in intact_run.rglob("*")}
     return tmp, bare, intact_run, snapshot
 
@@ -232,7 +242,7 @@ def test_what_the_command_line_refuses_before_its_imports_train_main_refuses_ali
     assert {"lerning_starts=10", "lr=abc", "seeds=1 seeds=2", "gamma=1.5", "total_steps=150",
             "algo=sac rev=true", "sweep.bta=0.1,0.2", "sweep.lr=0.001,-1"} <= early
     assert not {"env=antt", "seeds=1 devices=2", "seeds=1000000", "resume={run} hidden_size=32",
-                "resume={run} total_steps=100", "run_dir={run}"} & early
+                "resume={run} total_steps=300", "run_dir={run}", "run_dir={tmp}/file/run"} & early
     assert len(early) >= 30, sorted(early)  # 31 of the 49 on 2026-12-17
     # and what a run accepts goes on: a new run, a sweep, a resume
     for args in (tiny_args(), tiny_args(algo="catsac") + ["sweep.beta=0.1,0.5"],

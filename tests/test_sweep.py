@@ -40,6 +40,8 @@ def test_rows_carry_the_grid_values_and_summary_has_each_point(sweep_runs):
     assert list(swept.rows[0])[:4] == ["step", "seed", "beta", "eval_return"]
     assert [(r["beta"], r["seed"]) for r in swept.rows[:4]] == [(0.1, 0), (0.1, 1), (0.5, 0), (0.5, 1)]
     summary = json.load(open(f"{swept.run_dir}/summary.json"))
+    # no mean over the grid's different hyperparameters, only each point's
+    assert "final_eval_return_mean" not in summary and len(summary["points"]) == 2
     for point, beta in zip(summary["points"], BETAS, strict=True):
         final = [r["eval_return"] for r in alone[beta].rows if r["step"] == 300]
         assert point["beta"] == beta

@@ -12,13 +12,19 @@ def make_not_an_env():
     return {"reset": None}
 
 
-def make_dict_obs():
-    class DictObs(envs.Wrapper):
-        def reset(self, rng):
-            state = self.env.reset(rng)
-            return state.replace(obs={"state": state.obs})
+class DictObs(envs.Wrapper):
+    def reset(self, rng):
+        state = self.env.reset(rng)
+        return state.replace(obs={"state": state.obs})
 
+
+def make_dict_obs():
     return DictObs(envs.get_environment("fast"))
+
+
+def make_pendulum_dict_obs():
+    """A Brax MJCF env (its load warns that Brax is unmaintained) that is then refused."""
+    return DictObs(envs.get_environment("inverted_pendulum"))
 
 
 def make_raises():
