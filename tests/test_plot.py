@@ -97,3 +97,40 @@ def test_bad_run_dirs_are_one_line_errors(tmp_path, sweep_runs):
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith(f"error: {target} {message}"), proc.stderr
     assert sorted(os.listdir(tmp_path)) == ["compiling", "empty"]  # nothing written
+
+
+def _one_seed_curve(levels=1):
+    rows = [{"step": s, "seed": 0, "eval_return": float(s), "entropy": -1.0,
+             "target_entropy": -1.0, **{f"level_{k}": 1.0 / (2 * levels + 1)
+                                        for k in range(-levels, levels + 1)},
+             **{f"alpha_level_{k}": 1.0 for k in range(-levels, levels + 1)}}
+            for s in (100, 200)]
+    return plot.Curve("runs/x", {}, {}, rows, True, label="fast/catsac", seeds=[0])
+
+
+def test_a_one_seed_plot_says_one_seed_and_no_std():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plot.learning_curves([_one_seed_curve()], plt)
+    ax = fig.axes[0]
+    assert ax.get_title() == "learning curves"
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["fast/catsac (1 seed)"]
+    plt.close(fig)
+
+
+def test_the_familiar_level_k0_is_drawn_dark_not_pale_grey():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import to_rgb
+
+    fig = plot.diagnostics([_one_seed_curve(levels=2)], plt)
+    lines = {line.get_label(): to_rgb(line.get_color()) for line in fig.axes[0].get_lines()}
+    assert list(lines) == ["k=-2", "k=-1", "k=0", "k=1", "k=2"]
+    assert lines["k=0"] == (0.0, 0.0, 0.0)
+    assert all(max(c) > 0.5 for k, c in lines.items() if k != "k=0")  # the map's colours
+    plt.close(fig)

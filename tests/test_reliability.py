@@ -363,6 +363,38 @@ def test_a_failed_checkpoint_write_keeps_the_previous_one(tmp_path, monkeypatch,
     assert sorted({r["step"] for r in metrics(run_dir)}) == ["100", "200", "300"]
 
 
+@pytest.mark.parametrize("fails", ["staging directory", "step-0 checkpoint"])
+def test_a_run_directory_that_cannot_be_made_is_one_line_and_leaves_nothing(tmp_path, monkeypatch,
+                                                                            capsys, fails):
+    """A write that fails once the run has compiled (a disk that fills up meanwhile, a mount
+    gone read-only): one line naming the directory and why, exit 2, no staging directory."""
+    import orbax.checkpoint as ocp
+
+    from catsac_jax import lifecycle
+
+    real_makedirs = os.makedirs
+
+    def makedirs(path, *args, **kwargs):
+        if path.endswith(".incomplete"):
+            raise OSError(28, "No space left on device", path)
+        return real_makedirs(path, *args, **kwargs)
+
+    def save(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    if fails == "staging directory":
+        monkeypatch.setattr(lifecycle.os, "makedirs", makedirs)
+    else:
+        monkeypatch.setattr(ocp.CheckpointManager, "save", save)
+    monkeypatch.chdir(tmp_path)
+    assert train.main(tiny_args(algo="sac", total_steps=200, run_dir="runs/new")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: run_dir=runs/new cannot be written: "), err
+    assert "No space left on device" in err[0] and "Traceback" not in err[0]
+    left = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*"))
+    assert left in ([], ["runs"])  # neither the run nor its staging directory
+
+
 # ---------------------------------------------------------------- signals and kill -9
 
 def _start(args, cwd):

@@ -144,6 +144,35 @@ def test_default_output_path_and_bad_options(pendulum_run, tmp_path):
     assert not os.path.exists(os.path.join(run_dir, "render"))  # nothing written by bad calls
 
 
+def test_paths_as_users_type_them(pendulum_run, tmp_path, monkeypatch, capsys):
+    run_dir = pendulum_run.run_dir
+    (tmp_path / "link").symlink_to(run_dir, target_is_directory=True)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.chdir(os.path.dirname(run_dir))
+    # (HTML: in this process MuJoCo's GL backend was picked at import, before MUJOCO_GL=egl)
+    assert render.main(["run/", "steps=5", "out=~/page.html"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("compiling and rolling out the policy ...\nrolled out in ")
+    assert out.rstrip().endswith(f"wrote {tmp_path}/page.html") and (tmp_path / "page.html").is_file()
+    monkeypatch.chdir(tmp_path)
+    assert render.main(["link", "steps=5", "out=pages/page.html"]) == 0
+    assert (tmp_path / "pages" / "page.html").stat().st_size > 0
+
+
+def test_an_output_that_cannot_be_written_is_refused_before_the_rollout(pendulum_run, tmp_path,
+                                                                       capsys):
+    (tmp_path / "a-file").write_text("")
+    for out, why in ((tmp_path, "is a directory: name the file to write"),
+                     (tmp_path / "a-file" / "page.html", "is not a directory"),
+                     ("/proc/catsac_jax/page.html", "making a directory in /proc fails")):
+        assert render.main([pendulum_run.run_dir, f"out={out}"]) == 2
+        captured = capsys.readouterr()
+        lines = captured.err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"error: out={out} ") and why in lines[0], lines
+        assert captured.out == ""  # nothing rolled out
+    assert os.listdir(tmp_path) == ["a-file"]  # not even a temporary file
+
+
 def test_grid_point_and_seed_pick_the_run_index():
     # a pure function of the config: that of conftest's `sweep_runs` grid, built without training
     cfg = resolve(tiny_config(**TINY, algo="catsac", seeds=2, sweep={"beta": SWEPT_BETAS}))

@@ -5,6 +5,7 @@ import dataclasses
 import glob
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -29,6 +30,9 @@ def test_cli_run_writes_every_output(cli_run):
     proc, run_dir = cli_run
     assert proc.returncode == 0, proc.stderr
     assert "done: step 400" in proc.stdout
+    # the compilation is a phase of its own, not a silence after the first line
+    assert re.search(r"\ncompiling the training and evaluation programs \.\.\.\ncompiled in "
+                     r"[\d.]+ s\nstep 100/400 ", proc.stdout), proc.stdout
     saved = rundir.load_config(run_dir / "config.yaml")
     assert (saved.seeds, saved.seed, saved.temperature, saved.curiosity) == (2, 3, "discrete", "xrnd")
     rows = list(csv.DictReader(open(run_dir / "metrics.csv")))
@@ -69,7 +73,7 @@ def test_cli_asks_for_one_cpu_device_per_core(tmp_path):
     flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f]
     env = dict(cli_env(), XLA_FLAGS=" ".join(flags))
     proc = subprocess.run([sys.executable, "-m", "catsac_jax.train", *TINY_ARGS, "algo=sac",
-                           f"seeds={cores}", "total_steps=100", f"run_dir={tmp_path / 'run'}"],
+                           f"seeds={cores}", "total_steps=200", f"run_dir={tmp_path / 'run'}"],
                           capture_output=True, text=True, cwd=REPO, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr
     assert f"{cores} seed(s) on {cores} cpu device(s)" in proc.stdout

@@ -1,0 +1,141 @@
+"""Paths as users type them, and the commands the trainer prints as users run them: a relative
+run directory with a space in it, `./`, `~/`, a trailing slash, a symlink, another working
+directory; each printed command pasted into a shell where it was printed."""
+
+import os
+import re
+import shlex
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from catsac_jax import plot, stops, train
+from tests.helpers import cli_env, main_in_process, tiny_args
+
+pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
+
+RUN = "runs/my run"  # relative, with a space: every printed hint must quote it
+TRAIN = ["python", "-m", "catsac_jax.train", *tiny_args(algo="sac", total_steps=100_000),
+         f"run_dir={RUN}"]
+
+
+def _shell_env():
+    """A user's shell: `python` is this interpreter (the project's .venv, activated)."""
+    env = cli_env()
+    env["PATH"] = os.path.dirname(sys.executable) + os.pathsep + env.get("PATH", "")
+    return env
+
+
+def _until_trained(command: str, cwd) -> subprocess.CompletedProcess:
+    """`command` run by bash in `cwd`, stopped as Ctrl-C stops it (SIGINT to its process group)
+    once it has trained one chunk past where it began."""
+    proc = subprocess.Popen(["bash", "-c", command], cwd=cwd, env=_shell_env(), text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if line.startswith("step "):
+            break
+    os.killpg(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=300)
+    return subprocess.CompletedProcess(command, proc.returncode, "".join(lines) + out, err)
+
+
+def _printed_command(stderr: str) -> str:
+    return re.search(r"continue with (python -m catsac_jax\.train .*)$", stderr.strip()).group(1)
+
+
+@pytest.fixture(scope="module")
+def stopped_run(tmp_path_factory):
+    """A run started with a relative run_dir and stopped with Ctrl-C; its hint pasted into a
+    shell in the same directory, stopped again; the start command given again (refused: the
+    directory exists) and that refusal's hint pasted in turn. (cwd, [the four processes])."""
+    cwd = tmp_path_factory.mktemp("user")
+    first = _until_trained(shlex.join(TRAIN), cwd)
+    resumed = _until_trained(_printed_command(first.stderr), cwd)
+    again = subprocess.run(["bash", "-c", shlex.join(TRAIN)], cwd=cwd, env=_shell_env(),
+                           capture_output=True, text=True, timeout=300)
+    hint = re.search(r"pick a new one, or (resume=.*)$", again.stderr.strip()).group(1)
+    from_hint = _until_trained(f"python -m catsac_jax.train {hint}", cwd)
+    return cwd, [first, resumed, again, from_hint]
+
+
+def test_the_printed_resume_command_runs_as_printed(stopped_run):
+    cwd, (first, resumed, _, _) = stopped_run
+    assert first.returncode == 130, first.stderr
+    assert first.stdout.startswith(f"starting {RUN} at step 0")
+    assert _printed_command(first.stderr) == f"python -m catsac_jax.train resume='{RUN}'"
+    stopped_at = int(re.search(r"SIGINT at step (\d+)", first.stderr).group(1))
+    assert resumed.returncode == 130, resumed.stderr
+    assert resumed.stdout.startswith(f"resuming {RUN} at step {stopped_at}:")
+    later = int(re.search(r"SIGINT at step (\d+)", resumed.stderr).group(1))
+    assert later > stopped_at
+    assert _printed_command(resumed.stderr) == _printed_command(first.stderr)
+    assert (cwd / RUN / "checkpoints" / str(later)).is_dir()
+
+
+def test_the_hint_of_an_existing_run_dir_resumes_it(stopped_run):
+    _, (_, resumed, again, from_hint) = stopped_run
+    lines = again.stderr.strip().splitlines()
+    assert again.returncode == 2 and len(lines) == 1, again.stderr
+    assert lines[0] == (f"error: run_dir={RUN} already exists: pick a new one, or "
+                        f"resume='{RUN}'")
+    assert from_hint.returncode == 130, from_hint.stderr
+    later = re.search(r"SIGINT at step (\d+)", resumed.stderr).group(1)
+    assert from_hint.stdout.startswith(f"resuming {RUN} at step {later}:")
+
+
+def _step(cwd) -> int:
+    return max(int(n) for n in os.listdir(cwd / RUN / "checkpoints") if n.isdigit())
+
+
+@pytest.mark.parametrize("where, typed", [
+    (".", "runs/my run"),
+    (".", "./runs/my run/"),
+    (".", "~/runs/my run"),  # quoted in a shell, so the program expands it
+    (".", "{abs}"),
+    (".", "link"),  # a symlink to the run directory
+    ("runs", "my run"),  # another working directory where the path still names it
+    ("elsewhere", "../runs/my run"),
+])
+def test_resume_takes_every_form_of_a_path(stopped_run, monkeypatch, where, typed):
+    cwd, _ = stopped_run
+    if not (cwd / "link").exists():
+        (cwd / "link").symlink_to(cwd / RUN, target_is_directory=True)
+    (cwd / "elsewhere").mkdir(exist_ok=True)
+    monkeypatch.setenv("HOME", str(cwd))
+    monkeypatch.chdir(cwd / where)
+    step = _step(cwd)  # resumed to where it is: a restore, no training
+    code, out, err = main_in_process(train.main, [f"resume={typed.format(abs=cwd / RUN)}",
+                                                  f"total_steps={step}"])
+    assert code == 0, err
+    assert f"done: step {step}," in out
+
+
+def test_plot_takes_relative_and_home_paths(stopped_run, monkeypatch):
+    cwd, _ = stopped_run
+    monkeypatch.setenv("HOME", str(cwd))
+    monkeypatch.chdir(cwd / "runs")
+    assert plot.main(["my run/"]) == 0
+    assert (cwd / RUN / "plots" / "learning_curves.png").is_file()
+    assert plot.main(["~/link", "--out", "~/figures", "--format", "png"]) == 0
+    assert sorted(os.listdir(cwd / "figures")) == ["diagnostics.png", "learning_curves.png",
+                                                   "summary.md"]
+
+
+def test_plot_into_a_place_it_cannot_write_is_one_line(stopped_run, capsys):
+    cwd, _ = stopped_run
+    (cwd / "a-file").write_text("")
+    for out, why in ((cwd / "a-file", "is a file, not a directory"),
+                     (cwd / "a-file" / "plots", "is not a directory"),
+                     ("/proc/catsac_jax/plots", "making a directory in /proc fails")):
+        assert plot.main([str(cwd / RUN), "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"error: --out {out} ") and why in err[0], err
+
+
+def test_resume_hints_survive_a_shell():
+    for path in ("runs/plain", "runs/my run", "it's/$HOME/`x`"):
+        assert shlex.split(stops.resume_command(path))[-1] == f"resume={path}"
