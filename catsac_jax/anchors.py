@@ -1,4 +1,4 @@
-"""The sparse-reward anchor task (algorithm.md sec. 8; the paper's Sec. 5.4 on BipedalWalker):
+"""The sparse-reward anchor task (docs/algorithm.md sec. 8; the paper's Sec. 5.4 on BipedalWalker):
 a Brax locomotion env whose reward is replaced by +1 for each anchor the torso passes, anchors
 every `interval` metres along x (at interval, 2 interval, ...), each paying once per episode;
 the torso's x and height z are appended to the observation (BipedalWalker's hull (x, y) is its

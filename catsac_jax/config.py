@@ -249,8 +249,8 @@ def check_loop_sizes(cfg: Config) -> None:
                           f"eval_every={cfg.eval_every}")
     if cfg.total_steps <= cfg.learning_starts:
         raise ConfigError(f"total_steps={cfg.total_steps} must be > learning_starts="
-                          f"{cfg.learning_starts}: no update would run (the first learning_starts "
-                          "env steps take random actions)")
+                          f"{cfg.learning_starts}: the run would end before it learns (its first "
+                          "learning_starts env steps take random actions)")
     if cfg.episode_length > cfg.total_steps:
         raise ConfigError(f"episode_length={cfg.episode_length} exceeds total_steps="
                           f"{cfg.total_steps}: no episode of the run would reach its time limit")

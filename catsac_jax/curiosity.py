@@ -1,4 +1,4 @@
-"""Curiosity models (algorithm.md sec. 2 and 4; paper Eq. 6, 7, 10) and their statistics.
+"""Curiosity models (docs/algorithm.md sec. 2 and 4; paper Eq. 6, 7, 10) and their statistics.
 
 A model is three pure functions in `MODELS`, and a fourth for models that score states:
   init(key, spec)                          -> (trained params, fixed params)

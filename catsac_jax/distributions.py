@@ -1,4 +1,4 @@
-"""The tanh-squashed diagonal Gaussian policy distribution (algorithm.md sec. 1)."""
+"""The tanh-squashed diagonal Gaussian policy distribution (docs/algorithm.md sec. 1)."""
 
 from __future__ import annotations
 

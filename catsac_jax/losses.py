@@ -1,4 +1,4 @@
-"""SAC losses (paper Eq. 2-4; algorithm.md sec. 1). They know nothing about loops or devices."""
+"""SAC losses (paper Eq. 2-4; docs/algorithm.md sec. 1). They know nothing about loops or devices."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The Swiss Roll maze: RND versus X-RND on feature inputs (paper Sec. 5.2, App. B; algorithm.md
+"""The Swiss Roll maze: RND versus X-RND on feature inputs (paper Sec. 5.2, App. B; docs/algorithm.md
 sec. 7).
 
 A square grid whose free cells form one spiral corridor, walls one cell thick between its turns,

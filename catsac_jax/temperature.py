@@ -1,4 +1,4 @@
-"""Entropy temperatures (algorithm.md sec. 3; paper Eq. 7-9, Fig. 6).
+"""Entropy temperatures (docs/algorithm.md sec. 3; paper Eq. 7-9, Fig. 6).
 
 A temperature scheme maps the normalised curiosity z = (c - mu) / sigma of each state to a
 log-temperature and a target entropy h(s). The parameters are a table `log_alpha` of 2K + 1

@@ -107,7 +107,7 @@ def test_checkpoint_every_takes_float_notation_like_every_integer_key():
 @pytest.mark.parametrize("total_steps", [2000, 5000])
 def test_a_run_that_would_never_update_is_refused_naming_both_keys(total_steps):
     with pytest.raises(ConfigError, match=f"total_steps={total_steps} must be > "
-                                          "learning_starts=5000: no update would run"):
+                                          "learning_starts=5000: the run would end before it learns"):
         check_loop_sizes(resolve(Config(total_steps=total_steps)))
     check_loop_sizes(resolve(Config(total_steps=6000)))  # the first update at step 5000
 

@@ -73,7 +73,7 @@ BAD_INPUTS = [
     (["beta=0.2", "sweep.beta=0.1,0.5"], "beta is both set and swept"),
     (["algo=sac", "sweep.beta=0.1,0.5"], "sweep.beta has no effect in this run: only X-RND"),
     (["total_steps=2000", "learning_starts=5000"],
-     "total_steps=2000 must be > learning_starts=5000: no update would run"),
+     "total_steps=2000 must be > learning_starts=5000: the run would end before it learns"),
     (["total_steps=5000"], "total_steps=5000 must be > learning_starts=5000"),
     (["episode_length=1000000000"], "episode_length=1000000000 exceeds total_steps=200000"),
     (["eval_episodes=20000"], "eval_episodes=20000 x episode_length=1000 = 20,000,000 env steps "

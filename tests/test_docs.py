@@ -1,0 +1,53 @@
+"""The front page holds: every link in the docs resolves inside the repository, and the README's
+quick start is commands the programs accept (run as printed: tests/test_user_paths.py)."""
+
+import glob
+import os
+import re
+import shlex
+
+import pytest
+
+from catsac_jax import cli
+from catsac_jax.config import check_loop_sizes, resolve
+from tests.helpers import REPO
+
+DOCS = [os.path.join(REPO, "README.md"), *sorted(glob.glob(os.path.join(REPO, "docs", "*.md"))),
+        *sorted(glob.glob(os.path.join(REPO, "experiments", "results", "**", "README.md"),
+                          recursive=True))]
+
+
+@pytest.mark.parametrize("path", DOCS, ids=[os.path.relpath(p, REPO) for p in DOCS])
+def test_every_relative_link_resolves_inside_the_repository(path):
+    text = open(path).read()
+    targets = [t.split("#")[0] for t in re.findall(r"\]\(([^)\s]+)\)", text)
+               if not re.match(r"[a-z]+:", t) and not t.startswith("#")]
+    for target in targets:
+        resolved = os.path.normpath(os.path.join(os.path.dirname(path), target))
+        assert resolved.startswith(REPO + os.sep), f"{target} points outside the repository"
+        assert os.path.exists(resolved), f"{os.path.relpath(path, REPO)}: {target} does not exist"
+    assert "../shared" not in text  # a clone has no such directory
+
+
+def _quick_start() -> list[tuple[str, str]]:
+    """(command, its comment) of each line of the README's quick-start block."""
+    readme = open(os.path.join(REPO, "README.md")).read()
+    block = re.search(r"## Quick start[^\n]*\n+```bash\n(.*?)```", readme, re.S).group(1)
+    return [tuple(part.strip() for part in (line + "  #").split("  #")[:2])
+            for line in block.splitlines() if line.strip()]
+
+
+def test_the_quick_start_trains_resumes_plots_and_renders_one_run():
+    lines = _quick_start()
+    assert len(lines) == 5 and lines[0][0].startswith("make install")
+    commands = [shlex.split(command) for command, _ in lines[1:]]
+    assert [c[:3] for c in commands] == [["python", "-m", "catsac_jax.train"]] * 2 + [
+        ["python", "-m", "catsac_jax.plot"], ["python", "-m", "catsac_jax.render"]]
+    cfg, _ = cli.parse_args(commands[0][3:])
+    check_loop_sizes(resolve(cfg))  # a run the trainer accepts
+    resumed, _ = cli.parse_args(commands[1][3:])
+    assert resumed.resume == cfg.run_dir and resumed.total_steps > cfg.total_steps
+    assert commands[2][3] == commands[3][3] == cfg.run_dir
+    # what the comments say is written is where plot and render write it
+    assert f"{cfg.run_dir}/plots/" in lines[3][1]
+    assert f"{cfg.run_dir}/render/seed0_step{resumed.total_steps}.gif" in lines[4][1]
