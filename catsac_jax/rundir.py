@@ -42,14 +42,21 @@ def user_path(path: str | None) -> str | None:
 
 def check_writable(path: str, what: str) -> None:
     """RunDirError naming `what` unless this process can write in the directory `path` or, if it
-    does not exist yet, create it: tried by making and removing a directory in it (or in its
-    nearest existing ancestor), so that a read-only filesystem, missing permission or a full
-    disk show before a run compiles for minutes. Nothing is left behind."""
+    does not exist yet, create it, so that a read-only filesystem, missing permission or a
+    full disk show before a run compiles for minutes. A directory that does not exist yet is
+    tried by making and removing one in its nearest existing ancestor (nothing is left behind);
+    an existing one (a resume's) is only asked (`access`), so that a refused resume leaves it
+    as it was, modification time included."""
     parent = os.path.abspath(path)
     while not os.path.lexists(parent):
         parent = os.path.dirname(parent)
     if not os.path.isdir(parent):
         raise RunDirError(f"{what} cannot be written: {parent} is not a directory")
+    if parent == os.path.abspath(path):
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise RunDirError(f"{what} cannot be written: no permission to write in it, or its "
+                              "filesystem is read-only")
+        return
     try:
         os.rmdir(tempfile.mkdtemp(prefix=".catsac_jax-probe-", dir=parent))
     except OSError as err:

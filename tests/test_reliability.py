@@ -154,7 +154,7 @@ def bad_input_dirs(tmp_path_factory, intact_run):
     bare.mkdir()
     (bare / "config.yaml").write_text(rundir.config_yaml(Config(env="fast")))
     (tmp / "file").write_text("not a directory")
-    snapshot = {p: os.path.getmtime(p) for p in intact_run.rglob("*")}
+    snapshot = {p: os.path.getmtime(p) for p in [intact_run, *intact_run.rglob("*")]}
     return tmp, bare, intact_run, snapshot
 
 
@@ -277,8 +277,23 @@ def test_bad_inputs_leave_existing_runs_untouched(bad_input_dirs, command_line_r
     for args, _ in BAD_INPUTS:  # again, so that this test holds whatever ran before it
         if any("{run}" in a or "{bare}" in a for a in args):
             assert main_in_process(train.main, _bad_args(args, tmp_path, bad_input_dirs))[0] == 2
-    assert {p: os.path.getmtime(p) for p in intact_run.rglob("*")} == snapshot
+    assert {p: os.path.getmtime(p) for p in [intact_run, *intact_run.rglob("*")]} == snapshot
     assert sorted(os.listdir(bare)) == ["config.yaml"]
+
+
+def test_a_run_directory_it_cannot_write_in_is_refused_before_compiling(intact_run, monkeypatch,
+                                                                        capsys):
+    """(A read-only filesystem; as root, which the suite may run as, permission bits do not
+    stop a write, so the kernel's answer is stood in for.)"""
+    from catsac_jax import rundir as run_directory
+
+    monkeypatch.setattr(run_directory.os, "access", lambda path, mode: False)
+    compiled = []
+    monkeypatch.setattr(train.programs, "compile_all", lambda *a: compiled.append(1))
+    assert train.main([f"resume={intact_run}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: resume={intact_run} cannot be written: no permission to write in it, "
+                   "or its filesystem is read-only"] and compiled == []
 
 
 # ---------------------------------------------------------------- divergence

@@ -51,7 +51,8 @@ def test_the_estimate_from_sizes_is_a_lower_bound_of_the_traced_one(fast_env, ov
 
 @pytest.mark.slow
 @pytest.mark.parametrize("sizes", [
-    dict(batch_size=2048, buffer_size=4096, learning_starts=2048),  # the update's activations
+    # the update's activations (and a run that gets past its random phase)
+    dict(batch_size=2048, buffer_size=4096, learning_starts=2048, total_steps=2100),
     dict(hidden_size=512),  # gradients and Adam updates
     dict(eval_episodes=1000),  # the evaluation's envs
 ], ids=["batch", "hidden", "eval_episodes"])
