@@ -355,9 +355,11 @@ def main(argv: list[str] | None = None) -> int:
     if not distributed.is_lead():
         return 0  # the lead process reports
     cfg = result.config
-    final = [float(r["eval_return"]) for r in result.rows if int(r["step"]) == result.step]
-    outcome = (f"{_runs_description(cfg)}" if cfg.sweep else  # each point's return below
-               f"eval_return {np.mean(final):.2f} +- {np.std(final):.2f} over {len(final)} seed(s)")
+    if cfg.sweep:  # each grid point's return on a line of its own, below
+        outcome = _runs_description(cfg)
+    else:
+        final = [float(r["eval_return"]) for r in result.rows if int(r["step"]) == result.step]
+        outcome = f"eval_return {np.mean(final):.2f} +- {np.std(final):.2f} over {len(final)} seed(s)"
     print(f"done: step {result.step}, {outcome}, compile {result.compile_s:.1f} s, "
           f"wall {result.wall_s:.1f} s, run_dir {result.run_dir}")
     if cfg.sweep:

@@ -2,6 +2,7 @@
 run directory with a space in it, `./`, `~/`, a trailing slash, a symlink, another working
 directory; each printed command pasted into a shell where it was printed."""
 
+import contextlib
 import os
 import re
 import shlex
@@ -38,7 +39,8 @@ def _until_trained(command: str, cwd) -> subprocess.CompletedProcess:
         lines.append(line)
         if line.startswith("step "):
             break
-    os.killpg(proc.pid, signal.SIGINT)
+    with contextlib.suppress(ProcessLookupError):  # it ended by itself (an error: see stderr)
+        os.killpg(proc.pid, signal.SIGINT)
     out, err = proc.communicate(timeout=300)
     return subprocess.CompletedProcess(command, proc.returncode, "".join(lines) + out, err)
 
