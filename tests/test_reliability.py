@@ -6,6 +6,8 @@ import csv
 import io
 import os
 import random
+import re
+import shlex
 import shutil
 import signal
 import struct
@@ -348,7 +350,8 @@ def test_a_nan_stops_the_run_and_keeps_everything_before_it(tmp_path, monkeypatc
     assert sorted({r["step"] for r in metrics(run_dir)}) == ["100"]
     assert not (run_dir / "summary.json").exists()
     monkeypatch.undo()
-    assert train.main([f"resume={run_dir}", "total_steps=200"]) == 0  # resumable
+    hint = re.search(r"\((resume=.+) continues from there\)$", err[0]).group(1)
+    assert train.main(shlex.split(hint) + ["total_steps=200"]) == 0  # resumable as the hint says
     assert sorted({r["step"] for r in metrics(run_dir)}) == ["100", "200"]
 
 
@@ -374,7 +377,7 @@ def test_a_failed_checkpoint_write_keeps_the_previous_one(tmp_path, monkeypatch,
                                                "previous one (step 100) is intact"), err
     assert on_disk_checkpoints(run_dir) == [0, 100]
     monkeypatch.undo()
-    assert train.main([f"resume={run_dir}"]) == 0
+    assert train.main(shlex.split(err[0].rsplit("then ", 1)[1])) == 0  # the hint, as printed
     assert sorted({r["step"] for r in metrics(run_dir)}) == ["100", "200", "300"]
 
 
