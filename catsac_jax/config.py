@@ -55,7 +55,8 @@ class Config:
 
     # What to train.
     env: str = _doc("ant", "a brax.envs name, dmc/<task> (MuJoCo Playground's DeepMind Control "
-                    "Suite), or module:callable (your own Brax or Playground env)")
+                    "Suite), gym/<id> (Gymnasium's MuJoCo tasks, e.g. gym/Hopper-v5), or "
+                    "module:callable (your own Brax or Playground env)")
     backend: str = _doc("mjx", "Brax physics backend: mjx, generalized, positional or spring")
     reward: str = _doc("dense", "dense (the env's own) or anchors: +1 per anchor the torso passes, "
                        "its (x, z) appended to the observation (sparse; brax.envs envs, body 0 as the torso)")
@@ -81,7 +82,9 @@ class Config:
                             operational=True)
     num_envs: int = _doc(1, "vectorised environments per seed")
     updates_per_step: int = _doc(1, "gradient updates per loop step (one loop step = num_envs env steps)")
-    episode_length: int = _doc(1000, "time limit of an episode (truncation, not termination)")
+    episode_length: int | None = _doc(None, "time limit of an episode (truncation, not "
+                                      "termination); empty means the env's own: Gymnasium's "
+                                      "max_episode_steps for gym/, else 1000")
     learning_starts: int = _doc(5000, "env steps of uniform random actions before any update")
     # SAC (Table 2).
     batch_size: int = _doc(256, "minibatch size of every update")
@@ -191,8 +194,21 @@ def default_checkpoint_every(eval_every: int) -> int:
     return max(1, round(CHECKPOINT_EVERY_NEAR / eval_every)) * eval_every
 
 
+DEFAULT_EPISODE_LENGTH = 1000  # Brax's and Playground's tasks, and the paper's
+
+
+def default_episode_length(env: str) -> int:
+    """The time limit an env has unless `episode_length=` says otherwise."""
+    if env.startswith("gym/"):
+        from catsac_jax import gym_tasks  # Gymnasium's registry only (no JAX)
+
+        return gym_tasks.time_limit(env)
+    return DEFAULT_EPISODE_LENGTH
+
+
 def resolve(cfg: Config) -> Config:
-    """Fill the `auto` fields from `algo` and `bonus` and check the combination.
+    """Fill the `auto` fields from `algo` and `bonus` (and an empty episode_length from the
+    env) and check the combination.
 
     Returns a new config; raises ConfigError naming the offending key(s).
     """
@@ -227,11 +243,15 @@ def resolve(cfg: Config) -> Config:
     cache = cfg.curiosity_cache
     if cache == AUTO:
         cache = "buffer" if min(cfg.buffer_size, cfg.total_steps) <= CACHE_AUTO_MAX_FILL else "batch"
+    episode_length = cfg.episode_length
+    if episode_length is None:
+        episode_length = default_episode_length(cfg.env)
     checkpoint_every = cfg.checkpoint_every
     if checkpoint_every is None:  # eval_every < 1 is refused below, before this is read
         checkpoint_every = default_checkpoint_every(max(cfg.eval_every, 1))
     resolved = dataclasses.replace(cfg, temperature=temperature, curiosity=curiosity,
-                                   curiosity_cache=cache, checkpoint_every=checkpoint_every)
+                                   curiosity_cache=cache, checkpoint_every=checkpoint_every,
+                                   episode_length=episode_length)
     _check_ranges(resolved)
     _check_sweep(resolved)
     return resolved

@@ -1,9 +1,11 @@
 """Vectorised environments with auto-reset that keep termination and truncation apart.
 
-Three families, told apart by the name (`env=`):
+Four families, told apart by the name (`env=`):
 - a `brax.envs` name (`ant`, `halfcheetah`, ...), on `backend=`;
 - `dmc/<Name>`: a MuJoCo Playground DeepMind Control Suite task (`dmc/CheetahRun`), run with
   MJX's JAX implementation (`impl=jax`, which every device has);
+- `gym/<id>`: a Gymnasium MuJoCo task (`gym/Hopper-v5`), stepped by Gymnasium and MuJoCo's C
+  library on the host through pure callbacks (`gym_envs`);
 - `package.module:factory`: a user's callable returning a Brax or Playground env.
 All share one interface (`reset(key) -> state`, `step(state, action) -> state` with `obs`,
 `reward`, `done`; `action_size`). Their own training wrappers are never applied: Brax's
@@ -28,12 +30,14 @@ from flax import struct
 with contextlib.redirect_stdout(io.StringIO()):
     from brax import envs as brax_envs
 
+from catsac_jax import gym_tasks
 from catsac_jax.anchors import AnchorReward
 from catsac_jax.config import ConfigError
 from catsac_jax.transition import Transition
 
 BACKENDS = ("mjx", "generalized", "positional", "spring")
 DMC_PREFIX = "dmc/"
+GYM_PREFIX = gym_tasks.PREFIX
 
 
 def names() -> list[str]:
@@ -95,20 +99,25 @@ def _factory(name: str):
 def check(name: str, backend: str, reward: str = "dense") -> None:
     """ConfigError (one line) unless `name` names an env of one of the families (a user env's
     factory is found, not yet called) and `backend` and `reward` fit it."""
-    if reward == "anchors" and (":" in name or name.startswith(DMC_PREFIX)):
+    if reward == "anchors" and (":" in name or name.startswith((DMC_PREFIX, GYM_PREFIX))):
         raise ConfigError(f"reward=anchors needs a brax.envs env (it reads Brax's body 0 as the "
                           f"torso): env={name} is not one")
     if backend not in BACKENDS:
         raise ConfigError(f"backend={backend} is not one of: {', '.join(BACKENDS)}")
     if ":" in name:
         _factory(name)
+    elif name.startswith(GYM_PREFIX):
+        if backend != "mjx":
+            raise ConfigError(f"backend={backend}: gym/ envs step Gymnasium's own MuJoCo (C, on "
+                              "the host), which has no backends: leave backend= at its default")
+        gym_tasks.task_id(name)
     elif name.startswith(DMC_PREFIX):
         if backend != "mjx":
             raise ConfigError(f"backend={backend}: dmc/ envs run on MJX only (backend=mjx)")
         _check_dmc(name[len(DMC_PREFIX):])
     elif name not in brax_envs._envs:
         raise ConfigError(f"env={name} is not a Brax environment; choose one of: "
-                          f"{', '.join(names())} (or dmc/<task>, or module:callable)")
+                          f"{', '.join(names())} (or dmc/<task>, gym/<id>, or module:callable)")
 
 
 class _SizedEnv(brax_envs.Wrapper):
@@ -166,6 +175,10 @@ def make(name: str, backend: str, reward: str = "dense", anchor_interval: float 
     is anchors; only its observation size is read once, from shapes. ConfigError (one line)
     for a name or an object that is not a usable env."""
     check(name, backend, reward)
+    if name.startswith(GYM_PREFIX):
+        from catsac_jax import gym_envs  # imports Gymnasium: only for its family
+
+        return gym_envs.GymEnv(name)
     if ":" in name:
         env = _user_env(name)
     elif name.startswith(DMC_PREFIX):
@@ -242,23 +255,30 @@ def step(env: brax_envs.Env, state: EnvState, action: jnp.ndarray, reset_keys: j
     An episode ends by termination (the env's `done`) or by truncation at `episode_length`
     steps; finished environment j restarts from a fresh reset drawn with `reset_keys[j]`.
     The resets are computed only on steps where some episode ended (call this outside any
-    vmap, over all environments at once, so that the branch stays a real `lax.cond`).
+    vmap, over all environments at once, so that the branch stays a real `lax.cond`); a
+    host-stepped env (gym/) resets them inside its step's host call instead.
     """
-    stepped = _strong(jax.vmap(env.step)(state.brax, action))
-    stepped = stepped.replace(obs=_obs(stepped))
     steps = state.steps + 1
-    terminated = stepped.done > 0.5
+    action = action.astype(jnp.float32)
+    if hasattr(env, "step_and_reset"):  # a host-stepped env resets in the step's own call
+        next_obs, reward, done_flag, brax_next = env.step_and_reset(
+            state.brax, action, reset_keys, steps >= episode_length)
+    else:
+        stepped = _strong(jax.vmap(env.step)(state.brax, action))
+        next_obs, reward, done_flag = _obs(stepped), stepped.reward, stepped.done
+    terminated = done_flag > 0.5
     truncated = (steps >= episode_length) & ~terminated
     transition = Transition(
-        obs=state.brax.obs, action=action.astype(jnp.float32),
-        reward=stepped.reward.astype(jnp.float32), next_obs=stepped.obs,
+        obs=state.brax.obs, action=action, reward=reward.astype(jnp.float32), next_obs=next_obs,
         terminated=terminated, truncated=truncated,
     )
     episode_return = state.episode_return + transition.reward
     done = terminated | truncated
-    brax_next = jax.lax.cond(jnp.any(done),
-                             lambda: _select(done, _reset_brax(env, reset_keys), stepped),
-                             lambda: stepped)
+    if not hasattr(env, "step_and_reset"):
+        stepped = stepped.replace(obs=next_obs)
+        brax_next = jax.lax.cond(jnp.any(done),
+                                 lambda: _select(done, _reset_brax(env, reset_keys), stepped),
+                                 lambda: stepped)
     next_state = EnvState(
         brax=brax_next,
         steps=jnp.where(done, 0, steps),

@@ -151,6 +151,49 @@ def scene_json(system, states) -> str:
     return json.dumps(scene)
 
 
+def _drawn_model(model):
+    """A copy of `model` for Brax's loader, which only draws it here: with MuJoCo's Newton
+    solver, as Brax refuses others (Gymnasium's Humanoid uses PGS) although a pose needs none."""
+    import copy
+
+    import mujoco
+
+    drawn = copy.copy(model)
+    drawn.opt.solver = mujoco.mjtSolver.mjSOL_NEWTON
+    return drawn
+
+
+def _set_data(env, state, data) -> None:
+    """`data` posed and forward-computed from one stored state of any family."""
+    import mujoco
+
+    from catsac_jax import envs
+
+    if hasattr(env, "set_data"):  # a Gymnasium task: MuJoCo's own state
+        env.set_data(state, data)
+        return
+    # Brax's states name them q, qd; MJX data (Playground) qpos, qvel
+    data.qpos[:] = np.asarray(state.q if hasattr(state, "q") else state.qpos)
+    data.qvel[:] = np.asarray(state.qd if hasattr(state, "qd") else state.qvel)
+    mujoco.mj_forward(envs.mj_model(env), data)
+
+
+def _poses(env, states) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(xpos [nbody, 3], xquat [nbody, 4]) of every state, world body first."""
+    if not hasattr(env, "set_data"):  # MJX data holds them
+        return [(np.asarray(s.xpos), np.asarray(s.xquat)) for s in states]
+    import mujoco
+
+    from catsac_jax import envs
+
+    data = mujoco.MjData(envs.mj_model(env))
+    poses = []
+    for state in states:
+        _set_data(env, state, data)
+        poses.append((data.xpos.copy(), data.xquat.copy()))
+    return poses
+
+
 def write_html(cfg: Config, states, path: str, title: str) -> None:
     from brax import base
     from brax.io import mjcf
@@ -159,12 +202,16 @@ def write_html(cfg: Config, states, path: str, title: str) -> None:
 
     env = envs.from_config(cfg)
     system = getattr(env, "sys", None)
-    if system is None:  # a Playground env: its MJX data has the poses, not Brax's `x`
-        with warnings.catch_warnings():  # brax warns on every load that it is unmaintained
-            warnings.filterwarnings("ignore", message="Brax System", category=UserWarning)
-            system = mjcf.load_model(envs.mj_model(env))
-        states = [_Bodies(base.Transform(pos=np.asarray(s.xpos)[1:], rot=np.asarray(s.xquat)[1:]))
-                  for s in states]
+    if system is None:  # Playground's MJX data or a Gymnasium state: poses, not Brax's `x`
+        try:
+            with warnings.catch_warnings():  # brax warns on every load that it is unmaintained
+                warnings.filterwarnings("ignore", message="Brax System", category=UserWarning)
+                system = mjcf.load_model(_drawn_model(envs.mj_model(env)))
+        except Exception as err:  # Brax's loader refuses some MJCF features
+            raise RendererUnavailable(f"Brax's HTML viewer cannot load this model "
+                                      f"({type(err).__name__}: {err}): use format=gif") from None
+        states = [_Bodies(base.Transform(pos=pos[1:], rot=rot[1:]))
+                  for pos, rot in _poses(env, states)]
     try:
         scene = scene_json(system, states)
     except KeyError as err:  # a geom type Brax's viewer has no entry for (an SDF)
@@ -194,10 +241,7 @@ def gif_frames(cfg: Config, states, width: int = 480, height: int = 360) -> tupl
             "EGL (Debian: libegl1 libgl1-mesa-dri) or OSMesa (libosmesa6) and set MUJOCO_GL") from None
     with renderer:
         for state in states[::every]:
-            # Brax's states name them q, qd; MJX data (Playground) qpos, qvel
-            data.qpos[:] = np.asarray(state.q if hasattr(state, "q") else state.qpos)
-            data.qvel[:] = np.asarray(state.qd if hasattr(state, "qd") else state.qvel)
-            mujoco.mj_forward(model, data)
+            _set_data(env, state, data)
             camera = mujoco.MjvCamera()
             mujoco.mjv_defaultFreeCamera(model, camera)
             camera.lookat[:] = data.subtree_com[min(1, model.nbody - 1)]  # follow the torso

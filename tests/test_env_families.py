@@ -14,7 +14,7 @@ import pytest
 from PIL import Image
 
 from catsac_jax import envs, render, rundir, train, viewer
-from catsac_jax.config import Config, ConfigError
+from catsac_jax.config import DEFAULT_EPISODE_LENGTH, ConfigError
 from tests.helpers import REPO, cli_env, metrics, tiny_config
 
 pytestmark = pytest.mark.slow  # builds Playground envs and trains
@@ -71,7 +71,7 @@ def test_every_dmc_task_keeps_our_episode_length_and_no_action_repeat():
         assert name.startswith("dmc/")
         envs.check(name, "mjx")
         cfg = suite.get_default_config(name.removeprefix("dmc/"))
-        assert (cfg.episode_length, cfg.action_repeat) == (Config().episode_length, 1), name
+        assert (cfg.episode_length, cfg.action_repeat) == (DEFAULT_EPISODE_LENGTH, 1), name
 
 
 def test_a_user_factory_trains_like_the_brax_env_it_returns(tmp_path):

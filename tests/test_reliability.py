@@ -67,6 +67,14 @@ BAD_INPUTS = [
     (["reward=anchors", "anchor_interval=-1"], "anchor_interval=-1.0 must be > 0"),
     (["env=dmc/CartpoleBalance", "reward=anchors"],
      "reward=anchors needs a brax.envs env (it reads Brax's body 0 as the torso)"),
+    (["env=gym/Hoper-v5"], "env=gym/Hoper-v5: Gymnasium has no env Hoper-v5; did you mean "
+                           "gym/Hopper-v5"),
+    (["env=gym/CartPole-v1"], "env=gym/CartPole-v1 is not one of Gymnasium's MuJoCo tasks"),
+    (["env=gym/LunarLander-v3"], "env=gym/LunarLander-v3 is not one of Gymnasium's MuJoCo tasks"),
+    (["env=gym/Hopper-v3"], "env=gym/Hopper-v3 needs mujoco-py (Gym's old MuJoCo bindings): use "
+                            "gym/Hopper-v5"),
+    (["env=gym/Hopper-v5", "backend=spring"], "backend=spring: gym/ envs step Gymnasium's own MuJoCo"),
+    (["env=gym/Hopper-v5", "reward=anchors"], "reward=anchors needs a brax.envs env"),
     (["sweep.hidden_size=16,32"], "sweep.hidden_size is not sweepable: hidden_size sets a shape"),
     (["sweep.bta=0.1,0.2"], "unknown key 'sweep.bta' (did you mean sweep.beta?)"),
     (["sweep.beta=0.1,x"], "sweep.beta=0.1,x is not a comma-separated list of numbers"),
@@ -144,6 +152,7 @@ def _cli_with_cpu_time(args, cwd):
 # env, its sizes, the resume) and two huge ones, timed as a user waits for them; `train.main`
 # refuses the rest in this process.
 THROUGH_THE_COMMAND_LINE = [["lerning_starts=10"], ["env=antt"], ["buffer_size=5e8"],
+                            ["env=gym/Hoper-v5"],
                             ["resume={run}", "hidden_size=32"], HUGE_INPUTS[0][0], HUGE_INPUTS[-1][0]]
 
 
@@ -242,7 +251,8 @@ def test_what_the_command_line_refuses_before_its_imports_train_main_refuses_ali
         early.add(" ".join(args))
         assert code == 2 and err == main_in_process(train.main, full)[2], args
     assert {"lerning_starts=10", "lr=abc", "seeds=1 seeds=2", "gamma=1.5", "total_steps=150",
-            "algo=sac rev=true", "sweep.bta=0.1,0.2", "sweep.lr=0.001,-1"} <= early
+            "algo=sac rev=true", "sweep.bta=0.1,0.2", "sweep.lr=0.001,-1",
+            "env=gym/Hoper-v5", "env=gym/CartPole-v1"} <= early
     assert not {"env=antt", "seeds=1 devices=2", "seeds=1000000", "resume={run} hidden_size=32",
                 "resume={run} total_steps=300", "run_dir={run}", "run_dir={tmp}/file/run"} & early
     assert len(early) >= 30, sorted(early)  # 31 of the 49 on 2026-12-17
