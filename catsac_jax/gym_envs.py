@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from brax.envs.base import State
+from jax.experimental.buffer_callback import buffer_callback
 
 from catsac_jax import gym_tasks
 from catsac_jax.config import ConfigError
@@ -152,6 +153,42 @@ class _Pool:
             self._free.put(sim)
 
 
+def _vectors(x) -> np.ndarray:
+    """Per-env vectors [..., n] (an array, or an XLA buffer without a copy) as rows [B, n]."""
+    x = np.asarray(x)
+    return x.reshape(-1, x.shape[-1])
+
+
+def _scalars(x) -> np.ndarray:
+    """Per-env scalars [...] as a vector [B] (a view: writes reach x)."""
+    return np.asarray(x).reshape(-1)
+
+
+def _host_call(fill, shapes, *args):
+    """`fill(outs, *args)` on the host, writing outputs shaped `shapes` (plus the batch dims
+    of vmap, "broadcast_all"). On a CPU through `buffer_callback`, on XLA's own buffers
+    (~13 microseconds a call here, against ~250-600 for `pure_callback`, which copies every
+    argument into a new JAX array); elsewhere (a GPU) through `pure_callback`, which brings
+    the arguments to the host and the outputs back."""
+    ranks = [a.ndim for a in args]  # unbatched: vmap traces one element
+
+    def on_cpu(*args):
+        return buffer_callback(lambda _, outs, *ins: fill(outs, *ins), shapes,
+                               vmap_method="broadcast_all")(*args)
+
+    def filled(*ins):
+        ins = [np.asarray(x) for x in ins]
+        batch = ins[0].shape[:ins[0].ndim - ranks[0]]
+        outs = tuple(np.empty(batch + s.shape, s.dtype) for s in shapes)
+        fill(outs, *ins)
+        return outs
+
+    def elsewhere(*args):
+        return jax.pure_callback(filled, shapes, *args, vmap_method="broadcast_all")
+
+    return jax.lax.platform_dependent(*args, cpu=on_cpu, default=elsewhere)
+
+
 class GymEnv:
     """A Gymnasium MuJoCo task with the interface `envs` gives every family (Brax's `State`,
     whose `pipeline_state` is the carried MuJoCo state as uint32 words)."""
@@ -173,51 +210,35 @@ class GymEnv:
         self.state_size = 2 * sim.size  # float64 values of a carried state
         self.backend = "mujoco"
 
-    # Host side: every array has the same leading batch dims (vmap_method="broadcast_all").
+    # Host side: each fills its output arrays; every array has the same leading batch dims
+    # (vmap_method="broadcast_all"), flattened here to rows.
 
-    def _words(self, batch) -> np.ndarray:
-        return np.empty(tuple(batch) + (2 * self.state_size,), np.uint32)
-
-    def _host_reset(self, words):
-        words = np.asarray(words)
-        batch = words.shape[:-1]
-        state = self._words(batch)
-        obs = np.empty(tuple(batch) + (self.observation_size,), np.float32)
-        flat_state = state.reshape(-1, state.shape[-1]).view(np.float64)
-        flat_obs = obs.reshape(-1, self.observation_size)
+    def _host_reset(self, outs, words) -> None:
+        state, obs = (_vectors(x) for x in outs)
         with self._pool.sim() as sim:
-            for i, w in enumerate(words.reshape(-1, 2)):
-                flat_obs[i] = sim.reset(seed_of(w), flat_state[i])
-        return state, obs
+            for i, w in enumerate(_vectors(words)):
+                obs[i] = sim.reset(seed_of(w), state[i].view(np.float64))
 
-    def _host_step(self, state, action):
-        state, action = np.asarray(state), np.asarray(action, np.float64)
-        batch = action.shape[:-1]
-        nxt = self._words(batch)
-        obs = np.empty(tuple(batch) + (self.observation_size,), np.float32)
-        reward, terminated = np.empty(batch, np.float32), np.empty(batch, np.float32)
-        s_in = np.ascontiguousarray(state).reshape(-1, state.shape[-1]).view(np.float64)
-        s_out = nxt.reshape(-1, nxt.shape[-1]).view(np.float64)
-        a, o = action.reshape(-1, action.shape[-1]), obs.reshape(-1, self.observation_size)
-        r, d = reward.reshape(-1), terminated.reshape(-1)
+    def _host_step(self, outs, state, action) -> None:
+        nxt, obs = _vectors(outs[0]), _vectors(outs[1])
+        reward, terminated = _scalars(outs[2]), _scalars(outs[3])
+        state, action = _vectors(state).view(np.float64), _vectors(action).astype(np.float64)
         with self._pool.sim() as sim:
-            for i in range(a.shape[0]):
-                o[i], r[i], d[i] = sim.step(s_in[i], a[i], s_out[i])
-        return nxt, obs, reward, terminated
+            for i in range(action.shape[0]):
+                obs[i], reward[i], terminated[i] = sim.step(state[i], action[i],
+                                                            nxt[i].view(np.float64))
 
-    def _host_step_and_reset(self, state, action, truncating, words):
-        nxt, obs, reward, terminated = self._host_step(state, action)
-        truncating, words = np.asarray(truncating), np.asarray(words)
-        next_obs = obs.copy()
-        flat_next = nxt.reshape(-1, nxt.shape[-1]).view(np.float64)
-        flat_obs = next_obs.reshape(-1, self.observation_size)
-        ends = np.flatnonzero((terminated.reshape(-1) > 0.5) | truncating.reshape(-1))
+    def _host_step_and_reset(self, outs, state, action, truncating, words) -> None:
+        obs, reward, terminated, nxt, next_obs = outs
+        self._host_step((nxt, obs, reward, terminated), state, action)
+        flat_next, flat_obs = _vectors(nxt).view(np.float64), _vectors(next_obs)
+        flat_obs[:] = _vectors(obs)
+        ends = np.flatnonzero((_scalars(terminated) > 0.5) | _scalars(truncating))
         if ends.size:
-            flat_words = words.reshape(-1, 2)
+            flat_words = _vectors(words)
             with self._pool.sim() as sim:
                 for i in ends:
                     flat_obs[i] = sim.reset(seed_of(flat_words[i]), flat_next[i])
-        return obs, reward, terminated, nxt, next_obs
 
     # Device side.
 
@@ -241,14 +262,14 @@ class GymEnv:
 
     def reset(self, key: jax.Array) -> State:
         """A fresh episode: Gymnasium's `reset(seed)` with the seed the key's words spell."""
-        physics, obs = jax.pure_callback(self._host_reset, self._shapes("state", "obs"),
-                                         self._key_words(key), vmap_method="broadcast_all")
+        physics, obs = _host_call(self._host_reset, self._shapes("state", "obs"),
+                                  self._key_words(key))
         return self._state(physics, obs)
 
     def step(self, state: State, action: jax.Array) -> State:
-        physics, obs, reward, done = jax.pure_callback(
+        physics, obs, reward, done = _host_call(
             self._host_step, self._shapes("state", "obs", "scalar", "scalar"),
-            state.pipeline_state, action.astype(jnp.float32), vmap_method="broadcast_all")
+            state.pipeline_state, action.astype(jnp.float32))
         return self._state(physics, obs, reward, done)
 
     def step_and_reset(self, state: State, action: jax.Array, reset_keys: jax.Array,
@@ -257,9 +278,9 @@ class GymEnv:
         `truncating`, in one host call. Returns the step's (obs, reward, terminated) and the
         next states (the reset ones where an episode ended)."""
         def one(physics, action, keys, truncating):
-            return jax.pure_callback(
-                self._host_step_and_reset, self._shapes("obs", "scalar", "scalar", "state", "obs"),
-                physics, action, truncating, self._key_words(keys), vmap_method="broadcast_all")
+            return _host_call(self._host_step_and_reset,
+                              self._shapes("obs", "scalar", "scalar", "state", "obs"),
+                              physics, action, truncating, self._key_words(keys))
 
         obs, reward, done, physics, next_obs = jax.vmap(one)(
             state.pipeline_state, action.astype(jnp.float32), reset_keys, truncating)

@@ -90,7 +90,7 @@ def worker_ours(args) -> dict:
     total = (-(-args.learning_starts // every) + args.learning_chunks) * every
     start = time.time()
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = Config(**{**overrides, "env": "ant", "backend": "mjx", "algo": args.algo,
+        cfg = Config(**{**overrides, "env": args.env, "backend": "mjx", "algo": args.algo,
                         "seeds": args.seeds, "total_steps": total,
                         "learning_starts": args.learning_starts, "eval_every": every,
                         "checkpoint_every": total, "run_dir": os.path.join(tmp, "run")})
@@ -193,7 +193,40 @@ def worker_flops(args) -> dict:
     return out
 
 
-WORKERS = {"brax": worker_brax, "sac": worker_ours, "catsac": worker_ours, "flops": worker_flops}
+def worker_eval(args) -> dict:
+    """Seconds of one evaluation (eval_episodes deterministic episodes in parallel, the
+    untrained policy of seed 0) and per evaluation step, the compiled program alone."""
+    import jax
+
+    from catsac_jax import envs, learner, loop, sharding
+    from catsac_jax.config import Config, resolve
+
+    sharding.one_cpu_device_per_core()
+    cfg = resolve(Config(env=args.env, algo=args.algo, buffer_size=1000))  # the buffer is unused
+    env = envs.from_config(cfg)
+    spec = loop.LoopSpec.from_config(cfg)
+    state = jax.jit(jax.vmap(lambda k: loop.init(cfg, env, k)))(loop.seed_keys(0, 1))
+
+    @jax.jit
+    def evaluation(state, t):
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(state.eval_key)
+        policy = lambda obs: jax.vmap(learner.policy_action)(state.learner, obs)  # noqa: E731
+        return envs.evaluate(env, policy, keys, spec.eval_episodes, spec.episode_length)
+
+    jax.block_until_ready(evaluation(state, 0))  # compiled and run once
+    seconds, steps = [], []
+    for t in range(1, args.eval_repeats + 1):
+        start = time.perf_counter()
+        _, taken = jax.block_until_ready(evaluation(state, t))
+        seconds.append(time.perf_counter() - start)
+        steps.append(int(taken))
+    return {"eval_s": statistics.median(seconds),
+            "ms_per_step": statistics.median(1000 * s / n for s, n in zip(seconds, steps, strict=True)),
+            "steps": steps}
+
+
+WORKERS = {"brax": worker_brax, "sac": worker_ours, "catsac": worker_ours, "flops": worker_flops,
+           "eval": worker_eval}
 
 
 # ---------------------------------------------------------------- driver
@@ -223,6 +256,18 @@ def _flops_per_step(f: dict, algo: str) -> float:
     return f["catsac_buffer_update_gflop"] + f["catsac_curiosity_update_gflop"] / 1000
 
 
+def _cpu_model() -> str:
+    """lscpu's model name (timings compare only on the same one), else the architecture."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.machine()
+
+
 def _median(runs, key):
     return statistics.median(r[key] for r in runs)
 
@@ -231,14 +276,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--worker", choices=sorted(WORKERS))
     parser.add_argument("--algo", default="sac")
+    parser.add_argument("--env", default="ant", help="our workers' env (the gym section sets it)")
+    parser.add_argument("--eval-repeats", type=int, default=3)
     parser.add_argument("--seeds", type=int, default=1)
     parser.add_argument("--set", nargs="*", default=[])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--learning-starts", type=int, default=5000)
     parser.add_argument("--learning-chunks", type=int, default=3)
     parser.add_argument("--eval-every", type=int, default=1000)
-    parser.add_argument("--sections", nargs="+", default=["trainers", "flops", "seeds", "envs"],
-                        choices=["trainers", "flops", "seeds", "envs"])
+    parser.add_argument("--sections", nargs="+", default=["trainers", "flops", "seeds", "envs", "gym"],
+                        choices=["trainers", "flops", "seeds", "envs", "gym"])
     parser.add_argument("--precisions", nargs="+", default=list(PRECISIONS), choices=PRECISIONS,
                         help="ours in these precisions (Brax's SAC runs in float32)")
     parser.add_argument("--seed-counts", nargs="+", type=int, default=[1, 2, 3, 4, 8])
@@ -255,7 +302,7 @@ def main() -> None:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True, cwd=REPO).stdout.strip()
     stamp = (f"_Section made by `python experiments/bench.py {' '.join(sys.argv[1:])}`, commit "
-             f"{commit}, {datetime.date.today()}, {platform.machine()}, {os.cpu_count()} CPUs; "
+             f"{commit}, {datetime.date.today()}, {_cpu_model()}, {os.cpu_count()} CPUs; "
              f"learning_starts {args.learning_starts}, {args.learning_chunks} timed 1000-step "
              f"epochs per run, {args.repeats} alternating repeats._")
     print(stamp, flush=True)
@@ -363,19 +410,62 @@ def main() -> None:
                     print(table[-1], flush=True)
         lines += table
 
+    if "gym" in args.sections:
+        lines += _gym_section(args, stamp)
+
     write_sections(args.out, "\n".join(lines))
+
+
+GYM_PAIR = ("ant", "gym/Ant-v5")  # Brax's port on MJX, and Gymnasium's task on MuJoCo's C library
+
+
+def _gym_section(args, stamp: str) -> list[str]:
+    """Our SAC and CAT-SAC on Brax's ant and Gymnasium's Ant-v5, alternating, float32; then
+    the cost of one evaluation (10 episodes) of each, alternating."""
+    kinds = [(env, algo) for algo in ("sac", "catsac") for env in GYM_PAIR]
+    runs = {kind: [] for kind in kinds}
+    evals = {env: [] for env in GYM_PAIR}
+    for rep in range(args.repeats):
+        for env, algo in kinds:
+            runs[env, algo].append(_spawn(algo, args, algo=algo, env=env))
+            print(f"  repeat {rep} {env} {algo}: {runs[env, algo][-1]['sps']:.1f} env-steps/s",
+                  flush=True)
+        for env in GYM_PAIR:
+            evals[env].append(_spawn("eval", args, env=env, **{"eval-repeats": args.eval_repeats}))
+            print(f"  repeat {rep} {env} evaluation: {evals[env][-1]['eval_s']:.2f} s", flush=True)
+    table = ["", "## Gymnasium's MuJoCo beside Brax's (ours)", "", stamp, "",
+             "| env | algo | env-steps/s | gym / Brax | compile s | runs (env-steps/s) |",
+             "|---|---|---|---|---|---|"]
+    for env, algo in kinds:
+        rs = runs[env, algo]
+        ratio = _median(rs, "sps") / _median(runs[GYM_PAIR[0], algo], "sps")
+        each = ", ".join(f"{r['sps']:.0f}" for r in rs)
+        table.append(f"| {env} | {algo} | {_median(rs, 'sps'):.1f} | {ratio:.2f}x | "
+                     f"{_median(rs, 'compile_s'):.1f} | {each} |")
+    table += ["", "| env | evaluation s (10 episodes, untrained policy) | ms per evaluation step "
+              "| gym / Brax per step | steps per evaluation |", "|---|---|---|---|---|"]
+    brax_ms = statistics.median(r["ms_per_step"] for r in evals[GYM_PAIR[0]])
+    for env in GYM_PAIR:
+        ms = statistics.median(r["ms_per_step"] for r in evals[env])
+        steps = sorted({n for r in evals[env] for n in r["steps"]})
+        table.append(f"| {env} | {_median(evals[env], 'eval_s'):.2f} | {ms:.2f} | "
+                     f"{ms / brax_ms:.2f}x | {', '.join(map(str, steps))} |")
+    print("\n".join(table), flush=True)
+    return table
 
 
 HEADER = """# Benchmark: Brax SAC vs catsac_jax (`make bench`)
 
 Written by `experiments/bench.py` only: each run rewrites the sections it measures and keeps
-the others, and every section names the command, commit and date that made it. Setting of all
-sections: env=ant backend=mjx, 1 env, 1 update per env step, batch 256, 2x256 MLPs,
-learning_starts 5000, 3 timed 1000-step epochs per run, medians of alternating repeats; 2-core
-x86_64 CPU, no GPU. Hand analysis of these figures: `bench-notes.md`.
+the others, and every section names the command, commit, date and CPU that made it. Setting
+of all sections: env=ant backend=mjx (the Gymnasium section also gym/Ant-v5), 1 env, 1 update
+per env step, batch 256, 2x256 MLPs, learning_starts 5000, 3 timed 1000-step epochs per run,
+medians of alternating repeats; 2-core x86_64 CPU, no GPU. Hand analysis of these figures:
+`bench-notes.md`.
 """
 SECTION_ORDER = ("Trainers side by side", "FLOP bound", "Vmapped seeds (ours)",
-                 "Vectorised envs (ours, 1 seed, eval_every 1024)")
+                 "Vectorised envs (ours, 1 seed, eval_every 1024)",
+                 "Gymnasium's MuJoCo beside Brax's (ours)")
 
 
 def _sections(text: str) -> dict[str, str]:

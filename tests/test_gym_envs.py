@@ -214,3 +214,19 @@ def test_a_gym_run_renders_as_html_and_gif(gym_runs, tmp_path, capsys, monkeypat
     frames = Image.open(gif)
     assert frames.size == (480, 360) and frames.n_frames > 1
     assert np.asarray(frames.convert("RGB")).std() > 5  # something drawn
+
+
+def test_the_pure_callback_path_of_other_platforms_gives_the_same_trajectory(monkeypatch):
+    """On a CPU the host calls go through buffer_callback; a GPU takes the pure_callback
+    branch of `platform_dependent`. Forced here, both give one trajectory bit for bit."""
+    key = jax.random.PRNGKey(1)
+    actions = jax.random.uniform(key, (60, 2, 3), jnp.float32, -1.0, 1.0)
+    reset_keys = jax.random.split(key, 120).reshape(60, 2, 2)
+    on_cpu = _ours("gym/Hopper-v5", key, actions, reset_keys, 1000)
+    monkeypatch.setattr(jax.lax, "platform_dependent", lambda *args, default, **_: default(*args))
+    traced, real = [], jax.pure_callback
+    monkeypatch.setattr(jax, "pure_callback", lambda *a, **k: traced.append(1) or real(*a, **k))
+    elsewhere = _ours("gym/Hopper-v5", key, actions, reset_keys, 1000)
+    assert len(traced) == 2  # the reset and the step went through pure_callback
+    jax.tree.map(np.testing.assert_array_equal, on_cpu, elsewhere)
+    assert on_cpu[1].sum() >= 1  # a reset within the 60 steps
