@@ -23,7 +23,9 @@ reset inside the same host call as the step (`step_and_reset`): a reset behind a
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
+import functools
 import os
 import queue
 import sys
@@ -133,24 +135,55 @@ def seed_of(words: np.ndarray) -> int:
     return (int(words[0]) << 32) | int(words[1])
 
 
+MAX_THREADS = 8  # host threads one call splits its envs over (MuJoCo releases the GIL)
+
+
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 class _Pool:
     """Gymnasium envs made up front (made lazily inside a callback thread, one crashed the
-    process), one per device that may run a callback at the same time; a call takes one
-    for its whole batch. Any env can take any state (`_Sim.set`), so which one does not matter."""
+    process), and threads to step them. A host call takes a free env, and more while there
+    are free ones, up to one per core, and splits its batch over them: MuJoCo releases the
+    GIL while it steps (2 threads: 1.9x the env steps/s of one on 2 cores), which matters
+    for evaluation's 10 episodes per seed. Several devices' calls may run at once, so there
+    are envs for each. Any env takes any state (`_Sim.set`): which one steps a row, and how
+    a batch is split, changes no result."""
 
-    def __init__(self, gym_id: str, size: int):
-        self.sims = [_Sim(gym_id) for _ in range(size)]
+    def __init__(self, gym_id: str, devices: int):
+        self.threads = max(1, min(_cores(), MAX_THREADS))
+        self.sims = [_Sim(gym_id) for _ in range(devices * self.threads)]
         self._free: queue.SimpleQueue = queue.SimpleQueue()
         for sim in self.sims:
             self._free.put(sim)
+        self._executor = concurrent.futures.ThreadPoolExecutor(len(self.sims)) if len(self.sims) > 1 else None
 
-    @contextlib.contextmanager
-    def sim(self):
-        sim = self._free.get()
+    def map_rows(self, rows, work) -> None:
+        """`work(sim, row)` for every row index in `rows`, split over the free envs."""
+        rows = np.asarray(rows)
+        if rows.size == 0:
+            return
+        sims = [self._free.get()]
+        while len(sims) < min(self.threads, rows.size):
+            try:
+                sims.append(self._free.get_nowait())
+            except queue.Empty:
+                break
         try:
-            yield sim
+            chunks = np.array_split(rows, len(sims))
+            if len(sims) == 1:
+                _work_through(work, sims[0], chunks[0])
+            else:  # list(): the first exception of a thread is raised here
+                list(self._executor.map(functools.partial(_work_through, work), sims, chunks))
         finally:
-            self._free.put(sim)
+            for sim in sims:
+                self._free.put(sim)
+
+
+def _work_through(work, sim, rows) -> None:
+    for i in rows:
+        work(sim, i)
 
 
 def _vectors(x) -> np.ndarray:
@@ -214,31 +247,33 @@ class GymEnv:
     # (vmap_method="broadcast_all"), flattened here to rows.
 
     def _host_reset(self, outs, words) -> None:
-        state, obs = (_vectors(x) for x in outs)
-        with self._pool.sim() as sim:
-            for i, w in enumerate(_vectors(words)):
-                obs[i] = sim.reset(seed_of(w), state[i].view(np.float64))
+        state, obs, words = _vectors(outs[0]), _vectors(outs[1]), _vectors(words)
+
+        def one(sim, i):
+            obs[i] = sim.reset(seed_of(words[i]), state[i].view(np.float64))
+
+        self._pool.map_rows(np.arange(words.shape[0]), one)
 
     def _host_step(self, outs, state, action) -> None:
         nxt, obs = _vectors(outs[0]), _vectors(outs[1])
         reward, terminated = _scalars(outs[2]), _scalars(outs[3])
         state, action = _vectors(state).view(np.float64), _vectors(action).astype(np.float64)
-        with self._pool.sim() as sim:
-            for i in range(action.shape[0]):
-                obs[i], reward[i], terminated[i] = sim.step(state[i], action[i],
-                                                            nxt[i].view(np.float64))
+
+        def one(sim, i):
+            obs[i], reward[i], terminated[i] = sim.step(state[i], action[i], nxt[i].view(np.float64))
+
+        self._pool.map_rows(np.arange(action.shape[0]), one)
 
     def _host_step_and_reset(self, outs, state, action, truncating, words) -> None:
         obs, reward, terminated, nxt, next_obs = outs
         self._host_step((nxt, obs, reward, terminated), state, action)
-        flat_next, flat_obs = _vectors(nxt).view(np.float64), _vectors(next_obs)
+        flat_next, flat_obs, words = _vectors(nxt).view(np.float64), _vectors(next_obs), _vectors(words)
         flat_obs[:] = _vectors(obs)
-        ends = np.flatnonzero((_scalars(terminated) > 0.5) | _scalars(truncating))
-        if ends.size:
-            flat_words = _vectors(words)
-            with self._pool.sim() as sim:
-                for i in ends:
-                    flat_obs[i] = sim.reset(seed_of(flat_words[i]), flat_next[i])
+
+        def one(sim, i):
+            flat_obs[i] = sim.reset(seed_of(words[i]), flat_next[i])
+
+        self._pool.map_rows(np.flatnonzero((_scalars(terminated) > 0.5) | _scalars(truncating)), one)
 
     # Device side.
 
