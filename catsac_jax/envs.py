@@ -299,7 +299,10 @@ def evaluate(env: brax_envs.Env, policy, keys: jax.Array, episodes: int,
     step's results. The returns equal a fixed-length loop's up to float32 rounding (XLA
     compiles the two loops apart; experiments/results/mujoco/README.md)."""
     start = jax.vmap(lambda k: reset(env, k, episodes).brax)(keys)
-    step_all = jax.vmap(jax.vmap(env.step))
+    if hasattr(env, "step_active"):  # a host-stepped env skips the episodes that have ended
+        step_all = jax.vmap(jax.vmap(env.step_active))
+    else:
+        step_all = jax.vmap(jax.vmap(lambda s, a, _: env.step(s, a)))
 
     def running(carry):
         steps, _, _, alive = carry
@@ -307,7 +310,7 @@ def evaluate(env: brax_envs.Env, policy, keys: jax.Array, episodes: int,
 
     def one_step(carry):
         steps, brax_state, total, alive = carry
-        nxt = _strong(step_all(brax_state, policy(_obs(brax_state))))
+        nxt = _strong(step_all(brax_state, policy(_obs(brax_state)), alive))
         total = total + jnp.where(alive, nxt.reward, 0.0)
         alive = alive & (nxt.done < 0.5)
         return steps + 1, nxt, total, alive

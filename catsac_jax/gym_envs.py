@@ -254,7 +254,7 @@ class GymEnv:
 
         self._pool.map_rows(np.arange(words.shape[0]), one)
 
-    def _host_step(self, outs, state, action) -> None:
+    def _host_step(self, outs, state, action, active=None) -> None:
         nxt, obs = _vectors(outs[0]), _vectors(outs[1])
         reward, terminated = _scalars(outs[2]), _scalars(outs[3])
         state, action = _vectors(state).view(np.float64), _vectors(action).astype(np.float64)
@@ -262,7 +262,13 @@ class GymEnv:
         def one(sim, i):
             obs[i], reward[i], terminated[i] = sim.step(state[i], action[i], nxt[i].view(np.float64))
 
-        self._pool.map_rows(np.arange(action.shape[0]), one)
+        rows = np.arange(action.shape[0])
+        if active is not None:  # the others are not stepped: same state, no reward, ended
+            idle = ~_scalars(active)
+            nxt[idle] = state.view(np.uint32)[idle]
+            obs[idle], reward[idle], terminated[idle] = 0.0, 0.0, 1.0
+            rows = rows[~idle]
+        self._pool.map_rows(rows, one)
 
     def _host_step_and_reset(self, outs, state, action, truncating, words) -> None:
         obs, reward, terminated, nxt, next_obs = outs
@@ -305,6 +311,15 @@ class GymEnv:
         physics, obs, reward, done = _host_call(
             self._host_step, self._shapes("state", "obs", "scalar", "scalar"),
             state.pipeline_state, action.astype(jnp.float32))
+        return self._state(physics, obs, reward, done)
+
+    def step_active(self, state: State, action: jax.Array, active: jax.Array) -> State:
+        """`step` where `active`; elsewhere the env is not stepped (host time is spent per
+        env): its state stays, with reward 0, done 1 and a zero observation. Evaluation
+        uses it for episodes that have ended."""
+        physics, obs, reward, done = _host_call(
+            self._host_step, self._shapes("state", "obs", "scalar", "scalar"),
+            state.pipeline_state, action.astype(jnp.float32), active)
         return self._state(physics, obs, reward, done)
 
     def step_and_reset(self, state: State, action: jax.Array, reset_keys: jax.Array,

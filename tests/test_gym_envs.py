@@ -230,3 +230,34 @@ def test_the_pure_callback_path_of_other_platforms_gives_the_same_trajectory(mon
     assert len(traced) == 2  # the reset and the step went through pure_callback
     jax.tree.map(np.testing.assert_array_equal, on_cpu, elsewhere)
     assert on_cpu[1].sum() >= 1  # a reset within the 60 steps
+
+
+def test_evaluation_returns_equal_gymnasium_episodes_and_skip_ended_ones(monkeypatch):
+    """envs.evaluate on a gym env (which steps only the episodes still running) against
+    Gymnasium's own episodes under the same policy: the returns bit for bit, the steps as
+    many as the longest episode; ended episodes are not stepped."""
+    env = envs.make("gym/Hopper-v5", "mjx")
+    policy = lambda obs: jnp.clip(obs[..., 5:8] * 0.5, -1.0, 1.0)  # exact in any layout
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    stepped = []
+    real = env._host_step
+    monkeypatch.setattr(env, "_host_step", lambda outs, state, action, active=None: (
+        stepped.append(int(np.asarray(active).sum())), real(outs, state, action, active))[1])
+    returns, steps = jax.device_get(jax.jit(
+        lambda k: envs.evaluate(env, policy, k, 3, 200))(keys))
+    lengths = []
+    for s, key in enumerate(np.asarray(keys)):
+        for e, episode_key in enumerate(np.asarray(jax.random.split(key, 3))):
+            ref = gymnasium.make("Hopper-v5").unwrapped
+            obs, _ = ref.reset(seed=gym_envs.seed_of(episode_key))
+            total, length = np.float32(0.0), 0
+            while length < 200:
+                action = np.asarray(policy(jnp.asarray(obs, jnp.float32)))
+                obs, reward, terminated, _, _ = ref.step(_scaled(ref.action_space, action))
+                total, length = total + np.float32(reward), length + 1
+                if terminated:
+                    break
+            assert returns[s, e] == total, (s, e)
+            lengths.append(length)
+    assert int(steps) == max(lengths) and min(lengths) < max(lengths)
+    assert sum(stepped) == sum(lengths)  # no step of an ended episode

@@ -9,12 +9,12 @@ from tests.helpers import REPO
 
 # Lowest first. A new module must be placed here (and in the README) or this test fails.
 LAYERS = {
-    "config": 0,  # the typed config and its rules
+    "config": 0, "gym_tasks": 0,  # the typed config and its rules (a gym/ time limit among them)
     # 1: the pure algorithm (no envs, no loop, no devices, no files)
     "transition": 1, "precision": 1, "networks": 1, "distributions": 1, "optim": 1, "buffer": 1,
     "temperature": 1, "curiosity": 1, "losses": 1, "learner": 1,
     # 2: what runs compiled on the devices
-    "anchors": 2, "envs": 2, "loop": 2, "sharding": 2, "swiss_roll": 2,
+    "anchors": 2, "envs": 2, "gym_envs": 2, "loop": 2, "sharding": 2, "swiss_roll": 2,
     # 3: the host side of a run
     "stops": 3, "rundir": 3, "checkpoints": 3, "metrics_log": 3, "resources": 3,
     "launch": 3, "distributed": 3, "programs": 3, "lifecycle": 3, "cli": 3, "train": 3,

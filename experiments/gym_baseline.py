@@ -1,0 +1,239 @@
+"""Our SAC beside Stable-Baselines3-JAX's (SBX) on Gymnasium's Hopper-v5: the check that our
+SAC is a faithful SAC on the paper's own benchmark before any long run on it.
+
+Both: Table 2's settings as far as SBX's arguments go (lr 3e-4, batch 256, 2x256 ReLU MLPs,
+two critics, buffer 1e6, gamma 0.99, tau 0.005, 5000 steps of uniform random actions, one
+update per env step, automatic temperature from 1.0 with target entropy -|A|), 3 seeds x 100K
+env steps, 10 deterministic evaluation episodes every 1000 steps on a separate env. SBX pulls
+stable-baselines3 and PyTorch, so it lives in its own virtual environment
+(`experiments/.venv-sbx`, git-ignored, made by `setup`), never in the project's.
+
+    python experiments/gym_baseline.py            # setup, ours, sbx, report (resumable)
+    python experiments/gym_baseline.py report     # redraw from the kept results
+
+Ours trains its 3 seeds as one program in runs/gym_baseline/sac (Ctrl-C checkpoints; the same
+command resumes); SBX trains one seed at a time, each written to
+experiments/results/gym/sbx/seed<k>.csv when it finishes (an interrupted seed starts over).
+The whole-run wall times are taken one trainer at a time on the same machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+OUT = os.path.join(REPO, "experiments", "results", "gym")
+VENV = os.path.join(REPO, "experiments", ".venv-sbx")
+WORK = os.path.join(REPO, "runs", "gym_baseline", "sac")
+GYM_ID = "Hopper-v5"
+SEEDS = (0, 1, 2)
+STEPS = 100_000
+EVAL_EVERY, EVAL_EPISODES, LEARNING_STARTS = 1000, 10, 5000
+# SBX and what it pulls, pinned; the rest (jax, gymnasium, mujoco, ...) from our own lock, so
+# that both trainers step the same Gymnasium and MuJoCo. PyTorch's CPU build: SB3 imports it.
+SBX_PACKAGES = ["sbx-rl==0.28.0", "stable-baselines3==2.9.2", "torch==2.13.0+cpu",
+                "tfp-nightly", "gymnasium[mujoco]"]
+KEPT = ("config.yaml", "metrics.csv", "summary.json", "commits.txt")
+
+
+def _cpu_model() -> str:
+    with open("/proc/cpuinfo") as fh:
+        for line in fh:
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.machine()
+
+
+def _commit() -> str:
+    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                          cwd=REPO).stdout.strip()
+
+
+def setup() -> None:
+    python = os.path.join(VENV, "bin", "python")
+    if os.path.exists(os.path.join(VENV, ".installed")):
+        return
+    if not os.path.exists(python):
+        subprocess.run([sys.executable, "-m", "venv", VENV], check=True)
+    subprocess.run([python, "-m", "pip", "install", "-q", "-c", os.path.join(REPO, "requirements.lock"),
+                    *SBX_PACKAGES], check=True)
+    open(os.path.join(VENV, ".installed"), "w").close()
+
+
+# ---------------------------------------------------------------- ours
+
+def ours() -> None:
+    """Our SAC, 3 seeds in one program (a buffer as long as the run never wraps: it equals
+    the 1e6 one and keeps the checkpoints small)."""
+    keep = os.path.join(OUT, "runs", "sac")
+    if os.path.exists(os.path.join(keep, "summary.json")):
+        return
+    args = [f"env=gym/{GYM_ID}", "algo=sac", f"seeds={len(SEEDS)}", f"seed={SEEDS[0]}",
+            f"total_steps={STEPS}", f"buffer_size={STEPS}", f"eval_every={EVAL_EVERY}",
+            f"eval_episodes={EVAL_EPISODES}", f"learning_starts={LEARNING_STARTS}"]
+    if os.path.exists(os.path.join(WORK, "config.yaml")):
+        args = [f"resume={WORK}"]
+    else:
+        os.makedirs(os.path.dirname(WORK), exist_ok=True)
+        args.append(f"run_dir={WORK}")
+    with open(os.path.join(os.path.dirname(WORK), "commits.txt"), "a") as fh:
+        fh.write(f"{_commit()}\n")  # each start and resume
+    code = subprocess.run([sys.executable, "-m", "catsac_jax.train", *args], cwd=REPO).returncode
+    if code != 0:
+        sys.exit(code)
+    os.makedirs(keep, exist_ok=True)
+    shutil.copy(os.path.join(os.path.dirname(WORK), "commits.txt"), keep)
+    for name in KEPT[:-1]:
+        shutil.copy(os.path.join(WORK, name), keep)
+
+
+# ---------------------------------------------------------------- SBX (runs in its own venv)
+
+def sbx_worker(seed: int, path: str) -> None:
+    """One SBX SAC seed; its evaluations into `path` (written whole at the end)."""
+    import gymnasium
+    import numpy as np
+    from sbx import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+
+    env = gymnasium.make(GYM_ID)
+    eval_env = Monitor(gymnasium.make(GYM_ID))
+    eval_env.reset(seed=10_000 + seed)
+    rows, start = [], time.time()
+    eval_seconds = [0.0]
+
+    class Evaluate(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps % EVAL_EVERY == 0:
+                began = time.time()
+                returns, _ = evaluate_policy(self.model, eval_env, n_eval_episodes=EVAL_EPISODES,
+                                             deterministic=True, return_episode_rewards=True)
+                eval_seconds[0] += time.time() - began
+                rows.append({"step": self.num_timesteps, "eval_return": float(np.mean(returns)),
+                             "eval_return_std": float(np.std(returns)),
+                             "wall_s": time.time() - start})
+            return True
+
+    model = SAC("MlpPolicy", env, learning_rate=3e-4, buffer_size=1_000_000,
+                learning_starts=LEARNING_STARTS, batch_size=256, tau=0.005, gamma=0.99,
+                train_freq=1, gradient_steps=1, ent_coef="auto", target_entropy="auto",
+                policy_kwargs=dict(net_arch=[256, 256], n_critics=2), seed=seed, verbose=0)
+    model.learn(total_timesteps=STEPS, callback=Evaluate())
+    wall = time.time() - start
+    with open(path + ".tmp", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(path + ".tmp", path)
+    with open(path.replace(".csv", ".json"), "w") as fh:
+        json.dump({"seed": seed, "wall_s": wall, "eval_s": eval_seconds[0], "steps": STEPS,
+                   "commit": _commit(), "cpu": _cpu_model()}, fh)
+
+
+def sbx() -> None:
+    os.makedirs(os.path.join(OUT, "sbx"), exist_ok=True)
+    python = os.path.join(VENV, "bin", "python")
+    for seed in SEEDS:
+        path = os.path.join(OUT, "sbx", f"seed{seed}.csv")
+        if os.path.exists(path):
+            continue
+        print(f"SBX SAC seed {seed} ...", flush=True)
+        env = dict(os.environ, JAX_PLATFORMS="cpu")
+        code = subprocess.run([python, os.path.abspath(__file__), "sbx-worker", str(seed), path],
+                              env=env).returncode
+        if code != 0:
+            sys.exit(code)
+
+
+# ---------------------------------------------------------------- report
+
+def _read(path: str) -> list[dict]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def report() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    ours_rows = _read(os.path.join(OUT, "runs", "sac", "metrics.csv"))
+    with open(os.path.join(OUT, "runs", "sac", "summary.json")) as fh:
+        ours_summary = json.load(fh)
+    curves = {"ours (catsac_jax SAC)": {}, "SBX SAC": {}}
+    for r in ours_rows:
+        curves["ours (catsac_jax SAC)"].setdefault(int(r["seed"]), []).append(
+            (int(r["step"]), float(r["eval_return"])))
+    sbx_walls, commits = [], set(open(os.path.join(OUT, "runs", "sac", "commits.txt")).read().split())
+    for seed in SEEDS:
+        curves["SBX SAC"][seed] = [(int(r["step"]), float(r["eval_return"]))
+                                   for r in _read(os.path.join(OUT, "sbx", f"seed{seed}.csv"))]
+        with open(os.path.join(OUT, "sbx", f"seed{seed}.json")) as fh:
+            info = json.load(fh)
+            sbx_walls.append(info["wall_s"])
+            commits.add(info["commit"])
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    lines, table = [], []
+    for (name, per_seed), color in zip(curves.items(), ("tab:blue", "tab:orange"), strict=True):
+        steps = np.asarray([s for s, _ in per_seed[SEEDS[0]]])
+        values = np.asarray([[v for _, v in per_seed[seed]] for seed in SEEDS])
+        mean, std = values.mean(0), values.std(0)
+        ax.plot(steps, mean, color=color, label=name)
+        ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2)
+        last10 = values[:, -10:].mean(1)  # each seed's mean over its last 10 evaluations
+        best = values.max(1)
+        table.append((name, last10, best))
+    ax.set(xlabel="env steps", ylabel="eval return (10 episodes)",
+           title=f"SAC on Gymnasium {GYM_ID}: {len(SEEDS)} seeds, mean +- std")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(os.path.join(OUT, "sbx_baseline.png"), dpi=120)
+
+    ours_wall = float(ours_summary["wall_s"])
+    lines += [
+        f"| trainer | final return (mean of last 10 evals), per seed | mean +- std over seeds "
+        f"| best eval, mean | whole-run wall s ({len(SEEDS)} x {STEPS // 1000}K steps) "
+        "| env-steps/s, all seeds |", "|---|---|---|---|---|---|"]
+    walls = {"ours (catsac_jax SAC)": ours_wall, "SBX SAC": sum(sbx_walls)}
+    for name, last10, best in table:
+        lines.append(f"| {name} | {', '.join(f'{v:.0f}' for v in last10)} | {last10.mean():.0f} "
+                     f"+- {last10.std():.0f} | {best.mean():.0f} | {walls[name]:.0f} | "
+                     f"{len(SEEDS) * STEPS / walls[name]:.0f} |")
+    text = (f"_Made by `python experiments/gym_baseline.py`; trained at commit(s) "
+            f"{', '.join(sorted(commits))}, reported at {_commit()}; {_cpu_model()}, "
+            f"{os.cpu_count()} CPUs; ours trained its seeds in one program, SBX one seed "
+            "after another; wall times include evaluation._\n\n" + "\n".join(lines) + "\n")
+    with open(os.path.join(OUT, "sbx_baseline.md"), "w") as fh:
+        fh.write(text)
+    print(text)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("what", nargs="?", default="all",
+                        choices=["all", "setup", "ours", "sbx", "report", "sbx-worker"])
+    parser.add_argument("rest", nargs="*")
+    args = parser.parse_args()
+    if args.what == "sbx-worker":
+        sbx_worker(int(args.rest[0]), args.rest[1])
+        return
+    steps = ["setup", "ours", "sbx", "report"] if args.what == "all" else [args.what]
+    for step in steps:
+        globals()[step]()
+
+
+if __name__ == "__main__":
+    main()
