@@ -8,7 +8,7 @@ VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
 SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install system-deps test test-fast train lint docs bench bench-update bench-chunks bench-memory swiss-roll curves mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report campaigns clean
+.PHONY: install system-deps test test-fast train lint docs bench bench-update bench-chunks bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report campaigns clean
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -72,6 +72,11 @@ swiss-roll: $(STAMP)
 # ARGS="--preset dmc-cheetah": dmc/CheetahRun into experiments/results/dmc_curves/ (resumable).
 curves: $(STAMP)
 	$(PY) experiments/curves.py $(ARGS)
+
+# Our SAC beside SBX's on Gymnasium's Hopper-v5, 3 seeds x 100K (resumable; ~2 h of CPU here):
+# SBX in its own venv, experiments/.venv-sbx; results in experiments/results/gym/.
+gym-baseline: $(STAMP)
+	$(PY) experiments/gym_baseline.py $(ARGS)
 
 # Table 1 / Fig. 1 (issue 12): resumable, hours of CPU; Ctrl-C stops it with a checkpoint.
 mujoco: $(STAMP)

@@ -43,7 +43,7 @@ def pytest_configure(config):
 # worker idles.
 COSTLIEST_FIRST = ("test_reliability.py",  # 570
                    "test_render.py", "test_env_families.py",  # 205, 174
-                   "test_user_paths.py",  # ~110 (wall, 2026-12-21)
+                   "test_user_paths.py", "test_gym_envs.py",  # ~110, ~90 (wall, 2026-12-22)
                    "test_loop.py", "test_multihost.py", "test_mujoco_campaign.py",  # 150-165
                    "test_anchors.py", "test_train.py", "test_learner.py",  # 120-130
                    "test_sharding.py", "test_swiss_roll.py", "test_resources.py",  # 50-90
