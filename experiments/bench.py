@@ -225,8 +225,42 @@ def worker_eval(args) -> dict:
             "steps": steps}
 
 
+def worker_envstep(args) -> dict:
+    """ms per env step of the env alone in a compiled scan (1 env, random actions in [-1, 1],
+    auto-reset), the program compiled and run once first."""
+    import jax
+    import jax.numpy as jnp
+
+    from catsac_jax import envs, sharding
+    from catsac_jax.config import Config, resolve
+
+    sharding.one_cpu_device_per_core()
+    cfg = resolve(Config(env=args.env))
+    env = envs.from_config(cfg)
+    steps = 1000
+
+    @jax.jit
+    def run(key):
+        def body(state, k):
+            k_act, k_reset = jax.random.split(k)
+            action = jax.random.uniform(k_act, (1, env.action_size), jnp.float32, -1.0, 1.0)
+            state, transition, _, _ = envs.step(env, state, action, k_reset[None],
+                                                cfg.episode_length)
+            return state, transition.reward
+        return jax.lax.scan(body, envs.reset(env, key, 1), jax.random.split(key, steps))[1]
+
+    jax.block_until_ready(run(jax.random.PRNGKey(0)))
+    times = []
+    for i in range(1, args.eval_repeats + 1):
+        start = time.perf_counter()
+        jax.block_until_ready(run(jax.random.PRNGKey(i)))
+        times.append((time.perf_counter() - start) * 1000 / steps)
+    return {"ms_per_step": statistics.median(times), "runs": times,
+            "obs": env.observation_size, "act": env.action_size}
+
+
 WORKERS = {"brax": worker_brax, "sac": worker_ours, "catsac": worker_ours, "flops": worker_flops,
-           "eval": worker_eval}
+           "eval": worker_eval, "envstep": worker_envstep}
 
 
 # ---------------------------------------------------------------- driver
@@ -284,8 +318,8 @@ def main() -> None:
     parser.add_argument("--learning-starts", type=int, default=5000)
     parser.add_argument("--learning-chunks", type=int, default=3)
     parser.add_argument("--eval-every", type=int, default=1000)
-    parser.add_argument("--sections", nargs="+", default=["trainers", "flops", "seeds", "envs", "gym"],
-                        choices=["trainers", "flops", "seeds", "envs", "gym"])
+    sections = ["trainers", "flops", "seeds", "envs", "gym", "gym-env"]
+    parser.add_argument("--sections", nargs="+", default=sections, choices=sections)
     parser.add_argument("--precisions", nargs="+", default=list(PRECISIONS), choices=PRECISIONS,
                         help="ours in these precisions (Brax's SAC runs in float32)")
     parser.add_argument("--seed-counts", nargs="+", type=int, default=[1, 2, 3, 4, 8])
@@ -412,11 +446,36 @@ def main() -> None:
 
     if "gym" in args.sections:
         lines += _gym_section(args, stamp)
+    if "gym-env" in args.sections:
+        lines += _gym_env_section(args, stamp)
 
     write_sections(args.out, "\n".join(lines))
 
 
 GYM_PAIR = ("ant", "gym/Ant-v5")  # Brax's port on MJX, and Gymnasium's task on MuJoCo's C library
+# The env alone, Brax's then Gymnasium's: Hopper's observation and action sizes agree (11, 3),
+# Ant's do not (Brax's 27, Gymnasium's 105 with contact forces), and the networks grow with them.
+GYM_ENV_PAIRS = ("ant", "gym/Ant-v5", "hopper", "gym/Hopper-v5")
+
+
+def _gym_env_section(args, stamp: str) -> list[str]:
+    """The env alone in the compiled loop, Brax's and Gymnasium's, alternating."""
+    alone = {env: [] for env in GYM_ENV_PAIRS}
+    for _ in range(args.repeats):
+        for env in GYM_ENV_PAIRS:
+            alone[env].append(_spawn("envstep", args, env=env, **{"eval-repeats": 5}))
+            print(f"  {env}: {alone[env][-1]['ms_per_step']:.3f} ms per env step", flush=True)
+    table = ["", "## The env alone: Gymnasium's MuJoCo beside Brax's", "", stamp, "",
+             "1 env, random actions in [-1, 1], auto-reset, 1000 steps in a compiled scan (median "
+             "of 5 per process, then of the alternating processes).", "",
+             "| env | obs / action dims | ms per env step | gym / Brax |", "|---|---|---|---|"]
+    for brax_env, gym_env in zip(GYM_ENV_PAIRS[::2], GYM_ENV_PAIRS[1::2], strict=True):
+        base = _median(alone[brax_env], "ms_per_step")
+        for env in (brax_env, gym_env):
+            r, ms = alone[env][0], _median(alone[env], "ms_per_step")
+            table.append(f"| {env} | {r['obs']} / {r['act']} | {ms:.3f} | {ms / base:.2f}x |")
+    print("\n".join(table), flush=True)
+    return table
 
 
 def _gym_section(args, stamp: str) -> list[str]:
@@ -465,7 +524,8 @@ medians of alternating repeats; 2-core x86_64 CPU, no GPU. Hand analysis of thes
 """
 SECTION_ORDER = ("Trainers side by side", "FLOP bound", "Vmapped seeds (ours)",
                  "Vectorised envs (ours, 1 seed, eval_every 1024)",
-                 "Gymnasium's MuJoCo beside Brax's (ours)")
+                 "Gymnasium's MuJoCo beside Brax's (ours)",
+                 "The env alone: Gymnasium's MuJoCo beside Brax's")
 
 
 def _sections(text: str) -> dict[str, str]:
