@@ -1,7 +1,8 @@
 """Gymnasium's MuJoCo tasks (`env=gym/Hopper-v5`) as envs of the compiled loop.
 
 Gymnasium steps MuJoCo's C library on the host, so the env's reset and step are host
-functions called through `jax.pure_callback`, and the env state in the scan carry is MuJoCo's
+functions called from the compiled program (`_host_call`: `buffer_callback` on a CPU,
+`pure_callback` elsewhere), and the env state in the scan carry is MuJoCo's
 own integration state (`mj_getState`, `mjSTATE_INTEGRATION`: time, qpos, qvel, act, warm
 start, ctrl, ...), float64 carried bit for bit as uint32 words. A call sets the state into
 one of a few Gymnasium env objects, runs that env's own `step` (its reward, observation and
