@@ -41,7 +41,7 @@ EVAL_EVERY, EVAL_EPISODES, LEARNING_STARTS = 1000, 10, 5000
 # that both trainers step the same Gymnasium and MuJoCo. PyTorch's CPU build: SB3 imports it.
 SBX_PACKAGES = ["sbx-rl==0.28.0", "stable-baselines3==2.9.2", "torch==2.13.0+cpu",
                 "tfp-nightly", "gymnasium[mujoco]"]
-KEPT = ("config.yaml", "metrics.csv", "summary.json", "commits.txt")
+KEPT = ("config.yaml", "metrics.csv", "summary.json", "segments.json")
 
 
 def _cpu_model() -> str:
@@ -84,13 +84,19 @@ def ours() -> None:
     else:
         os.makedirs(os.path.dirname(WORK), exist_ok=True)
         args.append(f"run_dir={WORK}")
-    with open(os.path.join(os.path.dirname(WORK), "commits.txt"), "a") as fh:
-        fh.write(f"{_commit()}\n")  # each start and resume
+    segments_path = os.path.join(os.path.dirname(WORK), "segments.json")
+    segments = json.load(open(segments_path)) if os.path.exists(segments_path) else []
+    start = time.time()
     code = subprocess.run([sys.executable, "-m", "catsac_jax.train", *args], cwd=REPO).returncode
+    # Each start or resume, until it stopped (a stop checkpoints first: nothing is redone).
+    segments.append({"commit": _commit(), "cpu": _cpu_model(), "wall_s": time.time() - start,
+                     "exit": code})
+    with open(segments_path, "w") as fh:
+        json.dump(segments, fh, indent=1)
     if code != 0:
         sys.exit(code)
     os.makedirs(keep, exist_ok=True)
-    shutil.copy(os.path.join(os.path.dirname(WORK), "commits.txt"), keep)
+    shutil.copy(segments_path, keep)
     for name in KEPT[:-1]:
         shutil.copy(os.path.join(WORK, name), keep)
 
@@ -170,13 +176,14 @@ def report() -> None:
     import numpy as np
 
     ours_rows = _read(os.path.join(OUT, "runs", "sac", "metrics.csv"))
-    with open(os.path.join(OUT, "runs", "sac", "summary.json")) as fh:
-        ours_summary = json.load(fh)
     curves = {"ours (catsac_jax SAC)": {}, "SBX SAC": {}}
     for r in ours_rows:
         curves["ours (catsac_jax SAC)"].setdefault(int(r["seed"]), []).append(
             (int(r["step"]), float(r["eval_return"])))
-    sbx_walls, commits = [], set(open(os.path.join(OUT, "runs", "sac", "commits.txt")).read().split())
+    with open(os.path.join(OUT, "runs", "sac", "segments.json")) as fh:
+        segments = json.load(fh)
+    sbx_walls, commits = [], {seg["commit"] for seg in segments}
+    cpus = {seg["cpu"] for seg in segments}
     for seed in SEEDS:
         curves["SBX SAC"][seed] = [(int(r["step"]), float(r["eval_return"]))
                                    for r in _read(os.path.join(OUT, "sbx", f"seed{seed}.csv"))]
@@ -184,6 +191,7 @@ def report() -> None:
             info = json.load(fh)
             sbx_walls.append(info["wall_s"])
             commits.add(info["commit"])
+            cpus.add(info["cpu"])
 
     fig, ax = plt.subplots(figsize=(7, 4))
     lines, table = [], []
@@ -202,7 +210,7 @@ def report() -> None:
     fig.tight_layout()
     fig.savefig(os.path.join(OUT, "sbx_baseline.png"), dpi=120)
 
-    ours_wall = float(ours_summary["wall_s"])
+    ours_wall = sum(seg["wall_s"] for seg in segments)  # every start and resume
     lines += [
         f"| trainer | final return (mean of last 10 evals), per seed | mean +- std over seeds "
         f"| best eval, mean | whole-run wall s ({len(SEEDS)} x {STEPS // 1000}K steps) "
@@ -213,9 +221,10 @@ def report() -> None:
                      f"+- {last10.std():.0f} | {best.mean():.0f} | {walls[name]:.0f} | "
                      f"{len(SEEDS) * STEPS / walls[name]:.0f} |")
     text = (f"_Made by `python experiments/gym_baseline.py`; trained at commit(s) "
-            f"{', '.join(sorted(commits))}, reported at {_commit()}; {_cpu_model()}, "
+            f"{', '.join(sorted(commits))}, reported at {_commit()}; {' and '.join(sorted(cpus))}, "
             f"{os.cpu_count()} CPUs; ours trained its seeds in one program, SBX one seed "
-            "after another; wall times include evaluation._\n\n" + "\n".join(lines) + "\n")
+            f"after another; wall times include evaluation (and ours its {len(segments)} "
+            "compilation(s), one per start or resume)._\n\n" + "\n".join(lines) + "\n")
     with open(os.path.join(OUT, "sbx_baseline.md"), "w") as fh:
         fh.write(text)
     print(text)
