@@ -88,11 +88,13 @@ def ours() -> None:
     segments = json.load(open(segments_path)) if os.path.exists(segments_path) else []
     start = time.time()
     code = subprocess.run([sys.executable, "-m", "catsac_jax.train", *args], cwd=REPO).returncode
-    # Each start or resume, until it stopped (a stop checkpoints first: nothing is redone).
-    segments.append({"commit": _commit(), "cpu": _cpu_model(), "wall_s": time.time() - start,
-                     "exit": code})
-    with open(segments_path, "w") as fh:
-        json.dump(segments, fh, indent=1)
+    # Each start or resume, until it stopped (a stop checkpoints first: nothing is redone);
+    # not a start stopped before it wrote anything.
+    if os.path.exists(os.path.join(WORK, "config.yaml")):
+        segments.append({"commit": _commit(), "cpu": _cpu_model(),
+                         "wall_s": time.time() - start, "exit": code})
+        with open(segments_path, "w") as fh:
+            json.dump(segments, fh, indent=1)
     if code != 0:
         sys.exit(code)
     os.makedirs(keep, exist_ok=True)
