@@ -5,7 +5,7 @@ Four families, told apart by the name (`env=`):
 - `dmc/<Name>`: a MuJoCo Playground DeepMind Control Suite task (`dmc/CheetahRun`), run with
   MJX's JAX implementation (`impl=jax`, which every device has);
 - `gym/<id>`: a Gymnasium MuJoCo task (`gym/Hopper-v5`), stepped by Gymnasium and MuJoCo's C
-  library on the host through pure callbacks (`gym_envs`);
+  library on the host, called from the compiled program (`gym_envs`);
 - `package.module:factory`: a user's callable returning a Brax or Playground env.
 All share one interface (`reset(key) -> state`, `step(state, action) -> state` with `obs`,
 `reward`, `done`; `action_size`). Their own training wrappers are never applied: Brax's

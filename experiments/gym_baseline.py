@@ -118,6 +118,8 @@ def sbx_worker(seed: int, path: str) -> None:
     eval_env = Monitor(gymnasium.make(GYM_ID))
     eval_env.reset(seed=10_000 + seed)
     rows, start = [], time.time()
+    if os.path.exists(path + ".partial"):  # an interrupted attempt: this one starts over
+        os.remove(path + ".partial")
     eval_seconds = [0.0]
 
     class Evaluate(BaseCallback):
@@ -130,6 +132,8 @@ def sbx_worker(seed: int, path: str) -> None:
                 rows.append({"step": self.num_timesteps, "eval_return": float(np.mean(returns)),
                              "eval_return_std": float(np.std(returns)),
                              "wall_s": time.time() - start})
+                with open(path + ".partial", "a") as fh:  # progress, for whoever watches
+                    fh.write(json.dumps(rows[-1]) + "\n")
             return True
 
     model = SAC("MlpPolicy", env, learning_rate=3e-4, buffer_size=1_000_000,
@@ -143,6 +147,7 @@ def sbx_worker(seed: int, path: str) -> None:
         writer.writeheader()
         writer.writerows(rows)
     os.replace(path + ".tmp", path)
+    os.remove(path + ".partial")
     with open(path.replace(".csv", ".json"), "w") as fh:
         json.dump({"seed": seed, "wall_s": wall, "eval_s": eval_seconds[0], "steps": STEPS,
                    "commit": _commit(), "cpu": _cpu_model()}, fh)
