@@ -117,7 +117,7 @@ def sbx_worker(seed: int, path: str) -> None:
     env = gymnasium.make(GYM_ID)
     eval_env = Monitor(gymnasium.make(GYM_ID))
     eval_env.reset(seed=10_000 + seed)
-    rows, start = [], time.time()
+    rows, start, commit = [], time.time(), _commit()
     if os.path.exists(path + ".partial"):  # an interrupted attempt: this one starts over
         os.remove(path + ".partial")
     eval_seconds = [0.0]
@@ -150,7 +150,7 @@ def sbx_worker(seed: int, path: str) -> None:
     os.remove(path + ".partial")
     with open(path.replace(".csv", ".json"), "w") as fh:
         json.dump({"seed": seed, "wall_s": wall, "eval_s": eval_seconds[0], "steps": STEPS,
-                   "commit": _commit(), "cpu": _cpu_model()}, fh)
+                   "commit": commit, "cpu": _cpu_model()}, fh)
 
 
 def sbx() -> None:

@@ -261,3 +261,19 @@ def test_evaluation_returns_equal_gymnasium_episodes_and_skip_ended_ones(monkeyp
             lengths.append(length)
     assert int(steps) == max(lengths) and min(lengths) < max(lengths)
     assert sum(stepped) == sum(lengths)  # no step of an ended episode
+
+
+def test_a_model_brax_s_viewer_cannot_load_is_one_line_pointing_to_gif(gym_runs, tmp_path,
+                                                                        capsys, monkeypatch):
+    from brax.io import mjcf
+
+    def refuses(model):
+        raise NotImplementedError("mjtSolver.mjSOL_PGS")
+
+    monkeypatch.setattr(mjcf, "load_model", refuses)
+    page = tmp_path / "hopper.html"
+    assert render.main([gym_runs[0].run_dir, "steps=5", f"out={page}"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == ("error: Brax's HTML viewer cannot load this model (NotImplementedError: "
+                   "mjtSolver.mjSOL_PGS): use format=gif")
+    assert not page.exists() and not list(tmp_path.iterdir())
