@@ -260,7 +260,8 @@ def step(env: brax_envs.Env, state: EnvState, action: jnp.ndarray, reset_keys: j
     """
     steps = state.steps + 1
     action = action.astype(jnp.float32)
-    if hasattr(env, "step_and_reset"):  # a host-stepped env resets in the step's own call
+    host_stepped = hasattr(env, "step_and_reset")  # gym/: resets in the step's own host call
+    if host_stepped:
         next_obs, reward, done_flag, brax_next = env.step_and_reset(
             state.brax, action, reset_keys, steps >= episode_length)
     else:
@@ -274,7 +275,7 @@ def step(env: brax_envs.Env, state: EnvState, action: jnp.ndarray, reset_keys: j
     )
     episode_return = state.episode_return + transition.reward
     done = terminated | truncated
-    if not hasattr(env, "step_and_reset"):
+    if not host_stepped:
         stepped = stepped.replace(obs=next_obs)
         brax_next = jax.lax.cond(jnp.any(done),
                                  lambda: _select(done, _reset_brax(env, reset_keys), stepped),

@@ -112,6 +112,24 @@ def main_in_process(main, args):
     return code, out.getvalue(), err.getvalue()
 
 
+def run_and_resumed_copy(cfg, tmp, cut_at: int):
+    """(the run of `cfg` in tmp/whole, a copy cut back to its `cut_at` checkpoint and resumed
+    to the end in tmp/cut): what a resume-equals-uninterrupted test compares."""
+    import dataclasses
+    import shutil
+
+    from catsac_jax import rundir, train
+
+    whole = train.run(dataclasses.replace(cfg, run_dir=str(tmp / "whole")), progress=False)
+    shutil.copytree(tmp / "whole", tmp / "cut")
+    for step in rundir.checkpoint_steps(str(tmp / "cut")):
+        if step > cut_at:
+            shutil.rmtree(tmp / "cut" / rundir.CHECKPOINT_DIR / str(step))
+    resumed = train.run(dataclasses.replace(cfg, run_dir=None, resume=str(tmp / "cut")),
+                        given={"resume"}, progress=False)
+    return whole, resumed
+
+
 def comparable(rows):
     """metrics rows without the columns that vary between identical runs (timings)."""
     return [{k: v for k, v in r.items() if k not in metrics_log.TIMING_COLUMNS} for r in rows]

@@ -2,9 +2,7 @@
 and a user's own factory (`module:callable`), their one-line refusals, and a short DMC run that
 trains, evaluates, checkpoints and resumes as a Brax run does."""
 
-import dataclasses
 import json
-import shutil
 import subprocess
 import sys
 import warnings
@@ -13,9 +11,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from catsac_jax import envs, render, rundir, train, viewer
+from catsac_jax import envs, render, train, viewer
 from catsac_jax.config import DEFAULT_EPISODE_LENGTH, ConfigError
-from tests.helpers import REPO, cli_env, metrics, tiny_config
+from tests.helpers import REPO, cli_env, metrics, run_and_resumed_copy, tiny_config
 
 pytestmark = pytest.mark.slow  # builds Playground envs and trains
 
@@ -91,14 +89,8 @@ def dmc_runs(tmp_path_factory):
     """SAC on dmc/CartpoleBalance for 300 steps, and a copy of it cut back to its step-200
     checkpoint, resumed to 300."""
     tmp = tmp_path_factory.mktemp("dmc")
-    cfg = tiny_config(env="dmc/CartpoleBalance", algo="sac", total_steps=300,
-                      run_dir=str(tmp / "whole"), **_TINY)
-    whole = train.run(cfg, progress=False)
-    shutil.copytree(tmp / "whole", tmp / "cut")
-    shutil.rmtree(tmp / "cut" / rundir.CHECKPOINT_DIR / "300")
-    resumed = train.run(dataclasses.replace(cfg, run_dir=None, resume=str(tmp / "cut")),
-                        given={"resume"}, progress=False)
-    return whole, resumed
+    cfg = tiny_config(env="dmc/CartpoleBalance", algo="sac", total_steps=300, **_TINY)
+    return run_and_resumed_copy(cfg, tmp, cut_at=200)
 
 
 def test_a_dmc_run_evaluates_and_its_resume_equals_the_uninterrupted_run(dmc_runs):

@@ -2,9 +2,7 @@
 bit for bit; its time limits; its refusals; and a short run that trains, evaluates, resumes
 exactly and renders. (The argument refusals are also in test_reliability's table.)"""
 
-import dataclasses
 import json
-import shutil
 import subprocess
 import sys
 
@@ -16,9 +14,9 @@ import pytest
 from gymnasium.spaces import Box
 from PIL import Image
 
-from catsac_jax import envs, gym_envs, gym_tasks, render, rundir, train, viewer
+from catsac_jax import envs, gym_envs, gym_tasks, render, viewer
 from catsac_jax.config import Config, ConfigError, resolve
-from tests.helpers import REPO, cli_env, metrics, tiny_config
+from tests.helpers import REPO, cli_env, metrics, run_and_resumed_copy, tiny_config
 
 pytestmark = pytest.mark.slow  # steps MuJoCo through compiled programs and trains
 
@@ -170,14 +168,8 @@ def gym_runs(tmp_path_factory):
     """CAT-SAC on gym/Hopper-v5, 2 seeds (one per device: two callback threads at once), 300
     steps; and a copy cut back to its step-200 checkpoint, resumed to 300."""
     tmp = tmp_path_factory.mktemp("gym")
-    cfg = tiny_config(env="gym/Hopper-v5", algo="catsac", seeds=2, total_steps=300,
-                      run_dir=str(tmp / "whole"), **_TINY)
-    whole = train.run(cfg, progress=False)
-    shutil.copytree(tmp / "whole", tmp / "cut")
-    shutil.rmtree(tmp / "cut" / rundir.CHECKPOINT_DIR / "300")
-    resumed = train.run(dataclasses.replace(cfg, run_dir=None, resume=str(tmp / "cut")),
-                        given={"resume"}, progress=False)
-    return whole, resumed
+    cfg = tiny_config(env="gym/Hopper-v5", algo="catsac", seeds=2, total_steps=300, **_TINY)
+    return run_and_resumed_copy(cfg, tmp, cut_at=200)
 
 
 def test_a_gym_run_trains_and_its_resume_equals_the_uninterrupted_run(gym_runs):
