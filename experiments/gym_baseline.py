@@ -86,12 +86,12 @@ def ours() -> None:
         args.append(f"run_dir={WORK}")
     segments_path = os.path.join(os.path.dirname(WORK), "segments.json")
     segments = json.load(open(segments_path)) if os.path.exists(segments_path) else []
-    start = time.time()
+    start, commit = time.time(), _commit()  # the code it trains with: the commit it starts at
     code = subprocess.run([sys.executable, "-m", "catsac_jax.train", *args], cwd=REPO).returncode
     # Each start or resume, until it stopped (a stop checkpoints first: nothing is redone);
     # not a start stopped before it wrote anything.
     if os.path.exists(os.path.join(WORK, "config.yaml")):
-        segments.append({"commit": _commit(), "cpu": _cpu_model(),
+        segments.append({"commit": commit, "cpu": _cpu_model(),
                          "wall_s": time.time() - start, "exit": code})
         with open(segments_path, "w") as fh:
             json.dump(segments, fh, indent=1)
