@@ -8,11 +8,11 @@ VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
 SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install system-deps test test-fast train lint docs bench bench-update bench-chunks bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report campaigns clean
+.PHONY: install system-deps test test-fast train lint docs bench bench-update bench-chunks bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report pooled-report report campaigns clean
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q -c requirements.lock -e ".[dev,dmc,gym,wandb]"
+	$(PY) -m pip install -q -c requirements.lock -e ".[dev,dmc,gym,report,wandb]"
 	touch $(STAMP)
 
 # The viewer's JS libraries (three.js, lil-gui, pako, es-module-shims), pinned and digest-checked,
@@ -99,9 +99,29 @@ ablations-plan: $(STAMP)
 ablations-report: $(STAMP)
 	$(PY) experiments/ablations_report.py $(ARGS)
 
-# Both campaigns, one after the other (one heavy run at a time), committing each result.
+# Table 1 on Gymnasium's MuJoCo tasks: resumable, about a day of CPU here.
+gym: $(STAMP)
+	$(PY) experiments/gym_campaign.py $(ARGS)
+
+gym-plan: $(STAMP)
+	$(PY) experiments/gym_campaign.py --plan
+
+gym-report: $(STAMP)
+	$(PY) experiments/gym_report.py $(ARGS)
+
+# One verdict over both suites (rliable's interval estimates), from the committed results.
+pooled-report: $(STAMP)
+	$(PY) experiments/pooled_report.py $(ARGS)
+
+# Every report, from the results' CSVs alone (no training).
+report: $(STAMP)
+	$(PY) experiments/mujoco_report.py && $(PY) experiments/ablations_report.py && \
+	$(PY) experiments/gym_report.py && $(PY) experiments/pooled_report.py
+
+# The campaigns, one after the other (one heavy run at a time), committing each result.
 campaigns: $(STAMP)
-	$(PY) experiments/mujoco_campaign.py --commit && $(PY) experiments/ablations_campaign.py --commit
+	$(PY) experiments/mujoco_campaign.py --commit && $(PY) experiments/ablations_campaign.py --commit \
+	&& $(PY) experiments/gym_campaign.py --commit
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -19,6 +19,7 @@ import os
 import sys
 
 import ablations_campaign as ablations  # sibling scripts: experiments/ is on sys.path
+import aggregate_stats
 import mujoco_report as report
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -76,10 +77,14 @@ def reached(rows: list[dict], step: int) -> list[int]:
     return sorted(s for s, at in last.items() if at >= step)
 
 
-def table(arms: list[tuple[str, list[dict]]], step: int) -> list[str]:
-    """Markdown rows comparing every arm with the first (the reference)."""
+def table(arms: list[tuple[str, list[dict]]], step: int, improvement: bool = False) -> list[str]:
+    """Markdown rows comparing every arm with the first (the reference); with `improvement`,
+    also rliable's probability that a seed of the arm beats a seed of the reference on the
+    last-10 mean, with its 95% stratified-bootstrap interval."""
+    extra = (" P(arm > full), last 10 |", "---|") if improvement else ("", "")
     lines = [f"| arm | seeds at {step // 1000}K | return @{step // 1000}K | Δ | p | "
-             f"mean of last {report.LAST} evals | Δ | p |", "|---|---|---|---|---|---|---|---|"]
+             f"mean of last {report.LAST} evals | Δ | p |{extra[0]}",
+             f"|---|---|---|---|---|---|---|---|{extra[1]}"]
     stats = {}
     for label, rows in arms:
         seeds = reached(rows, step)
@@ -88,7 +93,7 @@ def table(arms: list[tuple[str, list[dict]]], step: int) -> list[str]:
     for label, rows in arms:
         if stats[label] is None:
             status = report._progress(rows, set(range(campaign.SEEDS)))
-            lines.append(f"| {label} | {status} | | | | | | |")
+            lines.append(f"| {label} | {status} | | | | | | |" + (" |" if improvement else ""))
             continue
         final, last = stats[label]
         cells = [label, str(len(final))]
@@ -99,6 +104,10 @@ def table(arms: list[tuple[str, list[dict]]], step: int) -> list[str]:
             else:
                 cells += [report.relative(values.mean(), ref[i].mean()),
                           report.p_text(report.welch_p(values, ref[i]))]
+        if improvement:
+            cells.append("" if ref is None or label == arms[0][0] else
+                         "{:.2f} [{:.2f}, {:.2f}]".format(
+                             *aggregate_stats.improvement(last[:, None], ref[1][:, None])))
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -119,9 +128,14 @@ def ablations_md(results: str, mujoco_results: str) -> str:
              "float32", "",
              "Seeds 0-3; the full method's and SAC's runs are Table 1's (experiments/results/"
              "mujoco). Δ: relative change over the full method; p: two-sided Welch t-test "
-             "against it over the seeds (4 a side: only large differences reach p < 0.05).", ""]
+             "against it over the seeds (4 a side: only large differences reach p < 0.05). "
+             "P(arm > full): the probability that a seed of the arm beats a seed of the full "
+             "method on its last-10 mean (the Mann-Whitney U over 4 x 4 pairs, ties half; 0.5: "
+             "no difference), with its 95% stratified-bootstrap interval "
+             f"({aggregate_stats.REPS} replications; rliable, experiments/aggregate_stats.py).", ""]
     for figure in ablations.FIGURES:
-        lines += [f"## {intro[figure]}", "", *table(hopper_arms(results, mujoco_results, figure), step), ""]
+        lines += [f"## {intro[figure]}", "",
+                  *table(hopper_arms(results, mujoco_results, figure), step, improvement=True), ""]
     return "\n".join(lines)
 
 

@@ -18,6 +18,8 @@ import argparse
 import math
 import os
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import mujoco_campaign as campaign  # a sibling script: experiments/ is on sys.path
 import numpy as np
@@ -37,6 +39,27 @@ PAPER = {"halfcheetah": {"sac": (5470.9, 600.8), "catsac": (6159.7, 865.6)},
          "hopper": {"sac": (1341.2, 694.9), "catsac": (3011.1, 274.1)},
          "ant": {"sac": (1055.3, 292.5), "catsac": (2444.8, 856.3)}}
 ALGO_NAMES = {"sac": "SAC", "catsac": "CAT-SAC", "brax": "Brax SAC"}
+
+
+@dataclass(frozen=True)
+class Suite:
+    """One benchmark's Table 1: its envs (in table order), the programs of a cell, and the
+    paper's row for each env."""
+
+    name: str  # in titles: "Brax/MJX"
+    envs: tuple[str, ...]
+    runs: Callable[[str, str], list]  # (env, algo) -> the cell's programs
+    paper_env: Callable[[str], str]  # env -> its key in PAPER
+    panel: Callable[[str], str]  # env -> its figure panel's title
+    heading: str  # Table 1's first paragraph after the title
+
+
+BRAX = Suite(
+    "Brax/MJX", campaign.ENVS, campaign.table1_runs, lambda env: env,
+    lambda env: f"{env} (Brax, mjx)",
+    "Paper: Table 1 of the CAT-SAC paper, **Gym's** MuJoCo tasks (6 runs), not Brax's: "
+    "the environments differ (physics, rewards, observations), so only the direction of "
+    "the comparison carries over, not the numbers.")
 
 
 def series(rows: list[dict], column: str = "eval_return", seeds=None, last_step=None):
@@ -92,10 +115,10 @@ def load(results: str, run) -> tuple[list[dict], dict, dict] | None:
     return rows, summary, record
 
 
-def cell_rows(results: str, env: str, algo: str) -> list[dict]:
+def cell_rows(results: str, env: str, algo: str, suite: Suite = BRAX) -> list[dict]:
     """The rows of every seed of a Table 1 cell, from all its programs' results."""
     rows = []
-    for run in campaign.table1_runs(env, algo):
+    for run in suite.runs(env, algo):
         loaded = load(results, run)
         rows += loaded[0] if loaded else []
     return rows
@@ -148,7 +171,7 @@ def training_seconds(rows) -> float:
     return float(sum(t for _, _, t in _chunks(rows)))
 
 
-def overhead_section(results: str) -> list[str]:
+def overhead_section(results: str, suite: Suite = BRAX) -> list[str]:
     """CAT-SAC's whole-run cost over SAC's on the same seeds (issue 15's target: <= 15%), per
     env whose Table 1 programs have all finished."""
     lines = ["", "## CAT-SAC's whole-run cost over SAC (same seeds, same programs)", "",
@@ -159,12 +182,12 @@ def overhead_section(results: str) -> list[str]:
              "| env | SAC wall (h) | CAT-SAC wall (h) | overhead | SAC chunks (h) | "
              "CAT-SAC chunks (h) | overhead |", "|---|---|---|---|---|---|---|"]
     reported = 0
-    for env in campaign.ENVS:
+    for env in suite.envs:
         totals = {}
         for algo in campaign.ALGOS:
-            loaded = [load(results, run) for run in campaign.table1_runs(env, algo)]
+            loaded = [load(results, run) for run in suite.runs(env, algo)]
             if not all(loaded) or any(summary.get("step", 0) < run.total_steps for run, (_, summary, _)
-                                      in zip(campaign.table1_runs(env, algo), loaded, strict=True)):
+                                      in zip(suite.runs(env, algo), loaded, strict=True)):
                 break
             totals[algo] = (sum(record.get("wall_s", math.nan) for _, _, record in loaded) / 3600,
                             sum(training_seconds(rows) for rows, _, _ in loaded) / 3600)
@@ -239,17 +262,14 @@ def _cell(rows: list[dict], step: int, what: str):
     return stats
 
 
-def table1(results: str) -> str:
+def table1(results: str, suite: Suite = BRAX) -> str:
     lines = [
-        "# Table 1 on Brax/MJX: final evaluation return at 200K env steps",
+        f"# Table 1 on {suite.name}: final evaluation return at 200K env steps",
         "",
         "Mean ± std over seeds 0-3 (4 seeds) of the deterministic-policy return (10 episodes) "
         "at step 200K, and of each seed's mean over the last 10 evaluations (191K-200K). "
         "Δ: CAT-SAC's relative change over SAC; p: two-sided Welch t-test over the seeds. "
-        + STD_NOTE + " "
-        "Paper: Table 1 of the CAT-SAC paper, **Gym's** MuJoCo tasks (6 runs), not Brax's: "
-        "the environments differ (physics, rewards, observations), so only the direction of "
-        "the comparison carries over, not the numbers.",
+        + STD_NOTE + " " + suite.heading,
         "",
         "| env | SAC @200K | CAT-SAC @200K | Δ | p | SAC last 10 | CAT-SAC last 10 | Δ | p | "
         "paper SAC | paper CAT-SAC | paper Δ |",
@@ -264,12 +284,12 @@ def table1(results: str) -> str:
             "| program | status | wall time (h, all segments) | env-steps/s (program) | "
             "per seed | CPU | commits |", "|---|---|---|---|---|---|---|"]
     cells_by_env = {}
-    for env in campaign.ENVS:
-        cells = {algo: _cell(cell_rows(results, env, algo), campaign.STEPS, f"{env} {algo}")
+    for env in suite.envs:
+        cells = {algo: _cell(cell_rows(results, env, algo, suite), campaign.STEPS, f"{env} {algo}")
                  for algo in campaign.ALGOS}
         cells_by_env[env] = cells
         for algo in campaign.ALGOS:
-            for run in campaign.table1_runs(env, algo):
+            for run in suite.runs(env, algo):
                 loaded = load(results, run)
                 if not loaded:
                     cost.append(f"| {run.name} | not run yet | | | | | |")
@@ -282,7 +302,7 @@ def table1(results: str) -> str:
                 cost.append(f"| {run.name} | {status} | {hours:.2f} | {sps:.1f} | "
                             f"{sps / campaign.SEEDS_PER_PROGRAM:.1f} | {cpu_models(record)} | "
                             f"{commits} |")
-        paper = PAPER[env]
+        paper = PAPER[suite.paper_env(env)]
         paper_cells = (f"{paper['sac'][0]:.1f} ± {paper['sac'][1]:.1f} | "
                        f"{paper['catsac'][0]:.1f} ± {paper['catsac'][1]:.1f} | "
                        f"{relative(paper['catsac'][0], paper['sac'][0])}")
@@ -297,7 +317,8 @@ def table1(results: str) -> str:
             else:
                 row += ["", ""]
         lines.append("| " + " | ".join(row) + f" | {paper_cells} |")
-    return "\n".join(lines + paired_section(cells_by_env) + cost + overhead_section(results)) + "\n"
+    return "\n".join(lines + paired_section(cells_by_env) + cost
+                     + overhead_section(results, suite)) + "\n"
 
 
 BRAX_CURVE = "Brax SAC (target entropy -0.5|A| = -3)"
@@ -419,24 +440,30 @@ def _not_run_yet(ax) -> None:
     ax.set_yticks([])
 
 
-def figures(results: str, out: str, baseline_curves: dict, precision_curves: dict) -> list[str]:
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.ticker import EngFormatter
 
+    return plt, EngFormatter
+
+
+def suite_figures(results: str, out: str, suite: Suite = BRAX) -> list[str]:
+    """Fig. 1's learning curves and CAT-SAC's diagnostics of a suite's Table 1 cells."""
+    plt, EngFormatter = _pyplot()
     written = []
-    fig, axes = plt.subplots(1, len(campaign.ENVS), figsize=(4.2 * len(campaign.ENVS), 3.6))
-    for ax, env in zip(axes, campaign.ENVS, strict=True):
+    fig, axes = plt.subplots(1, len(suite.envs), figsize=(4.2 * len(suite.envs), 3.6))
+    for ax, env in zip(axes, suite.envs, strict=True):
         for algo, color in (("sac", "tab:blue"), ("catsac", "tab:red")):
-            rows = cell_rows(results, env, algo)
+            rows = cell_rows(results, env, algo, suite)
             if rows:
                 steps, values = series(rows)
                 _band(ax, steps, values, f"{ALGO_NAMES[algo]} ({values.shape[0]} seeds)", color=color)
         if not ax.lines:
             _not_run_yet(ax)
-        ax.set_title(f"{env} (Brax, mjx)")
+        ax.set_title(suite.panel(env))
         ax.set_xlim(0, campaign.STEPS)
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))
         ax.set_xlabel("env steps")
@@ -450,8 +477,8 @@ def figures(results: str, out: str, baseline_curves: dict, precision_curves: dic
     plt.close(fig)
 
     curves = []  # one per env: CAT-SAC's seeds of all its programs
-    for env in campaign.ENVS:
-        dirs = [campaign.results_dir(results, run) for run in campaign.table1_runs(env, "catsac")]
+    for env in suite.envs:
+        dirs = [campaign.results_dir(results, run) for run in suite.runs(env, "catsac")]
         dirs = [d for d in dirs if os.path.exists(os.path.join(d, "metrics.csv"))]
         if dirs:
             first, *others = plot.load(dirs)
@@ -464,6 +491,12 @@ def figures(results: str, out: str, baseline_curves: dict, precision_curves: dic
         fig = plot.diagnostics(curves, plt)
         written.append(_save(fig, out, "diagnostics.png"))
         plt.close(fig)
+    return written
+
+
+def figures(results: str, out: str, baseline_curves: dict, precision_curves: dict) -> list[str]:
+    plt, EngFormatter = _pyplot()
+    written = suite_figures(results, out)
 
     if any(precision_curves.values()):
         envs = list(precision_curves)

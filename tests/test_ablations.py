@@ -139,7 +139,9 @@ def made(tmp_path_factory):
     _write(results, ablations.ablation_runs("rnd")[0], {None: 100.0}, range(2), [1000, 50_000])
     for run, seeds in zip(ablations.sparse_runs("halfcheetah-anchors-mild", "catsac"), halves, strict=True):
         _write(results, run, {None: -150.0}, seeds, [1000] + list(range(91_000, 100_001, 1000)))
-    written = report.write_report(results, mujoco)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(report.aggregate_stats, "REPS", 200)  # the bootstrap's cost, not its logic
+        written = report.write_report(results, mujoco)
     return results, written
 
 
@@ -161,6 +163,15 @@ def test_ablation_rows_match_a_hand_computation(made):
         last = arm - 200.0 + 195.5  # each seed's mean over 191K..200K
         assert cells[5] == f"{last.mean():.1f} ± {last.std():.1f}"
     assert _row(text, "CAT-SAC (full)")[2] == f"{full.mean():.1f} ± {full.std():.1f}"
+    # P(arm > full) on the last-10 means: seed i of an arm d above the full method's is
+    # 10 (i - j) + d above its seed j; of the 16 pairs, +20 wins 13 and ties 2 (14 / 16),
+    # -10 wins 3 and ties 3, +30 wins 15 and ties 1, -100 wins none
+    for label, wins in (("CAT-SAC real (interpolated levels)", 14), ("CAT-SAC beta=0", 4.5),
+                        ("CAT-SAC beta=0.5", 15.5), ("SAC", 0)):
+        cell = _row(text, label)[8].rstrip(" |")
+        point, low, high = (float(v) for v in cell.replace("[", "").replace("]", "").replace(",", "").split())
+        assert f"{point:.2f}" == f"{wins / 16:.2f}" and low <= point <= high
+    assert _row(text, "CAT-SAC (full)")[8].strip(" |") == ""
     assert _row(text, "CAT-SAC with RND curiosity")[1] == "at 50K (2 of 4 seeds run)"
     assert _row(text, "CAT-SAC rev (h = H~ - k)")[1] == "not run yet"
 

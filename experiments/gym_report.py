@@ -1,0 +1,52 @@
+"""Figures and tables of the Gymnasium campaign from its copied CSVs alone (no training):
+
+    python experiments/gym_report.py        # make gym-report
+
+Reads experiments/results/gym/runs/ (what experiments/gym_campaign.py copies there) and writes,
+next to it, what experiments/mujoco_report.py writes for Brax's tasks: table1.md (Table 1 with
+the paper's numbers beside ours, CAT-SAC minus SAC seed by seed, each program's cost),
+fig1_learning_curves.png and diagnostics.png. Cells not run yet are marked as such.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import gym_campaign as campaign  # sibling scripts: experiments/ is on sys.path
+import mujoco_report as report
+
+GYM = report.Suite(
+    "Gymnasium MuJoCo (v5)", tuple(campaign.ENVS), campaign.table1_runs, campaign.ENVS.get,
+    lambda env: f"{campaign.short_name(env)} (Gymnasium)",
+    "Paper: Table 1 of the CAT-SAC paper, on OpenAI Gym's MuJoCo tasks of its time (6 runs). "
+    "Gymnasium's v5 tasks are their maintained successors: the same robots and reward terms, "
+    "with some of the old versions' bugs fixed and MuJoCo's current C library instead of "
+    "mujoco-py, so the numbers compare more closely than Brax's ports do, though not exactly.")
+
+
+def report_files(results: str) -> list[str]:
+    os.makedirs(results, exist_ok=True)
+    text = report.table1(results, GYM)  # made before anything is written
+    return [report._write(os.path.join(results, "table1.md"), text),
+            *report.suite_figures(results, results, GYM)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--results", default=campaign.RESULTS, help="the campaign's results "
+                        "directory (default experiments/results/gym)")
+    args = parser.parse_args(argv)
+    try:
+        written = report_files(args.results)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
