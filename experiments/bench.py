@@ -21,13 +21,14 @@ import datetime
 import json
 import math
 import os
-import platform
 import resource
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+
+import machine  # a sibling script: experiments/ is on sys.path
 
 from catsac_jax.config import PRECISIONS  # no JAX import: the workers start JAX themselves
 
@@ -290,18 +291,6 @@ def _flops_per_step(f: dict, algo: str) -> float:
     return f["catsac_buffer_update_gflop"] + f["catsac_curiosity_update_gflop"] / 1000
 
 
-def _cpu_model() -> str:
-    """lscpu's model name (timings compare only on the same one), else the architecture."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.machine()
-
-
 def _median(runs, key):
     return statistics.median(r[key] for r in runs)
 
@@ -336,7 +325,7 @@ def main() -> None:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True, cwd=REPO).stdout.strip()
     stamp = (f"_Section made by `python experiments/bench.py {' '.join(sys.argv[1:])}`, commit "
-             f"{commit}, {datetime.date.today()}, {_cpu_model()}, {os.cpu_count()} CPUs; "
+             f"{commit}, {datetime.date.today()}, {machine.cpu_kind()}, {os.cpu_count()} CPUs; "
              f"learning_starts {args.learning_starts}, {args.learning_chunks} timed 1000-step "
              f"epochs per run, {args.repeats} alternating repeats._")
     print(stamp, flush=True)

@@ -41,6 +41,8 @@ import time
 from dataclasses import dataclass
 from importlib import metadata
 
+import machine  # a sibling script: experiments/ is on sys.path
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(REPO, "experiments", "results", "mujoco")
 RUNS = os.environ.get("CATSAC_RUNS", os.path.join(os.path.expanduser("~"), "catsac_runs", "mujoco"))
@@ -425,12 +427,6 @@ def provenance(pinned: str | None = None) -> dict:
 
 
 def _machine() -> dict:
-    cpu = ""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            cpu = next((line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")), "")
-    except OSError:
-        pass
     try:
         mem_gib = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
     except (ValueError, OSError):
@@ -441,7 +437,8 @@ def _machine() -> dict:
             versions[package] = metadata.version(package)
         except metadata.PackageNotFoundError:
             pass
-    return {"host": platform.node(), "cpu": cpu, "cores": os.cpu_count(),
+    return {"host": platform.node(), "cpu": machine.cpu_model(), "cpu_kind": machine.cpu_kind(),
+            "cores": os.cpu_count(),
             "memory_gib": round(mem_gib, 1), "python": platform.python_version(), **versions}
 
 

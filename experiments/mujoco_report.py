@@ -153,8 +153,10 @@ def _chunks(rows) -> list[tuple[int, int, float]]:
 
 
 def cpu_models(record: dict) -> str:
-    """The processor models of a program's segments, each once, in the order they ran."""
-    models = [seg.get("machine", {}).get("cpu", "?") for seg in record.get("segments", [])]
+    """The processors of a program's segments (their kind where recorded, else the model name),
+    each once, in the order they ran."""
+    models = [seg.get("machine", {}).get("cpu_kind") or seg.get("machine", {}).get("cpu", "?")
+              for seg in record.get("segments", [])]
     return ", ".join(dict.fromkeys(models)) or "?"
 
 

@@ -25,3 +25,22 @@ def test_the_committed_file_is_in_the_written_form(tmp_path):
     copy.write_text(open(committed).read())
     bench.write_sections(str(copy), "")
     assert copy.read_text() == open(committed).read()
+
+
+def test_timings_name_the_cpu_kind_not_only_its_model(tmp_path):
+    """Two machines both called "AMD EPYC" (a Zen 3 with AVX2 only, a Zen 4 with AVX512-BF16)
+    must record different kinds; the widest unit wins; no cpuinfo falls back to the arch."""
+    import machine
+
+    def kind(flags, family="25", model="1"):
+        path = tmp_path / f"cpuinfo-{model}"
+        path.write_text(f"processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: {family}\n"
+                        f"model\t\t: {model}\nmodel name\t: AMD EPYC\nflags\t\t: {flags}\n\n"
+                        "processor\t: 1\nmodel name\t: other\n")
+        return machine.cpu_kind(str(path))
+
+    assert kind("fpu avx avx2") == "AMD EPYC (family 25 model 1, AVX2)"
+    assert kind("avx2 avx512f avx512_bf16", model="17") == "AMD EPYC (family 25 model 17, AVX512-BF16)"
+    assert kind("avx2 avx512f avx512_bf16 amx_bf16", family="6", model="143").endswith(
+        "(family 6 model 143, AMX-BF16)")
+    assert machine.cpu_model(str(tmp_path / "missing")) == machine.platform.machine()
