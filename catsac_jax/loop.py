@@ -116,7 +116,10 @@ def _updates(spec: LoopSpec, ts: TrainState, key: jax.Array):
         cached = None if ts.cache is None else (ts.cache.c_obs[idx], ts.cache.c_next[idx])
         return learner.update(state, batch, cached)
 
-    state, metrics = jax.lax.scan(one, ts.learner, jax.random.split(key, spec.updates_per_step))
+    keys = jax.random.split(key, spec.updates_per_step)
+    if spec.updates_per_step == 1:  # the same values; XLA's loop removal drops the ops' metadata
+        return one(ts.learner, keys[0])
+    state, metrics = jax.lax.scan(one, ts.learner, keys)
     return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
 
 

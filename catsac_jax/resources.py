@@ -116,6 +116,24 @@ def nbytes(tree) -> int:
     return sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(tree))
 
 
+CPUINFO = "/proc/cpuinfo"
+
+
+def cpu_info(path: str = CPUINFO) -> dict[str, str]:
+    """The first processor's `key: value` lines of /proc/cpuinfo ({} where there is none)."""
+    fields: dict[str, str] = {}
+    try:
+        with open(path) as fh:
+            for line in fh:
+                if not line.strip():
+                    break
+                key, _, value = line.partition(":")
+                fields[key.strip()] = value.strip()
+    except OSError:
+        pass
+    return fields
+
+
 def _host_available() -> int | None:
     """Memory this process could still use, plus what it already holds: the smaller of the
     kernel's MemAvailable and the cgroup limit (containers, batch schedulers)."""

@@ -34,6 +34,7 @@ from catsac_jax import (
     lifecycle,
     loop,
     metrics_log,
+    precision,
     programs,
     resources,
     rundir,
@@ -180,6 +181,10 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
               f"{cfg.env} {cfg.algo}, {_runs_description(cfg)} on {progs.devices} "
               f"{jax.default_backend()} device(s){_padding_description(progs)}; memory: "
               f"{memory.line()}", flush=True)
+        flags = set(resources.cpu_info().get("flags", "").split())
+        notice = precision.slow_bf16_notice(cfg.precision, jax.default_backend(), flags)
+        if notice:
+            print(notice, flush=True)
     # Compiled ahead of time, once each, before the state exists: compilation is the run's
     # memory peak, which then does not stack on the replay buffer; a later call with other
     # shapes fails instead of silently recompiling.

@@ -1,7 +1,9 @@
 """Which CPU a timing was taken on. lscpu's model name alone does not tell this project's
 machines apart: "AMD EPYC" has been a Zen 3 with AVX2 only and a Zen 4 with AVX512-BF16, and
 the same program runs at very different speeds on the two. So timings record `cpu_kind()`:
-the model name, the family and model numbers, and the widest vector or matrix unit."""
+the model name, the family and model numbers, and the widest vector or matrix unit.
+Standard library only: the SBX worker of gym_baseline.py imports it in a venv without
+catsac_jax (whose runs read the same file: `catsac_jax.resources.cpu_info`)."""
 
 from __future__ import annotations
 

@@ -159,3 +159,28 @@ def test_refresh_equals_scoring_every_transition(steps, monkeypatch):
     # Taking every s' from the successor slot would be wrong here (the test can fail).
     naive = cache.c_obs[(jnp.arange(capacity) + n) % capacity]
     assert not np.allclose(naive[:size], c_next[:size], rtol=1e-5, atol=1e-6)
+
+
+def test_one_update_per_step_equals_a_scan_of_one(seed_runs):
+    """With updates_per_step=1 the update runs outside a scan (the profile then keeps its
+    ops' metadata): the new state is bit for bit a one-step scan's; of the metrics, the
+    curiosity mean and std (reductions fused otherwise) may differ in the last bits."""
+    cfg, _, _ = _setup(algo="catsac")
+    spec = loop.LoopSpec.from_config(cfg)
+    assert spec.updates_per_step == 1
+    ts = _seed(seed_runs[3][1][-1], 0)  # past learning_starts: a filled buffer, trained nets
+    key = jax.random.PRNGKey(7)
+
+    def scanned(ts, key):
+        def one(state, k):
+            idx = buffer.sample_indices(ts.buffer, k, (spec.batch_size,))
+            return learner.update(state, buffer.gather(ts.buffer, idx))
+
+        state, metrics = jax.lax.scan(one, ts.learner, jax.random.split(key, 1))
+        return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+
+    (state, metrics), (state_scan, metrics_scan) = (
+        jax.jit(functools.partial(loop._updates, spec))(ts, key), jax.jit(scanned)(ts, key))
+    chex.assert_trees_all_equal(state, state_scan)
+    chex.assert_trees_all_close(metrics, metrics_scan, rtol=1e-6, atol=0)
+    assert int(state.updates) == int(ts.learner.updates) + 1

@@ -6,10 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from catsac_jax import learner, losses, precision
+from catsac_jax import learner, losses, precision, resources, train
 from catsac_jax.config import Config, ConfigError, resolve
 from catsac_jax.networks import Actor, Dense, TwinCritic
-from tests.helpers import random_batch
+from tests.helpers import TINY, random_batch, tiny_config
 
 M, K, N = 12, 9, 5
 
@@ -131,3 +131,35 @@ def test_bfloat16_dense_under_vmap_and_with_leading_axes():
     g2 = jax.grad(loss, (0, 1))(x, w, b)
     np.testing.assert_allclose(g3[0].reshape(M, K), g2[0], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(g3[1], g2[1], rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("asked, backend, flags, says", [
+    ("bfloat16", "cpu", {"avx2", "avx512_bf16"}, True),  # an EPYC: no AMX
+    ("bfloat16", "cpu", {"avx512_bf16", "amx_bf16"}, False),  # a Xeon with AMX
+    ("float32", "cpu", {"avx2"}, False),
+    ("bfloat16", "gpu", {"avx2"}, False),
+    ("bfloat16", "cpu", set(), False),  # flags unknown (no /proc/cpuinfo)
+])
+def test_slow_bf16_notice_on_a_cpu_without_amx_only(asked, backend, flags, says):
+    notice = precision.slow_bf16_notice(asked, backend, flags)
+    assert (notice is not None) == says
+    assert notice is None or ("\n" not in notice and "bfloat16" in notice)
+
+
+def test_cpu_info_reads_the_first_processor(tmp_path):
+    path = tmp_path / "cpuinfo"
+    path.write_text("processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu avx2\n\n"
+                    "processor\t: 1\nflags\t\t: fpu avx2 amx_bf16\n")
+    info = resources.cpu_info(str(path))
+    assert info["model name"] == "AMD EPYC" and info["flags"].split() == ["fpu", "avx2"]
+    assert resources.cpu_info(str(tmp_path / "none")) == {}
+
+
+@pytest.mark.slow
+def test_a_bf16_run_on_a_cpu_without_amx_says_so_once_and_trains(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(resources, "cpu_info", lambda path=None: {"flags": "fpu avx2 avx512_bf16"})
+    cfg = tiny_config(precision="bfloat16", total_steps=200, run_dir=str(tmp_path / "run"), **TINY)
+    result = train.run(cfg, progress=True)
+    out = capsys.readouterr().out
+    assert out.count(precision.slow_bf16_notice("bfloat16", "cpu", {"avx2"})) == 1
+    assert result.step == 200
