@@ -3,7 +3,10 @@
 Every trainer run is its own subprocess (so compile time and peak RSS are its own), and the
 runs alternate A B C A B C ... so that the machine's drift hits all alike. All runs: env=ant
 backend=mjx, 1 env, one gradient update per env step, batch 256, 2x256 MLPs, lr 3e-4, buffer
-1e6, the same learning_starts and an evaluation (10 episodes) every 1000 env steps.
+1e6, the same learning_starts and an evaluation (one episode: neither side's env-steps/s
+counts it) every 1000 env steps. Brax's SAC runs twice: on our env wrapper (the reference of
+the ratios) and on `brax.envs.get_environment`'s env, as its users write it. The workers
+share a compilation cache that starts empty, so each trainer compiles once.
 
 Steady-state env-steps/s is the median over the 1000-step training epochs (chunks) that lie
 entirely past learning_starts; it excludes compilation and evaluation on both sides (Brax
@@ -38,6 +41,11 @@ OUT = os.path.join(REPO, "experiments", "results", "bench.md")
 
 # ---------------------------------------------------------------- workers (one run each)
 
+# Evaluation episodes per evaluation in the trainer runs: neither side's env-steps/s counts
+# evaluation, so one episode (not ten) keeps the runs short.
+EVAL_EPISODES = 1
+
+
 def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -53,9 +61,14 @@ def worker_brax(args) -> dict:
     from brax.training.agents.sac import networks as sac_networks
     from brax.training.agents.sac import train as sac
 
-    from catsac_jax import envs
+    from catsac_jax import enable_compilation_cache, envs
 
-    env = envs.make("ant", "mjx")
+    enable_compilation_cache()
+    if args.brax_env == "native":  # as a Brax user writes it (its observation_size resets)
+        from brax import envs as brax_envs
+        env = brax_envs.get_environment("ant", backend="mjx")
+    else:  # our envs.make wrapper, whose observation size is read once
+        env = envs.make("ant", "mjx")
     epochs = args.learning_chunks
     sps, walltime = [], []
 
@@ -67,7 +80,8 @@ def worker_brax(args) -> dict:
     start = time.time()
     sac.train(
         environment=env, num_timesteps=args.learning_starts + 1000 * epochs, episode_length=1000,
-        num_envs=1, num_eval_envs=10, learning_rate=3e-4, discounting=0.99, batch_size=256,
+        num_envs=1, num_eval_envs=EVAL_EPISODES, learning_rate=3e-4, discounting=0.99,
+        batch_size=256,
         num_evals=epochs + 1, min_replay_size=args.learning_starts, max_replay_size=1_000_000,
         grad_updates_per_step=1, deterministic_eval=True, seed=0,
         max_devices_per_host=1,  # what a Brax user gets here: one CPU device
@@ -82,9 +96,10 @@ def worker_brax(args) -> dict:
 
 
 def worker_ours(args) -> dict:
-    from catsac_jax import cli, train
+    from catsac_jax import cli, enable_compilation_cache, train
     from catsac_jax.config import Config
 
+    enable_compilation_cache()
     extra, given = cli.parse_args(args.set)
     overrides = {k: getattr(extra, k) for k in given}
     every = args.eval_every
@@ -93,6 +108,7 @@ def worker_ours(args) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Config(**{**overrides, "env": args.env, "backend": "mjx", "algo": args.algo,
                         "seeds": args.seeds, "total_steps": total,
+                        "eval_episodes": EVAL_EPISODES,
                         "learning_starts": args.learning_starts, "eval_every": every,
                         "checkpoint_every": total, "run_dir": os.path.join(tmp, "run")})
         result = train.run(cfg, progress=False)
@@ -260,8 +276,9 @@ def worker_envstep(args) -> dict:
             "obs": env.observation_size, "act": env.action_size}
 
 
-WORKERS = {"brax": worker_brax, "sac": worker_ours, "catsac": worker_ours, "flops": worker_flops,
-           "eval": worker_eval, "envstep": worker_envstep}
+WORKERS = {"brax": worker_brax, "brax-native": worker_brax, "sac": worker_ours,
+           "catsac": worker_ours, "flops": worker_flops, "eval": worker_eval,
+           "envstep": worker_envstep}
 
 
 # ---------------------------------------------------------------- driver
@@ -319,6 +336,7 @@ def main() -> None:
 
     if args.worker:
         args.algo = args.worker if args.worker in ("sac", "catsac") else args.algo
+        args.brax_env = "native" if args.worker == "brax-native" else "wrapped"
         print("RESULT " + json.dumps(WORKERS[args.worker](args)), flush=True)
         return
 
@@ -329,30 +347,41 @@ def main() -> None:
              f"learning_starts {args.learning_starts}, {args.learning_chunks} timed 1000-step "
              f"epochs per run, {args.repeats} alternating repeats._")
     print(stamp, flush=True)
+    # The workers share one compilation cache, empty at the start: each trainer's first run
+    # compiles (its compile time is reported), its later runs load the programs.
+    cache = tempfile.TemporaryDirectory(prefix="bench-xla-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = cache.name
     lines, results = [], {}
 
     if "trainers" in args.sections:
-        # (trainer, precision) in the order they alternate; Brax's SAC is float32 only.
-        kinds = [("brax", "float32")] + [(algo, p) for p in args.precisions
-                                         for algo in ("sac", "catsac")]
+        # (trainer, precision) in the order they alternate; Brax's SAC is float32 only, on our
+        # env wrapper ("brax", the targets' reference) and on Brax's own env ("brax-native").
+        kinds = [("brax", "float32"), ("brax-native", "float32")] + [
+            (algo, p) for p in args.precisions for algo in ("sac", "catsac")]
         runs = {kind: [] for kind in kinds}
         for rep in range(args.repeats):
             for kind, precision in kinds:
-                extra = {} if kind == "brax" else {"algo": kind, "set": [f"precision={precision}"]}
+                extra = ({} if kind.startswith("brax") else
+                         {"algo": kind, "set": [f"precision={precision}"]})
                 runs[kind, precision].append(_spawn(kind, args, **extra))
                 print(f"  repeat {rep} {kind} {precision}: "
                       f"{runs[kind, precision][-1]['sps']:.1f} env-steps/s", flush=True)
         brax_sps = _median(runs["brax", "float32"], "sps")
         table = ["", "## Trainers side by side", "", stamp, "",
-                 "| trainer | precision | env-steps/s | ratio to Brax | compile s | peak RSS MiB "
+                 "| trainer | precision | env-steps/s | ratio to Brax | compile s (first run) "
+                 "| peak RSS MiB "
                  "| runs (env-steps/s) |",
                  "|---|---|---|---|---|---|---|"]
         for (kind, precision), rs in runs.items():
             each = ", ".join(f"{r['sps']:.0f}" for r in rs)
             table.append(f"| {kind} | {precision} | {_median(rs, 'sps'):.1f} | "
-                         f"{_median(rs, 'sps') / brax_sps:.2f}x | {_median(rs, 'compile_s'):.1f} | "
+                         f"{_median(rs, 'sps') / brax_sps:.2f}x | {rs[0]['compile_s']:.1f} | "
                          f"{_median(rs, 'peak_rss_mib'):.0f} | {each} |")
-        table.append("")
+        table += ["", "Ratio to Brax: to Brax's SAC on our env wrapper (`brax`); `brax-native` is Brax's "
+                  "SAC on `brax.envs.get_environment`'s env, as Brax users write it (its "
+                  "observation_size runs a reset each time it is read, also inside Brax's trace). "
+                  "Compile: the first run of each, with an empty compilation cache (the later "
+                  "runs reuse it)."]
         for precision in args.precisions:
             overhead = (_median(runs["sac", precision], "sps")
                         / _median(runs["catsac", precision], "sps") - 1)
@@ -438,7 +467,8 @@ def main() -> None:
     if "gym-env" in args.sections:
         lines += _gym_env_section(args, stamp)
 
-    write_sections(args.out, "\n".join(lines))
+    write_sections(args.out, on_cpu("\n".join(lines), machine.cpu_kind()))
+    cache.cleanup()
 
 
 GYM_PAIR = ("ant", "gym/Ant-v5")  # Brax's port on MJX, and Gymnasium's task on MuJoCo's C library
@@ -504,8 +534,9 @@ def _gym_section(args, stamp: str) -> list[str]:
 
 HEADER = """# Benchmark: Brax SAC vs catsac_jax (`make bench`)
 
-Written by `experiments/bench.py` only: each run rewrites the sections it measures and keeps
-the others, and every section names the command, commit, date and CPU that made it. Setting
+Written by `experiments/bench.py` only: each run rewrites the sections it measures on its CPU
+kind (named in the heading) and keeps the others, other kinds' included; every section names
+the command, commit, date and CPU that made it (headings without a kind predate them). Setting
 of all sections: env=ant backend=mjx (the Gymnasium section also gym/Ant-v5), 1 env, 1 update
 per env step, batch 256, 2x256 MLPs, learning_starts 5000, 3 timed 1000-step epochs per run,
 medians of alternating repeats; 2-core x86_64 CPU, no GPU. Hand analysis of these figures:
@@ -526,14 +557,28 @@ def _sections(text: str) -> dict[str, str]:
     return out
 
 
+def on_cpu(text: str, kind: str) -> str:
+    """`text` with every section heading naming the CPU kind it was measured on, so that a
+    run on one kind replaces that kind's figures and keeps the other kinds' beside them."""
+    return "\n".join(f"{line}: {kind}" if line.startswith("## ") else line
+                     for line in text.split("\n"))
+
+
+def _order(heading: str) -> tuple[int, str]:
+    """A section's place: by SECTION_ORDER's title (a kind's sections after the title's
+    unmarked one), then by CPU kind."""
+    rank = next((i for i, title in enumerate(SECTION_ORDER)
+                 if heading == title or heading.startswith(title + ": ")), len(SECTION_ORDER))
+    return rank, heading
+
+
 def write_sections(path: str, new: str) -> None:
     """The file with `new`'s sections replaced or added and the others kept, in a fixed order."""
     old = open(path).read() if os.path.exists(path) else ""
     sections = {**_sections(old), **_sections("\n" + new)}
-    order = [h for h in SECTION_ORDER if h in sections] + [h for h in sections if h not in SECTION_ORDER]
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path + ".tmp", "w") as fh:
-        fh.write(HEADER + "\n" + "\n".join(sections[h] for h in order))
+        fh.write(HEADER + "\n" + "\n".join(sections[h] for h in sorted(sections, key=_order)))
     os.replace(path + ".tmp", path)
 
 

@@ -28,6 +28,8 @@ import sys
 import tempfile
 import time
 
+import machine  # a sibling script: experiments/ is on sys.path
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _lines(path: str, first: str, last: str) -> str:
@@ -432,7 +434,14 @@ def main() -> None:
         for trainer in args.trainers:
             results[trainer] = _spawn(trainer, args, work)
             print(f"{trainer}: {results[trainer]['ms_per_step']:.2f} ms per env step", flush=True)
-    text = "\n".join(table(results))
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True, cwd=REPO).stdout.strip()
+    stamp = (f"_Made by `python experiments/profile_step.py {' '.join(sys.argv[1:])}`, commit "
+             f"{commit}, {time.strftime('%Y-%m-%d')}, {machine.cpu_kind()}, {os.cpu_count()} "
+             "CPUs; ant/mjx, 1 seed, 1 env, float32, learning from step 5000; ms per env step "
+             "(untraced: median of 1000-step periods; traced: one chunk with XLA's per-op "
+             "events on, its ops' own times summed by group)._")
+    text = "\n".join([stamp, ""] + table(results))
     print(text)
     if args.out:
         with open(args.out, "w") as fh:

@@ -19,6 +19,19 @@ def test_a_run_of_some_sections_keeps_the_others(tmp_path):
     assert open(path).read() == text
 
 
+def test_each_cpu_kind_keeps_its_own_sections(tmp_path):
+    path = str(tmp_path / "bench.md")
+    zen3, zen4 = "AMD EPYC (family 25 model 1, AVX2)", "AMD EPYC (family 25 model 17, AVX512-BF16)"
+    bench.write_sections(path, bench.on_cpu("\n## FLOP bound\n\nzen4 flops\n", zen4))
+    bench.write_sections(path, bench.on_cpu("\n## Trainers side by side\n\nzen3 trainers\n"
+                                            "\n## FLOP bound\n\nzen3 flops\n", zen3))
+    bench.write_sections(path, bench.on_cpu("\n## FLOP bound\n\nzen3 again\n", zen3))
+    text = open(path).read()
+    assert f"## FLOP bound: {zen3}\n\nzen3 again" in text and "zen3 flops" not in text
+    assert f"## FLOP bound: {zen4}\n\nzen4 flops" in text
+    assert text.index("## Trainers side by side: ") < text.index(f"## FLOP bound: {zen3}")
+
+
 def test_the_committed_file_is_in_the_written_form(tmp_path):
     committed = os.path.join(REPO, "experiments", "results", "bench.md")
     copy = tmp_path / "bench.md"
