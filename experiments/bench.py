@@ -385,8 +385,10 @@ def main() -> None:
         for precision in args.precisions:
             overhead = (_median(runs["sac", precision], "sps")
                         / _median(runs["catsac", precision], "sps") - 1)
+            first = args.learning_starts // 1000
             table.append(f"CAT-SAC overhead over our SAC in {precision}: {overhead:+.0%} per env "
-                         "step (steps 5K-8K: the curiosity cache holds few transitions).")
+                         f"step (steps {first}K-{first + args.learning_chunks}K: the buffer holds "
+                         "few transitions to rescore).")
         if set(PRECISIONS) <= set(args.precisions):
             for algo in ("sac", "catsac"):
                 speedup = (_median(runs[algo, "bfloat16"], "sps")
