@@ -4,8 +4,9 @@
 `bfloat16`: the matmul's inputs rounded to bfloat16, products accumulated in float32
 (`preferred_element_type`), in the forward pass and in both backward products; parameters,
 biases, layer outputs and everything computed from them (losses, targets, log-probabilities,
-temperatures, curiosity statistics) stay float32. This CPU's AMX / AVX512-BF16 units and GPUs
-run such matmuls several times faster than float32 ones (experiments/results/bench-notes.md).
+temperatures, curiosity statistics) stay float32. An Intel Xeon's AMX units and GPUs run such
+matmuls several times faster than float32 ones; on CPUs without AMX XLA ran them slower, and
+a run there says so (`slow_bf16_notice`; experiments/results/bench-notes.md).
 """
 
 from __future__ import annotations
@@ -73,4 +74,4 @@ def slow_bf16_notice(precision: str, backend: str, cpu_flags: set[str]) -> str |
     if precision != "bfloat16" or backend != "cpu" or not cpu_flags or "amx_bf16" in cpu_flags:
         return None
     return ("note: precision=bfloat16 on a CPU without AMX trains slower than float32 (README, "
-            "Performance: 0.71-0.83x on an AMD EPYC); going on in bfloat16 as asked")
+            "Performance: 0.62-0.83x its speed on AMD EPYCs); going on in bfloat16 as asked")

@@ -25,6 +25,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import machine  # a sibling script: experiments/ is on sys.path
 
 from catsac_jax import cli, enable_compilation_cache, envs, programs, sharding
 from catsac_jax.config import Config, check_loop_sizes, resolve
@@ -90,7 +91,8 @@ def main() -> None:
                             text=True).stdout.strip()
     command = " ".join(["python", "experiments/bench_chunks.py"]
                        + [f'"{a}"' if " " in a else a for a in sys.argv[1:]])
-    lines = [f"_Made by `{command}`, commit {commit}, {datetime.date.today()}; {args.env}, "
+    lines = [f"_Made by `{command}`, commit {commit}, {datetime.date.today()}, "
+             f"{machine.cpu_kind()}; {args.env}, "
              f"{args.seeds} seed(s) unless set, {args.rounds} interleaved 1000-step chunks per variant "
              f"(steps {args.learning_starts + 1000}-{args.learning_starts + 1000 * (args.rounds + 1)}), "
              f"{jax.device_count()} devices._", "",
