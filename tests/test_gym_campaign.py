@@ -54,9 +54,13 @@ def test_programs_are_brax_table1_keys_with_the_gymnasium_env():
 
 
 def test_the_pinned_commit_holds_the_gym_family():
-    if mujoco_campaign._git("rev-parse", "--is-shallow-repository") == "true":
-        pytest.skip("a shallow clone may not hold the pinned commit")
     code = gym_campaign.CODE
+    if mujoco_campaign._git("rev-parse", "--is-shallow-repository") == "true":
+        # A shallow clone lacks the history: fetch the one commit (as the campaign would need).
+        fetched = subprocess.run(["git", "fetch", "--quiet", "--depth=1", "origin", code],
+                                 cwd=REPO, capture_output=True)
+        if fetched.returncode != 0:
+            pytest.skip(f"a shallow clone without commit {code[:7]}, and origin did not give it")
     assert mujoco_campaign._git("rev-parse", "--verify", "--quiet", f"{code}^{{commit}}") == code
     subprocess.run(["git", "cat-file", "-e", f"{code}:catsac_jax/gym_envs.py"], cwd=REPO, check=True)
 
