@@ -290,8 +290,6 @@ def worker_ours(args) -> dict:
     state = jax.jit(progs.init, out_shardings=progs.per_seed)(*inputs)
     t = jax.device_put(jax.numpy.int32(0), progs.shared)
     period = cfg.curiosity_update_every  # CAT-SAC's curiosity cadence; the timing windows' length
-    if period % args.steps:
-        raise SystemExit(f"--steps must divide curiosity_update_every ({period})")
 
     def advance(steps: int) -> None:
         nonlocal state, t
@@ -424,6 +422,11 @@ def main() -> None:
     parser.add_argument("--trace-dir", help=argparse.SUPPRESS)
     parser.add_argument("--dump-dir", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    from catsac_jax.config import Config  # no JAX import: the workers start JAX themselves
+
+    period = Config().curiosity_update_every
+    if args.steps < 1 or period % args.steps:
+        parser.error(f"--steps must divide curiosity_update_every ({period}), e.g. 100")
     if args.worker:
         args.trainer = args.worker
         _worker(args)
