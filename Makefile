@@ -51,14 +51,15 @@ lint: $(STAMP)
 docs: $(STAMP)
 	$(PY) -m catsac_jax.cli docs/config.md
 
+# Brax's SAC beside ours (~15 min); ARGS="--sections all" for every section of bench.md.
 bench: $(STAMP)
 	$(PY) experiments/bench.py $(ARGS)
 
 bench-update: $(STAMP)
 	$(PY) experiments/bench_update.py $(ARGS)
 
-# Real training chunks of several configs, interleaved in one process (robust to drift):
-# make bench-chunks ARGS='--variants "algo=sac" "algo=sac precision=bfloat16"'
+# Real training chunks of several configs, interleaved in one process (robust to drift); by
+# default SAC and CAT-SAC (~6 min), or: make bench-chunks ARGS='--variants "algo=sac" "algo=sac precision=bfloat16"'
 bench-chunks: $(STAMP)
 	$(PY) experiments/bench_chunks.py $(ARGS)
 

@@ -13,8 +13,13 @@ entirely past learning_starts; it excludes compilation and evaluation on both si
 reports it as `training/sps`). Compile time: ours is the ahead-of-time compilation of the
 chunk and evaluation programs; Brax's is the excess of its first epoch over a steady one.
 
-    python experiments/bench.py                      # everything, writes experiments/results/bench.md
-    python experiments/bench.py --sections trainers flops --repeats 3
+By default (`make bench`) only the trainers, 2 alternating repeats, bfloat16 only on a CPU
+with AMX (elsewhere it is known slower): ~15 minutes on a 2-core AMD EPYC. A run that lost
+over 1% of its CPU time to steal is run again once.
+
+    python experiments/bench.py                      # the trainers, into experiments/results/bench.md
+    python experiments/bench.py --sections all       # every section
+    python experiments/bench.py --sections trainers flops --repeats 3 --precisions float32 bfloat16
 """
 
 from __future__ import annotations
@@ -293,11 +298,17 @@ def _spawn(kind: str, args, **extra) -> dict:
             cmd += ["--set", *value] if value else []
         else:
             cmd += [f"--{key}", str(value)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-    if proc.returncode != 0 or not lines:
-        raise RuntimeError(f"{kind} worker failed:\n{proc.stderr[-3000:]}")
-    return json.loads(lines[-1][len("RESULT "):])
+    for attempt in range(2):
+        before = machine.cpu_ticks()
+        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
+        steal = machine.steal_share(before, machine.cpu_ticks())
+        lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+        if proc.returncode != 0 or not lines:
+            raise RuntimeError(f"{kind} worker failed:\n{proc.stderr[-3000:]}")
+        if steal <= machine.STEAL_LIMIT or attempt == 1:
+            break
+        print(f"  {kind}: {steal:.1%} of the CPU time stolen, running it again", flush=True)
+    return dict(json.loads(lines[-1][len("RESULT "):]), steal=steal)
 
 
 def _flops_per_step(f: dict, algo: str) -> float:
@@ -320,19 +331,24 @@ def main() -> None:
     parser.add_argument("--eval-repeats", type=int, default=3)
     parser.add_argument("--seeds", type=int, default=1)
     parser.add_argument("--set", nargs="*", default=[])
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--learning-starts", type=int, default=5000)
     parser.add_argument("--learning-chunks", type=int, default=3)
     parser.add_argument("--eval-every", type=int, default=1000)
     sections = ["trainers", "flops", "seeds", "envs", "gym", "gym-env"]
-    parser.add_argument("--sections", nargs="+", default=sections, choices=sections)
-    parser.add_argument("--precisions", nargs="+", default=list(PRECISIONS), choices=PRECISIONS,
-                        help="ours in these precisions (Brax's SAC runs in float32)")
+    parser.add_argument("--sections", nargs="+", default=["trainers"],
+                        choices=sections + ["all"])
+    parser.add_argument("--precisions", nargs="+", choices=PRECISIONS,
+                        default=list(PRECISIONS) if machine.fast_bf16() else ["float32"],
+                        help="ours in these precisions (Brax's SAC runs in float32); default "
+                             "float32, and bfloat16 on a CPU with AMX")
     parser.add_argument("--seed-counts", nargs="+", type=int, default=[1, 2, 3, 4, 8])
     parser.add_argument("--seed-algos", nargs="+", default=["sac", "catsac"],
                         choices=["sac", "catsac"])
     parser.add_argument("--out", default=OUT)
     args = parser.parse_args()
+    if "all" in args.sections:
+        args.sections = sections
 
     if args.worker:
         args.algo = args.worker if args.worker in ("sac", "catsac") else args.algo
@@ -343,7 +359,8 @@ def main() -> None:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True, cwd=REPO).stdout.strip()
     stamp = (f"_Section made by `python experiments/bench.py {' '.join(sys.argv[1:])}`, commit "
-             f"{commit}, {datetime.date.today()}, {machine.cpu_kind()}, {os.cpu_count()} CPUs; "
+             f"{commit}, {datetime.date.today()}, {machine.cpu_kind()} (amx_bf16 "
+             f"{'yes' if machine.fast_bf16() else 'no'}), {os.cpu_count()} CPUs; "
              f"learning_starts {args.learning_starts}, {args.learning_chunks} timed 1000-step "
              f"epochs per run, {args.repeats} alternating repeats._")
     print(stamp, flush=True)
@@ -370,13 +387,14 @@ def main() -> None:
         table = ["", "## Trainers side by side", "", stamp, "",
                  "| trainer | precision | env-steps/s | ratio to Brax | compile s (first run) "
                  "| peak RSS MiB "
-                 "| runs (env-steps/s) |",
-                 "|---|---|---|---|---|---|---|"]
+                 "| runs (env-steps/s) | CPU steal (most of a run) |",
+                 "|---|---|---|---|---|---|---|---|"]
         for (kind, precision), rs in runs.items():
             each = ", ".join(f"{r['sps']:.0f}" for r in rs)
             table.append(f"| {kind} | {precision} | {_median(rs, 'sps'):.1f} | "
                          f"{_median(rs, 'sps') / brax_sps:.2f}x | {rs[0]['compile_s']:.1f} | "
-                         f"{_median(rs, 'peak_rss_mib'):.0f} | {each} |")
+                         f"{_median(rs, 'peak_rss_mib'):.0f} | {each} | "
+                         f"{max(r['steal'] for r in rs):.1%} |")
         table += ["", "Ratio to Brax: to Brax's SAC on our env wrapper (`brax`); `brax-native` is Brax's "
                   "SAC on `brax.envs.get_environment`'s env, as Brax users write it (its "
                   "observation_size runs a reset each time it is read, also inside Brax's trace). "

@@ -4,8 +4,12 @@ machine's drift (whole-run repeats minutes apart differed by up to 1.7x here) hi
 variant alike. Reports, per variant, the median env-steps/s per seed and the median over
 rounds of its time ratio to the first variant in the same round.
 
-    python experiments/bench_chunks.py --variants "algo=sac" "algo=sac precision=bfloat16" \\
+    python experiments/bench_chunks.py [--variants "algo=sac" "algo=sac precision=bfloat16"] \\
         [--env ant] [--seeds 1] [--rounds 9] [--set KEY=VALUE ...] [--out FILE]
+
+The default variants (`make bench-chunks`) are float32 SAC and CAT-SAC, and bfloat16 SAC on a
+CPU with AMX: two programs compile in ~3 minutes on a 2-core AMD EPYC and the whole run takes
+~6. A round that lost over 1% of its CPU time to steal is run again (up to --rounds times).
 
 Each variant is a space-separated list of keys over the paper's defaults (and --set); all
 share env, learning_starts and eval_every, and --seeds unless a variant sets `seeds=`
@@ -43,7 +47,9 @@ def _program(cfg: Config):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--variants", nargs="+", required=True)
+    default = ["algo=sac", "algo=catsac"] + (
+        ["algo=sac precision=bfloat16"] if machine.fast_bf16() else [])
+    parser.add_argument("--variants", nargs="+", default=default)
     parser.add_argument("--env", default="ant")
     parser.add_argument("--seeds", type=int, default=1)
     parser.add_argument("--rounds", type=int, default=9)
@@ -59,7 +65,8 @@ def main() -> None:
         keys, given = cli.parse_args(args.set + text.split())
         cfg = Config(**{"seeds": args.seeds} | {k: getattr(keys, k) for k in given} | {
             "env": args.env, "learning_starts": args.learning_starts,
-            "total_steps": args.learning_starts + (args.rounds + 1) * 1000, "eval_every": 1000,
+            # Room for the warm chunk, the rounds and as many rounds again run a second time.
+            "total_steps": args.learning_starts + (2 * args.rounds + 1) * 1000, "eval_every": 1000,
             "checkpoint_every": 1000})
         cfg = resolve(cfg)
         check_loop_sizes(cfg)
@@ -77,14 +84,25 @@ def main() -> None:
         state[name] = (jax.block_until_ready(s), t)
 
     seconds = {name: [] for name in variants}
-    for _ in range(args.rounds):
+    steals, repeated = [], 0
+    while len(steals) < args.rounds:
+        before = machine.cpu_ticks()
+        times = {}
         for name in variants:
             s, t = state[name]
             start = time.perf_counter()
             s, t, _ = chunk[name](s, t)
             jax.block_until_ready(s)
-            seconds[name].append(time.perf_counter() - start)
+            times[name] = time.perf_counter() - start
             state[name] = (s, t)
+        steal = machine.steal_share(before, machine.cpu_ticks())
+        if steal > machine.STEAL_LIMIT and repeated < args.rounds:
+            repeated += 1
+            print(f"round with {steal:.1%} of the CPU time stolen: running it again", flush=True)
+            continue
+        steals.append(steal)
+        for name, value in times.items():
+            seconds[name].append(value)
 
     first = args.variants[0]
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
@@ -92,10 +110,11 @@ def main() -> None:
     command = " ".join(["python", "experiments/bench_chunks.py"]
                        + [f'"{a}"' if " " in a else a for a in sys.argv[1:]])
     lines = [f"_Made by `{command}`, commit {commit}, {datetime.date.today()}, "
-             f"{machine.cpu_kind()}; {args.env}, "
-             f"{args.seeds} seed(s) unless set, {args.rounds} interleaved 1000-step chunks per variant "
-             f"(steps {args.learning_starts + 1000}-{args.learning_starts + 1000 * (args.rounds + 1)}), "
-             f"{jax.device_count()} devices._", "",
+             f"{machine.cpu_kind()} (amx_bf16 {'yes' if machine.fast_bf16() else 'no'}); "
+             f"{args.env}, {args.seeds} seed(s) unless set, {args.rounds} interleaved 1000-step "
+             f"chunks per variant from step {args.learning_starts + 1000}, "
+             f"{jax.device_count()} devices; CPU steal per kept round at most {max(steals):.1%} "
+             f"({repeated} round(s) with more run again)._", "",
              f"| variant | env-steps/s per seed (median) | aggregate env-steps/s | time ratio to "
              f"`{first}` (median of rounds) | chunks (s) |", "|---|---|---|---|---|"]
     for name, values in seconds.items():

@@ -15,6 +15,10 @@ UNITS = (("amx_bf16", "AMX-BF16"), ("avx512_bf16", "AVX512-BF16"), ("avx512f", "
 
 
 CPUINFO = "/proc/cpuinfo"
+PROC_STAT = "/proc/stat"
+# A timed run or round that lost more than this share of its CPU time to the hypervisor
+# (steal) is run again: the machines are shared, and steal makes one variant look slow.
+STEAL_LIMIT = 0.01
 
 
 def _cpuinfo(path: str = CPUINFO) -> dict[str, str]:
@@ -37,10 +41,39 @@ def cpu_model(path: str = CPUINFO) -> str:
     return _cpuinfo(path).get("model name") or platform.machine()
 
 
+def cpu_flags(path: str = CPUINFO) -> set[str]:
+    """The first processor's CPU flags (empty where unknown)."""
+    return set(_cpuinfo(path).get("flags", "").split())
+
+
+def fast_bf16(path: str = CPUINFO) -> bool:
+    """Whether bfloat16 matmuls ran faster than float32 ones on this kind of CPU: only with
+    AMX (README, Performance; AVX512-BF16 and AVX2 machines ran bf16 slower)."""
+    return "amx_bf16" in cpu_flags(path)
+
+
+def cpu_ticks(path: str = PROC_STAT) -> tuple[int, int]:
+    """(steal, total) clock ticks of all CPUs since boot; (0, 0) where /proc/stat is missing."""
+    try:
+        with open(path) as fh:
+            values = [int(v) for v in fh.readline().split()[1:]]
+    except (OSError, ValueError):
+        return 0, 0
+    # user nice system idle iowait irq softirq steal guest guest_nice: guest time is already
+    # counted in user and nice.
+    return (values[7] if len(values) > 7 else 0), sum(values[:8])
+
+
+def steal_share(before: tuple[int, int], after: tuple[int, int]) -> float:
+    """Share of the CPU time between two `cpu_ticks()` readings that was stolen."""
+    total = after[1] - before[1]
+    return (after[0] - before[0]) / total if total > 0 else 0.0
+
+
 def cpu_kind(path: str = CPUINFO) -> str:
     """E.g. "AMD EPYC (family 25 model 1, AVX2)": timings compare only on the same kind."""
     info = _cpuinfo(path)
-    flags = set(info.get("flags", "").split())
+    flags = cpu_flags(path)
     unit = next((name for flag, name in UNITS if flag in flags), None)
     details = [f"family {info['cpu family']} model {info['model']}"
                if "cpu family" in info and "model" in info else None, unit]

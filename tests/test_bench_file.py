@@ -57,3 +57,26 @@ def test_timings_name_the_cpu_kind_not_only_its_model(tmp_path):
     assert kind("avx2 avx512f avx512_bf16 amx_bf16", family="6", model="143").endswith(
         "(family 6 model 143, AMX-BF16)")
     assert machine.cpu_model(str(tmp_path / "missing")) == machine.platform.machine()
+
+
+def test_steal_is_read_from_proc_stat_and_bf16_counts_as_fast_only_with_amx(tmp_path):
+    import machine
+
+    stat = tmp_path / "stat"
+    # user nice system idle iowait irq softirq steal guest guest_nice
+    stat.write_text("cpu  100 0 50 800 10 0 0 40 5 0\ncpu0 50 0 25 400 5 0 0 20 0 0\n")
+    assert machine.cpu_ticks(str(stat)) == (40, 1000)
+    stat2 = tmp_path / "stat2"
+    stat2.write_text("cpu  200 0 100 1600 20 0 0 80 5 0\n")
+    assert machine.steal_share((40, 1000), machine.cpu_ticks(str(stat2))) == 40 / 1000
+    assert machine.steal_share((40, 1000), (40, 1000)) == 0.0
+    assert machine.cpu_ticks(str(tmp_path / "missing")) == (0, 0)
+
+    def cpuinfo(flags):
+        path = tmp_path / "cpuinfo"
+        path.write_text(f"processor\t: 0\nmodel name\t: X\nflags\t\t: {flags}\n")
+        return str(path)
+
+    assert machine.fast_bf16(cpuinfo("avx2 avx512f avx512_bf16 amx_bf16"))
+    assert not machine.fast_bf16(cpuinfo("avx2 avx512f avx512_bf16"))
+    assert not machine.fast_bf16(str(tmp_path / "missing"))
