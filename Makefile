@@ -17,8 +17,8 @@ $(STAMP): pyproject.toml requirements.lock
 
 # The viewer's JS libraries (three.js, lil-gui, pako, es-module-shims), pinned and digest-checked,
 # from the npm registry: the HTML viewer inlines them, so nothing is fetched when it is made.
-$(VIEWER): $(STAMP) catsac_jax/viewer.py
-	$(PY) -m catsac_jax.viewer fetch
+$(VIEWER): $(STAMP) catsac_jax/tools/viewer.py
+	$(PY) -m catsac_jax.tools.viewer fetch
 	mkdir -p $(dir $(VIEWER)) && touch $(VIEWER)
 
 install: $(STAMP) $(VIEWER)
@@ -49,7 +49,7 @@ lint: $(STAMP)
 
 # docs/config.md from the typed Config (a test fails when it is stale).
 docs: $(STAMP)
-	$(PY) -m catsac_jax.cli docs/config.md
+	$(PY) -m catsac_jax.host.cli docs/config.md
 
 # Brax's SAC beside ours (~15 min); ARGS="--sections all" for every section of bench.md.
 bench: $(STAMP)

@@ -1,7 +1,7 @@
 """`python -m catsac_jax.render RUN_DIR [seed=0 steps=1000 format=html out=PATH]`: roll out the
 deterministic policy of the latest checkpoint and write a viewer of the trajectory.
 
-format=html: a single self-contained page (`catsac_jax.viewer`: Brax's viewer, its libraries
+format=html: a single self-contained page (`catsac_jax.tools.viewer`: Brax's viewer, its libraries
 inlined) to open in any browser, offline. format=gif: frames from MuJoCo's own offscreen
 renderer (`mujoco.Renderer`; set MUJOCO_GL=egl or osmesa on a machine without a display).
 Prints the episode return. For a sweep, the swept keys pick the grid point (e.g. beta=0.5).
@@ -25,7 +25,7 @@ import numpy as np
 
 from catsac_jax import enable_compilation_cache, rundir
 from catsac_jax.config import Config, ConfigError, members, value_text
-from catsac_jax.viewer import AssetsMissing
+from catsac_jax.tools.viewer import AssetsMissing
 
 FORMATS = ("html", "gif")
 GIF_MAX_FRAMES = 300  # longer rollouts are subsampled: a GIF for a README, not a video
@@ -70,8 +70,9 @@ def rollout(cfg: Config, params, steps: int, seed: int) -> Rollout:
     """One episode of the deterministic policy (tanh of the mean), at most `steps` long."""
     import jax
 
-    from catsac_jax import distributions, envs
-    from catsac_jax.learner import LearnerSpec, networks
+    from catsac_jax import envs
+    from catsac_jax.algo import distributions
+    from catsac_jax.algo.learner import LearnerSpec, networks
 
     env = envs.from_config(cfg)
     reset = jax.jit(env.reset)(jax.random.PRNGKey(seed))
@@ -198,7 +199,8 @@ def write_html(cfg: Config, states, path: str, title: str) -> None:
     from brax import base
     from brax.io import mjcf
 
-    from catsac_jax import envs, viewer
+    from catsac_jax import envs
+    from catsac_jax.tools import viewer
 
     env = envs.from_config(cfg)
     system = getattr(env, "sys", None)
@@ -321,14 +323,14 @@ def main(argv: list[str] | None = None) -> int:
         index = run_index(cfg, seed, point)
         fmt = options.get("format", "html")
         if fmt == "html":
-            from catsac_jax import viewer
+            from catsac_jax.tools import viewer
 
             viewer.check_assets()
         elif not os.environ.get("DISPLAY"):
             # Before mujoco is first imported (by brax): it picks its GL backend then.
             os.environ.setdefault("MUJOCO_GL", "egl")
-        from catsac_jax.checkpoints import load_actor
-        from catsac_jax.metrics_log import Phase
+        from catsac_jax.host.metrics_log import Phase
+        from catsac_jax.rundir.checkpoints import load_actor
 
         step = rundir.latest_checkpoint(run_dir)
         if step is None:

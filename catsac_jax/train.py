@@ -11,51 +11,26 @@ from __future__ import annotations
 import sys
 
 if __name__ == "__main__":  # before the imports below: --help and bad arguments answered at once
-    from catsac_jax.cli import answer_at_once
+    from catsac_jax.host.cli import answer_at_once
 
     answer_at_once(sys.argv[1:])
 
-import dataclasses
-import datetime
-import json
 import os
 import time
 from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from catsac_jax import (
-    distributed,
-    enable_compilation_cache,
-    envs,
-    launch,
-    lifecycle,
-    loop,
-    metrics_log,
-    precision,
-    programs,
-    resources,
-    rundir,
-    sharding,
-    stops,
-)
-from catsac_jax.checkpoints import Checkpoints
-from catsac_jax.cli import parse_args, usage, wants_help
-from catsac_jax.config import (
-    Config,
-    ConfigError,
-    check_loop_sizes,
-    default_of,
-    grid_points,
-    resolve,
-    run_names,
-    runs,
-    value_text,
-)
-from catsac_jax.rundir import CHECKPOINT_DIR, SUMMARY_FILE
-from catsac_jax.stops import RunStopped
+from catsac_jax import enable_compilation_cache, envs, loop
+from catsac_jax.algo import precision
+from catsac_jax.config import Config, ConfigError, run_names
+from catsac_jax.host import distributed, launch, metrics_log, programs, resources, stops
+from catsac_jax.host.cli import parse_args, usage, wants_help
+from catsac_jax.host.stops import RunStopped
+from catsac_jax.loop import sharding
+from catsac_jax.rundir import CHECKPOINT_DIR, lifecycle
+from catsac_jax.rundir.checkpoints import Checkpoints
 
 
 @dataclass
@@ -148,28 +123,20 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
         if log is not None:
             log.close()
         checkpoints.close()
-    return _finish(cfg, p.progs.real_runs(state), step, rows, p.progs.devices, p.compile_s,
-                   time.time() - wall_start)
+    wall_s = time.time() - wall_start
+    if distributed.is_lead():
+        metrics_log.write_summary(cfg, rows, step, p.progs.devices, p.compile_s, wall_s)
+    return RunResult(p.progs.real_runs(state), step, rows, cfg.run_dir, p.progs.devices,
+                     p.compile_s, wall_s, cfg)
 
 
 def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
                  lock: lifecycle.RunLock) -> _Prepared:
     """Config, memory check, programs, compilation and the initial state (restored from the
     newest intact checkpoint for a resume): everything before the run writes anything."""
-    cfg, usable, skipped = prepare(cfg, given, lock)
+    cfg, usable, skipped = lifecycle.prepare(cfg, given, lock)
     env = envs.from_config(cfg)
-    # Before anything that grows with the run count or a size is built: first from the sizes
-    # alone (at once), then from one run's traced shapes.
-    devices, phrase = programs.device_count(cfg), programs.runs_phrase(cfg)
-    peak_runs = sharding.memory_runs(runs(cfg), devices)
-    if cfg.memory_check:
-        sized = resources.from_sizes(cfg, programs.transition_bytes(env), env.observation_size,
-                                     env.action_size)
-        distributed.on_every_process(resources.check_fits,
-                                     resources.estimate(sized, peak_runs, devices), phrase)
-    memory = resources.estimate(programs.footprint(cfg, env), peak_runs, devices)
-    if cfg.memory_check:
-        distributed.on_every_process(resources.check_fits, memory, phrase)
+    memory = programs.check_memory(cfg, env)
     progs = programs.build(cfg, env)
     inputs = programs.run_inputs(cfg, progs)
     shapes = programs.abstract_state(progs, inputs)
@@ -178,8 +145,8 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
         usable = lifecycle.fitting(cfg.run_dir, usable, skipped, stored)
     if progress:
         print(f"{'resuming' if cfg.resume else 'starting'} {cfg.run_dir} at step {usable[0]}: "
-              f"{cfg.env} {cfg.algo}, {_runs_description(cfg)} on {progs.devices} "
-              f"{jax.default_backend()} device(s){_padding_description(progs)}; memory: "
+              f"{cfg.env} {cfg.algo}, {programs.runs_description(cfg)} on {progs.devices} "
+              f"{jax.default_backend()} device(s){progs.padding_description()}; memory: "
               f"{memory.line()}", flush=True)
         flags = set(resources.cpu_info().get("flags", "").split())
         notice = precision.slow_bf16_notice(cfg.precision, jax.default_backend(), flags)
@@ -199,12 +166,7 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
     if cfg.resume:
         state, step = lifecycle.restore_newest(cfg.run_dir, usable, skipped, stored)
         state = progs.pad(state)
-        # Rows past the checkpoint are trained again, so they are dropped.
-        rows = rundir.read_metrics(cfg.run_dir, step)
-        if rows and set(rows[0]) - set(cols):  # missing ones are written empty
-            raise ConfigError(f"{os.path.join(cfg.run_dir, rundir.METRICS_FILE)} has columns "
-                              "this run does not write (edited?): put the original back")
-        rows = [{c: r.get(c, "") for c in cols} for r in rows]
+        rows = lifecycle.kept_metrics(cfg.run_dir, step, cols)
     else:
         state, step = jax.jit(progs.init, out_shardings=progs.per_seed)(*inputs), 0
         jax.block_until_ready(state)
@@ -236,72 +198,6 @@ def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints:
     return state, t, rows, sps
 
 
-# ---------------------------------------------------------------- before and after the loop
-
-def check_config(cfg: Config) -> Config:
-    """Resolve and check everything that can be checked before allocating or writing."""
-    cfg = resolve(cfg)
-    check_loop_sizes(cfg)  # before the env: `cli.answer_at_once` checks these in this order
-    envs.check(cfg.env, cfg.backend, cfg.reward)
-    programs.device_count(cfg)
-    metrics_log.check_wandb(cfg)
-    return cfg
-
-
-def prepare(cfg: Config, given: set[str] | None,
-            lock: lifecycle.RunLock | None = None) -> tuple[Config, list[int], list]:
-    """The run's checked config (its run_dir filled in; a resume's from its config.yaml), the
-    steps it may start from, newest first ([0] for a new run), and (step, why) of the
-    checkpoints a resume cannot use. A resume then claims its directory (`lock`).
-    ConfigError before anything is allocated or written."""
-    if given is None:
-        given = {f.name for f in dataclasses.fields(Config) if getattr(cfg, f.name) != default_of(f)}
-    cfg = dataclasses.replace(cfg, resume=rundir.user_path(cfg.resume),
-                              run_dir=rundir.user_path(cfg.run_dir))
-    if cfg.resume:
-        cfg = lifecycle.resume_config(cfg, given)
-    cfg = check_config(cfg)
-    if jax.process_count() > 1 and not cfg.run_dir:
-        raise ConfigError("a multi-process run needs run_dir= (one every host sees): the default "
-                          "name holds each host's own clock")
-    run_dir = cfg.run_dir or os.path.join(
-        "runs", f"{_path_safe(cfg.env)}-{cfg.algo}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
-    if not cfg.resume and os.path.lexists(run_dir):
-        raise ConfigError(f"run_dir={run_dir} already exists: pick a new one, or "
-                          f"{stops.resume_arg(run_dir)}")
-    # Before minutes of compiling: a place the run could not write in is refused now.
-    distributed.on_every_process(rundir.check_writable, run_dir,
-                                 f"{'resume' if cfg.resume else 'run_dir'}={run_dir}", lead_only=True)
-    usable, skipped = [0], []
-    if cfg.resume:
-        usable, skipped = lifecycle.resume_candidates(run_dir, runs(cfg), cfg.eval_every)
-        if cfg.total_steps < usable[0]:
-            raise ConfigError(f"total_steps={cfg.total_steps} is below the step of the run's "
-                              f"latest checkpoint ({usable[0]}): a resume can only go on")
-        if lock is not None:  # before anything is written; reading it was harmless
-            distributed.on_every_process(lock.claim, run_dir, stops.resume_arg(run_dir),
-                                         lead_only=True)
-    return dataclasses.replace(cfg, run_dir=run_dir), usable, skipped
-
-
-def _path_safe(env: str) -> str:
-    """An env name as one path component (`dmc/CheetahRun`, `my.module:make`)."""
-    return env.replace("/", "-").replace(":", "-")
-
-
-def _padding_description(progs: programs.Programs) -> str:
-    if progs.padded == progs.runs:
-        return ""
-    copies = progs.padded - progs.runs
-    return (f" ({copies} cop{'y' if copies == 1 else 'ies'} of the last run added so that every "
-            "device holds as many; their results are dropped)")
-
-
-def _runs_description(cfg: Config) -> str:
-    points = grid_points(cfg)
-    return f"{cfg.seeds} seed(s)" if points == 1 else f"{points} grid points x {cfg.seeds} seed(s)"
-
-
 def _open_log(cfg: Config, step: int, cols: list[str], kept: list[dict]):
     """The lead process's MetricsLog (None on the others), after recording a resume."""
     opened = []
@@ -313,23 +209,6 @@ def _open_log(cfg: Config, step: int, cols: list[str], kept: list[dict]):
 
     distributed.on_every_process(open_log, lead_only=True)
     return opened[0] if opened else None
-
-
-def _finish(cfg: Config, state, step: int, rows: list[dict], devices: int, compile_s: float,
-            wall_s: float) -> RunResult:
-    """summary.json (its presence marks a finished run) and the result."""
-    summary = {"step": step, "seeds": cfg.seeds, "devices": devices}
-    if cfg.sweep:  # per grid point: a mean over different hyperparameters would mean nothing
-        summary["points"] = metrics_log.final_by_point(cfg, rows, step)
-    else:
-        final = [float(r["eval_return"]) for r in rows if int(r["step"]) == step]
-        summary.update(final_eval_return_mean=float(np.mean(final)),
-                       final_eval_return_std=float(np.std(final)))
-    summary.update(compile_s=compile_s, wall_s=wall_s)
-    if distributed.is_lead():
-        with open(os.path.join(cfg.run_dir, SUMMARY_FILE), "w") as fh:
-            json.dump(summary, fh, indent=2)
-    return RunResult(state, step, rows, cfg.run_dir, devices, compile_s, wall_s, cfg)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -359,19 +238,9 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     if not distributed.is_lead():
         return 0  # the lead process reports
-    cfg = result.config
-    if cfg.sweep:  # each grid point's return on a line of its own, below
-        outcome = _runs_description(cfg)
-    else:
-        final = [float(r["eval_return"]) for r in result.rows if int(r["step"]) == result.step]
-        outcome = f"eval_return {np.mean(final):.2f} +- {np.std(final):.2f} over {len(final)} seed(s)"
-    print(f"done: step {result.step}, {outcome}, compile {result.compile_s:.1f} s, "
-          f"wall {result.wall_s:.1f} s, run_dir {result.run_dir}")
-    if cfg.sweep:
-        for point in metrics_log.final_by_point(cfg, result.rows, result.step):
-            values = ", ".join(f"{k}={value_text(point[k])}" for k in cfg.sweep)
-            print(f"  {values}: eval_return {point['final_eval_return_mean']:.2f} +- "
-                  f"{point['final_eval_return_std']:.2f} over {cfg.seeds} seed(s)")
+    print("\n".join(metrics_log.done_lines(result.config, result.rows, result.step,
+                                           result.compile_s, result.wall_s,
+                                           programs.runs_description(result.config))))
     return 0
 
 

@@ -26,7 +26,8 @@ def furthest_x(env_name: str, episodes: int, length: int, seed: int):
     import jax
     import jax.numpy as jnp
 
-    from catsac_jax import anchors, envs
+    from catsac_jax import envs
+    from catsac_jax.envs import anchors
 
     envs.check(env_name, "mjx", "anchors")
     env = envs.make(env_name, "mjx")
@@ -62,8 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=OUT)
     args = parser.parse_args(argv)
-    from catsac_jax.anchors import anchors_behind
     from catsac_jax.config import ConfigError
+    from catsac_jax.envs.anchors import anchors_behind
 
     began = time.time()
     try:

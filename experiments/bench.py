@@ -101,8 +101,9 @@ def worker_brax(args) -> dict:
 
 
 def worker_ours(args) -> dict:
-    from catsac_jax import cli, enable_compilation_cache, train
+    from catsac_jax import enable_compilation_cache, train
     from catsac_jax.config import Config
+    from catsac_jax.host import cli
 
     enable_compilation_cache()
     extra, given = cli.parse_args(args.set)
@@ -130,9 +131,10 @@ def worker_flops(args) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from catsac_jax import learner, sharding
+    from catsac_jax.algo import learner
+    from catsac_jax.algo.transition import Transition
     from catsac_jax.config import Config
-    from catsac_jax.transition import Transition
+    from catsac_jax.loop import sharding
 
     sharding.one_cpu_device_per_core()  # the devices a run gets
 
@@ -220,8 +222,10 @@ def worker_eval(args) -> dict:
     untrained policy of seed 0) and per evaluation step, the compiled program alone."""
     import jax
 
-    from catsac_jax import envs, learner, loop, sharding
+    from catsac_jax import envs, loop
+    from catsac_jax.algo import learner
     from catsac_jax.config import Config, resolve
+    from catsac_jax.loop import sharding
 
     sharding.one_cpu_device_per_core()
     cfg = resolve(Config(env=args.env, algo=args.algo, buffer_size=1000))  # the buffer is unused
@@ -253,8 +257,9 @@ def worker_envstep(args) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from catsac_jax import envs, sharding
+    from catsac_jax import envs
     from catsac_jax.config import Config, resolve
+    from catsac_jax.loop import sharding
 
     sharding.one_cpu_device_per_core()
     cfg = resolve(Config(env=args.env))

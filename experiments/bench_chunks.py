@@ -31,8 +31,10 @@ import jax
 import jax.numpy as jnp
 import machine  # a sibling script: experiments/ is on sys.path
 
-from catsac_jax import cli, enable_compilation_cache, envs, programs, sharding
+from catsac_jax import enable_compilation_cache, envs
 from catsac_jax.config import Config, check_loop_sizes, resolve
+from catsac_jax.host import cli, programs
+from catsac_jax.loop import sharding
 
 
 def _program(cfg: Config):

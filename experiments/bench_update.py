@@ -24,9 +24,10 @@ import time
 import jax
 import jax.numpy as jnp
 
-from catsac_jax import buffer, learner, loop
+from catsac_jax import loop
+from catsac_jax.algo import buffer, learner
+from catsac_jax.algo.transition import Transition
 from catsac_jax.config import PRECISIONS, Config
-from catsac_jax.transition import Transition
 
 OBS_DIM, ACT_DIM = 27, 8
 STEPS = ["sac update", "catsac update", "catsac update (cached curiosity)",

@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or os.path.join(RESULTS, preset.out)
     if not args.plot_only:
         from catsac_jax.config import ConfigError
-        from catsac_jax.stops import RunStopped
+        from catsac_jax.host.stops import RunStopped
 
         work = args.work or os.path.join(REPO, "runs", "curves", args.preset)
         try:

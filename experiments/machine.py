@@ -3,7 +3,7 @@ machines apart: "AMD EPYC" has been a Zen 3 with AVX2 only and a Zen 4 with AVX5
 the same program runs at very different speeds on the two. So timings record `cpu_kind()`:
 the model name, the family and model numbers, and the widest vector or matrix unit.
 Standard library only: the SBX worker of gym_baseline.py imports it in a venv without
-catsac_jax (whose runs read the same file: `catsac_jax.resources.cpu_info`)."""
+catsac_jax (whose runs read the same file: `catsac_jax.host.resources.cpu_info`)."""
 
 from __future__ import annotations
 

@@ -50,13 +50,16 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
 
-    from catsac_jax import cli, envs, programs, sharding, train
+    from catsac_jax import envs
     from catsac_jax.config import Config
+    from catsac_jax.host import cli, programs
+    from catsac_jax.loop import sharding
+    from catsac_jax.rundir import lifecycle
 
     sharding.one_cpu_device_per_core()  # as train.run does
     mark("imports (jax, brax, mujoco)")
     extra, given = cli.parse_args(args.set)
-    cfg = train.check_config(Config(**{**{k: getattr(extra, k) for k in given}, "env": args.env,
+    cfg = lifecycle.check_config(Config(**{**{k: getattr(extra, k) for k in given}, "env": args.env,
                                        "algo": args.algo, "seeds": args.seeds,
                                        "buffer_size": args.buffer_size, "learning_starts": 1000,
                                        "eval_every": 1000}))

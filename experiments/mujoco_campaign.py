@@ -475,7 +475,7 @@ def _publish(files: dict[str, str], out: str) -> None:
 
 # ---------------------------------------------------------------- running
 
-# What a trainer prints once it has heard a stop signal (catsac_jax.stops), and how long after
+# What a trainer prints once it has heard a stop signal (catsac_jax.host.stops), and how long after
 # the signal its next progress line may still have been on its way.
 STOP_HEARD = ("SIGINT: stopping", "SIGTERM: stopping", "stopped:")
 LOST_STOP_AFTER_S = 2.0

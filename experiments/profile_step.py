@@ -50,31 +50,31 @@ GROUPS = [
     ("X-RND training (every 1000 steps)",
      r"learner\.py:train_curiosity:|curiosity\.py:(xrnd|rnd)_loss"),
     ("curiosity cache refresh (every 1000 steps)",
-     r"loop\.py:refresh_cache:|learner\.py:refresh_statistics:"),
+     r"loop/__init__\.py:refresh_cache:|learner\.py:refresh_statistics:"),
     ("curiosity of new / sampled states",
-     r"learner\.py:(curiosity_of|normalised_curiosity):|loop\.py:_store_and_learn:"
-     + _lines("loop.py", "cache = ts.cache", "ts = ts.replace(buffer=buffer.add")),
+     r"learner\.py:(curiosity_of|normalised_curiosity):|loop/__init__\.py:_store_and_learn:"
+     + _lines("loop/__init__.py", "cache = ts.cache", "ts = ts.replace(buffer=buffer.add")),
     ("temperature table", r"temperature\.py:|sac/losses\.py:.*alpha_loss"),
     ("critic loss + grad", r"(?<!sac/)losses\.py:critic_loss:|sac/losses\.py:.*critic_loss"),
     ("actor loss + grad", r"(?<!sac/)losses\.py:actor_loss:|sac/losses\.py:.*actor_loss"),
     ("critic target (a' ~ pi, target Q)",
-     _UPDATE + _lines("learner.py", "# Critic (Eq. 2-3)", "(critic_loss, critic_info), critic_grads")
+     _UPDATE + _lines("algo/learner.py", "# Critic (Eq. 2-3)", "(critic_loss, critic_info), critic_grads")
      + r"|losses\.py:critic_target:"),
     ("Adam + Polyak", r"optim\.py:|optax/|training/gradients\.py:|"
-     + _UPDATE + _lines("learner.py", "critic_params, critic_opt = optim.step",
+     + _UPDATE + _lines("algo/learner.py", "critic_params, critic_opt = optim.step",
                         "k = temperature.level_index")),
-    ("update metrics", _UPDATE + _lines("learner.py", "k = temperature.level_index",
+    ("update metrics", _UPDATE + _lines("algo/learner.py", "k = temperature.level_index",
                                         "return new_state, metrics")),
     ("buffer sample + gather", r"buffer\.py:(sample_indices|gather|sample):"
-     r"|loop\.py:_updates\.<locals>\.one:|replay_buffers\.py:.*sample"),
+     r"|loop/__init__\.py:_updates\.<locals>\.one:|replay_buffers\.py:.*sample"),
     ("buffer write", r"buffer\.py:add:|replay_buffers\.py:.*insert"),
     ("acting (policy forward, random phase)",
-     r"loop\.py:_act|learner\.py:policy_action:|acting\.py:"),
-    ("env step + resets", r"catsac_jax/(envs|gym_envs)\.py:"
+     r"loop/__init__\.py:_act|learner\.py:policy_action:|acting\.py:"),
+    ("env step + resets", r"catsac_jax/envs/(__init__|gym)\.py:"
      r"|brax/(envs|mjx|generalized|positional|spring)/|mujoco/mjx/"),
     ("divergence checks, chunk summary",
-     r"loop\.py:(_all_finite|_first_nonfinite|_masked_mean|train_chunk):"),
-    ("SAC update: the rest", _UPDATE + r"|loop\.py:_updates:|sac/train\.py:"),
+     r"loop/__init__\.py:(_all_finite|_first_nonfinite|_masked_mean|train_chunk):"),
+    ("SAC update: the rest", _UPDATE + r"|loop/__init__\.py:_updates:|sac/train\.py:"),
 ]
 # A loop's or branch's own time (its duration less its nested ops' on the same thread) holds
 # what runs on other threads meanwhile and the copies of its operands: not one part's cost.
@@ -279,7 +279,8 @@ def _learning_config(algo: str, steps: int, learning_starts: int):
 def worker_ours(args) -> dict:
     import jax
 
-    from catsac_jax import envs, programs
+    from catsac_jax import envs
+    from catsac_jax.host import programs
 
     cfg = _learning_config(args.trainer, args.steps, args.learning_starts)
     env = envs.make(cfg.env, cfg.backend)

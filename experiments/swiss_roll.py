@@ -1,6 +1,6 @@
 """X-RND versus RND on the Swiss Roll maze (paper Sec. 5.2, Fig. 2, 7, 8), with a measured verdict.
 
-Runs `catsac_jax.swiss_roll` for both methods (vmapped over seeds, one jitted program each),
+Runs `catsac_jax.tools.swiss_roll` for both methods (vmapped over seeds, one jitted program each),
 draws the paper's figures and writes the metrics and a plain verdict:
 
     python experiments/swiss_roll.py                       # about a minute on a 2-core CPU
@@ -32,7 +32,7 @@ matplotlib.use("Agg")  # files only; no display on servers
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from catsac_jax import swiss_roll as sr  # noqa: E402
+from catsac_jax.tools import swiss_roll as sr  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = REPO / "experiments" / "results" / "swiss_roll"

@@ -15,8 +15,9 @@ import dataclasses
 import statistics
 import tempfile
 
-from catsac_jax import cli, enable_compilation_cache, train
+from catsac_jax import enable_compilation_cache, train
 from catsac_jax.config import Config
+from catsac_jax.host import cli
 
 
 def main() -> None:

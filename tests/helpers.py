@@ -13,9 +13,9 @@ import jax
 import jax.numpy as jnp
 from brax import envs as brax_envs
 
-from catsac_jax import metrics_log
+from catsac_jax.algo.transition import Transition
 from catsac_jax.config import Config
-from catsac_jax.transition import Transition
+from catsac_jax.host import metrics_log
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OBS_DIM, ACT_DIM, BATCH = 5, 3, 32

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from catsac_jax import cli, envs
+from catsac_jax import envs
 from catsac_jax.config import resolve, runs
+from catsac_jax.host import cli
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 campaign = ablations.campaign

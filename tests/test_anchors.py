@@ -9,8 +9,9 @@ import pytest
 from brax.envs.base import State
 from flax import struct
 
-from catsac_jax import anchors, envs
+from catsac_jax import envs
 from catsac_jax.config import Config, ConfigError, resolve
+from catsac_jax.envs import anchors
 from tests.helpers import cli, metrics, tiny_args
 
 

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from absl.testing import parameterized
 
-from catsac_jax import buffer
-from catsac_jax.transition import Transition, example_transition
+from catsac_jax.algo import buffer
+from catsac_jax.algo.transition import Transition, example_transition
 
 
 def _transitions(start, n, obs_dim=2, act_dim=1):

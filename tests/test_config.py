@@ -2,7 +2,7 @@ import dataclasses
 
 import pytest
 
-from catsac_jax import learner
+from catsac_jax.algo import learner
 from catsac_jax.config import Config, ConfigError, check_loop_sizes, field_help, resolve
 
 
@@ -98,7 +98,7 @@ def test_an_explicit_checkpoint_every_is_kept_and_checked():
 
 
 def test_checkpoint_every_takes_float_notation_like_every_integer_key():
-    from catsac_jax import cli
+    from catsac_jax.host import cli
 
     cfg, given = cli.parse_args(["checkpoint_every=2e4", "total_steps=1e5"])
     assert (cfg.checkpoint_every, cfg.total_steps) == (20_000, 100_000) and "checkpoint_every" in given
@@ -134,7 +134,7 @@ def test_the_key_reference_is_generated_from_the_config():
     Config without `make docs` fails here."""
     import os
 
-    from catsac_jax import cli
+    from catsac_jax.host import cli
 
     path = os.path.join(os.path.dirname(os.path.dirname(__file__)), "docs", "config.md")
     with open(path) as fh:

@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 from absl.testing import parameterized
 
-from catsac_jax import curiosity as cur
-from catsac_jax import optim
+from catsac_jax.algo import curiosity as cur
+from catsac_jax.algo import optim
 from catsac_jax.config import CURIOSITIES
 from tests.helpers import random_batch
 

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl.testing import parameterized
 
-from catsac_jax import distributions
+from catsac_jax.algo import distributions
 
 
 class DistributionTest(parameterized.TestCase):

@@ -8,8 +8,8 @@ import shlex
 
 import pytest
 
-from catsac_jax import cli
 from catsac_jax.config import check_loop_sizes, resolve
+from catsac_jax.host import cli
 from tests.helpers import REPO
 
 DOCS = [os.path.join(REPO, "README.md"), *sorted(glob.glob(os.path.join(REPO, "docs", "*.md"))),

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from catsac_jax import envs, render, train, viewer
+from catsac_jax import envs, render, train
 from catsac_jax.config import DEFAULT_EPISODE_LENGTH, ConfigError
+from catsac_jax.tools import viewer
 from tests.helpers import REPO, cli_env, metrics, run_and_resumed_copy, tiny_config
 
 pytestmark = pytest.mark.slow  # builds Playground envs and trains

@@ -16,8 +16,9 @@ import numpy as np
 import pooled_report
 import pytest
 
-from catsac_jax import cli, gym_tasks, rundir
+from catsac_jax import gym_tasks, rundir
 from catsac_jax.config import Config
+from catsac_jax.host import cli
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = [1000, 100_000] + list(range(191_000, 200_001, 1000))

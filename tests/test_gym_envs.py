@@ -14,8 +14,10 @@ import pytest
 from gymnasium.spaces import Box
 from PIL import Image
 
-from catsac_jax import envs, gym_envs, gym_tasks, render, viewer
+from catsac_jax import envs, gym_tasks, render
 from catsac_jax.config import Config, ConfigError, resolve
+from catsac_jax.envs import gym as gym_envs
+from catsac_jax.tools import viewer
 from tests.helpers import REPO, cli_env, metrics, run_and_resumed_copy, tiny_config
 
 pytestmark = pytest.mark.slow  # steps MuJoCo through compiled programs and trains

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from absl.testing import parameterized
 
-from catsac_jax import distributions, learner, temperature
-from catsac_jax.transition import Transition
+from catsac_jax.algo import distributions, learner, temperature
+from catsac_jax.algo.transition import Transition
 from tests.helpers import ACT_DIM, BATCH, OBS_DIM, random_batch, tiny_config
 
 VARIANTS = {

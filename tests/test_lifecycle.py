@@ -3,8 +3,8 @@ coverage a resume needs (the CLI cases are in test_reliability.py)."""
 
 import pytest
 
-from catsac_jax import checkpoints, lifecycle
 from catsac_jax.config import ConfigError
+from catsac_jax.rundir import checkpoints, lifecycle
 
 
 def test_one_lock_per_directory_until_released(tmp_path):

@@ -8,9 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from catsac_jax import buffer, envs, learner, loop
+from catsac_jax import envs, loop
+from catsac_jax.algo import buffer, learner
+from catsac_jax.algo.transition import Transition, example_transition
 from catsac_jax.config import resolve
-from catsac_jax.transition import Transition, example_transition
 from tests.helpers import tiny_config
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)

@@ -4,8 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 from absl.testing import parameterized
 
-from catsac_jax import losses
-from catsac_jax.networks import Actor, TwinCritic
+from catsac_jax.algo import losses
+from catsac_jax.algo.networks import Actor, TwinCritic
 from tests.helpers import random_batch
 
 

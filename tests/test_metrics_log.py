@@ -2,8 +2,8 @@
 is given per grid point, and a phase with nothing else to show says what it does and how long
 it took."""
 
-from catsac_jax import metrics_log
 from catsac_jax.config import Config
+from catsac_jax.host import metrics_log
 
 
 def test_plain_eta_uses_the_recent_rate_not_the_whole_run(capsys):

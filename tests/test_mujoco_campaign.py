@@ -13,7 +13,8 @@ import time
 import mujoco_campaign as campaign
 import pytest
 
-from catsac_jax import cli, loop, rundir, train
+from catsac_jax import loop, rundir, train
+from catsac_jax.host import cli
 from tests.helpers import REPO, TINY_ARGS, comparable, tiny_config
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
@@ -273,7 +274,7 @@ def test_sigint_stops_the_run_with_a_checkpoint_and_the_next_start_finishes_it(t
     assert record["segments"][1]["from_step"] == stopped_at
 
 
-# A trainer's stop protocol (catsac_jax.stops) in miniature: "lose" drops the first SIGINT
+# A trainer's stop protocol (catsac_jax.host.stops) in miniature: "lose" drops the first SIGINT
 # silently, as a KeyboardInterrupt raised inside a garbage-collector callback in a real
 # trainer's start-up is dropped; "hear" says it is stopping at once and prints one more
 # progress line (its chunk's end) well after the signal. A second SIGINT to one that heard

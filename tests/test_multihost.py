@@ -117,7 +117,7 @@ def test_bad_launch_variables_are_one_line_before_importing_jax(variables, args,
     assert proc.returncode == 2 and errors == [f"error: {answer}"]
     imported = {line.rsplit("|", 1)[1].strip() for line in proc.stderr.splitlines()
                 if line.startswith("import time:")}
-    assert "catsac_jax.launch" in imported and not {"jax", "numpy"} & imported
+    assert "catsac_jax.host.launch" in imported and not {"jax", "numpy"} & imported
     for name, value in variables.items():  # and train.main says the same, in this process
         monkeypatch.setenv(name, value)
     assert main_in_process(train.main, run_args)[::2] == (2, f"error: {answer}\n")

@@ -3,7 +3,7 @@ import jax
 import jax.numpy as jnp
 from absl.testing import parameterized
 
-from catsac_jax.networks import ICM, LOG_STD_MAX, LOG_STD_MIN, MLP, Actor, TwinCritic
+from catsac_jax.algo.networks import ICM, LOG_STD_MAX, LOG_STD_MIN, MLP, Actor, TwinCritic
 
 OBS, ACT, B = 7, 3, 5
 

@@ -6,9 +6,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from catsac_jax import learner, losses, precision, resources, train
+from catsac_jax import train
+from catsac_jax.algo import learner, losses, precision
+from catsac_jax.algo.networks import Actor, Dense, TwinCritic
 from catsac_jax.config import Config, ConfigError, resolve
-from catsac_jax.networks import Actor, Dense, TwinCritic
+from catsac_jax.host import resources
 from tests.helpers import TINY, random_batch, tiny_config
 
 M, K, N = 12, 9, 5

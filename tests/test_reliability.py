@@ -20,9 +20,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from catsac_jax import cli as command_line
-from catsac_jax import loop, rundir, stops, train
+from catsac_jax import loop, rundir, train
 from catsac_jax.config import Config
+from catsac_jax.host import cli as command_line
+from catsac_jax.host import stops
 from tests.helpers import REPO, cli, cli_env, main_in_process, metrics, tiny_args
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
@@ -398,7 +399,7 @@ def test_a_run_directory_that_cannot_be_made_is_one_line_and_leaves_nothing(tmp_
     gone read-only): one line naming the directory and why, exit 2, no staging directory."""
     import orbax.checkpoint as ocp
 
-    from catsac_jax import lifecycle
+    from catsac_jax.rundir import lifecycle
 
     real_makedirs = os.makedirs
 
@@ -516,8 +517,8 @@ def _signal_self_during(monkeypatch, owner, name, when):
 @pytest.mark.parametrize("during", ["step-0 checkpoint", "chunk and evaluation", "checkpoint write"])
 def test_a_signal_during_a_write_or_evaluation_lets_it_finish_then_stops(tmp_path, monkeypatch,
                                                                          capsys, during):
-    from catsac_jax import lifecycle
-    from catsac_jax.checkpoints import Checkpoints
+    from catsac_jax.rundir import lifecycle
+    from catsac_jax.rundir.checkpoints import Checkpoints
 
     run_dir = tmp_path / "run"
     if during == "step-0 checkpoint":  # the new run directory is being born
@@ -754,7 +755,7 @@ def test_a_full_disk_for_the_metrics_stops_then_resumes_without_a_lost_or_repeat
         tmp_path, monkeypatch, capsys, reference_runs, what):
     from tensorboardX.event_file_writer import EventsWriter
 
-    from catsac_jax import metrics_log
+    from catsac_jax.host import metrics_log
 
     def full(*args, **kwargs):
         raise OSError(28, "No space left on device")

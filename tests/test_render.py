@@ -13,8 +13,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from catsac_jax import checkpoints, render, rundir, train, viewer
+from catsac_jax import render, rundir, train
 from catsac_jax.config import resolve
+from catsac_jax.rundir import checkpoints
+from catsac_jax.tools import viewer
 from tests.helpers import REPO, SWEPT_BETAS, TINY, cli_env, tiny_config
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
@@ -51,8 +53,9 @@ def test_partial_restore_reads_the_final_actor_of_the_chosen_seed(pendulum_run):
 
 
 def test_rollout_return_is_the_sum_of_a_hand_stepped_episode(pendulum_run):
-    from catsac_jax import distributions, envs
-    from catsac_jax.learner import LearnerSpec, networks
+    from catsac_jax import envs
+    from catsac_jax.algo import distributions
+    from catsac_jax.algo.learner import LearnerSpec, networks
 
     cfg = pendulum_run.config
     params, _ = checkpoints.load_actor(pendulum_run.run_dir, 0)
@@ -186,7 +189,7 @@ def test_grid_point_and_seed_pick_the_run_index():
 
 def test_missing_viewer_libraries_are_a_clear_error(monkeypatch, tmp_path):
     monkeypatch.setenv(viewer.ASSETS_ENV, str(tmp_path / "none"))
-    with pytest.raises(viewer.AssetsMissing, match="python -m catsac_jax.viewer fetch"):
+    with pytest.raises(viewer.AssetsMissing, match="python -m catsac_jax.tools.viewer fetch"):
         viewer.check_assets()
 
 

@@ -5,15 +5,17 @@ import dataclasses
 
 import pytest
 
-from catsac_jax import envs, programs, resources, train
+from catsac_jax import envs
 from catsac_jax.config import Config, ConfigError, grid_points, runs
+from catsac_jax.host import programs, resources
+from catsac_jax.rundir import lifecycle
 from tests.helpers import TINY, tiny_config
 
 GIB = resources.GIB
 
 
 def _config(**overrides):
-    return train.check_config(tiny_config(**{**TINY, "algo": "catsac", "total_steps": 200,
+    return lifecycle.check_config(tiny_config(**{**TINY, "algo": "catsac", "total_steps": 200,
                                              "seeds": 2, **overrides}))
 
 

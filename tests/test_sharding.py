@@ -7,8 +7,11 @@ import numpy as np
 import pytest
 from jax.sharding import PartitionSpec as P
 
-from catsac_jax import checkpoints, metrics_log, rundir, sharding, train
+from catsac_jax import rundir, train
 from catsac_jax.config import ConfigError
+from catsac_jax.host import metrics_log
+from catsac_jax.loop import sharding
+from catsac_jax.rundir import checkpoints
 from tests.helpers import TINY, tiny_config
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)

@@ -8,8 +8,9 @@ import jax
 import numpy as np
 import pytest
 
-from catsac_jax import cli, config, metrics_log, rundir, train
+from catsac_jax import config, rundir, train
 from catsac_jax.config import Config, ConfigError, grid, resolve, runs
+from catsac_jax.host import cli, metrics_log
 from tests.helpers import SWEPT_BETAS as BETAS
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)

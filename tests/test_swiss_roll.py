@@ -11,7 +11,7 @@ import chex
 import numpy as np
 import pytest
 
-from catsac_jax import swiss_roll as sr
+from catsac_jax.tools import swiss_roll as sr
 from tests.helpers import REPO, cli_env
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)

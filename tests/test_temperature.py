@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl.testing import parameterized
 
-from catsac_jax import temperature as T
+from catsac_jax.algo import temperature as T
 
 K = 3
 

@@ -11,8 +11,9 @@ import sys
 
 import pytest
 
-from catsac_jax import lifecycle, loop, rundir, train
+from catsac_jax import loop, rundir, train
 from catsac_jax.config import Config
+from catsac_jax.rundir import lifecycle
 from tests.helpers import REPO, TINY, TINY_ARGS, cli, cli_env, comparable, tiny_config
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
@@ -77,7 +78,7 @@ def test_cli_asks_for_one_cpu_device_per_core(tmp_path):
                           capture_output=True, text=True, cwd=REPO, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr
     assert f"{cores} seed(s) on {cores} cpu device(s)" in proc.stdout
-    probe = "import os, catsac_jax.train, catsac_jax.learner; print(os.environ.get('XLA_FLAGS', ''))"
+    probe = "import os, catsac_jax.train, catsac_jax.algo.learner; print(os.environ.get('XLA_FLAGS', ''))"
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=REPO,
                          env=env, timeout=300).stdout
     assert "device_count" not in out  # importing changed nothing
@@ -110,7 +111,7 @@ def test_help_and_bad_arguments_are_answered_before_importing_jax(args, answer, 
     assert proc.returncode == (0 if args == ["--help"] else 2)
     assert answer in proc.stdout + proc.stderr
     imported = _imported_modules(proc.stderr)
-    assert "catsac_jax.cli" in imported  # the report was read
+    assert "catsac_jax.host.cli" in imported  # the report was read
     assert not {"jax", "brax", "mujoco", "numpy"} & imported
     assert os.listdir(tmp_path) == []
 

@@ -12,7 +12,8 @@ import sys
 
 import pytest
 
-from catsac_jax import plot, stops, train
+from catsac_jax import plot, train
+from catsac_jax.host import stops
 from tests.helpers import cli_env, main_in_process, tiny_args
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)

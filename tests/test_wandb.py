@@ -10,8 +10,9 @@ import types
 
 import pytest
 
-from catsac_jax import metrics_log, train
+from catsac_jax import train
 from catsac_jax.config import Config, ConfigError
+from catsac_jax.host import metrics_log
 from tests.helpers import TINY, tiny_config
 
 pytestmark = pytest.mark.slow  # trains

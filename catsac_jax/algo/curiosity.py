@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from catsac_jax.networks import ICM, MLP
-from catsac_jax.transition import Transition
+from catsac_jax.algo.networks import ICM, MLP
+from catsac_jax.algo.transition import Transition
 
 SIGMA_FLOOR = 1e-6
 SYNTH_EPS_HIGH = 1.5  # eps ~ U[0, 1.5]^d (paper Sec. 4.3)
@@ -39,7 +39,7 @@ class CuriositySpec:
     act_dim: int
     hidden: tuple[int, ...]
     features: int
-    precision: str = "float32"  # of the networks' matmuls (catsac_jax/precision.py)
+    precision: str = "float32"  # of the networks' matmuls (catsac_jax/algo/precision.py)
 
 
 @struct.dataclass

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from catsac_jax.transition import Transition
+from catsac_jax.algo.transition import Transition
 
 
 @struct.dataclass

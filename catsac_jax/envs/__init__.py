@@ -31,9 +31,9 @@ with contextlib.redirect_stdout(io.StringIO()):
     from brax import envs as brax_envs
 
 from catsac_jax import gym_tasks
-from catsac_jax.anchors import AnchorReward
+from catsac_jax.algo.transition import Transition
 from catsac_jax.config import ConfigError
-from catsac_jax.transition import Transition
+from catsac_jax.envs.anchors import AnchorReward
 
 BACKENDS = ("mjx", "generalized", "positional", "spring")
 DMC_PREFIX = "dmc/"
@@ -176,7 +176,7 @@ def make(name: str, backend: str, reward: str = "dense", anchor_interval: float 
     for a name or an object that is not a usable env."""
     check(name, backend, reward)
     if name.startswith(GYM_PREFIX):
-        from catsac_jax import gym_envs  # imports Gymnasium: only for its family
+        from catsac_jax.envs import gym as gym_envs  # imports Gymnasium: only for its family
 
         return gym_envs.GymEnv(name)
     if ":" in name:

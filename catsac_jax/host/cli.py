@@ -12,7 +12,6 @@ import sys
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from catsac_jax import launch
 from catsac_jax.config import (
     OPERATIONAL,
     SWEEPABLE,
@@ -22,6 +21,7 @@ from catsac_jax.config import (
     field_help,
     resolve,
 )
+from catsac_jax.host import launch
 
 HELP_FLAGS = ("-h", "--help", "help")
 
@@ -151,6 +151,6 @@ def _parse_sweep(key: str, values: str, names: list[str], sweep: dict) -> None:
         raise ConfigError(f"sweep.{key}={values} is not a comma-separated list of numbers") from None
 
 
-if __name__ == "__main__":  # `make docs`: python -m catsac_jax.cli docs/config.md
+if __name__ == "__main__":  # `make docs`: python -m catsac_jax.host.cli docs/config.md
     with open(sys.argv[1], "w") as fh:
         fh.write(reference())

@@ -17,11 +17,11 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from catsac_jax import curiosity as cur
-from catsac_jax import distributions, losses, optim, temperature
+from catsac_jax.algo import curiosity as cur
+from catsac_jax.algo import distributions, losses, optim, temperature
+from catsac_jax.algo.networks import Actor, TwinCritic
+from catsac_jax.algo.transition import Transition
 from catsac_jax.config import Config, resolve
-from catsac_jax.networks import Actor, TwinCritic
-from catsac_jax.transition import Transition
 
 
 @dataclass(frozen=True)

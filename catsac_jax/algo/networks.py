@@ -11,7 +11,7 @@ from collections.abc import Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-from catsac_jax import precision as prec
+from catsac_jax.algo import precision as prec
 
 LOG_STD_MIN = -20.0  # docs/algorithm.md sec. 1 [choice: as in rlkit / tianshou]
 LOG_STD_MAX = 2.0

@@ -5,9 +5,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from catsac_jax import distributions
-from catsac_jax.networks import Actor, TwinCritic
-from catsac_jax.transition import Transition
+from catsac_jax.algo import distributions
+from catsac_jax.algo.networks import Actor, TwinCritic
+from catsac_jax.algo.transition import Transition
 
 
 def critic_target(

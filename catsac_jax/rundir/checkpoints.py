@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from catsac_jax import rundir
-from catsac_jax.stops import RunStopped, first_line, resume_arg
+from catsac_jax.host.stops import RunStopped, first_line, resume_arg
 
 KEPT = 3  # the newest checkpoints kept on disk
 ACTOR_PREFIX = "learner.actor.params."

@@ -20,9 +20,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from catsac_jax import curiosity as cur
-from catsac_jax import optim
-from catsac_jax.transition import Transition
+from catsac_jax.algo import curiosity as cur
+from catsac_jax.algo import optim
+from catsac_jax.algo.transition import Transition
 
 METHODS = ("rnd", "xrnd")
 FAR_AHEAD = 10  # "unvisited cells at least 10 cells further along the path"

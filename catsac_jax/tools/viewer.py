@@ -3,7 +3,7 @@ installed brax package) with three.js, lil-gui, pako and es-module-shims inlined
 works offline and as a single file (Brax's template loads them from CDNs).
 
 The four libraries come from the npm registry at pinned versions, checked against pinned
-SHA-256 digests: `python -m catsac_jax.viewer fetch` (run by `make install`) puts them in
+SHA-256 digests: `python -m catsac_jax.tools.viewer fetch` (run by `make install`) puts them in
 ASSETS_DIR; nothing is downloaded when a page is made.
 """
 
@@ -98,7 +98,7 @@ def _read_assets() -> dict[str, str]:
     if missing:
         raise AssetsMissing(f"the viewer's JS libraries are not in {directory} (missing "
                             f"{', '.join(missing)}): run `make install` or "
-                            "`python -m catsac_jax.viewer fetch`")
+                            "`python -m catsac_jax.tools.viewer fetch`")
     out = {}
     for asset in ASSETS:
         with open(os.path.join(directory, asset.name), encoding="utf-8") as fh:
@@ -175,7 +175,7 @@ def page(system_json: str, title: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv != ["fetch"]:
-        print("usage: python -m catsac_jax.viewer fetch   (the pinned JS libraries, from npm)",
+        print("usage: python -m catsac_jax.tools.viewer fetch   (the pinned JS libraries, from npm)",
               file=sys.stderr)
         return 2
     try:

@@ -12,8 +12,8 @@ import jax
 import numpy as np
 from jax.experimental import multihost_utils
 
-from catsac_jax import launch
-from catsac_jax.stops import RunStopped
+from catsac_jax.host import launch
+from catsac_jax.host.stops import RunStopped
 
 
 def initialize_if_launched() -> bool:

@@ -1,20 +1,25 @@
-"""A run directory's life: claimed by one process at a time, born atomically (config.yaml and
-a step-0 checkpoint, or nothing), resumed under the resume rules (which keys may change) from
-its newest intact checkpoint, and a resume that changes the run's extent recorded in it. The
-files themselves: `rundir`."""
+"""A run directory's life: the checked config and the steps a run may start from (`prepare`),
+claimed by one process at a time, born atomically (config.yaml and a step-0 checkpoint, or
+nothing), resumed under the resume rules (which keys may change) from its newest intact
+checkpoint, and a resume that changes the run's extent recorded in it. The files themselves:
+`rundir`."""
 
 from __future__ import annotations
 
 import collections
 import dataclasses
+import datetime
 import fcntl
 import os
 import shutil
 import sys
 
-from catsac_jax import checkpoints, distributed, envs
-from catsac_jax.checkpoints import Checkpoints
-from catsac_jax.config import OPERATIONAL, Config, ConfigError, check_loop_sizes, resolve
+import jax
+
+from catsac_jax import envs, rundir
+from catsac_jax.config import OPERATIONAL, Config, ConfigError, check_loop_sizes, default_of, resolve, runs
+from catsac_jax.host import distributed, metrics_log, programs
+from catsac_jax.host.stops import RunStopped, first_line, resume_arg
 from catsac_jax.rundir import (
     CHECKPOINT_DIR,
     CONFIG_FILE,
@@ -23,11 +28,12 @@ from catsac_jax.rundir import (
     SUMMARY_FILE,
     cannot_create,
     checkpoint_steps,
+    checkpoints,
     config_yaml,
     load_config,
     read_metrics,
 )
-from catsac_jax.stops import RunStopped, first_line, resume_arg
+from catsac_jax.rundir.checkpoints import Checkpoints
 
 # Keys a resume may change: the operational ones but the run directory itself (in the order
 # the refusal message names them).
@@ -153,7 +159,7 @@ def resume_config(cfg: Config, given: set[str]) -> Config:
 def check_saved(saved: Config) -> None:
     """What a resumed run's own config.yaml must satisfy before any override applies."""
     cfg = resolve(saved)
-    check_loop_sizes(cfg)  # before the env, as `train.check_config` does
+    check_loop_sizes(cfg)  # before the env, as `check_config` does
     envs.check(cfg.env, cfg.backend, cfg.reward)
 
 
@@ -248,6 +254,16 @@ def restore_newest(run_dir: str, fit: list[int], skipped: list, abstract_state):
     raise _none_intact(run_dir, skipped)
 
 
+def kept_metrics(run_dir: str, step: int, cols: list[str]) -> list[dict]:
+    """A resume's metrics.csv rows up to its checkpoint in the run's columns (rows past it are
+    trained again, so they are dropped; a column the file lacks is written empty)."""
+    rows = read_metrics(run_dir, step)
+    if rows and set(rows[0]) - set(cols):
+        raise ConfigError(f"{os.path.join(run_dir, METRICS_FILE)} has columns this run does "
+                          "not write (edited?): put the original back")
+    return [{c: r.get(c, "") for c in cols} for r in rows]
+
+
 def set_aside(run_dir: str, skipped: list, step: int) -> None:
     """Move the checkpoints a resume skipped into skipped-checkpoints/ (kept, not deleted; the
     steps past the one resumed from are written again), saying which and why on stderr."""
@@ -280,3 +296,56 @@ def record_resume(run_dir: str, cfg: Config, step: int) -> None:
     summary = os.path.join(run_dir, SUMMARY_FILE)
     if step < cfg.total_steps and os.path.exists(summary):
         os.remove(summary)
+
+
+# ---------------------------------------------------------------- before a run writes anything
+
+def check_config(cfg: Config) -> Config:
+    """Resolve and check everything that can be checked before allocating or writing."""
+    cfg = resolve(cfg)
+    check_loop_sizes(cfg)  # before the env: `cli.answer_at_once` checks these in this order
+    envs.check(cfg.env, cfg.backend, cfg.reward)
+    programs.device_count(cfg)
+    metrics_log.check_wandb(cfg)
+    return cfg
+
+
+def prepare(cfg: Config, given: set[str] | None,
+            lock: RunLock | None = None) -> tuple[Config, list[int], list]:
+    """The run's checked config (its run_dir filled in; a resume's from its config.yaml), the
+    steps it may start from, newest first ([0] for a new run), and (step, why) of the
+    checkpoints a resume cannot use. A resume then claims its directory (`lock`).
+    ConfigError before anything is allocated or written."""
+    if given is None:
+        given = {f.name for f in dataclasses.fields(Config) if getattr(cfg, f.name) != default_of(f)}
+    cfg = dataclasses.replace(cfg, resume=rundir.user_path(cfg.resume),
+                              run_dir=rundir.user_path(cfg.run_dir))
+    if cfg.resume:
+        cfg = resume_config(cfg, given)
+    cfg = check_config(cfg)
+    if jax.process_count() > 1 and not cfg.run_dir:
+        raise ConfigError("a multi-process run needs run_dir= (one every host sees): the default "
+                          "name holds each host's own clock")
+    run_dir = cfg.run_dir or default_run_dir(cfg)
+    if not cfg.resume and os.path.lexists(run_dir):
+        raise ConfigError(f"run_dir={run_dir} already exists: pick a new one, or "
+                          f"{resume_arg(run_dir)}")
+    # Before minutes of compiling: a place the run could not write in is refused now.
+    distributed.on_every_process(rundir.check_writable, run_dir,
+                                 f"{'resume' if cfg.resume else 'run_dir'}={run_dir}", lead_only=True)
+    usable, skipped = [0], []
+    if cfg.resume:
+        usable, skipped = resume_candidates(run_dir, runs(cfg), cfg.eval_every)
+        if cfg.total_steps < usable[0]:
+            raise ConfigError(f"total_steps={cfg.total_steps} is below the step of the run's "
+                              f"latest checkpoint ({usable[0]}): a resume can only go on")
+        if lock is not None:  # before anything is written; reading it was harmless
+            distributed.on_every_process(lock.claim, run_dir, resume_arg(run_dir), lead_only=True)
+    return dataclasses.replace(cfg, run_dir=run_dir), usable, skipped
+
+
+def default_run_dir(cfg: Config) -> str:
+    """runs/<env>-<algo>-<local time>, the env name as one path component (`dmc/CheetahRun`,
+    `my.module:make`)."""
+    env = cfg.env.replace("/", "-").replace(":", "-")
+    return os.path.join("runs", f"{env}-{cfg.algo}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")

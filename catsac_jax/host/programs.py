@@ -15,9 +15,12 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from catsac_jax import learner, loop, resources, sharding
+from catsac_jax import loop
+from catsac_jax.algo import learner
+from catsac_jax.algo.transition import example_transition
 from catsac_jax.config import Config, at_point, grid, grid_points, members, runs
-from catsac_jax.transition import example_transition
+from catsac_jax.host import distributed, resources
+from catsac_jax.loop import sharding
 
 
 @dataclass(frozen=True)
@@ -36,6 +39,14 @@ class Programs:
     real_runs: object  # state -> the state without the copies (the same arrays if none)
     pad: object  # the real runs' state (`stored_state`) -> with the copies, on the run's devices
 
+    def padding_description(self) -> str:
+        """What the trainer's start line says of the copies ("" when there are none)."""
+        if self.padded == self.runs:
+            return ""
+        copies = self.padded - self.runs
+        return (f" ({copies} cop{'y' if copies == 1 else 'ies'} of the last run added so that "
+                "every device holds as many; their results are dropped)")
+
 
 def runs_phrase(cfg: Config) -> str:
     """How a device-count error names the runs: `seeds=4`, or the grid's runs."""
@@ -43,6 +54,12 @@ def runs_phrase(cfg: Config) -> str:
     if points == 1:
         return f"seeds={cfg.seeds}"
     return f"the {runs(cfg)} runs ({points} grid points x {cfg.seeds} seeds)"
+
+
+def runs_description(cfg: Config) -> str:
+    """How the trainer's messages name the runs: `2 seed(s)`, `3 grid points x 2 seed(s)`."""
+    points = grid_points(cfg)
+    return f"{cfg.seeds} seed(s)" if points == 1 else f"{points} grid points x {cfg.seeds} seed(s)"
 
 
 def device_count(cfg: Config) -> int:
@@ -53,6 +70,23 @@ def device_count(cfg: Config) -> int:
 def transition_bytes(env) -> int:
     """One replay-buffer slot."""
     return resources.nbytes(example_transition(env.observation_size, env.action_size))
+
+
+def check_memory(cfg: Config, env) -> resources.Estimate:
+    """The run's memory estimate; with `memory_check`, ConfigError where it does not fit: first
+    from the sizes alone (at once), then from one run's traced shapes, both before anything
+    that grows with the run count or a size is built."""
+    devices = device_count(cfg)
+    peak_runs = sharding.memory_runs(runs(cfg), devices)
+    if cfg.memory_check:
+        sized = resources.from_sizes(cfg, transition_bytes(env), env.observation_size,
+                                     env.action_size)
+        distributed.on_every_process(resources.check_fits,
+                                     resources.estimate(sized, peak_runs, devices), runs_phrase(cfg))
+    memory = resources.estimate(footprint(cfg, env), peak_runs, devices)
+    if cfg.memory_check:
+        distributed.on_every_process(resources.check_fits, memory, runs_phrase(cfg))
+    return memory
 
 
 def footprint(cfg: Config, env) -> resources.Footprint:

@@ -7,6 +7,7 @@ import collections
 import csv
 import dataclasses
 import datetime
+import json
 import math
 import os
 import socket
@@ -17,8 +18,8 @@ import time
 import numpy as np
 
 from catsac_jax.config import Config, ConfigError, grid, members, value_text
-from catsac_jax.rundir import METRICS_FILE
-from catsac_jax.stops import RunStopped, first_line, resume_arg
+from catsac_jax.host.stops import RunStopped, first_line, resume_arg
+from catsac_jax.rundir import METRICS_FILE, SUMMARY_FILE
 
 # Columns every metrics.csv starts with, in this order (the public part of the format).
 BASE_COLUMNS = (
@@ -81,6 +82,39 @@ def final_by_point(cfg: Config, rows: list[dict], step: int) -> list[dict]:
 
 
 SHOWN_POINTS = 4  # a progress line names every grid point up to this many, else the best and worst
+
+
+def write_summary(cfg: Config, rows: list[dict], step: int, devices: int, compile_s: float,
+                  wall_s: float) -> None:
+    """summary.json, whose presence marks a finished run."""
+    summary = {"step": step, "seeds": cfg.seeds, "devices": devices}
+    if cfg.sweep:  # per grid point: a mean over different hyperparameters would mean nothing
+        summary["points"] = final_by_point(cfg, rows, step)
+    else:
+        final = [float(r["eval_return"]) for r in rows if int(r["step"]) == step]
+        summary.update(final_eval_return_mean=float(np.mean(final)),
+                       final_eval_return_std=float(np.std(final)))
+    summary.update(compile_s=compile_s, wall_s=wall_s)
+    with open(os.path.join(cfg.run_dir, SUMMARY_FILE), "w") as fh:
+        json.dump(summary, fh, indent=2)
+
+
+def done_lines(cfg: Config, rows: list[dict], step: int, compile_s: float, wall_s: float,
+               runs_text: str) -> list[str]:
+    """What the command prints when a run has finished: its final return, and each grid
+    point's on a line of its own."""
+    if cfg.sweep:
+        outcome = runs_text
+    else:
+        final = [float(r["eval_return"]) for r in rows if int(r["step"]) == step]
+        outcome = f"eval_return {np.mean(final):.2f} +- {np.std(final):.2f} over {len(final)} seed(s)"
+    lines = [f"done: step {step}, {outcome}, compile {compile_s:.1f} s, wall {wall_s:.1f} s, "
+             f"run_dir {cfg.run_dir}"]
+    for point in final_by_point(cfg, rows, step) if cfg.sweep else []:
+        values = ", ".join(f"{k}={value_text(point[k])}" for k in cfg.sweep)
+        lines.append(f"  {values}: eval_return {point['final_eval_return_mean']:.2f} +- "
+                     f"{point['final_eval_return_std']:.2f} over {cfg.seeds} seed(s)")
+    return lines
 
 
 def eval_text(cfg: Config, rows: list[dict]) -> str:

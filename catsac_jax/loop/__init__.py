@@ -17,10 +17,11 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from catsac_jax import buffer, envs, learner
-from catsac_jax.buffer import ReplayBuffer
+from catsac_jax import envs
+from catsac_jax.algo import buffer, learner
+from catsac_jax.algo.buffer import ReplayBuffer
+from catsac_jax.algo.transition import example_transition
 from catsac_jax.config import Config
-from catsac_jax.transition import example_transition
 
 
 @dataclass(frozen=True)
