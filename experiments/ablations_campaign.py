@@ -1,7 +1,7 @@
 """The ablation campaign (issue 17): which part of CAT-SAC matters (the paper's Fig. 3, 4) and
 whether it helps where rewards are sparse (Fig. 5, and two DeepMind Control sparse tasks). One
 resumable command runs all of it, with the MuJoCo campaign's runner (same skipping, resuming,
-provenance, stops and commits; experiments/mujoco_campaign.py):
+provenance, stops and commits; experiments/campaign.py):
 
     python experiments/ablations_campaign.py            # run, or continue (make ablations)
     python experiments/ablations_campaign.py --plan     # what is done, what is left
@@ -23,7 +23,8 @@ import dataclasses
 import os
 import sys
 
-import mujoco_campaign as campaign  # a sibling script: experiments/ is on sys.path
+import campaign  # a sibling script: experiments/ is on sys.path
+import mujoco_campaign
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 Run, Task = campaign.Run, campaign.Task
@@ -66,13 +67,13 @@ DMC_SPARSE = ("CartpoleSwingupSparse", "BallInCup")
 # Every run trains with the catsac_jax/ that Table 1's hopper cell trains with (its full
 # method and SAC are compared with the hopper arms), the sparse tasks too: one version of the
 # trainer for the whole campaign, whatever the checkout holds when it runs.
-CODE = campaign.PINNED_CODE[ABLATION_ENV]
+CODE = mujoco_campaign.PINNED_CODE[ABLATION_ENV]
 
 
 def _arm_runs(env: str, tag: str, algo: str, extra: tuple[str, ...], steps: int) -> list[Run]:
     """An arm's programs (seeds 0-1 and 2-3): Table 1's keys for `algo` plus `extra`."""
     runs = []
-    for run in campaign.table1_runs(env, algo):
+    for run in mujoco_campaign.table1_runs(env, algo):
         seeds = run.name.rsplit("-seeds", 1)[1]
         runs.append(dataclasses.replace(run, name=f"{tag}-seeds{seeds}", keys=run.keys + extra,
                                         total_steps=steps, code=CODE))
@@ -85,8 +86,8 @@ def _sweep_runs(env: str, tag: str, algo: str, extra: tuple[str, ...], steps: in
     a fresh machine at every session would never finish it); 2 points x 1 seed is one run per
     core, as a Table 1 program is. Seed s trains as in any other program (`loop.seed_keys`)."""
     runs = []
-    for seed in range(campaign.SEEDS):
-        run = campaign._run(f"{tag}-seed{seed}", env, algo, seed, 1, steps)
+    for seed in range(mujoco_campaign.SEEDS):
+        run = mujoco_campaign._run(f"{tag}-seed{seed}", env, algo, seed, 1, steps)
         runs.append(dataclasses.replace(run, keys=run.keys + extra, code=CODE))
     return runs
 
@@ -94,7 +95,7 @@ def _sweep_runs(env: str, tag: str, algo: str, extra: tuple[str, ...], steps: in
 def ablation_runs(arm: str) -> list[Run]:
     algo, extra = ABLATIONS[arm]
     make = _sweep_runs if any(k.startswith("sweep.") for k in extra) else _arm_runs
-    return make(ABLATION_ENV, f"{ABLATION_ENV}-{arm}", algo, extra, campaign.STEPS)
+    return make(ABLATION_ENV, f"{ABLATION_ENV}-{arm}", algo, extra, mujoco_campaign.STEPS)
 
 
 def sparse_tasks() -> dict[str, str]:
@@ -127,7 +128,8 @@ TASKS = [
 def main(argv: list[str] | None = None) -> int:
     return campaign.command_line(sys.argv[1:] if argv is None else argv, __doc__, TASKS, RESULTS,
                                  RUNS, "$CATSAC_ABLATION_RUNS", "ablations", "make ablations-report",
-                                 os.path.join(REPO, "experiments", "ablations_report.py"))
+                                 os.path.join(REPO, "experiments", "ablations_report.py"),
+                                 reference=(mujoco_campaign.RESULTS, mujoco_campaign.TASKS))
 
 
 if __name__ == "__main__":

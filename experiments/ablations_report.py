@@ -20,12 +20,11 @@ import sys
 
 import ablations_campaign as ablations  # sibling scripts: experiments/ is on sys.path
 import aggregate_stats
+import mujoco_campaign
 import mujoco_report as report
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
-
-campaign = ablations.campaign
 
 FULL = "CAT-SAC (full)"
 # Fig. 3's grid points, and the full method's value of each swept key (Table 2).
@@ -92,7 +91,7 @@ def table(arms: list[tuple[str, list[dict]]], step: int, improvement: bool = Fal
     ref = stats[arms[0][0]]
     for label, rows in arms:
         if stats[label] is None:
-            status = report._progress(rows, set(range(campaign.SEEDS)))
+            status = report._progress(rows, set(range(mujoco_campaign.SEEDS)))
             lines.append(f"| {label} | {status} | | | | | | |" + (" |" if improvement else ""))
             continue
         final, last = stats[label]
@@ -113,7 +112,7 @@ def table(arms: list[tuple[str, list[dict]]], step: int, improvement: bool = Fal
 
 
 def ablations_md(results: str, mujoco_results: str) -> str:
-    step = campaign.STEPS
+    step = mujoco_campaign.STEPS
     intro = {
         "fig4ab": "Fig. 4a-b: the temperature table (real: interpolated levels; rev: the level "
                   "subtracted from the target entropy) and the curiosity model (RND, ICM instead "
@@ -180,7 +179,8 @@ def figures(results: str, mujoco_results: str) -> list[str]:
     for figure, title in (("fig4ab", "temperature table and curiosity model"),
                           ("fig4cd", "intrinsic-reward baselines")):
         fig, ax = plt.subplots(figsize=(7, 4.2))
-        _panel(ax, hopper_arms(results, mujoco_results, figure), f"{env} (mjx): {title}", campaign.STEPS)
+        _panel(ax, hopper_arms(results, mujoco_results, figure), f"{env} (mjx): {title}",
+               mujoco_campaign.STEPS)
         ax.set_ylabel("evaluation return")
         written.append(report._save(fig, results, f"{figure}.png"))
         plt.close(fig)
@@ -189,7 +189,7 @@ def figures(results: str, mujoco_results: str) -> list[str]:
     for ax, key in zip(axes, SWEPT, strict=True):
         mine = [(f"{FULL} {key}={FULL_VALUE[key]:g}" if label == FULL else label, rows)
                 for label, rows in arms if label in (FULL, "SAC") or f" {key}=" in label]
-        _panel(ax, mine, f"{env} (mjx): X-RND {key}", campaign.STEPS)
+        _panel(ax, mine, f"{env} (mjx): X-RND {key}", mujoco_campaign.STEPS)
     axes[0].set_ylabel("evaluation return")
     fig.tight_layout()
     written.append(report._save(fig, results, "fig3.png"))
@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--results", default=ablations.RESULTS,
                         help="the ablation campaign's results (default experiments/results/ablations)")
-    parser.add_argument("--mujoco-results", default=campaign.RESULTS,
+    parser.add_argument("--mujoco-results", default=mujoco_campaign.RESULTS,
                         help="Table 1's results (default experiments/results/mujoco)")
     args = parser.parse_args(argv)
     try:

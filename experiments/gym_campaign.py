@@ -1,6 +1,6 @@
 """Table 1 on the paper's own benchmark: Gymnasium's MuJoCo tasks (v5, `env=gym/<id>`), with
-the MuJoCo campaign's runner (same skipping, resuming, provenance, stops, commits and
---finish-by; experiments/mujoco_campaign.py):
+the campaign runner (same skipping, resuming, provenance, stops, commits and
+--finish-by; experiments/campaign.py):
 
     python experiments/gym_campaign.py            # run, or continue, whatever is left (make gym)
     python experiments/gym_campaign.py --plan     # what is done, what is left, the estimated time
@@ -22,7 +22,8 @@ import dataclasses
 import os
 import sys
 
-import mujoco_campaign as campaign  # a sibling script: experiments/ is on sys.path
+import campaign  # a sibling script: experiments/ is on sys.path
+import mujoco_campaign
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 Run, Task = campaign.Run, campaign.Task
@@ -34,8 +35,8 @@ RUNS = os.environ.get("CATSAC_GYM_RUNS", os.path.join(os.path.expanduser("~"), "
 # hopper first, the paper's largest gain and the task of the SBX baseline check.
 ENVS = {"gym/Hopper-v5": "hopper", "gym/Walker2d-v5": "walker2d",
         "gym/HalfCheetah-v5": "halfcheetah", "gym/Ant-v5": "ant"}
-ALGOS, SEEDS, SEEDS_PER_PROGRAM, STEPS = (campaign.ALGOS, campaign.SEEDS,
-                                          campaign.SEEDS_PER_PROGRAM, campaign.STEPS)
+ALGOS, SEEDS, SEEDS_PER_PROGRAM, STEPS = (mujoco_campaign.ALGOS, mujoco_campaign.SEEDS,
+                                          mujoco_campaign.SEEDS_PER_PROGRAM, mujoco_campaign.STEPS)
 # Every program trains with catsac_jax/ as of this commit, whatever the checkout holds when it
 # runs, so that no later change splits a cell between two versions of the trainer (the gym/
 # family as its SAC baseline check against SBX ran it: experiments/results/gym/README.md).
@@ -51,7 +52,7 @@ def table1_runs(env: str, algo: str) -> list[Run]:
     """The programs of one cell, seeds 0-1 and 2-3: the Brax campaign's keys (buffer as long
     as the run) with the Gymnasium env and its own (default) backend."""
     runs = []
-    for run in campaign.table1_runs(ENVS[env], algo):
+    for run in mujoco_campaign.table1_runs(ENVS[env], algo):
         keys = tuple(f"env={env}" if k.startswith("env=") else k for k in run.keys
                      if not k.startswith("backend="))
         seeds = run.name.rsplit("-seeds", 1)[1]
@@ -69,7 +70,8 @@ TASKS = [Task(run, STEPS) for env in ENVS
 def main(argv: list[str] | None = None) -> int:
     return campaign.command_line(sys.argv[1:] if argv is None else argv, __doc__, TASKS, RESULTS,
                                  RUNS, "$CATSAC_GYM_RUNS", "gym", "make gym-report",
-                                 os.path.join(REPO, "experiments", "gym_report.py"))
+                                 os.path.join(REPO, "experiments", "gym_report.py"),
+                                 reference=(mujoco_campaign.RESULTS, mujoco_campaign.TASKS))
 
 
 if __name__ == "__main__":

@@ -21,7 +21,8 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import mujoco_campaign as campaign  # a sibling script: experiments/ is on sys.path
+import campaign  # a sibling script: experiments/ is on sys.path
+import mujoco_campaign
 import numpy as np
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -55,7 +56,7 @@ class Suite:
 
 
 BRAX = Suite(
-    "Brax/MJX", campaign.ENVS, campaign.table1_runs, lambda env: env,
+    "Brax/MJX", mujoco_campaign.ENVS, mujoco_campaign.table1_runs, lambda env: env,
     lambda env: f"{env} (Brax, mjx)",
     "Paper: Table 1 of the CAT-SAC paper, **Gym's** MuJoCo tasks (6 runs), not Brax's: "
     "the environments differ (physics, rewards, observations), so only the direction of "
@@ -186,14 +187,14 @@ def overhead_section(results: str, suite: Suite = BRAX) -> list[str]:
     reported = 0
     for env in suite.envs:
         totals = {}
-        for algo in campaign.ALGOS:
+        for algo in mujoco_campaign.ALGOS:
             loaded = [load(results, run) for run in suite.runs(env, algo)]
             if not all(loaded) or any(summary.get("step", 0) < run.total_steps for run, (_, summary, _)
                                       in zip(suite.runs(env, algo), loaded, strict=True)):
                 break
             totals[algo] = (sum(record.get("wall_s", math.nan) for _, _, record in loaded) / 3600,
                             sum(training_seconds(rows) for rows, _, _ in loaded) / 3600)
-        if len(totals) < len(campaign.ALGOS):
+        if len(totals) < len(mujoco_campaign.ALGOS):
             continue
         (sac_wall, sac_chunks), (cat_wall, cat_chunks) = totals["sac"], totals["catsac"]
         lines.append(f"| {env} | {sac_wall:.2f} | {cat_wall:.2f} | {cat_wall / sac_wall - 1:+.1%} | "
@@ -258,7 +259,7 @@ def _cell(rows: list[dict], step: int, what: str):
         return "not run yet"
     stats = final_stats(rows, step, what=what)
     seeds = {r["seed"] for r in rows}
-    if stats is None or len(seeds) < campaign.SEEDS:
+    if stats is None or len(seeds) < mujoco_campaign.SEEDS:
         reached = min(max(r["step"] for r in rows if r["seed"] == s) for s in seeds)
         return f"{len(seeds)} seeds, at {reached // 1000}K"
     return stats
@@ -277,7 +278,7 @@ def table1(results: str, suite: Suite = BRAX) -> str:
         "paper SAC | paper CAT-SAC | paper Δ |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    cost = ["", f"## Cost of each program ({campaign.SEEDS_PER_PROGRAM} seeds each, one per core)",
+    cost = ["", f"## Cost of each program ({mujoco_campaign.SEEDS_PER_PROGRAM} seeds each, one per core)",
             "", "env-steps/s: the env steps of the training chunks past the random phase over "
             "the chunks' time (compilation and evaluations left out), for the program (all its "
             "seeds) and per seed. CPU: the processor model of each segment's machine "
@@ -287,22 +288,22 @@ def table1(results: str, suite: Suite = BRAX) -> str:
             "per seed | CPU | commits |", "|---|---|---|---|---|---|---|"]
     cells_by_env = {}
     for env in suite.envs:
-        cells = {algo: _cell(cell_rows(results, env, algo, suite), campaign.STEPS, f"{env} {algo}")
-                 for algo in campaign.ALGOS}
+        cells = {algo: _cell(cell_rows(results, env, algo, suite), mujoco_campaign.STEPS, f"{env} {algo}")
+                 for algo in mujoco_campaign.ALGOS}
         cells_by_env[env] = cells
-        for algo in campaign.ALGOS:
+        for algo in mujoco_campaign.ALGOS:
             for run in suite.runs(env, algo):
                 loaded = load(results, run)
                 if not loaded:
                     cost.append(f"| {run.name} | not run yet | | | | | |")
                     continue
                 rows, summary, record = loaded
-                hours, sps = run_cost(rows, record, campaign.SEEDS_PER_PROGRAM)
+                hours, sps = run_cost(rows, record, mujoco_campaign.SEEDS_PER_PROGRAM)
                 done = summary.get("step", 0)
                 status = "finished" if done >= run.total_steps else f"at step {done}"
                 commits = ", ".join(c[:7] for c in record.get("commits", []))
                 cost.append(f"| {run.name} | {status} | {hours:.2f} | {sps:.1f} | "
-                            f"{sps / campaign.SEEDS_PER_PROGRAM:.1f} | {cpu_models(record)} | "
+                            f"{sps / mujoco_campaign.SEEDS_PER_PROGRAM:.1f} | {cpu_models(record)} | "
                             f"{commits} |")
         paper = PAPER[suite.paper_env(env)]
         paper_cells = (f"{paper['sac'][0]:.1f} ± {paper['sac'][1]:.1f} | "
@@ -331,10 +332,10 @@ BASELINE_CURVES = ("catsac_jax SAC (target entropy -|A| = -6)",
 def baseline(results: str) -> tuple[str, dict]:
     """Our SAC (seeds 0-2 of the 4-seed baseline programs, with our target entropy and with
     Brax's) beside Brax's SAC."""
-    seeds, step = set(campaign.BASELINE_SEEDS), campaign.BASELINE_STEPS
+    seeds, step = set(mujoco_campaign.BASELINE_SEEDS), mujoco_campaign.BASELINE_STEPS
     curves = {}
-    for name, run in zip(BASELINE_CURVES, (campaign.BASELINE, campaign.BASELINE_TE3, campaign.BRAX),
-                         strict=True):
+    baseline_runs = (mujoco_campaign.BASELINE, mujoco_campaign.BASELINE_TE3, mujoco_campaign.BRAX)
+    for name, run in zip(BASELINE_CURVES, baseline_runs, strict=True):
         loaded = load(results, run)
         if loaded:
             curves[name] = series(loaded[0], seeds=seeds, last_step=step)
@@ -389,7 +390,7 @@ def _progress(rows: list[dict], seeds: set[int]) -> str:
 def precision_check(results: str) -> tuple[str, dict]:
     """CAT-SAC with precision=bfloat16 beside the same seeds' float32 Table 1 runs, up to the
     bf16 runs' length: is the bf16 mean within the float32 seed spread?"""
-    seeds, step = set(campaign.BF16_SEEDS), campaign.BF16_STEPS
+    seeds, step = set(mujoco_campaign.BF16_SEEDS), mujoco_campaign.BF16_STEPS
     lines = [f"# CAT-SAC in bfloat16 beside float32, seeds {min(seeds)}-{max(seeds)}, "
              f"{step // 1000}K env steps", "",
              "`precision=bfloat16` (every network's matmul inputs in bf16, float32 accumulation, "
@@ -401,9 +402,9 @@ def precision_check(results: str) -> tuple[str, dict]:
              "| float32 last 10 | bfloat16 last 10 | p (last 10) |",
              "|---|---|---|---|---|---|---|---|"]
     curves = {}
-    for env in campaign.BF16_ENVS:
+    for env in mujoco_campaign.BF16_ENVS:
         f32_rows = [r for r in cell_rows(results, env, "catsac") if r["seed"] in seeds]
-        loaded = load(results, campaign.bf16_run(env))
+        loaded = load(results, mujoco_campaign.bf16_run(env))
         runs = {"float32": f32_rows, "bfloat16": loaded[0] if loaded else []}
         curves[env] = {p: series(rows, seeds=seeds, last_step=step) for p, rows in runs.items()
                        if rows}
@@ -466,7 +467,7 @@ def suite_figures(results: str, out: str, suite: Suite = BRAX) -> list[str]:
         if not ax.lines:
             _not_run_yet(ax)
         ax.set_title(suite.panel(env))
-        ax.set_xlim(0, campaign.STEPS)
+        ax.set_xlim(0, mujoco_campaign.STEPS)
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))
         ax.set_xlabel("env steps")
         ax.grid(alpha=0.3)
@@ -510,7 +511,7 @@ def figures(results: str, out: str, baseline_curves: dict, precision_curves: dic
             if not ax.lines:
                 _not_run_yet(ax)
             ax.set_title(f"{env} (Brax, mjx)")
-            ax.set_xlim(0, campaign.BF16_STEPS)
+            ax.set_xlim(0, mujoco_campaign.BF16_STEPS)
             ax.xaxis.set_major_formatter(EngFormatter(sep=""))
             ax.set_xlabel("env steps")
             ax.grid(alpha=0.3)
@@ -566,7 +567,7 @@ def report(results: str) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--results", default=campaign.RESULTS, help="the campaign's results "
+    parser.add_argument("--results", default=mujoco_campaign.RESULTS, help="the campaign's results "
                         "directory (default experiments/results/mujoco)")
     args = parser.parse_args(argv)
     try:

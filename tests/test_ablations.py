@@ -9,6 +9,8 @@ import os
 
 import ablations_campaign as ablations
 import ablations_report as report
+import campaign
+import mujoco_campaign
 import numpy as np
 import pytest
 from scipy import stats
@@ -18,7 +20,6 @@ from catsac_jax.config import resolve, runs
 from catsac_jax.host import cli
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-campaign = ablations.campaign
 
 
 def _keys(run):
@@ -49,18 +50,18 @@ def test_every_run_is_a_valid_config_and_each_arm_has_seeds_0_to_3_two_runs_a_pr
         arms.setdefault(_arm(task.run), []).extend(_seeds(task.run))
     assert all(sorted(seeds) == [0, 1, 2, 3] for seeds in arms.values())
     # the code of Table 1's hopper cell, which the hopper arms are compared with
-    assert {task.run.code for task in ablations.TASKS} == {campaign.PINNED_CODE["hopper"]}
+    assert {task.run.code for task in ablations.TASKS} == {mujoco_campaign.PINNED_CODE["hopper"]}
     assert len(arms) == len(ablations.ABLATIONS) + len(ablations.sparse_tasks()) * len(ablations.SPARSE_ARMS)
 
 
 def test_ablations_are_table1_keys_plus_the_arm_and_never_table1_runs():
-    table1 = {frozenset(task.run.keys) for task in campaign.TASKS if task.run.kind == "ours"}
+    table1 = {frozenset(task.run.keys) for task in mujoco_campaign.TASKS if task.run.kind == "ours"}
     for task in ablations.TASKS:
         assert frozenset(task.run.keys) not in table1  # the full method and SAC are reused
     for arm, (algo, extra) in ablations.ABLATIONS.items():
-        base = campaign.table1_runs("hopper", algo)[0]
+        base = mujoco_campaign.table1_runs("hopper", algo)[0]
         for run in ablations.ablation_runs(arm):  # Table 1's keys (but the seeds), then the arm's
-            assert run.keys[-len(extra):] == extra and run.total_steps == campaign.STEPS
+            assert run.keys[-len(extra):] == extra and run.total_steps == mujoco_campaign.STEPS
             ours, table1 = (dict(k.split("=", 1) for k in keys if not k.startswith("seed"))
                             for keys in (run.keys[:-len(extra)], base.keys))
             assert ours == table1
@@ -130,7 +131,7 @@ def made(tmp_path_factory):
     results, mujoco = str(root / "ablations"), str(root / "mujoco")
     halves = (range(2), range(2, 4))
     for algo, offset in (("catsac", 100.0), ("sac", 0.0)):  # Table 1's hopper cells
-        for run, seeds in zip(campaign.table1_runs("hopper", algo), halves, strict=True):
+        for run, seeds in zip(mujoco_campaign.table1_runs("hopper", algo), halves, strict=True):
             _write(mujoco, run, {None: offset}, seeds, STEPS)
     for run, seeds in zip(ablations.ablation_runs("real"), halves, strict=True):
         _write(results, run, {None: 120.0}, seeds, STEPS)

@@ -9,6 +9,7 @@ import os
 import subprocess
 
 import aggregate_stats as stats
+import campaign  # a sibling script: experiments/ is on sys.path
 import gym_campaign
 import gym_report
 import mujoco_campaign
@@ -56,13 +57,13 @@ def test_programs_are_brax_table1_keys_with_the_gymnasium_env():
 
 def test_the_pinned_commit_holds_the_gym_family():
     code = gym_campaign.CODE
-    if mujoco_campaign._git("rev-parse", "--is-shallow-repository") == "true":
+    if campaign._git("rev-parse", "--is-shallow-repository") == "true":
         # A shallow clone lacks the history: fetch the one commit (as the campaign would need).
         fetched = subprocess.run(["git", "fetch", "--quiet", "--depth=1", "origin", code],
                                  cwd=REPO, capture_output=True)
         if fetched.returncode != 0:
             pytest.skip(f"a shallow clone without commit {code[:7]}, and origin did not give it")
-    assert mujoco_campaign._git("rev-parse", "--verify", "--quiet", f"{code}^{{commit}}") == code
+    assert campaign._git("rev-parse", "--verify", "--quiet", f"{code}^{{commit}}") == code
     subprocess.run(["git", "cat-file", "-e", f"{code}:catsac_jax/gym_envs.py"], cwd=REPO, check=True)
 
 
@@ -70,7 +71,7 @@ def test_the_pinned_commit_holds_the_gym_family():
 
 def _write(results, run, values, steps=STEPS):
     """A copied run whose seed s evaluates to values[s] at every step."""
-    out = mujoco_campaign.results_dir(results, run)
+    out = campaign.results_dir(results, run)
     os.makedirs(out)
     keys = dict(k.split("=", 1) for k in run.keys)
     with open(os.path.join(out, "metrics.csv"), "w", newline="") as fh:

@@ -3,6 +3,8 @@ stages, skipping, resuming, provenance, stops; and that buffer_size = total_step
 result (what lets the campaign's runs use the smaller buffer)."""
 
 import csv
+import dataclasses
+import datetime
 import json
 import os
 import signal
@@ -10,7 +12,8 @@ import subprocess
 import sys
 import time
 
-import mujoco_campaign as campaign
+import campaign  # a sibling script: experiments/ is on sys.path
+import mujoco_campaign
 import pytest
 
 from catsac_jax import loop, rundir, train
@@ -105,16 +108,16 @@ def test_plan_says_what_is_done_and_what_is_left(staged, tmp_path):
 
 def test_a_campaign_with_nothing_finished_estimates_from_this_ones_runs(staged, tmp_path,
                                                                         monkeypatch):
-    """The ablations' plan, before any of their runs finished, uses Table 1's rates."""
-    monkeypatch.setattr(campaign, "RESULTS", staged["results"])
-    monkeypatch.setattr(campaign, "TASKS", TASKS)
+    """The ablations' plan, before any of their runs finished, uses Table 1's rates (the
+    reference campaign's)."""
     own = campaign.seconds_per_step(staged["results"], TINY_RUN, TASKS)
-    other = campaign.dataclasses.replace(TINY_RUN, name="fast-other")
-    estimate = campaign.seconds_per_step(str(tmp_path), other, [campaign.Task(other, 200)])
+    other = dataclasses.replace(TINY_RUN, name="fast-other")
+    estimate = campaign.seconds_per_step(str(tmp_path), other, [campaign.Task(other, 200)],
+                                         reference=(staged["results"], TASKS))
     assert estimate == own != campaign.DEFAULT_S_PER_STEP["catsac"]
-    monkeypatch.setattr(campaign, "RESULTS", str(tmp_path / "none"))  # nothing finished anywhere
-    assert campaign.seconds_per_step(str(tmp_path), other, [campaign.Task(other, 200)]) == \
-        campaign.DEFAULT_S_PER_STEP["catsac"]
+    nothing = (str(tmp_path / "none"), TASKS)  # nothing finished anywhere
+    assert campaign.seconds_per_step(str(tmp_path), other, [campaign.Task(other, 200)],
+                                     reference=nothing) == campaign.DEFAULT_S_PER_STEP["catsac"]
 
 
 def _finished(results, run, wall_s, steps=200):
@@ -126,13 +129,11 @@ def _finished(results, run, wall_s, steps=200):
         json.dump({"wall_s": wall_s}, fh)
 
 
-def test_estimates_prefer_the_same_env_then_the_run_itself_then_scale_the_other_kind(tmp_path,
-                                                                                     monkeypatch):
+def test_estimates_prefer_the_same_env_then_the_run_itself_then_scale_the_other_kind(tmp_path):
     """Seconds per step, best first: finished runs of the same env and kind; the run's own
     segments; the same env's other kind times the kinds' ratio; the same kind anywhere."""
-    monkeypatch.setattr(campaign, "RESULTS", str(tmp_path / "none"))
     results, runs = tmp_path / "r", tmp_path / "d"
-    run = {(env, algo): campaign._run(f"{env}-{algo}", env, algo, 0, 2, 200)
+    run = {(env, algo): mujoco_campaign._run(f"{env}-{algo}", env, algo, 0, 2, 200)
            for env in ("a", "b") for algo in ("sac", "catsac")}
     tasks = [campaign.Task(r, 200) for r in run.values()]
     rate = lambda env, algo: campaign.seconds_per_step(str(results), run[env, algo], tasks, str(runs))
@@ -147,33 +148,31 @@ def test_estimates_prefer_the_same_env_then_the_run_itself_then_scale_the_other_
                                 {"from_step": campaign.OWN_RATE_STEPS,
                                  "to_step": 2 * campaign.OWN_RATE_STEPS, "wall_s": 1.0}]}, fh)
     assert rate("b", "catsac") == 8.0 / (2 * campaign.OWN_RATE_STEPS)  # its own segments
-    sibling = campaign._run("b-catsac-seeds2-3", "b", "catsac", 2, 2, 200)
+    sibling = mujoco_campaign._run("b-catsac-seeds2-3", "b", "catsac", 2, 2, 200)
     _finished(results, sibling, 400.0)
     tasks.append(campaign.Task(sibling, 200))
     assert rate("b", "catsac") == 2.0  # a finished run of the same env and kind
-    four = campaign._run("b-catsac-seeds0-3", "b", "catsac", 0, 4, 200)
+    four = mujoco_campaign._run("b-catsac-seeds0-3", "b", "catsac", 0, 4, 200)
     assert campaign.seconds_per_step(str(results), four, tasks) == 4.0  # twice the runs
 
 
-def test_a_same_env_rate_from_the_table1_campaign_beats_another_envs_from_this_one(tmp_path,
-                                                                                    monkeypatch):
+def test_a_same_env_rate_from_the_table1_campaign_beats_another_envs_from_this_one(tmp_path):
     """An ablation on env b, before any of its own kind finished: Table 1's b runs say more
     about it than this campaign's finished runs on env a."""
     table1, results = tmp_path / "table1", tmp_path / "r"
-    a = campaign._run("a-catsac", "a", "catsac", 0, 2, 200)
-    b1 = campaign._run("b-catsac", "b", "catsac", 0, 2, 200)
-    ablation = campaign.dataclasses.replace(b1, name="b-ablation", keys=b1.keys + ("rev=true",))
+    a = mujoco_campaign._run("a-catsac", "a", "catsac", 0, 2, 200)
+    b1 = mujoco_campaign._run("b-catsac", "b", "catsac", 0, 2, 200)
+    ablation = dataclasses.replace(b1, name="b-ablation", keys=b1.keys + ("rev=true",))
     _finished(table1, b1, 600.0)  # 3 s per step
     _finished(results, a, 200.0)  # 1
-    monkeypatch.setattr(campaign, "RESULTS", str(table1))
-    monkeypatch.setattr(campaign, "TASKS", [campaign.Task(b1, 200)])
     tasks = [campaign.Task(a, 200), campaign.Task(ablation, 200)]
-    assert campaign.seconds_per_step(str(results), ablation, tasks, str(tmp_path / "d")) == 3.0
+    assert campaign.seconds_per_step(str(results), ablation, tasks, str(tmp_path / "d"),
+                                     (str(table1), [campaign.Task(b1, 200)])) == 3.0
 
 
 def test_finish_by_reads_a_clock_time_or_an_iso_time_and_refuses_the_past():
-    now = campaign.datetime.datetime(2026, 12, 18, 10, 0).timestamp()  # local time
-    at = lambda *hm: campaign.datetime.datetime(2026, 12, 18, *hm).timestamp()
+    now = datetime.datetime(2026, 12, 18, 10, 0).timestamp()  # local time
+    at = lambda *hm: datetime.datetime(2026, 12, 18, *hm).timestamp()
     assert campaign.finish_by_time("12:50", now) == at(12, 50)
     assert campaign.finish_by_time("2026-12-18T10:30", now) == at(10, 30)
     with pytest.raises(ValueError, match="already past"):
@@ -243,7 +242,7 @@ def test_plan_into_a_closed_pipe_exits_quietly(tmp_path):
 DRIVER = """
 import os, sys
 sys.path.insert(0, os.path.dirname(sys.argv[1]))
-import mujoco_campaign as c
+import campaign as c
 run = c.Run("fast-sac", tuple(sys.argv[4:]) + ("algo=sac", "seeds=2"), 1200)
 sys.exit(c.Campaign([c.Task(run, 1200)], sys.argv[2], sys.argv[3]).run())
 """
@@ -325,7 +324,7 @@ def test_a_pinned_run_trains_with_its_commits_code(tmp_path, staged):
     """A run pinned to a commit trains with catsac_jax/ extracted from it (here HEAD, into the
     run directories' .code/, once), whatever the checkout holds, and records that commit; a
     commit not in the repository stops the campaign with one line before anything is written."""
-    pinned = campaign.dataclasses.replace(TINY_RUN, name="fast-pinned", code=staged["head"][:7])
+    pinned = dataclasses.replace(TINY_RUN, name="fast-pinned", code=staged["head"][:7])
     results, runs = str(tmp_path / "r"), str(tmp_path / "d")
     commit, tree = campaign.code_tree(pinned.code, runs)
     assert (commit, tree) == (staged["head"], os.path.join(runs, ".code", staged["head"]))
@@ -336,7 +335,7 @@ def test_a_pinned_run_trains_with_its_commits_code(tmp_path, staged):
     record = json.load(open(os.path.join(campaign.results_dir(results, pinned), "campaign.json")))
     assert record["commits"] == [staged["head"]]
     assert campaign.result_step(results, pinned) == 200
-    bogus = campaign.dataclasses.replace(pinned, name="fast-bogus", code="0" * 40)
+    bogus = dataclasses.replace(pinned, name="fast-bogus", code="0" * 40)
     assert campaign.Campaign([campaign.Task(bogus, 200)], results, runs).run() == 1
     assert not os.path.exists(os.path.join(runs, "fast-bogus"))
     assert not os.path.exists(os.path.join(runs, ".code", "0" * 40))
@@ -409,7 +408,7 @@ def test_a_failing_run_stops_the_campaign(tmp_path):
 
 
 def test_table1_programs_cover_seeds_0_to_3_and_differ_only_in_algo():
-    sac, catsac = campaign.table1_runs("hopper", "sac"), campaign.table1_runs("hopper", "catsac")
+    sac, catsac = (mujoco_campaign.table1_runs("hopper", algo) for algo in ("sac", "catsac"))
     for s, c in zip(sac, catsac, strict=True):
         assert set(s.keys) ^ set(c.keys) == {"algo=sac", "algo=catsac"}
     seeds = []
@@ -418,33 +417,33 @@ def test_table1_programs_cover_seeds_0_to_3_and_differ_only_in_algo():
         assert (cfg.env, cfg.algo, cfg.buffer_size, cfg.backend) == ("hopper", "sac", 200_000, "mjx")
         seeds += range(cfg.seed, cfg.seed + cfg.seeds)
     assert seeds == [0, 1, 2, 3]
-    names = [t.run.name for t in campaign.TASKS]
+    names = [t.run.name for t in mujoco_campaign.TASKS]
     assert len(names) == len(set(names)) == 3 + 4 * 2 * 2 + 2  # baseline, Brax, te3, 16, bf16
     # Every program of an env trains with its env's code (halfcheetah's keep the evaluation its
     # first ones had); the baseline check runs the checkout.
-    pinned = {t.run.name: t.run.code for t in campaign.TASKS if getattr(t.run, "code", "")}
-    assert set(pinned) == {n for n in names if n.split("-")[0] in campaign.ENVS}
+    pinned = {t.run.name: t.run.code for t in mujoco_campaign.TASKS if getattr(t.run, "code", "")}
+    assert set(pinned) == {n for n in names if n.split("-")[0] in mujoco_campaign.ENVS}
     for name, code in pinned.items():
-        assert code == campaign.PINNED_CODE[name.split("-")[0]]
-    assert set(campaign.PINNED_CODE) == set(campaign.ENVS)
+        assert code == mujoco_campaign.PINNED_CODE[name.split("-")[0]]
+    assert set(mujoco_campaign.PINNED_CODE) == set(mujoco_campaign.ENVS)
     shallow = campaign._git("rev-parse", "--is-shallow-repository") == "true"
-    for code in set(campaign.PINNED_CODE.values()):  # whole commits of this repository
+    for code in set(mujoco_campaign.PINNED_CODE.values()):  # whole commits of this repository
         assert shallow or campaign._git("rev-parse", "--verify", "--quiet", f"{code}^{{commit}}") == code
-    te3 = campaign.BASELINE_TE3
-    assert set(te3.keys) ^ set(campaign.BASELINE.keys) == {"target_entropy=-3"}
+    te3 = mujoco_campaign.BASELINE_TE3
+    assert set(te3.keys) ^ set(mujoco_campaign.BASELINE.keys) == {"target_entropy=-3"}
     assert cli.parse_args(list(te3.keys))[0].target_entropy == -3.0
 
 
 def test_bf16_checks_differ_from_table1_only_in_precision_and_seeds():
     """Each bf16 run follows its env's Table 1 cell and trains the same experiment as seeds 0-3
     of the float32 CAT-SAC programs (seed i of a program is the 1-seed run of seed i)."""
-    names = [t.run.name for t in campaign.TASKS]
-    for env in campaign.BF16_ENVS:
-        run = campaign.bf16_run(env)
-        assert names.index(run.name) == max(names.index(r.name) for a in campaign.ALGOS
-                                            for r in campaign.table1_runs(env, a)) + 1
-        table1 = campaign.table1_runs(env, "catsac")[0]
-        differ = set(run.keys) ^ set(table1.keys)
+    names = [t.run.name for t in mujoco_campaign.TASKS]
+    for env in mujoco_campaign.BF16_ENVS:
+        run = mujoco_campaign.bf16_run(env)
+        assert names.index(run.name) == max(names.index(r.name) for a in mujoco_campaign.ALGOS
+                                            for r in mujoco_campaign.table1_runs(env, a)) + 1
+        float32 = mujoco_campaign.table1_runs(env, "catsac")[0]
+        differ = set(run.keys) ^ set(float32.keys)
         assert differ == {"precision=bfloat16", "seeds=4", "seeds=2"}
         cfg, _ = cli.parse_args(list(run.keys))
         assert (cfg.precision, cfg.seed, cfg.seeds, cfg.buffer_size) == ("bfloat16", 0, 4, 200_000)

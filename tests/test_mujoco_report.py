@@ -6,6 +6,8 @@ import json
 import os
 import warnings
 
+import campaign
+import mujoco_campaign
 import mujoco_report as report
 import numpy as np
 import pytest
@@ -15,7 +17,6 @@ from catsac_jax import rundir
 from catsac_jax.config import Config
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-campaign = report.campaign
 
 STEPS = [1000, 50_000] + list(range(91_000, 100_001, 1000)) + list(range(191_000, 200_001, 1000))
 LAST_10_TO_100K = [1000] + list(range(91_000, 100_001, 1000))
@@ -53,22 +54,24 @@ def _write_run(results, run, offset, seeds, steps, algo="sac", wall_s=3600.0, sp
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
     results = str(tmp_path_factory.mktemp("results"))
-    for env in campaign.ENVS[:3]:  # ant left out: a campaign not yet complete
-        for half, seeds in zip(campaign.table1_runs(env, "sac"), (range(2), range(2, 4)), strict=True):
+    for env in mujoco_campaign.ENVS[:3]:  # ant left out: a campaign not yet complete
+        for half, seeds in zip(mujoco_campaign.table1_runs(env, "sac"), (range(2), range(2, 4)), strict=True):
             _write_run(results, half, 0.0, seeds, STEPS)
-        for half, seeds in zip(campaign.table1_runs(env, "catsac"), (range(2), range(2, 4)),
+        for half, seeds in zip(mujoco_campaign.table1_runs(env, "catsac"), (range(2), range(2, 4)),
                                strict=True):
             _write_run(results, half, 100.0, seeds, STEPS, algo="catsac", wall_s=7200.0, sps=16.0,
                        cpus=("Xeon", "EPYC", "Xeon"))  # resumed on another machine and back
     # ant: only the first SAC program, half way
-    _write_run(results, campaign.table1_runs("ant", "sac")[0], 0.0, range(2), [1000, 50_000])
-    _write_run(results, campaign.BASELINE, 0.0, range(4), [1000, 50_000] + list(range(91_000, 100_001, 1000)))
-    _write_run(results, campaign.BASELINE_TE3, -3.0, range(4),
+    _write_run(results, mujoco_campaign.table1_runs("ant", "sac")[0], 0.0, range(2), [1000, 50_000])
+    _write_run(results, mujoco_campaign.BASELINE, 0.0, range(4),
                [1000, 50_000] + list(range(91_000, 100_001, 1000)))
-    _write_run(results, campaign.BRAX, 5.0, range(3), [0, 6000, 50_000] + list(range(91_000, 100_001, 1000)))
+    _write_run(results, mujoco_campaign.BASELINE_TE3, -3.0, range(4),
+               [1000, 50_000] + list(range(91_000, 100_001, 1000)))
+    _write_run(results, mujoco_campaign.BRAX, 5.0, range(3),
+               [0, 6000, 50_000] + list(range(91_000, 100_001, 1000)))
     # bf16, seeds 0-3 to 100K: hopper 3 above the float32 CAT-SAC runs, halfcheetah 20 above
     for env, offset in (("hopper", 103.0), ("halfcheetah", 120.0)):
-        _write_run(results, campaign.bf16_run(env), offset, range(4),
+        _write_run(results, mujoco_campaign.bf16_run(env), offset, range(4),
                    [1000, 50_000] + list(range(91_000, 100_001, 1000)), algo="catsac")
     with warnings.catch_warnings():
         # CAT-SAC is SAC + 100 at every seed here, so the paired differences have no spread and
@@ -121,7 +124,7 @@ def test_program_rate_is_steps_over_time_when_chunks_differ():
 def test_a_missing_evaluation_in_the_last_10_is_refused_and_writes_nothing(tmp_path, capsys):
     """The tables say the last 10 evaluations are 191K..200K: a gap is an error, not a
     quietly wider window, and the report already there is kept whole."""
-    run = campaign.table1_runs("walker2d", "sac")[0]
+    run = mujoco_campaign.table1_runs("walker2d", "sac")[0]
     _write_run(str(tmp_path), run, 0.0, range(2), [s for s in STEPS if s != 195_000])
     (tmp_path / "table1.md").write_text("the last report")
     assert report.main(["--results", str(tmp_path)]) == 2
@@ -178,12 +181,12 @@ def test_precision_check_compares_the_same_seeds_at_100k(results):
 
 def test_precision_check_leaves_out_the_float32_seeds_bf16_did_not_run(tmp_path, monkeypatch):
     """With fewer bf16 seeds than the cell has, only the same seeds are compared."""
-    monkeypatch.setattr(campaign, "BF16_SEEDS", (0, 1, 2))
+    monkeypatch.setattr(mujoco_campaign, "BF16_SEEDS", (0, 1, 2))
     results = str(tmp_path)
-    for half, seeds in zip(campaign.table1_runs("hopper", "catsac"), (range(2), range(2, 4)),
+    for half, seeds in zip(mujoco_campaign.table1_runs("hopper", "catsac"), (range(2), range(2, 4)),
                            strict=True):
         _write_run(results, half, 100.0, seeds, LAST_10_TO_100K, algo="catsac")
-    _write_run(results, campaign.bf16_run("hopper"), 103.0, range(3), LAST_10_TO_100K,
+    _write_run(results, mujoco_campaign.bf16_run("hopper"), 103.0, range(3), LAST_10_TO_100K,
                algo="catsac")
     text, _ = report.precision_check(results)
     row = next(line for line in text.splitlines() if line.startswith("| hopper |"))
@@ -197,9 +200,9 @@ def test_precision_check_of_runs_not_finished(tmp_path):
     text, _ = report.precision_check(results)
     assert text.count("| not run yet | not run yet |") == 2
     # float32: only the program of seeds 0-1 at 50K; bf16 seeds 0-3 at 50K
-    _write_run(results, campaign.table1_runs("hopper", "catsac")[0], 100.0, range(2),
+    _write_run(results, mujoco_campaign.table1_runs("hopper", "catsac")[0], 100.0, range(2),
                [1000, 50_000], algo="catsac")
-    _write_run(results, campaign.bf16_run("hopper"), 100.0, range(4), [1000, 50_000], algo="catsac")
+    _write_run(results, mujoco_campaign.bf16_run("hopper"), 100.0, range(4), [1000, 50_000], algo="catsac")
     text, _ = report.precision_check(results)
     assert "| hopper | at 50K (2 of 4 seeds run) | at 50K |" in text
 

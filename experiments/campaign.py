@@ -1,0 +1,807 @@
+"""The campaign engine: a resumable runner of a list of training programs (`Task`s), shared by
+the Brax Table 1 campaign (mujoco_campaign.py), the ablations (ablations_campaign.py) and the
+Gymnasium Table 1 campaign (gym_campaign.py), each of which is its list of runs and its paths.
+
+What it does for each task, in order: skips it if its results are already copied; resumes
+its run directory if one exists, else starts it (`python -m catsac_jax.train`, in the
+catsac_jax/ of a pinned commit where the run names one); after every training segment
+copies config.yaml, metrics.csv, summary.json and campaign.json (each segment's command, git
+commit, machine, wall time and exit code) into the results, never the checkpoints; runs the
+campaign's report after each finished program and, with --commit, commits both. Ctrl-C or
+SIGTERM stops the running trainer at the end of its chunk with a checkpoint and exits 130 /
+143; --finish-by starts only what its estimates say fits and stops the running program at
+that time. One campaign runs at a time (`LOCK`). Brax's SAC runs (`BraxRun`) cannot resume:
+a stopped one starts again, its seeds at once, one process each (`brax_worker`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import fcntl
+import io
+import json
+import math
+import os
+import platform
+import shutil
+import signal
+import subprocess
+import sys
+import tarfile
+import time
+from dataclasses import dataclass
+from importlib import metadata
+
+import machine  # a sibling script: experiments/ is on sys.path
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CAMPAIGN_FILE = "campaign.json"
+# Held while a campaign runs, so that a second one (this one again, or the ablations) cannot
+# share the two cores with it: both commands use LOCK; a Campaign made without a lock path
+# (tests) uses the parent of its run directories.
+LOCK_FILE = "campaign.lock"
+LOCK = os.environ.get("CATSAC_CAMPAIGN_LOCK",
+                      os.path.join(os.path.expanduser("~"), "catsac_runs", LOCK_FILE))
+RESULT_FILES = ("config.yaml", "metrics.csv", "summary.json")
+# The estimates' rates are of a program of this many runs (a program of 4 runs takes twice as
+# long per env step).
+RATE_RUNS = 2
+
+
+@dataclass(frozen=True)
+class Run:
+    """One of our programs (`python -m catsac_jax.train`); `keys` are its command-line keys
+    but run_dir and total_steps."""
+
+    name: str
+    keys: tuple[str, ...]
+    total_steps: int
+    kind: str = "ours"
+    code: str = ""  # a commit whose catsac_jax/ trains this run ("": the campaign's checkout)
+
+
+@dataclass(frozen=True)
+class BraxRun:
+    """Brax's own SAC trainer (`brax.training.agents.sac.train`), one process per seed."""
+
+    name: str
+    env: str
+    seeds: tuple[int, ...]
+    total_steps: int
+    kind: str = "brax"
+
+
+@dataclass(frozen=True)
+class Task:
+    """Train `run` up to env step `until` (a run may be trained in stages)."""
+
+    run: Run | BraxRun
+    until: int
+
+# Seconds of wall time per env step of a whole 2-seed program (evaluations and checkpoints
+# included) when no finished run of the kind says better: rough figures from the first
+# halfcheetah chunks here (2026-12-13, a slow day: 22 env-steps/s per seed with 4 seeds).
+DEFAULT_S_PER_STEP = {"sac": 0.028, "catsac": 0.034, "brax": 0.02}
+
+
+# A campaign whose finished runs the estimates fall back on: (its results directory, its tasks).
+Reference = tuple[str, list[Task]]
+
+
+# ---------------------------------------------------------------- what is where
+
+def results_dir(results: str, run) -> str:
+    return os.path.join(results, "runs", run.name)
+
+
+def _read_json(path: str) -> dict | None:
+    try:
+        with open(path) as fh:
+            return json.load(fh)
+    except (OSError, ValueError):
+        return None
+
+
+def result_step(results: str, run) -> int:
+    """Env steps per seed of the run's copied results (0 if none)."""
+    summary = _read_json(os.path.join(results_dir(results, run), "summary.json"))
+    return int(summary["step"]) if summary else 0
+
+
+def run_step(runs: str, run) -> int:
+    """How far the run directory got: its summary's step, else its newest checkpoint."""
+    run_dir = os.path.join(runs, run.name)
+    if run.kind == "brax":
+        done = [_read_json(os.path.join(run_dir, f"seed{s}", "summary.json")) for s in run.seeds]
+        return min(int(d["step"]) if d else 0 for d in done)
+    summary = _read_json(os.path.join(run_dir, "summary.json"))
+    if summary:
+        return int(summary["step"])
+    ckpt = os.path.join(run_dir, "checkpoints")
+    steps = [int(n) for n in os.listdir(ckpt) if n.isdigit()] if os.path.isdir(ckpt) else []
+    return max(steps, default=0)
+
+
+def _cost_kind(run) -> str:
+    """Which DEFAULT_S_PER_STEP a run costs: brax, sac, or catsac for any run that trains a
+    curiosity model (CAT-SAC and SAC with an intrinsic bonus)."""
+    if run.kind == "brax":
+        return "brax"
+    keys = dict(k.split("=", 1) for k in run.keys)
+    return "catsac" if keys["algo"] == "catsac" or keys.get("bonus", "none") != "none" else "sac"
+
+
+def _seed_share(run) -> float:
+    """The program's runs (seeds x sweep grid points) relative to a 2-seed program (its wall
+    time grows with them)."""
+    if run.kind == "brax":
+        return 1.0
+    keys = dict(k.split("=", 1) for k in run.keys)
+    points = math.prod(len(v.split(",")) for k, v in keys.items() if k.startswith("sweep."))
+    return int(keys["seeds"]) * points / RATE_RUNS
+
+
+def _env(run) -> str:
+    return run.env if run.kind == "brax" else dict(k.split("=", 1) for k in run.keys)["env"]
+
+
+def _rates(results: str, tasks: list[Task]) -> list[tuple[str, str, float]]:
+    """(env, cost kind, seconds per env step of a 2-run program) of each finished run."""
+    rates = []
+    for task in tasks:
+        other = task.run
+        record = _read_json(os.path.join(results_dir(results, other), CAMPAIGN_FILE))
+        step = result_step(results, other)
+        if record and step and record.get("wall_s"):
+            rates.append((_env(other), _cost_kind(other),
+                          record["wall_s"] / step / _seed_share(other)))
+    return rates
+
+
+# A run's own segments say how fast it goes once they cover this many env steps (fewer are
+# mostly compilation).
+OWN_RATE_STEPS = 20_000
+
+
+def _own_rate(runs: str | None, run) -> float | None:
+    """Seconds per env step of a 2-run program from the run directory's finished segments."""
+    record = _read_json(os.path.join(runs, run.name, CAMPAIGN_FILE)) if runs else None
+    segments = (record or {}).get("segments", [])
+    steps = sum(s["to_step"] - s["from_step"] for s in segments)
+    if steps < OWN_RATE_STEPS:
+        return None
+    return sum(s["wall_s"] for s in segments) / steps / _seed_share(run)
+
+
+def _estimates(rates: list[tuple[str, str, float]], env: str, kind: str) -> list[float | None]:
+    """From `rates`, best first: the same env and cost kind; the same env's other kind times
+    the two kinds' mean ratio on the envs that have both (an env's speed is mostly its physics
+    and how long its episodes last); the same kind on any env."""
+    def mean(env_, kind_):
+        values = [r for e, k, r in rates if k == kind_ and env_ in (None, e)]
+        return sum(values) / len(values) if values else None
+
+    other = {"sac": "catsac", "catsac": "sac"}.get(kind)
+    ratios = [mean(e, kind) / mean(e, other) for e in sorted({e for e, _, _ in rates})
+              if mean(e, kind) and mean(e, other)]
+    same_env_other = mean(env, other)
+    scaled = (same_env_other * sum(ratios) / len(ratios)
+              if same_env_other is not None and ratios else None)
+    return [mean(env, kind), scaled, mean(None, kind)]
+
+
+def seconds_per_step(results: str, run, tasks: list[Task], runs: str | None = None,
+                     reference: Reference | None = None) -> float:
+    """Wall seconds per env step of `run`: from the finished runs among `tasks` in `results`
+    if they have the same env and cost kind, else from the run's own segments so far (in
+    `runs`), else from the finished runs of the same env and kind of the `reference`
+    campaign (the Brax Table 1 runs, which the ablations and the Gymnasium campaign start
+    from), else the rest of `_estimates`, over `tasks` then over the reference at each rung,
+    else DEFAULT_S_PER_STEP. A measurement on the same env beats one on another env wherever
+    it was made."""
+    env, kind = _env(run), _cost_kind(run)
+    ours = _estimates(_rates(results, tasks), env, kind)
+    fallback = _estimates(_rates(*reference), env, kind) if reference else ours
+    chain = [ours[0], _own_rate(runs, run), fallback[0], ours[1], fallback[1], ours[2],
+             fallback[2], DEFAULT_S_PER_STEP[kind]]
+    return next(rate for rate in chain if rate is not None) * _seed_share(run)
+
+
+def seconds_left(task: Task, results: str, runs: str, tasks: list[Task],
+                 reached: int | None = None, reference: Reference | None = None) -> float:
+    """Estimated wall seconds to train `task` from where its run directory is (or `reached`)."""
+    run = task.run
+    reached = run_step(runs, run) if reached is None else reached
+    start = reached if run.kind == "ours" and reached < task.until else 0
+    return (task.until - start) * seconds_per_step(results, run, tasks, runs, reference)
+
+
+# A program is started before a --finish-by time only if its estimate, stretched by this
+# factor and a start-up allowance (imports, compilation, the first evaluation; not in a
+# resumed run's per-step rate), ends before it: the estimates come from whole-run wall times
+# on machines whose speed varies by some 10% from day to day.
+FIT_FACTOR = 1.1
+FIT_START_S = 180.0
+
+
+def fits(left_s: float, now: float, finish_by: float) -> bool:
+    return now + left_s * FIT_FACTOR + FIT_START_S <= finish_by
+
+
+def plan(tasks: list[Task], results: str, runs: str, finish_by: float | None = None,
+         now: float | None = None, reference: Reference | None = None) -> str:
+    """What is done and what is left; with `finish_by` (a time.time()), also which tasks a
+    campaign started `now` would run before it (those marked "fits")."""
+    lines, left_s = [], 0.0
+    width = max((len(task.run.name) for task in tasks), default=0)
+    planned: dict[str, int] = {}  # where an earlier task of the same run will have left it
+    clock = time.time() if now is None else now  # when a --finish-by campaign would be
+    fitting, deferred = [], set()
+    for task in tasks:
+        run = task.run
+        done, reached = result_step(results, run), run_step(runs, run)
+        if done >= task.until:
+            lines.append(f"done   {run.name:{width}s} to {task.until:>7d}  (results at step {done})")
+            continue
+        reached = max(reached, planned.get(run.name, 0))
+        planned[run.name] = task.until
+        start = reached if run.kind == "ours" and reached < task.until else 0
+        left = seconds_left(task, results, runs, tasks, reached, reference)
+        left_s += left
+        where = f"resumes at {start}" if start else "starts"
+        mark = ""
+        if finish_by is not None:
+            if run.name not in deferred and fits(left, clock, finish_by):
+                clock += left
+                fitting.append(left)
+                mark = "  fits"
+            else:
+                deferred.add(run.name)  # its later stages wait for it
+        lines.append(f"left   {run.name:{width}s} to {task.until:>7d}  {where}, about "
+                     f"{datetime.timedelta(seconds=int(left))}{mark}")
+    lines.append(f"left in all: about {datetime.timedelta(seconds=int(left_s))} "
+                 f"(results: {results}, run directories: {runs})")
+    if finish_by is not None:
+        lines.append(f"before {_clock(finish_by)}: {len(fitting)} task(s) fit (\"fits\"), about "
+                     f"{datetime.timedelta(seconds=int(sum(fitting)))}; then the campaign stops")
+    return "\n".join(lines)
+
+
+def _clock(when: float) -> str:
+    """A time.time() as the local date and time to the minute."""
+    return datetime.datetime.fromtimestamp(when).isoformat(" ", timespec="minutes")
+
+
+def finish_by_time(text: str, now: float | None = None) -> float:
+    """--finish-by's value as a time.time(): HH:MM (today, local time) or an ISO 8601 date and
+    time (local unless it names a zone). ValueError says what is wrong in one line."""
+    now = time.time() if now is None else now
+    today = datetime.datetime.fromtimestamp(now)
+    try:
+        if len(text) <= 5 and ":" in text:
+            hour, minute = (int(part) for part in text.split(":"))
+            when = today.replace(hour=hour, minute=minute, second=0, microsecond=0)
+        else:
+            when = datetime.datetime.fromisoformat(text)
+    except ValueError:
+        raise ValueError(f"{text!r} is not a time: give HH:MM (today) or an ISO date and time, "
+                         "e.g. 2026-12-18T12:50") from None
+    stamp = when.timestamp()
+    if stamp <= now:
+        raise ValueError(f"{text!r} is already past ({_clock(now)} now)")
+    return stamp
+
+
+# ---------------------------------------------------------------- provenance
+
+def _git(*args: str, cwd: str = REPO) -> str:
+    try:
+        return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return ""
+
+
+def code_tree(commit: str, runs: str) -> tuple[str, str]:
+    """(full commit, a directory holding catsac_jax/ as of `commit`): extracted from this
+    repository once, under the run directories, so that a pinned run trains with that code
+    whatever the checkout holds (`python -m catsac_jax.train` imports from its working
+    directory first). ValueError if the commit is not in the repository."""
+    full = _git("rev-parse", "--verify", "--quiet", f"{commit}^{{commit}}")
+    if not full:
+        raise ValueError(f"commit {commit} is not in this repository (git fetch it)")
+    tree = os.path.join(runs, ".code", full)
+    if not os.path.isdir(tree):
+        staging = tree + ".incomplete"
+        shutil.rmtree(staging, ignore_errors=True)
+        os.makedirs(staging)
+        archive = subprocess.run(["git", "archive", full, "catsac_jax"], cwd=REPO,
+                                 capture_output=True, check=True).stdout
+        with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+            tar.extractall(staging, filter="data")
+        os.rename(staging, tree)
+    return full, tree
+
+
+def provenance(pinned: str | None = None) -> dict:
+    """The code a segment runs (the `pinned` commit's extracted tree, else this checkout, with
+    its uncommitted changes to what a run depends on) and the machine it runs on."""
+    if pinned:
+        return {"commit": pinned, "uncommitted_changes": [], "machine": _machine()}
+    dirty = [line[3:] for line in _git("status", "--porcelain").splitlines()
+             if line[3:].startswith(("catsac_jax/", "experiments/mujoco_", "experiments/ablations_",
+                                     "pyproject", "requirements"))]
+    return {"commit": _git("rev-parse", "HEAD"), "uncommitted_changes": dirty,
+            "machine": _machine()}
+
+
+def _machine() -> dict:
+    try:
+        mem_gib = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    except (ValueError, OSError):
+        mem_gib = float("nan")
+    versions = {}
+    for package in ("jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "flax", "optax"):
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            pass
+    return {"host": platform.node(), "cpu": machine.cpu_model(), "cpu_kind": machine.cpu_kind(),
+            "cores": os.cpu_count(),
+            "memory_gib": round(mem_gib, 1), "python": platform.python_version(), **versions}
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+
+
+def _add_segment(path: str, segment: dict) -> dict:
+    """Append one segment to a campaign.json and refresh its totals; returns the record."""
+    record = _read_json(path) or {"segments": []}
+    record["segments"].append(segment)
+    record["commits"] = list(dict.fromkeys(s["commit"] for s in record["segments"] if s["commit"]))
+    record["wall_s"] = sum(s["wall_s"] for s in record["segments"])
+    with open(path + ".tmp", "w") as fh:
+        json.dump(record, fh, indent=2)
+    os.replace(path + ".tmp", path)
+    return record
+
+
+def _publish(files: dict[str, str], out: str) -> None:
+    """Put `files` ({name: source path}) into `out` at once: a reader sees the old set or the
+    new one, never a mix."""
+    staging, old = out + ".incomplete", out + ".old"
+    shutil.rmtree(staging, ignore_errors=True)
+    os.makedirs(staging)
+    for name, source in files.items():
+        shutil.copy2(source, os.path.join(staging, name))
+    shutil.rmtree(old, ignore_errors=True)
+    if os.path.exists(out):
+        os.rename(out, old)
+    os.rename(staging, out)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+# ---------------------------------------------------------------- running
+
+# What a trainer prints once it has heard a stop signal (catsac_jax.host.stops), and how long after
+# the signal its next progress line may still have been on its way.
+STOP_HEARD = ("SIGINT: stopping", "SIGTERM: stopping", "stopped:")
+LOST_STOP_AFTER_S = 2.0
+
+
+class Campaign:
+    """Runs tasks one after the other; a SIGINT / SIGTERM goes to the running trainers once
+    (they are in their own process group, so a terminal's Ctrl-C does not reach them twice)."""
+
+    def __init__(self, tasks: list[Task], results: str, runs: str, log=None, commit=False,
+                 name: str = "mujoco", report: str = "make mujoco-report", lock: str | None = None,
+                 report_argv: list[str] | None = None, finish_by: float | None = None,
+                 reference: Reference | None = None):
+        # Absolute: a pinned run's trainer works in its code's directory.
+        self.tasks, self.results, self.commit = tasks, results, commit
+        # The command that rewrites the report from the results after each finished program
+        # (its "wrote <path>" lines name the files), so that the committed tables and figures
+        # are never behind the committed runs.
+        self.report_argv = report_argv
+        self.runs = os.path.abspath(runs)
+        self.lock = lock or os.path.join(os.path.dirname(os.path.abspath(runs)), LOCK_FILE)
+        self.name, self.report = name, report  # in the log's last line and commit messages
+        self.log = log
+        self.children: list[subprocess.Popen] = []
+        self.stop_signal = 0
+        self.stop_asked_at = 0.0  # time.monotonic() of the first signal
+        # A time.time() by which the campaign stops (--finish-by): it starts only tasks whose
+        # estimate fits before it (`fits`), the first in order, and at that time it stops the
+        # running one as a SIGINT would, so that nothing is left half-done when a session (or
+        # the machine's loan) ends.
+        self.finish_by = finish_by
+        self.reference = reference  # whose finished runs the estimates fall back on
+        self.reached_finish_by = False
+        self.reporting = False  # while the report command runs
+
+    def _say(self, text: str) -> None:
+        line = f"[{_now()}] {text}"
+        print(line, flush=True)
+        if self.log:
+            self.log.write(line + "\n")
+            self.log.flush()
+
+    def _on_signal(self, signum, _frame) -> None:
+        first = not self.stop_signal
+        self.stop_signal = self.stop_signal or signum
+        if first:
+            self.stop_asked_at = time.monotonic()
+        for child in self.children:
+            if child.poll() is None:  # a second signal also reaches the trainers: they die
+                child.send_signal(signum if first else signal.SIGKILL)
+
+    def run(self) -> int:
+        os.makedirs(os.path.dirname(self.lock), exist_ok=True)
+        lock = open(self.lock, "a+")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.close()
+            self._say(f"another campaign is running (it holds {lock.name}): one heavy run at a "
+                      "time; start this one when it has finished")
+            return 1
+        with lock:
+            return self._run_tasks()
+
+    def _on_finish_by(self, _signum, frame) -> None:
+        if self.stop_signal:  # a stop was already asked for: a second signal would kill
+            return
+        self.reached_finish_by = True
+        if self.reporting:  # the report takes seconds: it finishes, then the campaign stops
+            self.stop_signal, self.stop_asked_at = signal.SIGINT, time.monotonic()
+        else:
+            self._on_signal(signal.SIGINT, frame)
+
+    def _fits(self, task: Task, deferred: dict[str, float]) -> bool:
+        """Whether `task` may start now under --finish-by; one that may not goes to
+        `deferred` ({run name: estimate}), and so do its run's later stages."""
+        if self.finish_by is None:
+            return True
+        if task.run.name in deferred:
+            return False
+        left = seconds_left(task, self.results, self.runs, self.tasks, reference=self.reference)
+        if fits(left, time.time(), self.finish_by):
+            return True
+        deferred[task.run.name] = left
+        return False
+
+    def _run_tasks(self) -> int:
+        handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        if self.finish_by is not None:
+            handlers[signal.SIGALRM] = signal.signal(signal.SIGALRM, self._on_finish_by)
+            signal.setitimer(signal.ITIMER_REAL, max(self.finish_by - time.time(), 0.001))
+            self._say(f"runs until {_clock(self.finish_by)} (--finish-by): starts only what "
+                      "fits before it, and stops what runs at that time with a checkpoint")
+        deferred: dict[str, float] = {}
+        try:
+            for task in self.tasks:
+                if self.stop_signal:
+                    break
+                if result_step(self.results, task.run) >= task.until or not self._fits(task, deferred):
+                    continue
+                code = (self._ours if task.run.kind == "ours" else self._brax)(task)
+                if self.stop_signal:
+                    break
+                if code != 0:
+                    self._say(f"{task.run.name} failed (exit {code}): the campaign stops here; "
+                              "see the log above, fix it, and start the campaign again")
+                    return 1
+        finally:
+            if self.finish_by is not None:
+                signal.setitimer(signal.ITIMER_REAL, 0)
+            for s, handler in handlers.items():
+                signal.signal(s, handler)
+        if self.reached_finish_by:
+            self._say(f"reached {_clock(self.finish_by)} (--finish-by): stopped with a "
+                      "checkpoint; start the campaign again to continue")
+            return 0
+        if self.stop_signal:
+            self._say(f"stopped by {signal.Signals(self.stop_signal).name}: start the campaign "
+                      "again to continue")
+            return 128 + self.stop_signal
+        if deferred:
+            name, left = next(iter(deferred.items()))
+            self._say(f"nothing else fits before {_clock(self.finish_by)} (--finish-by): "
+                      f"{len(deferred)} program(s) left, the first {name} (about "
+                      f"{datetime.timedelta(seconds=int(left))}); start the campaign again to "
+                      "continue")
+            return 0
+        self._say(f"the campaign is complete: {self.report} draws the figures and tables")
+        return 0
+
+    def _child(self, cmd: list[str], output=subprocess.PIPE, cwd: str = REPO) -> subprocess.Popen:
+        proc = subprocess.Popen(cmd, cwd=cwd, stdout=output, stderr=subprocess.STDOUT,
+                                text=True, start_new_session=True)
+        self.children.append(proc)
+        return proc
+
+    def _relay(self, proc: subprocess.Popen, lines: list[str] | None = None) -> int:
+        """The child's output into the log (or into `lines`), line by line, until it exits;
+        its exit code. A stop signal that a trainer did not hear is sent again, once
+        (`_stop_was_lost`)."""
+        stop_heard = resent = False
+        for line in proc.stdout or ():
+            line = line.rstrip("\n")
+            if self.stop_signal and not (stop_heard or resent):
+                stop_heard = line.startswith(STOP_HEARD)
+                if not stop_heard and self._stop_was_lost(line):
+                    resent = True
+                    self._say(f"the trainer goes on as if it had not heard the "
+                              f"{signal.Signals(self.stop_signal).name}: sent again")
+                    proc.send_signal(self.stop_signal)
+            if lines is not None:
+                lines.append(line)
+            elif line and "settotalmass" not in line:  # MuJoCo's deprecation note on every start
+                self._say(line)
+        code = proc.wait()
+        self.children.remove(proc)
+        return code
+
+    def _stop_was_lost(self, line: str) -> bool:
+        """Whether a trainer's output line shows that the stop signal did not reach it: a
+        progress line well after the signal, with no word of stopping before it. A signal in
+        a trainer's start-up, before its own handler is set, can be lost: Python drops the
+        KeyboardInterrupt when it is raised inside a garbage-collector callback (JAX has one).
+        A trainer that did hear it says so at once, and a second signal would kill it."""
+        return (line.startswith("step ")
+                and time.monotonic() - self.stop_asked_at > LOST_STOP_AFTER_S)
+
+    def _ours(self, task: Task) -> int:
+        run, run_dir = task.run, os.path.join(self.runs, task.run.name)
+        if run_step(self.runs, run) < task.until:
+            cwd, commit = REPO, None
+            if run.code:
+                try:
+                    commit, cwd = code_tree(run.code, self.runs)
+                except (ValueError, OSError, subprocess.CalledProcessError, tarfile.TarError) as err:
+                    self._say(f"{run.name}: its code could not be set up: {err}")
+                    return 1
+                self._say(f"{run.name}: trains with catsac_jax/ of commit {commit} ({cwd})")
+            base = [sys.executable, "-m", "catsac_jax.train"]
+            if os.path.isdir(run_dir):
+                cmd = base + [f"resume={run_dir}", f"total_steps={task.until}"]
+            else:
+                os.makedirs(self.runs, exist_ok=True)
+                cmd = base + list(run.keys) + [f"total_steps={task.until}", f"run_dir={run_dir}"]
+            from_step = run_step(self.runs, run)
+            self._say(f"{run.name}: {' '.join(cmd[1:])}")
+            started, start, code_and_machine = _now(), time.time(), provenance(commit)
+            code = self._relay(self._child(cmd, cwd=cwd))
+            if not os.path.isdir(run_dir):  # stopped before the run directory was born
+                return code
+            _add_segment(os.path.join(run_dir, CAMPAIGN_FILE), {
+                "command": " ".join(["python"] + cmd[1:]), **code_and_machine, "started": started,
+                "ended": _now(), "wall_s": round(time.time() - start, 1), "exit_code": code,
+                "from_step": from_step, "to_step": run_step(self.runs, run)})
+            if code != 0:
+                return code
+        files = {name: os.path.join(run_dir, name) for name in RESULT_FILES + (CAMPAIGN_FILE,)}
+        _publish(files, results_dir(self.results, run))
+        self._say(f"{run.name}: results at step {result_step(self.results, run)} in "
+                  f"{results_dir(self.results, run)}")
+        self._commit(run, task.until)
+        if result_step(self.results, run) >= run.total_steps:
+            self._refresh_report(run)
+        return 0
+
+    def _brax(self, task: Task) -> int:
+        run, run_dir = task.run, os.path.join(self.runs, task.run.name)
+        todo = [s for s in run.seeds
+                if not _read_json(os.path.join(run_dir, f"seed{s}", "summary.json"))]
+        procs, started, start, code_and_machine = {}, _now(), time.time(), provenance()
+        for seed in todo:  # all at once: one CPU device each; they cannot resume
+            out = os.path.join(run_dir, f"seed{seed}")
+            shutil.rmtree(out, ignore_errors=True)
+            os.makedirs(out)
+            cmd = [sys.executable, os.path.abspath(__file__), "--brax-worker", run.env,
+                   str(seed), str(task.until), out]
+            self._say(f"{run.name} seed {seed}: {' '.join(cmd[1:])} (output in {out}/worker.log)")
+            with open(os.path.join(out, "worker.log"), "w") as output:
+                procs[seed] = (cmd, self._child(cmd, output))
+        codes = {}
+        for seed, (_, proc) in procs.items():
+            codes[seed] = self._relay(proc)
+            self._say(f"{run.name} seed {seed}: exit {codes[seed]}")
+        for seed, (cmd, _) in procs.items():
+            out = os.path.join(run_dir, f"seed{seed}")
+            _add_segment(os.path.join(out, CAMPAIGN_FILE), {
+                "command": " ".join(["python"] + cmd[1:]), **code_and_machine, "started": started,
+                "ended": _now(), "wall_s": round(time.time() - start, 1),
+                "exit_code": codes[seed], "seeds_at_once": len(procs)})
+        if any(codes.values()):
+            return next(c for c in codes.values() if c)
+        rows, segments = [], []
+        for seed in run.seeds:
+            out = os.path.join(run_dir, f"seed{seed}")
+            with open(os.path.join(out, "metrics.csv"), newline="") as fh:
+                rows += list(csv.DictReader(fh))
+            segments += _read_json(os.path.join(out, CAMPAIGN_FILE))["segments"]
+        merged = os.path.join(run_dir, "merged")
+        os.makedirs(merged, exist_ok=True)
+        rows.sort(key=lambda r: (int(r["step"]), int(r["seed"])))
+        with open(os.path.join(merged, "metrics.csv"), "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        final = [float(r["eval_return"]) for r in rows if int(r["step"]) == task.until]
+        with open(os.path.join(merged, "summary.json"), "w") as fh:
+            json.dump({"step": task.until, "seeds": len(run.seeds),
+                       "final_eval_return_mean": sum(final) / len(final),
+                       "final_eval_return_std": _std(final)}, fh, indent=2)
+        record = {"segments": segments, "commits": list(dict.fromkeys(s["commit"] for s in segments)),
+                  # the seeds ran side by side: the campaign's wall time is the longest segment's
+                  "wall_s": max(s["wall_s"] for s in segments)}
+        with open(os.path.join(merged, CAMPAIGN_FILE), "w") as fh:
+            json.dump(record, fh, indent=2)
+        _publish({name: os.path.join(merged, name)
+                  for name in ("metrics.csv", "summary.json", CAMPAIGN_FILE)},
+                 results_dir(self.results, run))
+        self._say(f"{run.name}: results in {results_dir(self.results, run)}")
+        self._commit(run, task.until)
+        self._refresh_report(run)
+        return 0
+
+    def _refresh_report(self, run) -> None:
+        """The report rewritten (and committed with --commit); a failure is said and the
+        campaign goes on: the report can be made by hand at any time."""
+        if not self.report_argv:
+            return
+        lines: list[str] = []
+        self.reporting = True
+        try:
+            code = self._relay(self._child(self.report_argv), lines)
+        finally:
+            self.reporting = False
+        written = [line[len("wrote "):] for line in lines if line.startswith("wrote ")]
+        if code != 0:
+            self._say(f"the report failed (exit {code}): {lines[-1] if lines else ''}; run "
+                      f"`{self.report}` by hand")
+            return
+        self._say(f"report rewritten after {run.name}: {len(written)} files")
+        if not self.commit or not written:
+            return
+        if not self._git_commit(written, f"{self.name} report after {run.name}"):
+            self._say("the report is unchanged or could not be committed: check `git status`")
+
+    def _git_commit(self, paths: list[str], message: str) -> bool:
+        """`paths` committed in the results' repository; whether the commit was made."""
+        _git("add", "--", *paths, cwd=self.results)
+        _git("commit", "-q", "-m", message, "--", *paths, cwd=self.results)
+        return _git("log", "-1", "--format=%s", cwd=self.results) == message
+
+    def _commit(self, run, step: int) -> None:
+        """In the repository that holds the results (which may not be the one whose code runs:
+        a campaign can run from a separate worktree while the main one is edited)."""
+        if not self.commit:
+            return
+        path = results_dir(self.results, run)
+        done = self._git_commit([path], f"{self.name} results: {run.name} at step {step}")
+        self._say(f"committed {path}" if done else f"could not commit {path}: commit it by hand")
+
+
+def _std(values: list[float]) -> float:
+    mean = sum(values) / len(values)
+    return math.sqrt(sum((v - mean) ** 2 for v in values) / len(values))
+
+
+# ---------------------------------------------------------------- Brax's SAC, one seed
+
+def brax_worker(env_name: str, seed: int, steps: int, out: str) -> int:
+    """Brax's SAC with the paper's settings as far as its arguments allow; every evaluation
+    (10 deterministic episodes) is a metrics.csv row as soon as it is made."""
+    sys.path.insert(0, REPO)  # this checkout's catsac_jax, whatever the venv's install points to
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_force_host_platform_device_count=1")
+    import functools
+
+    import jax
+    import jax._src.api as jax_api
+
+    if not hasattr(jax, "device_put_replicated"):  # removed from jax; brax 0.14 still calls it
+        jax.device_put_replicated = jax_api.device_put_replicated
+    from brax.training.agents.sac import networks as sac_networks
+    from brax.training.agents.sac import train as sac
+
+    from catsac_jax import envs
+
+    learning_starts, every = 5000, 1000
+    columns = ["step", "seed", "eval_return", "eval_return_std", "env_steps_per_s", "walltime_s"]
+    start = time.time()
+    with open(os.path.join(out, "metrics.csv"), "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns)
+        writer.writeheader()
+
+        def progress(step, metrics):
+            writer.writerow({"step": int(step), "seed": seed,
+                             "eval_return": float(metrics["eval/episode_reward"]),
+                             "eval_return_std": float(metrics["eval/episode_reward_std"]),
+                             "env_steps_per_s": float(metrics.get("training/sps", math.nan)),
+                             "walltime_s": round(time.time() - start, 2)})
+            fh.flush()
+            print(f"step {step}/{steps}  eval_return {float(metrics['eval/episode_reward']):.2f}",
+                  flush=True)
+
+        # Evaluations at 0, after the 5000 random steps + 1000, then every 1000 steps.
+        sac.train(
+            environment=envs.make(env_name, "mjx"), num_timesteps=steps, episode_length=1000,
+            num_envs=1, num_eval_envs=10, learning_rate=3e-4, discounting=0.99, batch_size=256,
+            num_evals=(steps - learning_starts) // every + 1, min_replay_size=learning_starts,
+            max_replay_size=1_000_000, grad_updates_per_step=1, deterministic_eval=True,
+            seed=seed, max_devices_per_host=1,
+            network_factory=functools.partial(sac_networks.make_sac_networks,
+                                              hidden_layer_sizes=(256, 256)),
+            progress_fn=progress)
+    with open(os.path.join(out, "metrics.csv"), newline="") as fh:
+        final = [r for r in csv.DictReader(fh) if int(r["step"]) == steps]
+    with open(os.path.join(out, "summary.json"), "w") as fh:
+        json.dump({"step": steps, "seed": seed, "final_eval_return": float(final[0]["eval_return"]),
+                   "wall_s": time.time() - start}, fh, indent=2)
+    return 0
+
+
+def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, runs_variable: str,
+                 name: str, report: str, report_script: str,
+                 reference: Reference | None = None) -> int:
+    """A campaign's command line (--plan, --commit, --runs, --results, --finish-by): `tasks`
+    trained into `runs`, their results copied to `results`, `report_script` run after each
+    finished program; the estimates fall back on the `reference` campaign's finished runs."""
+    parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    parser.add_argument("--plan", action="store_true", help="print what is done and what is left")
+    parser.add_argument("--commit", action="store_true",
+                        help="git commit each run's results as soon as they are copied")
+    parser.add_argument("--runs", default=runs, help="where the run directories live "
+                        f"(default {runs_variable} or {runs})")
+    parser.add_argument("--results", default=results, help=f"where results are copied (default {results})")
+    parser.add_argument("--finish-by", metavar="TIME", type=_finish_by_arg,
+                        help="HH:MM (today) or an ISO date and time: start only programs whose "
+                        "estimate fits before it, the first in order, and stop the running "
+                        "one at that time with a checkpoint (with --plan: which fit)")
+    args = parser.parse_args(argv)
+    if args.plan:
+        try:
+            print(plan(tasks, args.results, args.runs, args.finish_by, reference=reference),
+                  flush=True)
+        except BrokenPipeError:  # `--plan | head`: the reader has what it wanted
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+    os.makedirs(args.runs, exist_ok=True)
+    with open(os.path.join(args.runs, "campaign.log"), "a") as log:
+        report_argv = [sys.executable, report_script, "--results", args.results]
+        return Campaign(tasks, args.results, args.runs, log, args.commit, name=name,
+                        report=report, lock=LOCK, report_argv=report_argv,
+                        finish_by=args.finish_by, reference=reference).run()
+
+
+def _finish_by_arg(text: str) -> float:
+    try:
+        return finish_by_time(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python experiments/campaign.py --brax-worker ENV SEED STEPS OUT`: one seed of Brax's
+    SAC (what `Campaign` starts for a `BraxRun`)."""
+    argv = sys.argv[1:] if argv is None else argv
+    usage = ("usage: python experiments/campaign.py --brax-worker ENV SEED STEPS OUT (the "
+             "campaigns themselves: mujoco_campaign.py, ablations_campaign.py, gym_campaign.py)")
+    if argv in (["-h"], ["--help"]):
+        print(usage)
+        return 0
+    if argv[:1] != ["--brax-worker"] or len(argv) != 5:
+        print(usage, file=sys.stderr)
+        return 2
+    env_name, seed, steps, out = argv[1:5]
+    return brax_worker(env_name, int(seed), int(steps), out)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
