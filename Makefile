@@ -12,7 +12,7 @@ ARGS ?=
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q -c requirements.lock -e ".[dev,dmc,gym,report,wandb]"
+	$(PY) -m pip install -q -c requirements.lock -e ".[dev,dmc,gym,report,wandb,docs]"
 	touch $(STAMP)
 
 # The viewer's JS libraries (three.js, lil-gui, pako, es-module-shims), pinned and digest-checked,
@@ -47,9 +47,11 @@ train: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check catsac_jax tests experiments
 
-# docs/config.md from the typed Config (a test fails when it is stale).
+# docs/config.md from the typed Config (a test fails when it is stale), then the MkDocs site
+# into site/ (offline; open site/index.html).
 docs: $(STAMP)
 	$(PY) -m catsac_jax.host.cli docs/config.md
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
 
 # Brax's SAC beside ours (~15 min); ARGS="--sections all" for every section of bench.md.
 bench: $(STAMP)

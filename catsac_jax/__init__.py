@@ -1,6 +1,6 @@
 """CAT-SAC (Soft Actor-Critic with a Curiosity-Aware entropy Temperature) in JAX.
 
-The folders are the layers (README, Architecture): `algo/` the pure algorithm, `envs/` and
+The folders are the layers (docs/architecture.md): `algo/` the pure algorithm, `envs/` and
 `loop/` what runs compiled, `host/` and `rundir/` the host side of a run, `tools/` the tools;
 `config`, and the commands `train`, `plot` and `render`, at the top.
 

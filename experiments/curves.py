@@ -1,4 +1,4 @@
-"""The README's example curves, SAC beside CAT-SAC, trained and drawn into experiments/results/:
+"""The example curves of docs/tools.md, SAC beside CAT-SAC, trained and drawn into experiments/results/:
 `--preset pendulum` (default): inverted_pendulum, 2 seeds, 20K steps each (make curves, a few
 minutes on 2 cores) into curves/; `--preset dmc-cheetah`: MuJoCo Playground's dmc/CheetahRun,
 2 seeds, 100K steps each (25-35 min per algorithm here) into dmc_curves/.

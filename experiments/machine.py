@@ -48,7 +48,7 @@ def cpu_flags(path: str = CPUINFO) -> set[str]:
 
 def fast_bf16(path: str = CPUINFO) -> bool:
     """Whether bfloat16 matmuls ran faster than float32 ones on this kind of CPU: only with
-    AMX (README, Performance; AVX512-BF16 and AVX2 machines ran bf16 slower)."""
+    AMX (docs/performance.md; AVX512-BF16 and AVX2 machines ran bf16 slower)."""
     return "amx_bf16" in cpu_flags(path)
 
 

@@ -1,5 +1,6 @@
-"""The front page holds: every link in the docs resolves inside the repository, and the README's
-quick start is commands the programs accept (run as printed: tests/test_user_paths.py)."""
+"""The docs hold: every link in them resolves inside the repository, the site builds strictly,
+the README stays a short front page, and its quick start is commands the programs accept (run
+as printed: tests/test_user_paths.py)."""
 
 import glob
 import os
@@ -51,3 +52,19 @@ def test_the_quick_start_trains_resumes_plots_and_renders_one_run():
     # what the comments say is written is where plot and render write it
     assert f"{cfg.run_dir}/plots/" in lines[3][1]
     assert f"{cfg.run_dir}/render/seed0_step{resumed.total_steps}.gif" in lines[4][1]
+
+
+def test_the_docs_site_builds_strictly_and_the_front_page_stays_short(tmp_path):
+    """`mkdocs build --strict`: a page missing from the nav's files, a broken link between
+    pages or a docstring the API page cannot find fails the build."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--quiet",
+                           "--site-dir", str(tmp_path / "site")], cwd=REPO, capture_output=True,
+                          text=True, env={**os.environ, "NO_MKDOCS_2_WARNING": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    api = (tmp_path / "site" / "api" / "index.html").read_text()
+    assert 'id="catsac_jax.train.run"' in api and 'id="catsac_jax.algo.learner.update"' in api
+    assert (tmp_path / "site" / "experiments" / "results" / "mujoco" / "fig1_learning_curves.png").exists()
+    assert len(open(os.path.join(REPO, "README.md")).read().splitlines()) <= 200

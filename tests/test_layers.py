@@ -1,5 +1,5 @@
 """The package's layers are its folders: a module imports only modules of its own layer or
-below (the README's architecture section lists the same folders and modules, and this test
+below (docs/architecture.md lists the same folders and modules, and this test
 checks that it does)."""
 
 import ast
@@ -11,8 +11,8 @@ import pytest
 from tests.helpers import REPO
 
 PACKAGE = os.path.join(REPO, "catsac_jax")
-# Lowest first. A new folder, or a new module at the top, must be placed here (and in the
-# README) or this test fails; a module inside a folder takes the folder's layer.
+# Lowest first. A new folder, or a new module at the top, must be placed here (and in
+# docs/architecture.md) or this test fails; a module inside a folder takes the folder's layer.
 FOLDERS = {
     "algo": 1,  # the pure algorithm (no envs, no loop, no devices, no files)
     "envs": 2, "loop": 2,  # what runs compiled on the devices
@@ -90,8 +90,8 @@ def test_the_checker_sees_every_form_of_import():
     assert "envs.gym" in _imports(modules["envs"])
 
 
-def test_readme_lists_every_module_with_its_layer():
-    readme = open(os.path.join(REPO, "README.md")).read()
+def test_the_architecture_page_lists_every_module_with_its_layer():
+    readme = open(os.path.join(REPO, "docs", "architecture.md")).read()
     rows = dict(re.findall(r"^\| `([\w.]+)` \| (\d) \|", readme, re.M))
     assert {m: int(layer) for m, layer in rows.items()} == {m: _layer(m) for m in _modules()}
 

@@ -69,9 +69,9 @@ def dense(x: jnp.ndarray, kernel: jnp.ndarray, bias: jnp.ndarray, precision: str
 
 def slow_bf16_notice(precision: str, backend: str, cpu_flags: set[str]) -> str | None:
     """The line a run prints when `precision=bfloat16` is asked for on a CPU without AMX:
-    there bf16 matmuls ran slower than float32 ones (README, Performance, per CPU kind).
+    there bf16 matmuls ran slower than float32 ones (docs/performance.md, per CPU kind).
     None elsewhere, and where the CPU's flags are unknown (`cpu_flags` empty)."""
     if precision != "bfloat16" or backend != "cpu" or not cpu_flags or "amx_bf16" in cpu_flags:
         return None
-    return ("note: precision=bfloat16 on a CPU without AMX trains slower than float32 (README, "
-            "Performance: 0.62-0.83x its speed on AMD EPYCs); going on in bfloat16 as asked")
+    return ("note: precision=bfloat16 on a CPU without AMX trains slower than float32 "
+            "(docs/performance.md: 0.62-0.83x its speed on AMD EPYCs); going on in bfloat16 as asked")
