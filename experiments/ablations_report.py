@@ -21,7 +21,8 @@ import sys
 import ablations_campaign as ablations  # sibling scripts: experiments/ is on sys.path
 import aggregate_stats
 import mujoco_campaign
-import mujoco_report as report
+import mujoco_report
+import suite_report
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
@@ -40,7 +41,7 @@ def program_rows(results: str, runs: list, point: dict | None = None) -> list[di
     """The rows of every seed of an arm's programs in `results`; a sweep's rows at `point`."""
     rows = []
     for run in runs:
-        loaded = report.load(results, run)
+        loaded = suite_report.load(results, run)
         rows += loaded[0] if loaded else []
     if point:
         rows = [r for r in rows if all(r.get(k) == v for k, v in point.items())]
@@ -51,8 +52,8 @@ def hopper_arms(results: str, mujoco_results: str, figure: str) -> list[tuple[st
     """(label, rows) of a hopper figure's arms: the full method and SAC (Table 1's runs), then
     the figure's own."""
     env = ablations.ABLATION_ENV
-    arms = [(FULL, report.cell_rows(mujoco_results, env, "catsac")),
-            ("SAC", report.cell_rows(mujoco_results, env, "sac"))]
+    arms = [(FULL, suite_report.cell_rows(mujoco_results, env, "catsac", mujoco_report.BRAX)),
+            ("SAC", suite_report.cell_rows(mujoco_results, env, "sac", mujoco_report.BRAX))]
     for arm in ablations.FIGURES[figure]:
         runs = ablations.ablation_runs(arm)
         if arm in SWEPT:
@@ -82,27 +83,27 @@ def table(arms: list[tuple[str, list[dict]]], step: int, improvement: bool = Fal
     last-10 mean, with its 95% stratified-bootstrap interval."""
     extra = (" P(arm > full), last 10 |", "---|") if improvement else ("", "")
     lines = [f"| arm | seeds at {step // 1000}K | return @{step // 1000}K | Δ | p | "
-             f"mean of last {report.LAST} evals | Δ | p |{extra[0]}",
+             f"mean of last {suite_report.LAST} evals | Δ | p |{extra[0]}",
              f"|---|---|---|---|---|---|---|---|{extra[1]}"]
     stats = {}
     for label, rows in arms:
         seeds = reached(rows, step)
-        stats[label] = report.final_stats(rows, step, set(seeds), label) if seeds else None
+        stats[label] = suite_report.final_stats(rows, step, set(seeds), label) if seeds else None
     ref = stats[arms[0][0]]
     for label, rows in arms:
         if stats[label] is None:
-            status = report._progress(rows, set(range(mujoco_campaign.SEEDS)))
+            status = suite_report.progress(rows, set(range(mujoco_campaign.SEEDS)))
             lines.append(f"| {label} | {status} | | | | | | |" + (" |" if improvement else ""))
             continue
         final, last = stats[label]
         cells = [label, str(len(final))]
         for i, values in enumerate((final, last)):
-            cells.append(report._mean_std(values))
+            cells.append(suite_report.mean_std(values))
             if ref is None or label == arms[0][0]:
                 cells += ["", ""]
             else:
-                cells += [report.relative(values.mean(), ref[i].mean()),
-                          report.p_text(report.welch_p(values, ref[i]))]
+                cells += [suite_report.relative(values.mean(), ref[i].mean()),
+                          suite_report.p_text(suite_report.welch_p(values, ref[i]))]
         if improvement:
             cells.append("" if ref is None or label == arms[0][0] else
                          "{:.2f} [{:.2f}, {:.2f}]".format(
@@ -156,9 +157,9 @@ def _panel(ax, arms, title: str, steps_max: int) -> None:
 
     for label, rows in arms:
         if rows:
-            steps, values = report.series(rows)
+            steps, values = suite_report.series(rows)
             if steps.size:
-                report._band(ax, steps, values, f"{label} ({values.shape[0]} seeds)")
+                suite_report.band(ax, steps, values, f"{label} ({values.shape[0]} seeds)")
     ax.set_title(title)
     ax.set_xlim(0, steps_max)
     ax.xaxis.set_major_formatter(EngFormatter(sep=""))
@@ -182,7 +183,7 @@ def figures(results: str, mujoco_results: str) -> list[str]:
         _panel(ax, hopper_arms(results, mujoco_results, figure), f"{env} (mjx): {title}",
                mujoco_campaign.STEPS)
         ax.set_ylabel("evaluation return")
-        written.append(report._save(fig, results, f"{figure}.png"))
+        written.append(suite_report.save_png(fig, results, f"{figure}.png"))
         plt.close(fig)
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
     arms = hopper_arms(results, mujoco_results, "fig3")
@@ -192,7 +193,7 @@ def figures(results: str, mujoco_results: str) -> list[str]:
         _panel(ax, mine, f"{env} (mjx): X-RND {key}", mujoco_campaign.STEPS)
     axes[0].set_ylabel("evaluation return")
     fig.tight_layout()
-    written.append(report._save(fig, results, "fig3.png"))
+    written.append(suite_report.save_png(fig, results, "fig3.png"))
     plt.close(fig)
     tasks = list(ablations.sparse_tasks())
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.6 * len(tasks), 4), squeeze=False)
@@ -201,7 +202,7 @@ def figures(results: str, mujoco_results: str) -> list[str]:
     axes[0][0].set_ylabel("evaluation return (anchors passed / DMC reward)")
     fig.suptitle("Sparse rewards: mean ± 1 std over seeds (deterministic policy, 10 episodes)")
     fig.tight_layout()
-    written.append(report._save(fig, results, "fig5.png"))
+    written.append(suite_report.save_png(fig, results, "fig5.png"))
     plt.close(fig)
     return written
 
@@ -209,7 +210,7 @@ def figures(results: str, mujoco_results: str) -> list[str]:
 def write_report(results: str, mujoco_results: str) -> list[str]:
     os.makedirs(results, exist_ok=True)
     texts = {"ablations.md": ablations_md(results, mujoco_results), "sparse.md": sparse_md(results)}
-    return [*(report._write(os.path.join(results, name), text) for name, text in texts.items()),
+    return [*(suite_report.write_text(os.path.join(results, name), text) for name, text in texts.items()),
             *figures(results, mujoco_results)]
 
 

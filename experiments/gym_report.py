@@ -15,9 +15,9 @@ import os
 import sys
 
 import gym_campaign as campaign  # sibling scripts: experiments/ is on sys.path
-import mujoco_report as report
+import suite_report
 
-GYM = report.Suite(
+GYM = suite_report.Suite(
     "Gymnasium MuJoCo (v5)", tuple(campaign.ENVS), campaign.table1_runs, campaign.ENVS.get,
     lambda env: f"{campaign.short_name(env)} (Gymnasium)",
     "Paper: Table 1 of the CAT-SAC paper, on OpenAI Gym's MuJoCo tasks of its time (6 runs). "
@@ -28,9 +28,9 @@ GYM = report.Suite(
 
 def report_files(results: str) -> list[str]:
     os.makedirs(results, exist_ok=True)
-    text = report.table1(results, GYM)  # made before anything is written
-    return [report._write(os.path.join(results, "table1.md"), text),
-            *report.suite_figures(results, results, GYM)]
+    text = suite_report.table1(results, GYM)  # made before anything is written
+    return [suite_report.write_text(os.path.join(results, "table1.md"), text),
+            *suite_report.suite_figures(results, results, GYM)]
 
 
 def main(argv: list[str] | None = None) -> int:

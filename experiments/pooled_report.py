@@ -25,6 +25,7 @@ import gym_report
 import mujoco_campaign
 import mujoco_report as report
 import numpy as np
+import suite_report
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUT = os.path.join(REPO, "experiments", "results", "pooled")
@@ -49,11 +50,11 @@ def collect(results: dict[str, str]) -> tuple[list[dict], list[str]]:
             label = _label(suite_name, env)
             cells, curves = {}, {}
             for algo in mujoco_campaign.ALGOS:
-                rows = report.cell_rows(results[suite_name], env, algo, suite)
-                cell = report.final_stats(rows, STEP, what=f"{label} {algo}") if rows else None
+                rows = suite_report.cell_rows(results[suite_name], env, algo, suite)
+                cell = suite_report.final_stats(rows, STEP, what=f"{label} {algo}") if rows else None
                 if cell is None or len(cell[0]) < mujoco_campaign.SEEDS:
                     break
-                cells[algo], curves[algo] = cell, report.series(rows, last_step=STEP)
+                cells[algo], curves[algo] = cell, suite_report.series(rows, last_step=STEP)
             if len(cells) < len(mujoco_campaign.ALGOS):
                 missing.append(label)
                 continue
@@ -106,8 +107,9 @@ def task_table(tasks: list[dict]) -> list[str]:
     for task in tasks:
         sac, cat = task["cells"]["sac"], task["cells"]["catsac"]
         p = [_ci(*stats.improvement(cat[m][:, None], sac[m][:, None])) for m in (1, 0)]
-        lines.append(f"| {task['label']} | {report._mean_std(sac[1])} | {report._mean_std(cat[1])} | "
-                     f"{report.relative(cat[1].mean(), sac[1].mean())} | {p[0]} | {p[1]} |")
+        lines.append(f"| {task['label']} | {suite_report.mean_std(sac[1])} | "
+                     f"{suite_report.mean_std(cat[1])} | "
+                     f"{suite_report.relative(cat[1].mean(), sac[1].mean())} | {p[0]} | {p[1]} |")
     return lines
 
 
@@ -117,7 +119,7 @@ def power_table(tasks: list[dict]) -> list[str]:
     for task in tasks:
         sac, cat = task["cells"]["sac"][1], task["cells"]["catsac"][1]
         sd = float(np.sqrt((sac.var(ddof=1) + cat.var(ddof=1)) / 2))
-        paper = report.PAPER[task["paper_env"]]
+        paper = suite_report.PAPER[task["paper_env"]]
         paper_gain = paper["catsac"][0] / paper["sac"][0] - 1
         needed = [stats.seeds_needed(gain * sac.mean(), sd) for gain in (paper_gain, GAIN)]
         cells = [str(n) if n is not None else "> 1000" for n in needed]
@@ -160,7 +162,7 @@ def report_md(tasks: list[dict], missing: list[str]) -> str:
 
 
 def figures(tasks: list[dict], out: str) -> list[str]:
-    plt, EngFormatter = report._pyplot()
+    plt, EngFormatter = suite_report.pyplot()
     colors = {"sac": "tab:blue", "catsac": "tab:red"}
     chosen = groups(tasks)
     written = []
@@ -169,7 +171,7 @@ def figures(tasks: list[dict], out: str) -> list[str]:
         scores = normalised(mine, 1)
         for algo in mujoco_campaign.ALGOS:
             point, low, high = stats.profile(scores[algo], TAUS)
-            ax.plot(TAUS, point, color=colors[algo], label=report.ALGO_NAMES[algo])
+            ax.plot(TAUS, point, color=colors[algo], label=suite_report.ALGO_NAMES[algo])
             ax.fill_between(TAUS, low, high, color=colors[algo], alpha=0.2, lw=0)
         ax.set(title=name, xlabel="normalised score τ (last-10 mean / SAC's mean)",
                ylim=(0, 1.02))
@@ -178,7 +180,7 @@ def figures(tasks: list[dict], out: str) -> list[str]:
     axes[0][0].set_ylabel("fraction of runs with score > τ")
     fig.suptitle("Performance profiles with 95% stratified-bootstrap bands")
     fig.tight_layout()
-    written.append(report._save(fig, out, "profiles.png"))
+    written.append(suite_report.save_png(fig, out, "profiles.png"))
     plt.close(fig)
 
     fig, axes = plt.subplots(1, len(chosen), figsize=(4.4 * len(chosen), 3.6), squeeze=False)
@@ -186,7 +188,7 @@ def figures(tasks: list[dict], out: str) -> list[str]:
         for algo in mujoco_campaign.ALGOS:
             steps, per_task = _common_curves(mine, algo)
             point, low, high = stats.iqm_curve(per_task)
-            ax.plot(steps, point, color=colors[algo], label=report.ALGO_NAMES[algo])
+            ax.plot(steps, point, color=colors[algo], label=suite_report.ALGO_NAMES[algo])
             ax.fill_between(steps, low, high, color=colors[algo], alpha=0.2, lw=0)
         ax.set(title=name, xlabel="env steps", xlim=(0, STEP))
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))
@@ -195,7 +197,7 @@ def figures(tasks: list[dict], out: str) -> list[str]:
     axes[0][0].set_ylabel("IQM of return / SAC's last-10 mean")
     fig.suptitle("IQM over training with 95% stratified-bootstrap bands")
     fig.tight_layout()
-    written.append(report._save(fig, out, "aggregate_curves.png"))
+    written.append(suite_report.save_png(fig, out, "aggregate_curves.png"))
     plt.close(fig)
     return written
 
@@ -216,7 +218,7 @@ def report_files(results: dict[str, str], out: str) -> list[str]:
     tasks, missing = collect(results)
     os.makedirs(out, exist_ok=True)
     text = report_md(tasks, missing)  # made before anything is written
-    written = [report._write(os.path.join(out, "report.md"), text)]
+    written = [suite_report.write_text(os.path.join(out, "report.md"), text)]
     return written + (figures(tasks, out) if tasks else [])
 
 

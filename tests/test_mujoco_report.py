@@ -11,6 +11,7 @@ import mujoco_campaign
 import mujoco_report as report
 import numpy as np
 import pytest
+import suite_report
 from scipy import stats
 
 from catsac_jax import rundir
@@ -116,9 +117,9 @@ def test_program_rate_is_steps_over_time_when_chunks_differ():
     env-steps/s per seed, not the 20 of averaging the speeds; the random phase is left out."""
     rows = [{"step": step, "seed": seed, "env_steps_per_s": sps}
             for step, sps in ((5000, 500.0), (6000, 10.0), (7000, 30.0)) for seed in (0, 1)]
-    hours, rate = report.run_cost(rows, {"wall_s": 1800.0}, 2)
+    hours, rate = suite_report.run_cost(rows, {"wall_s": 1800.0}, 2)
     assert hours == 0.5 and rate == pytest.approx(2 * 2000 / (100 + 1000 / 30)) == 30.0
-    assert report.training_seconds(rows) == pytest.approx(10 + 100 + 1000 / 30)
+    assert suite_report.training_seconds(rows) == pytest.approx(10 + 100 + 1000 / 30)
 
 
 def test_a_missing_evaluation_in_the_last_10_is_refused_and_writes_nothing(tmp_path, capsys):
@@ -229,7 +230,7 @@ def test_seed_by_seed_differences_match_a_hand_computation():
     interval against scipy's own; an env with a cell not complete is left out."""
     sac = (np.array([100.0, 200.0, 300.0, 400.0]), np.array([110.0, 190.0, 310.0, 390.0]))
     cat = (sac[0] + [50.0, -20.0, 10.0, 40.0], sac[1] + [30.0, 60.0, -10.0, 20.0])
-    lines = report.paired_section({"hopper": {"sac": sac, "catsac": cat},
+    lines = suite_report.paired_section({"hopper": {"sac": sac, "catsac": cat},
                                    "ant": {"sac": "not run yet", "catsac": "2 seeds, at 50K"}})
     rows = [line for line in lines if line.startswith("| hopper |") or line.startswith("| ant |")]
     assert len(rows) == 1
@@ -241,7 +242,7 @@ def test_seed_by_seed_differences_match_a_hand_computation():
     assert cells[4] == f"{2 * stats.t.sf(abs(t), 3):.3f}"
     ci = stats.ttest_ind(cat[1], sac[1], equal_var=False).confidence_interval(0.95)
     assert cells[5] == f"{ci.low:+.0f} to {ci.high:+.0f}"
-    assert report.welch_interval(cat[1], sac[1]) == pytest.approx((ci.low, ci.high))
+    assert suite_report.welch_interval(cat[1], sac[1]) == pytest.approx((ci.low, ci.high))
 
 
 def test_seed_by_seed_section_says_when_no_env_is_complete(tmp_path):
