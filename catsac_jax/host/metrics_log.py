@@ -81,9 +81,6 @@ def final_by_point(cfg: Config, rows: list[dict], step: int) -> list[dict]:
     return out
 
 
-SHOWN_POINTS = 4  # a progress line names every grid point up to this many, else the best and worst
-
-
 def write_summary(cfg: Config, rows: list[dict], step: int, devices: int, compile_s: float,
                   wall_s: float) -> None:
     """summary.json, whose presence marks a finished run."""
@@ -115,6 +112,9 @@ def done_lines(cfg: Config, rows: list[dict], step: int, compile_s: float, wall_
         lines.append(f"  {values}: eval_return {point['final_eval_return_mean']:.2f} +- "
                      f"{point['final_eval_return_std']:.2f} over {cfg.seeds} seed(s)")
     return lines
+
+
+SHOWN_POINTS = 4  # a progress line names every grid point up to this many, else the best and worst
 
 
 def eval_text(cfg: Config, rows: list[dict]) -> str:
