@@ -2,6 +2,7 @@ site_name: catsac_jax
 site_description: CAT-SAC (Soft Actor-Critic with a Curiosity-Aware entropy Temperature) in JAX, end to end on device
 docs_dir: docs
 site_dir: site
+use_directory_urls: false  # pages as usage.html: the site works opened from disk
 strict: true
 theme:
   name: material

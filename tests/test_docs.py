@@ -64,7 +64,7 @@ def test_the_docs_site_builds_strictly_and_the_front_page_stays_short(tmp_path):
                            "--site-dir", str(tmp_path / "site")], cwd=REPO, capture_output=True,
                           text=True, env={**os.environ, "NO_MKDOCS_2_WARNING": "1"})
     assert proc.returncode == 0, proc.stderr[-3000:]
-    api = (tmp_path / "site" / "api" / "index.html").read_text()
+    api = (tmp_path / "site" / "api.html").read_text()
     assert 'id="catsac_jax.train.run"' in api and 'id="catsac_jax.algo.learner.update"' in api
     assert (tmp_path / "site" / "experiments" / "results" / "mujoco" / "fig1_learning_curves.png").exists()
     assert len(open(os.path.join(REPO, "README.md")).read().splitlines()) <= 200
