@@ -25,10 +25,10 @@ from suite_report import (
     band,
     cell_rows,
     final_stats,
+    finish_panel,
     last_mean,
     load,
     mean_std,
-    not_run_yet,
     p_text,
     progress,
     pyplot,
@@ -151,15 +151,7 @@ def figures(results: str, out: str, baseline_curves: dict, precision_curves: dic
             for p, (steps, values) in precision_curves[env].items():
                 color = {"float32": "tab:red", "bfloat16": "tab:purple"}[p]
                 band(ax, steps, values, f"CAT-SAC {p} ({values.shape[0]} seeds)", color=color)
-            if not ax.lines:
-                not_run_yet(ax)
-            ax.set_title(f"{env} (Brax, mjx)")
-            ax.set_xlim(0, mujoco_campaign.BF16_STEPS)
-            ax.xaxis.set_major_formatter(EngFormatter(sep=""))
-            ax.set_xlabel("env steps")
-            ax.grid(alpha=0.3)
-            if ax.get_legend_handles_labels()[0]:
-                ax.legend(fontsize=8)
+            finish_panel(ax, f"{env} (Brax, mjx)", mujoco_campaign.BF16_STEPS, EngFormatter)
         axes[0][0].set_ylabel("evaluation return")
         fig.suptitle("CAT-SAC: bfloat16 vs float32 matmuls, same seeds, mean ± 1 std")
         fig.tight_layout()

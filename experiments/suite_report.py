@@ -347,6 +347,19 @@ def pyplot():
     return plt, EngFormatter
 
 
+def finish_panel(ax, title: str, steps: int, formatter) -> None:
+    """A learning-curve panel's title, axes, grid and legend ("not run yet" when empty)."""
+    if not ax.lines:
+        not_run_yet(ax)
+    ax.set_title(title)
+    ax.set_xlim(0, steps)
+    ax.xaxis.set_major_formatter(formatter(sep=""))
+    ax.set_xlabel("env steps")
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
+
+
 def suite_figures(results: str, out: str, suite: Suite) -> list[str]:
     """Fig. 1's learning curves and CAT-SAC's diagnostics of a suite's Table 1 cells."""
     plt, EngFormatter = pyplot()
@@ -358,15 +371,7 @@ def suite_figures(results: str, out: str, suite: Suite) -> list[str]:
             if rows:
                 steps, values = series(rows)
                 band(ax, steps, values, f"{ALGO_NAMES[algo]} ({values.shape[0]} seeds)", color=color)
-        if not ax.lines:
-            not_run_yet(ax)
-        ax.set_title(suite.panel(env))
-        ax.set_xlim(0, mujoco_campaign.STEPS)
-        ax.xaxis.set_major_formatter(EngFormatter(sep=""))
-        ax.set_xlabel("env steps")
-        ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=8)
+        finish_panel(ax, suite.panel(env), mujoco_campaign.STEPS, EngFormatter)
     axes[0].set_ylabel("evaluation return")
     fig.suptitle("CAT-SAC vs SAC: mean ± 1 std over seeds (deterministic policy, 10 episodes)")
     fig.tight_layout()
