@@ -9,7 +9,8 @@ import sys
 # LLVM's least optimisation of the compiled code, because the suite spends most of its time
 # compiling tiny programs that then run for a few hundred steps (a third less CPU time to
 # compile and run the tiny CAT-SAC run; results move only in float32's last bits, the same
-# for every test and every process it launches). Must precede the first import of jax.
+# for every test and every process it launches; experiments/bench_compile.py measures the
+# other flags tried). Must precede the first import of jax.
 for flag, value in (("--xla_force_host_platform_device_count", "2"),
                     ("--xla_backend_optimization_level", "0")):
     if flag not in os.environ.get("XLA_FLAGS", ""):
@@ -18,9 +19,12 @@ for flag, value in (("--xla_force_host_platform_device_count", "2"),
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # One persistent compilation cache for this process and every process it launches (JAX reads
 # its flags from the environment at import): a program compiled once in the suite is loaded,
-# not compiled, by the next test or command line that builds it.
+# not compiled, by the next test or command line that builds it. Every program, however
+# quick to compile: the unit tests run many functions op by op (chex's without_jit variants),
+# each op its own small program, and a second run of tests/test_learner.py loads them in
+# 40 CPU-s instead of compiling them in 64 (only programs of 0.5 s or more cached).
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(REPO, ".jax_cache"))
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 # The experiment scripts import each other as siblings (experiments/ is their sys.path[0]);
 # the tests import them the same way.

@@ -11,10 +11,10 @@ import sys
 
 import jax
 import jax.numpy as jnp
-from brax import envs as brax_envs
 
 from catsac_jax.algo.transition import Transition
 from catsac_jax.config import Config
+from catsac_jax.envs import brax_envs  # brax as the trainer imports it (without MJX's warp)
 from catsac_jax.host import metrics_log
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -3,6 +3,7 @@ pure-JAX toy env, tests/helpers.py: FallingPoint), termination from a real MJX e
 evaluation's episode bookkeeping on the toy env."""
 
 import functools
+import importlib.util
 
 import chex
 import jax
@@ -37,6 +38,18 @@ def test_unknown_env_and_backend_are_refused():
     with pytest.raises(ValueError, match="backend"):
         envs.make("ant", "bullet")
     assert {"ant", "hopper", "inverted_pendulum", "fast"} <= set(envs.names())
+
+
+def test_mjx_comes_without_its_warp_backend_and_warp_stays_importable():
+    """(Half of the trainer's ~6 s of imports was MJX loading warp, which nothing here runs;
+    an MJX run's metrics are bitwise those with warp loaded, MJX_GPU_DEFAULT_WARP=true.)"""
+    import sys
+
+    from mujoco.mjx import warp as mjx_warp
+
+    assert "mujoco.mjx" in sys.modules and mjx_warp.WARP_INSTALLED is False
+    assert "warp" not in sys.modules  # neither loaded nor left blocked (a None entry)
+    assert importlib.util.find_spec("warp") is not None  # installed: a user's import works
 
 
 def test_truncation_keeps_the_true_next_obs_and_bootstraps():

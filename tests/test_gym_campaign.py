@@ -202,10 +202,17 @@ def _table(text, heading):
             not line.startswith("| tasks")]
 
 
-def test_pooled_report_matches_a_hand_computation(suites):
+@pytest.fixture(scope="module")
+def pooled(suites):
+    """The pooled report's directory over the two synthetic suites."""
     brax, gym, root = suites
     out = str(root / "pooled")
     assert pooled_report.main(["--brax-results", brax, "--gym-results", gym, "--out", out]) == 0
+    return out
+
+
+def test_pooled_report_matches_a_hand_computation(pooled):
+    out = pooled
     text = open(os.path.join(out, "report.md")).read()
     assert ("Complete: Brax halfcheetah, Brax walker2d, Brax hopper, Brax ant, Gymnasium "
             "Hopper-v5. Not complete yet: Gymnasium Walker2d-v5, Gymnasium HalfCheetah-v5, "
@@ -233,11 +240,10 @@ def test_pooled_report_matches_a_hand_computation(suites):
         assert open(os.path.join(out, name), "rb").read(8) == b"\x89PNG\r\n\x1a\n"
 
 
-def test_pooled_report_is_the_same_bytes_on_a_second_run(suites, tmp_path):
-    brax, gym, root = suites
-    first, second = str(tmp_path / "a"), str(tmp_path / "b")
-    for out in (first, second):
-        assert pooled_report.main(["--brax-results", brax, "--gym-results", gym, "--out", out]) == 0
+def test_pooled_report_is_the_same_bytes_on_a_second_run(suites, pooled, tmp_path):
+    brax, gym, _ = suites
+    first, second = pooled, str(tmp_path / "again")
+    assert pooled_report.main(["--brax-results", brax, "--gym-results", gym, "--out", second]) == 0
     assert sorted(os.listdir(first)) == ["aggregate_curves.png", "profiles.png", "report.md"]
     for name in os.listdir(first):
         assert open(os.path.join(first, name), "rb").read() == open(os.path.join(second, name), "rb").read()

@@ -1,5 +1,7 @@
 """The dense layer in both precisions, and one bf16 learner update against float32's."""
 
+import functools
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -77,6 +79,7 @@ def test_config_precision_values():
 LOSS_RTOL, GRAD_RTOL, GRAD_COSINE = 1e-2, 5e-2, 0.99
 
 
+@functools.partial(jax.jit, static_argnums=0)  # as the trainer runs it: one program, not op by op
 def _grads_and_losses(prec):
     cfg = Config(precision=prec, algo="sac")
     batch = random_batch(jax.random.PRNGKey(0), batch=256, obs_dim=27, act_dim=8)

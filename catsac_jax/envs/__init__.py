@@ -19,6 +19,8 @@ from __future__ import annotations
 import contextlib
 import importlib
 import io
+import os
+import sys
 import warnings
 from collections.abc import Mapping
 
@@ -26,14 +28,36 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-# MJX prints a notice about its optional warp backend on import; it is not ours to show.
-with contextlib.redirect_stdout(io.StringIO()):
-    from brax import envs as brax_envs
-
 from catsac_jax import gym_tasks
 from catsac_jax.algo.transition import Transition
 from catsac_jax.config import ConfigError
-from catsac_jax.envs.anchors import AnchorReward
+
+
+def _import_brax_envs():
+    """brax.envs, without MJX's optional warp backend unless the process asks for it.
+
+    With warp-lang installed (MuJoCo Playground depends on it), importing MJX loads warp and
+    builds mujoco_warp's kernels: ~3 s of CPU at every start, half of the trainer's imports.
+    The env families here run MJX's JAX implementation, which MJX also picks on every device
+    unless MJX_GPU_DEFAULT_WARP=true, so warp is kept out unless the process has imported it
+    already or set that variable. MJX's notices on import (warp missing) are not ours to show.
+    """
+    keep_out = ("warp" not in sys.modules
+                and os.environ.get("MJX_GPU_DEFAULT_WARP", "f").lower() != "true")
+    if keep_out:
+        sys.modules["warp"] = None  # `import warp` raises ImportError, which MJX handles
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            from brax import envs
+    finally:
+        if keep_out:
+            del sys.modules["warp"]  # a later `import warp` of the user's own works
+    return envs
+
+
+brax_envs = _import_brax_envs()
+
+from catsac_jax.envs.anchors import AnchorReward  # noqa: E402 (imports brax: after the above)
 
 BACKENDS = ("mjx", "generalized", "positional", "spring")
 DMC_PREFIX = "dmc/"
