@@ -102,7 +102,7 @@ def cli(*args, cwd=REPO):
 
 def main_in_process(main, args):
     """(exit code, stdout, stderr) of a command line's `main(args)` run in this process: the
-    command's checks without its ~8 s of imports, for the many inputs that are refused (the
+    command's checks without its ~4 s of imports, for the many inputs that are refused (the
     command itself answers the argument-only ones before its imports, `cli.answer_at_once`,
     with the same message: test_reliability checks each); a few of each kind still go through
     the real command line."""

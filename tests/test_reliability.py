@@ -149,7 +149,7 @@ def _cli_with_cpu_time(args, cwd):
 
 
 # The command line itself refuses a few inputs, one per layer that checks them (the parser,
-# answered before the imports: test_train.py; then, after ~8 s of importing JAX and Brax, the
+# answered before the imports: test_train.py; then, after ~4 s of importing JAX and Brax, the
 # env, its sizes, the resume) and two huge ones, timed as a user waits for them; `train.main`
 # refuses the rest in this process.
 THROUGH_THE_COMMAND_LINE = [["lerning_starts=10"], ["env=antt"], ["buffer_size=5e8"],
