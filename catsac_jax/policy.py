@@ -1,0 +1,136 @@
+"""A trained policy outside the trainer: load it from a run directory in one call, or export it
+to one self-contained file that jax and flax alone read back.
+
+    from catsac_jax import policy
+    act = policy.load("runs/hopper-catsac", seed=0)   # the final checkpoint's actor
+    action = act(obs)                                  # obs [obs_dim] or [batch, obs_dim]
+
+`act(obs)` is the deterministic action the trainer evaluates (tanh of the Gaussian mean);
+`policy.load(..., deterministic=False)` samples instead, `act(obs, key)`. `policy.export(run_dir,
+"hopper.policy")` writes the actor's parameters with its network sizes, precision, observation
+and action sizes, env, algorithm, step and the exporting checkout's git commit;
+`policy.load_exported("hopper.policy")` needs no run directory, no trainer config and no orbax.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from collections.abc import Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+from catsac_jax.algo import distributions
+from catsac_jax.algo.networks import Actor
+
+FORMAT = "catsac_jax.policy/1"  # written into every exported file, checked on reading
+
+Act = Callable[..., jax.Array]
+
+
+def _act_function(params, hidden, act_dim: int, precision: str, deterministic: bool) -> Act:
+    """The jitted `act(obs, key=None)` of an actor (parameters an argument of the program, not
+    constants in it: one compiled program per input shape)."""
+    actor = Actor(tuple(hidden), act_dim, precision)
+
+    @jax.jit
+    def action(params, obs, key):
+        mean, log_std = actor.apply(params, obs)
+        return distributions.mode(mean) if key is None else distributions.sample(key, mean, log_std)[0]
+
+    params = jax.tree.map(jnp.asarray, params)
+
+    def act(obs, key: jax.Array | None = None) -> jax.Array:
+        if deterministic and key is not None:
+            raise ValueError("this policy is deterministic: it takes no key (load it with "
+                             "deterministic=False to sample)")
+        if not deterministic and key is None:
+            raise ValueError("a sampling policy (deterministic=False) needs act(obs, key)")
+        obs = jnp.asarray(obs)
+        if obs.ndim == 1:  # as a batch of one: the same program, and the same bits, as batches
+            return action(params, obs[None], key)[0]
+        return action(params, obs, key)
+
+    return act
+
+
+def _sizes(params) -> tuple[list[int], int, int]:
+    """(hidden widths, observation size, action size) from the actor's kernels."""
+    layers = params["params"]["MLP_0"]
+    kernels = [np.shape(layers[f"Dense_{i}"]["kernel"]) for i in range(len(layers))]
+    return [k[1] for k in kernels[:-1]], kernels[0][0], kernels[-1][1] // 2
+
+
+def _from_run(run_dir: str, seed: int | None, point: Mapping[str, float] | None,
+              step: int | None) -> tuple[dict, dict]:
+    """(the actor's parameters, what the export records of them) of one run of `run_dir`."""
+    from catsac_jax import render, rundir
+    from catsac_jax.rundir import checkpoints
+
+    config = os.path.join(run_dir, rundir.CONFIG_FILE)
+    if not os.path.isfile(config):
+        raise rundir.RunDirError(f"{run_dir} has no {rundir.CONFIG_FILE}: not a catsac_jax run directory")
+    cfg = rundir.load_config(config)
+    seed = cfg.seed if seed is None else seed
+    index = render.run_index(cfg, seed, dict(point or {}))
+    params, step = checkpoints.load_actor(run_dir, index, step)
+    return params, dict(env=cfg.env, algo=cfg.algo, precision=cfg.precision, seed=seed,
+                        point=dict(point or {}), step=step)
+
+
+def load(run_dir: str, seed: int | None = None, point: Mapping[str, float] | None = None,
+         step: int | None = None, deterministic: bool = True) -> Act:
+    """The jitted `act(obs, key=None) -> action` of run `seed` (default: the run's first) and
+    grid point `point` (e.g. {"beta": 0.5}; needed where the run swept a key) of `run_dir`,
+    from its checkpoint at `step` (default: the latest)."""
+    params, info = _from_run(os.path.expanduser(run_dir), seed, point, step)
+    hidden, _, act_dim = _sizes(params)
+    return _act_function(params, hidden, act_dim, info["precision"], deterministic)
+
+
+def _commit() -> str:
+    """This checkout's git commit, or "unknown" outside a git checkout."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                             cwd=os.path.dirname(os.path.abspath(__file__)), timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 else "unknown"
+
+
+def export(run_dir: str, path: str, seed: int | None = None,
+           point: Mapping[str, float] | None = None, step: int | None = None) -> dict:
+    """Write the actor of one run of `run_dir` (as `load` picks it) to the single file `path`;
+    returns what the file records besides the parameters."""
+    params, info = _from_run(os.path.expanduser(run_dir), seed, point, step)
+    hidden, obs_dim, act_dim = _sizes(params)
+    info = dict(format=FORMAT, hidden=hidden, obs_dim=obs_dim, act_dim=act_dim, **info,
+                commit=_commit())
+    data = serialization.msgpack_serialize({"info": info, "params": params})
+    path = os.path.expanduser(path)
+    with open(path + ".incomplete", "wb") as fh:  # no half-written file under the name
+        fh.write(data)
+    os.replace(path + ".incomplete", path)
+    return info
+
+
+def read_exported(path: str) -> tuple[dict, dict]:
+    """(what an exported file records, the actor's parameters)."""
+    with open(os.path.expanduser(path), "rb") as fh:
+        try:
+            tree = serialization.msgpack_restore(fh.read())
+        except Exception as err:  # msgpack raises several types for damaged bytes
+            raise ValueError(f"{path} is not an exported catsac_jax policy ({type(err).__name__})") from None
+    info = tree.get("info") if isinstance(tree, dict) else None
+    if not isinstance(info, dict) or info.get("format") != FORMAT:
+        raise ValueError(f"{path} is not an exported catsac_jax policy (format {FORMAT})")
+    return info, tree["params"]
+
+
+def load_exported(path: str, deterministic: bool = True) -> Act:
+    """The jitted `act(obs, key=None) -> action` of a file `export` wrote."""
+    info, params = read_exported(path)
+    return _act_function(params, info["hidden"], info["act_dim"], info["precision"], deterministic)

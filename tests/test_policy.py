@@ -1,0 +1,111 @@
+"""A trained policy outside the trainer: `policy.load` from a run directory and the exported
+file `policy.load_exported` reads, against the trainer's own evaluation actions."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from catsac_jax import policy, train
+from catsac_jax.algo import learner
+from tests.helpers import REPO, SWEPT_BETAS, TINY, cli_env, tiny_config
+
+pytestmark = pytest.mark.slow  # trains a tiny run
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A finished CAT-SAC run of 2 seeds over a 2-point beta grid (4 runs on the run axis)."""
+    cfg = tiny_config(**{**TINY, "algo": "catsac", "seeds": 2, "total_steps": 300,
+                         "checkpoint_every": 300, "sweep": {"beta": SWEPT_BETAS},
+                         "run_dir": str(tmp_path_factory.mktemp("policy") / "run")})
+    return train.run(cfg, progress=False)
+
+
+def _trainer_actions(run, index, obs):
+    """The evaluation's deterministic actions of run `index`, as the trainer computes them."""
+    one = jax.tree.map(lambda x: x[index], run.state.learner)
+    return np.asarray(jax.jit(learner.policy_action)(one, obs))
+
+
+OBS = np.random.default_rng(0).normal(size=(7, 2)).astype(np.float32)  # `fast`: 2 observations
+
+
+def test_loaded_and_exported_policies_act_as_the_trainer_bitwise(run, tmp_path):
+    members = [(b, s) for b in SWEPT_BETAS for s in (0, 1)]  # the run axis: grid point, then seed
+    for index, (beta, seed) in enumerate(members):
+        act = policy.load(run.run_dir, seed=seed, point={"beta": beta})
+        want = _trainer_actions(run, index, OBS)
+        np.testing.assert_array_equal(np.asarray(act(OBS)), want)
+        # one observation acts as a batch of one does
+        np.testing.assert_array_equal(np.asarray(act(OBS[0])), _trainer_actions(run, index, OBS[:1])[0])
+    path = tmp_path / "p.policy"
+    info = policy.export(run.run_dir, str(path), seed=1, point={"beta": SWEPT_BETAS[1]})
+    assert info["obs_dim"] == 2 and info["act_dim"] == 1 and info["hidden"] == [16, 16]
+    assert (info["env"], info["algo"], info["step"], info["seed"]) == ("fast", "catsac", 300, 1)
+    assert len(info["commit"]) == 40 and os.listdir(tmp_path) == ["p.policy"]
+    exported = policy.load_exported(str(path))
+    np.testing.assert_array_equal(np.asarray(exported(OBS)), _trainer_actions(run, 3, OBS))
+
+
+def test_a_sampling_policy_needs_a_key_and_samples_within_the_action_bounds(run):
+    act = policy.load(run.run_dir, point={"beta": SWEPT_BETAS[0]}, deterministic=False)
+    a, b = act(OBS, jax.random.PRNGKey(0)), act(OBS, jax.random.PRNGKey(1))
+    assert np.all(np.abs(np.asarray(a)) <= 1) and not np.array_equal(a, b)
+    with pytest.raises(ValueError, match="needs act\\(obs, key\\)"):
+        act(OBS)
+    with pytest.raises(ValueError, match="deterministic: it takes no key"):
+        policy.load(run.run_dir, point={"beta": SWEPT_BETAS[0]})(OBS, jax.random.PRNGKey(0))
+
+
+def test_an_exported_policy_loads_with_jax_and_flax_alone(run, tmp_path):
+    """In a fresh process where orbax, Brax, MuJoCo and the trainer's run directory, envs,
+    loop and host side cannot be imported."""
+    path = tmp_path / "p.policy"
+    policy.export(run.run_dir, str(path), point={"beta": SWEPT_BETAS[0]})
+    np.save(tmp_path / "obs.npy", OBS)
+    script = ("import sys\n"
+              "for name in ('orbax', 'brax', 'mujoco', 'catsac_jax.rundir', 'catsac_jax.envs',\n"
+              "             'catsac_jax.loop', 'catsac_jax.host'):\n"
+              "    sys.modules[name] = None\n"
+              "import numpy as np\n"
+              "from catsac_jax import policy\n"
+              f"act = policy.load_exported({str(path)!r})\n"
+              f"obs = np.load({str(tmp_path / 'obs.npy')!r})\n"
+              f"np.save({str(tmp_path / 'act.npy')!r}, np.asarray(act(obs)))\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          cwd=REPO, env=cli_env(), timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    np.testing.assert_array_equal(np.load(tmp_path / "act.npy"), _trainer_actions(run, 0, OBS))
+
+
+def test_what_is_not_a_run_or_not_in_it_is_refused(run, tmp_path):
+    from catsac_jax.rundir import RunDirError
+
+    with pytest.raises(RunDirError, match="has no config.yaml: not a catsac_jax run directory"):
+        policy.load(str(tmp_path))
+    with pytest.raises(RunDirError, match=r"seed=5 is not in this run \(seeds 0..1\)"):
+        policy.load(run.run_dir, seed=5, point={"beta": SWEPT_BETAS[0]})
+    with pytest.raises(RunDirError, match="beta is swept in this run: give beta=<one of 0.1, 0.5>"):
+        policy.load(run.run_dir)
+
+
+def test_what_is_not_an_exported_policy_is_refused(tmp_path):
+    bad = tmp_path / "bad.policy"
+    bad.write_bytes(b"not msgpack at all")
+    with pytest.raises(ValueError, match="is not an exported catsac_jax policy"):
+        policy.load_exported(str(bad))
+
+
+def test_paths_as_users_type_them(run, tmp_path, monkeypatch):
+    run_dir = os.path.abspath(run.run_dir)
+    monkeypatch.chdir(os.path.dirname(run_dir))
+    want = _trainer_actions(run, 0, OBS)
+    act = policy.load(os.path.basename(run_dir), point={"beta": SWEPT_BETAS[0]})  # relative
+    np.testing.assert_array_equal(act(OBS), want)
+    monkeypatch.setenv("HOME", os.path.dirname(run_dir))
+    policy.export(f"~/{os.path.basename(run_dir)}", "~/p.policy", point={"beta": SWEPT_BETAS[0]})
+    np.testing.assert_array_equal(policy.load_exported("~/p.policy")(OBS), want)
