@@ -17,7 +17,7 @@ nav:
   - Training and every key: usage.md
   - Config keys: config.md
   - The run directory: run-directory.md
-  - Plots, tables and the viewer: tools.md
+  - Plots, evaluation, the viewer, the policy: tools.md
   - From Python: python.md
   - API: api.md
   - Architecture: architecture.md

@@ -2,7 +2,7 @@
 
 The folders are the layers (docs/architecture.md): `algo/` the pure algorithm, `envs/` and
 `loop/` what runs compiled, `host/` and `rundir/` the host side of a run, `tools/` the tools;
-`config`, and the commands `train`, `plot` and `render`, at the top.
+`config`, the commands `train`, `plot`, `render` and `evaluate`, and `policy`, at the top.
 
 Importing the package or any module of it changes nothing outside it: no XLA flag, no JAX
 backend started. `python -m catsac_jax.train` and `train.run` ask for one CPU device per

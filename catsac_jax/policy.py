@@ -57,7 +57,7 @@ def _act_function(params, hidden, act_dim: int, precision: str, deterministic: b
     return act
 
 
-def _sizes(params) -> tuple[list[int], int, int]:
+def actor_sizes(params) -> tuple[list[int], int, int]:
     """(hidden widths, observation size, action size) from the actor's kernels."""
     layers = params["params"]["MLP_0"]
     kernels = [np.shape(layers[f"Dense_{i}"]["kernel"]) for i in range(len(layers))]
@@ -87,11 +87,11 @@ def load(run_dir: str, seed: int | None = None, point: Mapping[str, float] | Non
     grid point `point` (e.g. {"beta": 0.5}; needed where the run swept a key) of `run_dir`,
     from its checkpoint at `step` (default: the latest)."""
     params, info = _from_run(os.path.expanduser(run_dir), seed, point, step)
-    hidden, _, act_dim = _sizes(params)
+    hidden, _, act_dim = actor_sizes(params)
     return _act_function(params, hidden, act_dim, info["precision"], deterministic)
 
 
-def _commit() -> str:
+def commit() -> str:
     """This checkout's git commit, or "unknown" outside a git checkout."""
     try:
         out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
@@ -106,9 +106,9 @@ def export(run_dir: str, path: str, seed: int | None = None,
     """Write the actor of one run of `run_dir` (as `load` picks it) to the single file `path`;
     returns what the file records besides the parameters."""
     params, info = _from_run(os.path.expanduser(run_dir), seed, point, step)
-    hidden, obs_dim, act_dim = _sizes(params)
+    hidden, obs_dim, act_dim = actor_sizes(params)
     info = dict(format=FORMAT, hidden=hidden, obs_dim=obs_dim, act_dim=act_dim, **info,
-                commit=_commit())
+                commit=commit())
     data = serialization.msgpack_serialize({"info": info, "params": params})
     path = os.path.expanduser(path)
     with open(path + ".incomplete", "wb") as fh:  # no half-written file under the name

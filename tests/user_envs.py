@@ -29,3 +29,17 @@ def make_pendulum_dict_obs():
 
 def make_raises():
     raise RuntimeError("no simulator here")
+
+
+def make_falling_point():
+    """A pure-JAX env whose episodes end at their own steps (tests.helpers.FallingPoint), its
+    reward a float of the state (1 - x^2 / 2 per step alive), so that a return holds the
+    bits of the whole trajectory."""
+    from tests.helpers import FallingPoint
+
+    class ShapedFallingPoint(FallingPoint):
+        def step(self, state, action):
+            nxt = super().step(state, action)
+            return nxt.replace(reward=1.0 - 0.5 * nxt.obs[0] ** 2)
+
+    return ShapedFallingPoint()

@@ -323,6 +323,22 @@ def evaluate(env: brax_envs.Env, policy, keys: jax.Array, episodes: int,
     policy: that would step every policy until the slowest ends anyway, and select each
     step's results. The returns equal a fixed-length loop's up to float32 rounding (XLA
     compiles the two loops apart; experiments/results/mujoco/README.md)."""
+    total, steps, _ = _episodes(env, lambda obs, _: policy(obs), keys, episodes, episode_length,
+                                count_lengths=False)
+    return total, steps
+
+
+def evaluate_episodes(env: brax_envs.Env, policy, keys: jax.Array, episodes: int,
+                      episode_length: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(returns [S, episodes], lengths [S, episodes] int32): `evaluate`'s episodes with each
+    one's length (steps until it terminated, or `episode_length`), for `catsac_jax.evaluate`.
+    `policy(obs, step)` also gets the step number, so that a sampling policy can fold it into
+    its key."""
+    total, _, lengths = _episodes(env, policy, keys, episodes, episode_length, count_lengths=True)
+    return total, lengths
+
+
+def _episodes(env, policy, keys, episodes: int, episode_length: int, count_lengths: bool):
     start = jax.vmap(lambda k: reset(env, k, episodes).brax)(keys)
     if hasattr(env, "step_active"):  # a host-stepped env skips the episodes that have ended
         step_all = jax.vmap(jax.vmap(env.step_active))
@@ -330,17 +346,20 @@ def evaluate(env: brax_envs.Env, policy, keys: jax.Array, episodes: int,
         step_all = jax.vmap(jax.vmap(lambda s, a, _: env.step(s, a)))
 
     def running(carry):
-        steps, _, _, alive = carry
+        steps, _, _, alive, _ = carry
         return (steps < episode_length) & jnp.any(alive)
 
     def one_step(carry):
-        steps, brax_state, total, alive = carry
-        nxt = _strong(step_all(brax_state, policy(_obs(brax_state)), alive))
+        steps, brax_state, total, alive, lengths = carry
+        nxt = _strong(step_all(brax_state, policy(_obs(brax_state), steps), alive))
         total = total + jnp.where(alive, nxt.reward, 0.0)
+        if count_lengths:  # without it the trainer's evaluation program is unchanged
+            lengths = lengths + alive.astype(jnp.int32)
         alive = alive & (nxt.done < 0.5)
-        return steps + 1, nxt, total, alive
+        return steps + 1, nxt, total, alive, lengths
 
     shape = (keys.shape[0], episodes)
-    init = (jnp.int32(0), start, jnp.zeros(shape, jnp.float32), jnp.ones(shape, jnp.bool_))
-    steps, _, total, _ = jax.lax.while_loop(running, one_step, init)
-    return total, steps
+    lengths = jnp.zeros(shape, jnp.int32) if count_lengths else None
+    init = (jnp.int32(0), start, jnp.zeros(shape, jnp.float32), jnp.ones(shape, jnp.bool_), lengths)
+    steps, _, total, _, lengths = jax.lax.while_loop(running, one_step, init)
+    return total, steps, lengths

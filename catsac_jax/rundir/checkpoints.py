@@ -1,5 +1,6 @@
 """Checkpoints of the whole TrainState, written and read in one place: the trainer's writer
-and full restore, and the actor-only partial restore that `render` uses.
+and full restore, and the partial restore of chosen leaves (the actor's, for `render`,
+`policy` and `evaluate`).
 
 A checkpoint stores the state as a flat {leaf name: array} dict (`leaf_name`), so that a
 reader needs no TrainState to find a leaf. Orbax refuses zero-size arrays (MJX keeps some,
@@ -182,29 +183,59 @@ class Checkpoints:
         self.manager.close()
 
 
-def load_actor(run_dir: str, index: int, step: int | None = None):
-    """(actor params of run `index` on the run axis, checkpoint step) from the checkpoint at
-    `step` (default: the latest), reading only the actor's leaves (never the replay buffers)."""
+def load_leaves(run_dir: str, prefixes: tuple[str, ...], step: int | None = None) -> tuple[dict, int]:
+    """({leaf name: array over the run axis} of the leaves whose names start with one of
+    `prefixes`, checkpoint step) from the checkpoint at `step` (default: the latest), reading
+    only those leaves (a partial restore: never the replay buffers). RunDirError (one line) for
+    a step with no checkpoint or a damaged one."""
     import orbax.checkpoint as ocp
 
-    step = rundir.latest_checkpoint(run_dir) if step is None else step
-    if step is None:
+    steps = rundir.checkpoint_steps(run_dir)
+    if not steps:
         raise rundir.RunDirError(f"{run_dir} has no complete checkpoint")
-    path = os.path.join(os.path.abspath(run_dir), rundir.CHECKPOINT_DIR, str(step), "default")
-    checkpointer = ocp.PyTreeCheckpointer()
-    with _orbax_quiet():
-        metadata = checkpointer.metadata(path)
-        tree = getattr(metadata, "item_metadata", metadata)
-        names = [n for n in tree.keys() if n.startswith(ACTOR_PREFIX)]
-        item = {n: np.zeros(tree[n].shape, tree[n].dtype) for n in names}
-        restored = checkpointer.restore(path, args=ocp.args.PyTreeRestore(
-            item=item, restore_args={n: ocp.RestoreArgs(restore_type=np.ndarray) for n in names},
-            partial_restore=True))
+    step = steps[0] if step is None else step
+    if step not in steps:
+        raise rundir.RunDirError(f"step={step} has no checkpoint in {run_dir} (kept: "
+                                 f"{', '.join(str(s) for s in sorted(steps))})")
+    step_dir = os.path.join(os.path.abspath(run_dir), rundir.CHECKPOINT_DIR, str(step))
+    why = damage(step_dir)
+    if why is None:
+        try:
+            stored = stored_arrays(step_dir)
+        except ValueError as err:  # one line already
+            stored, why = {}, str(err)
+    if why is None:
+        try:
+            names = [n for n in stored if n.startswith(prefixes)]
+            item = {n: np.zeros(*stored[n]) for n in names}
+            with _orbax_quiet():
+                restored = ocp.PyTreeCheckpointer().restore(
+                    os.path.join(step_dir, "default"), args=ocp.args.PyTreeRestore(
+                        item=item, partial_restore=True,
+                        restore_args={n: ocp.RestoreArgs(restore_type=np.ndarray) for n in names}))
+        except Exception as err:  # orbax and tensorstore wrap the OSError in their own types
+            why = first_line(err)
+    if why is not None:
+        raise rundir.RunDirError(f"the checkpoint at step {step} of {run_dir} is damaged: {why}")
+    return restored, step
+
+
+def load_actor(run_dir: str, index: int, step: int | None = None):
+    """(actor params of run `index` on the run axis, checkpoint step) from the checkpoint at
+    `step` (default: the latest), reading only the actor's leaves."""
+    restored, step = load_leaves(run_dir, (ACTOR_PREFIX,), step)
+    return actor_params(restored, index), step
+
+
+def actor_params(leaves: dict, index: int | slice | np.ndarray) -> dict:
+    """The actor's parameter tree of run(s) `index` from `load_leaves`' flat leaves."""
     params: dict = {}
-    for name, value in restored.items():  # learner.actor.params.params.MLP_0.Dense_0.kernel
+    for name, value in leaves.items():  # learner.actor.params.params.MLP_0.Dense_0.kernel
+        if not name.startswith(ACTOR_PREFIX):
+            continue
         node = params
         *parents, leaf = name[len(ACTOR_PREFIX):].split(".")
         for key in parents:
             node = node.setdefault(key, {})
         node[leaf] = value[index]
-    return params, step
+    return params

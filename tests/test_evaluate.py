@@ -1,0 +1,162 @@
+"""`python -m catsac_jax.evaluate`: a finished run's own evaluations replayed exactly, the
+statistics against the episodes, another env, sampled actions, exported files, refusals."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from catsac_jax import evaluate, policy, rundir, train
+from tests.helpers import TINY, cli_env, main_in_process, tiny_config
+
+pytestmark = pytest.mark.slow  # trains a tiny run
+
+ENV = "tests.user_envs:make_falling_point"  # episodes of their own lengths, float rewards
+EPISODES = 4
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A finished CAT-SAC run of 2 seeds, evaluated every 100 steps on 4 episodes, with its
+    checkpoints at 100, 200 and 300."""
+    cfg = tiny_config(**{**TINY, "env": ENV, "algo": "catsac", "seeds": 2, "total_steps": 300,
+                         "checkpoint_every": 100, "eval_episodes": EPISODES,
+                         "episode_length": 40,
+                         "run_dir": str(tmp_path_factory.mktemp("evaluate") / "run")})
+    return train.run(cfg, progress=False)
+
+
+def _evaluate(*args):
+    return main_in_process(evaluate.main, args)
+
+
+def _report(out_text):
+    path = out_text.strip().splitlines()[-1].removeprefix("wrote ")
+    with open(path) as fh:
+        return path, json.load(fh)
+
+
+def test_evaluate_replays_the_runs_own_evaluations_exactly(run):
+    rows = rundir.read_metrics(run.run_dir)
+    for step in (300, 200):
+        code, out, err = _evaluate(run.run_dir, f"episodes={EPISODES}",
+                                   *([] if step == 300 else [f"step={step}"]))
+        assert code == 0, err
+        path, report = _report(out)
+        name = f"step{step}_{ENV.replace(':', '-')}_{EPISODES}ep.json"
+        assert path == os.path.join(run.run_dir, "eval", name)
+        assert report["step"] == step and report["episodes"] == EPISODES
+        assert [r["seed"] for r in report["runs"]] == [0, 1]
+        trained = {r["seed"]: r for r in rows if r["step"] == step}
+        for r in report["runs"]:
+            assert r["return"]["mean"] == trained[r["seed"]]["eval_return"]  # bitwise
+            assert r["return"]["std"] == trained[r["seed"]]["eval_return_std"]
+    returns = [x for r in report["runs"] for x in r["returns"]]
+    assert len(set(returns)) > 1  # the episodes differ: the replay is not trivially equal
+
+
+def test_statistics_are_those_of_the_episodes(run):
+    code, out, err = _evaluate(run.run_dir, "episodes=50", "seed=1")
+    assert code == 0, err
+    _, report = _report(out)
+    (r,) = report["runs"]
+    returns, lengths = np.array(r["returns"], np.float32), np.array(r["lengths"])
+    assert len(returns) == 50 and r["seed"] == 1
+    # 1 - x^2 / 2 per step alive, |x| <= 1 until the step it fell
+    assert np.all((0.5 * lengths - 1 <= returns) & (returns <= lengths))
+    assert np.all((lengths >= 1) & (lengths <= 40)) and len(set(lengths)) > 1
+    assert r["return"]["mean"] == float(np.mean(returns))
+    assert r["return"]["median"] == float(np.median(returns))
+    assert (r["return"]["min"], r["return"]["max"]) == (returns.min(), returns.max())
+    assert r["length"]["max"] == lengths.max()
+    low, high = r["return"]["ci95"]
+    assert returns.min() <= low < r["return"]["mean"] < high <= returns.max()
+    # The interval is a percentile bootstrap: its width is about 2 x 1.96 standard errors.
+    sem = returns.std() / np.sqrt(len(returns))
+    assert 0.8 * 3.92 * sem < high - low < 1.2 * 3.92 * sem
+    assert f"seed 1: return {np.mean(returns):.2f} +- {np.std(returns):.2f}" in out
+
+
+def test_other_episodes_sampled_actions_and_an_exported_file(run, tmp_path):
+    def returns_of(*args):
+        code, out, err = _evaluate(run.run_dir, "seed=0", "episodes=8", *args)
+        assert code == 0, err
+        path, report = _report(out)
+        return path, report["runs"][0]["returns"]
+
+    path, own = returns_of()
+    assert returns_of() == (path, own)  # deterministic
+    path_seeded, seeded = returns_of("eval_seed=3")
+    assert path.endswith("_8ep_seed0.json")
+    assert path_seeded.endswith("_8ep_seed0_evalseed3.json") and seeded != own
+    path_sampled, sampled = returns_of("eval_seed=3", "deterministic=false")
+    assert path_sampled.endswith("_8ep_seed0_sampled_evalseed3.json") and sampled != seeded
+    assert returns_of("eval_seed=3", "deterministic=false")[1] == sampled  # a fixed key
+    # An exported file evaluates as its run does, with keys from eval_seed (default 0).
+    policy.export(run.run_dir, str(tmp_path / "point.policy"), seed=0)
+    code, out, err = _evaluate(str(tmp_path / "point.policy"), "episodes=8", "eval_seed=3")
+    assert code == 0, err
+    path, report = _report(out)
+    assert path == str(tmp_path / "eval" / "step300_tests.user_envs-make_falling_point_8ep_evalseed3.json")
+    assert report["runs"][0]["returns"] == seeded and report["policy_file"] == str(tmp_path / "point.policy")
+
+
+def test_another_env_with_the_same_sizes_and_one_without(run, tmp_path):
+    out_file = tmp_path / "fast.json"
+    code, out, err = _evaluate(run.run_dir, "env=fast", "episodes=3", f"out={out_file}")
+    assert code == 0, err
+    report = json.loads(out_file.read_text())
+    assert (report["env"], report["trained_on"]) == ("fast", ENV)
+    assert report["episode_length"] == 1000  # fast's own time limit, not the run's 40
+    assert all(r["lengths"] == [1000] * 3 for r in report["runs"])  # fast never terminates
+    code, out, err = _evaluate(run.run_dir, "env=inverted_pendulum")
+    assert code == 2 and out == ""
+    assert err == ("error: env=inverted_pendulum has 4 observations and 1 actions, the policy "
+                   f"(trained on {ENV}) 2 and 1: the sizes differ\n")
+
+
+def test_every_bad_input_is_one_line_and_exit_2(run, tmp_path):
+    damaged = tmp_path / "damaged"
+    shutil.copytree(run.run_dir, damaged)
+    shard = next(p for p in sorted((damaged / "checkpoints" / "300").rglob("*"))
+                 if p.is_file() and p.stat().st_size > 100 and p.name != "catsac_files.json")
+    shard.write_bytes(shard.read_bytes()[:50])
+    (tmp_path / "not_a_run").mkdir()
+    cases = {
+        (str(tmp_path / "nowhere"),): f"{tmp_path / 'nowhere'} does not exist",
+        (str(tmp_path / "not_a_run"),): "has no config.yaml: not a catsac_jax run directory",
+        (run.run_dir, "seed=5"): "seed=5 is not in this run (seeds 0..1)",
+        (run.run_dir, "beta=0.5"): "beta is not swept in this run",
+        (run.run_dir, "step=150"): "step=150 has no checkpoint in",
+        (run.run_dir, "episodes=0"): "episodes=0 must be >= 1",
+        (run.run_dir, "episodes=many"): "episodes=many is not an integer",
+        (run.run_dir, "deterministic=maybe"): "deterministic=maybe is not true or false",
+        (run.run_dir, "colour=red"): "unknown option 'colour'",
+        (run.run_dir, "env=no_such_env"): "env=no_such_env is not a Brax environment",
+        (run.run_dir, f"out={tmp_path}"): "is a directory: name the file to write",
+        (str(damaged),): "the checkpoint at step 300 of",
+    }
+    for args, message in cases.items():
+        code, out, err = _evaluate(*args)
+        assert code == 2, (args, err)
+        assert err.startswith("error: ") and message in err and err.count("\n") == 1, (args, err)
+    code, _, err = _evaluate(str(damaged), "step=200")  # the older checkpoints are intact
+    assert code == 0, err
+    with pytest.raises(rundir.RunDirError, match="is damaged"):
+        policy.load(str(damaged))
+
+
+def test_the_command_as_a_user_types_it(run, tmp_path):
+    """The real command line from another directory, with a relative run directory; the file
+    it says it wrote is there."""
+    shutil.copytree(run.run_dir, tmp_path / "runs" / "mine")
+    proc = subprocess.run([sys.executable, "-m", "catsac_jax.evaluate", "runs/mine/", "episodes=5"],
+                          capture_output=True, text=True, cwd=tmp_path, env=cli_env(), timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    wrote = proc.stdout.strip().splitlines()[-1]
+    assert wrote == f"wrote runs/mine/eval/step300_{ENV.replace(':', '-')}_5ep.json"
+    assert (tmp_path / wrote.removeprefix("wrote ")).is_file()
