@@ -8,7 +8,7 @@ VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
 SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install system-deps test test-fast train lint docs bench bench-update bench-chunks bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report pooled-report report campaigns clean
+.PHONY: install system-deps test test-fast train lint docs bench bench-update bench-chunks bench-gpu bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report pooled-report report campaigns clean
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -64,6 +64,11 @@ bench-update: $(STAMP)
 # default SAC and CAT-SAC (~6 min), or: make bench-chunks ARGS='--variants "algo=sac" "algo=sac precision=bfloat16"'
 bench-chunks: $(STAMP)
 	$(PY) experiments/bench_chunks.py $(ARGS)
+
+# On a GPU (< 8 min): ant at the paper's protocol for 1, 8, 128 seeds and 1024 envs beside Brax's
+# SAC, f32 and bf16, into experiments/results/gpu.md; ARGS="--smoke" checks it anywhere (tiny sizes).
+bench-gpu: $(STAMP)
+	$(PY) experiments/bench_gpu.py $(ARGS)
 
 bench-memory: $(STAMP)
 	$(PY) experiments/memory.py --algo sac --out experiments/results/memory.md $(ARGS)
