@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import os
 import re
 import sys
@@ -91,24 +90,6 @@ def _parse(argv: list[str]) -> tuple[str, dict, dict]:
     return rundir.user_path(args.run_dir), options, point
 
 
-def chosen_runs(cfg: Config, seed: int | None, point: dict[str, float]) -> list[int]:
-    """Indices on the run axis of the runs with seed `seed` (None: any) at the grid points
-    that `point` (a value for some swept keys) matches."""
-    if seed is not None and not cfg.seed <= seed < cfg.seed + cfg.seeds:
-        raise rundir.RunDirError(f"seed={seed} is not in this run (seeds {cfg.seed}.."
-                                 f"{cfg.seed + cfg.seeds - 1})")
-    unknown = sorted(set(point) - set(cfg.sweep))
-    if unknown:
-        raise rundir.RunDirError(f"{unknown[0]} is not swept in this run"
-                                 + (f" (swept: {', '.join(cfg.sweep)})" if cfg.sweep else ""))
-    index = [i for i, (p, s) in enumerate(members(cfg)) if seed in (None, s)
-             and all(math.isclose(p[k], v, rel_tol=1e-9) for k, v in point.items())]
-    if not index:
-        raise rundir.RunDirError("no grid point has "
-                                 + ", ".join(f"{k}={value_text(v)}" for k, v in point.items()))
-    return index
-
-
 def from_run_dir(run_dir: str, seed: int | None, point: dict, step: int | None) -> Policies:
     from catsac_jax.config import runs
     from catsac_jax.loop import sharding
@@ -116,7 +97,7 @@ def from_run_dir(run_dir: str, seed: int | None, point: dict, step: int | None) 
 
     rundir.read_config(run_dir)  # a clear error for a non-run directory
     cfg = rundir.load_config(os.path.join(run_dir, rundir.CONFIG_FILE))
-    index = chosen_runs(cfg, seed, point)
+    index = rundir.chosen_runs(cfg, seed, point)
     leaves, step = checkpoints.load_leaves(run_dir, (checkpoints.ACTOR_PREFIX, "eval_key"), step)
     if "eval_key" not in leaves:
         raise rundir.RunDirError(f"the checkpoint at step {step} of {run_dir} has no eval_key")

@@ -10,12 +10,17 @@ to one self-contained file that jax and flax alone read back.
 "hopper.policy")` writes the actor's parameters with its network sizes, precision, observation
 and action sizes, env, algorithm, step and the exporting checkout's git commit;
 `policy.load_exported("hopper.policy")` needs no run directory, no trainer config and no orbax.
+
+From the shell, `python -m catsac_jax.policy RUN_DIR [seed=k] [step=N] [<swept key>=v]
+[out=DIR]` exports every chosen run (default: all of them, from the latest checkpoint) to
+DIR/seed<k>[_<key><value>].policy (default DIR: RUN_DIR/policies).
 """
 
 from __future__ import annotations
 
 import os
 import subprocess
+import sys
 from collections.abc import Callable, Mapping
 
 import jax
@@ -134,3 +139,53 @@ def load_exported(path: str, deterministic: bool = True) -> Act:
     """The jitted `act(obs, key=None) -> action` of a file `export` wrote."""
     info, params = read_exported(path)
     return _act_function(params, info["hidden"], info["act_dim"], info["precision"], deterministic)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from catsac_jax import rundir
+    from catsac_jax.config import ConfigError, members, value_text
+
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        if not argv or argv[0].startswith("-") or "=" in argv[0]:
+            raise ConfigError("usage: python -m catsac_jax.policy RUN_DIR [seed=k] [step=N] "
+                              "[<swept key>=v] [out=DIR]")
+        run_dir, options, point = rundir.user_path(argv[0]), {}, {}
+        for arg in argv[1:]:
+            key, sep, value = arg.partition("=")
+            try:
+                if not sep:
+                    raise ConfigError(f"expected key=value, got {arg!r}")
+                if key in ("seed", "step"):
+                    options[key] = int(value)
+                elif key == "out":
+                    options[key] = rundir.user_path(value)
+                else:
+                    point[key] = float(value)
+            except ValueError:
+                raise ConfigError(f"{arg}: {key} takes a number (seed=, step=, out=, or a swept "
+                                  "key)") from None
+        rundir.read_config(run_dir)  # a clear error for a non-run directory
+        cfg = rundir.load_config(os.path.join(run_dir, rundir.CONFIG_FILE))
+        out = options.get("out") or os.path.join(run_dir, "policies")
+        rundir.check_writable(out, f"out={out}")
+        os.makedirs(out, exist_ok=True)
+        written = []
+        for index in rundir.chosen_runs(cfg, options.get("seed"), point):
+            chosen, seed = members(cfg)[index]
+            name = f"seed{seed}" + "".join(f"_{k}{value_text(v)}" for k, v in chosen.items())
+            path = os.path.join(out, name + ".policy")
+            info = export(run_dir, path, seed=seed, point=chosen, step=options.get("step"))
+            written.append(f"wrote {path} (step {info['step']})")
+    except ConfigError as err:  # RunDirError is a ConfigError
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"error: {err.filename or out} cannot be written: {err.strerror or err}", file=sys.stderr)
+        return 2
+    print("\n".join(written))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import os
 import sys
 import warnings
@@ -48,22 +47,14 @@ def _error(message: str) -> rundir.RunDirError:
 
 
 def run_index(cfg: Config, seed: int, point: dict[str, float]) -> int:
-    """Index of (grid point, seed) on the run axis of the checkpoint (`config.members`)."""
-    if not cfg.seed <= seed < cfg.seed + cfg.seeds:
-        raise _error(f"seed={seed} is not in this run (seeds {cfg.seed}..{cfg.seed + cfg.seeds - 1})")
-    unknown = sorted(set(point) - set(cfg.sweep))
-    if unknown:
-        raise _error(f"{unknown[0]} is not swept in this run"
-                     + (f" (swept: {', '.join(cfg.sweep)})" if cfg.sweep else ""))
+    """Index of (grid point, seed) on the run axis of the checkpoint (`config.members`): every
+    key swept over several values must be given."""
+    index = rundir.chosen_runs(cfg, seed, point)
     for key, values in cfg.sweep.items():
         if key not in point and len(values) > 1:
             raise _error(f"{key} is swept in this run: give {key}=<one of "
                          f"{', '.join(value_text(v) for v in values)}>")
-    matches = [i for i, (p, s) in enumerate(members(cfg)) if s == seed
-               and all(math.isclose(p[k], v, rel_tol=1e-9) for k, v in point.items())]
-    if not matches:
-        raise _error("no grid point has " + ", ".join(f"{k}={value_text(v)}" for k, v in point.items()))
-    return matches[0]
+    return index[0]
 
 
 def rollout(cfg: Config, params, steps: int, seed: int) -> Rollout:

@@ -273,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         done = (f"{result['sps']:.0f} env-steps/s per seed, compile {result['compile_s']:.1f} s"
                 if "sps" in result else f"not run: {result['error']}")
         print(f"{setting.label}: {done}", flush=True)
-    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     card = device.get("nvidia_smi") or device["kind"]
     lines = [f"# GPU benchmark{' (smoke check: tiny sizes, not a measurement)' if args.smoke else ''}",
              "", f"Device: {card} ({device['platform']}, {device['count']} device(s) seen, jax "

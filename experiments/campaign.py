@@ -6,7 +6,9 @@ What it does for each task, in order: skips it if its results are already copied
 its run directory if one exists, else starts it (`python -m catsac_jax.train`, in the
 catsac_jax/ of a pinned commit where the run names one); after every training segment
 copies config.yaml, metrics.csv, summary.json and campaign.json (each segment's command, git
-commit, machine, wall time and exit code) into the results, never the checkpoints; runs the
+commit, machine, wall time and exit code) into the results, never the checkpoints, and once
+the run is finished each seed's final policy (seed<k>.policy, `python -m catsac_jax.policy`:
+the actor alone, ~0.3 MB at 2x256, for evaluating it later elsewhere); runs the
 campaign's report after each finished program and, with --commit, commits both. Ctrl-C or
 SIGTERM stops the running trainer at the end of its chunk with a checkpoint and exits 130 /
 143; --finish-by starts only what its estimates say fits and stops the running program at
@@ -45,6 +47,7 @@ LOCK_FILE = "campaign.lock"
 LOCK = os.environ.get("CATSAC_CAMPAIGN_LOCK",
                       os.path.join(os.path.expanduser("~"), "catsac_runs", LOCK_FILE))
 RESULT_FILES = ("config.yaml", "metrics.csv", "summary.json")
+POLICIES_DIR = "policies"  # a finished run's final policies (seed<k>.policy), published beside them
 # The estimates' rates are of a program of this many runs (a program of 4 runs takes twice as
 # long per env step).
 RATE_RUNS = 2
@@ -584,6 +587,11 @@ class Campaign:
             if code != 0:
                 return code
         files = {name: os.path.join(run_dir, name) for name in RESULT_FILES + (CAMPAIGN_FILE,)}
+        if run_step(self.runs, run) >= run.total_steps:
+            exported = self._export_policies(run, run_dir)
+            if exported is None:
+                return 1
+            files.update(exported)
         _publish(files, results_dir(self.results, run))
         self._say(f"{run.name}: results at step {result_step(self.results, run)} in "
                   f"{results_dir(self.results, run)}")
@@ -591,6 +599,22 @@ class Campaign:
         if result_step(self.results, run) >= run.total_steps:
             self._refresh_report(run)
         return 0
+
+    def _export_policies(self, run, run_dir: str) -> dict[str, str] | None:
+        """{file name: path} of the finished run's final policies, one file per seed and grid
+        point (`python -m catsac_jax.policy`), published with its results: the checkpoints
+        stay behind, and what is evaluated later (sim-to-sim) needs the actors. None if the
+        export failed (said)."""
+        out = os.path.join(run_dir, POLICIES_DIR)
+        if not os.path.isdir(out) or not os.listdir(out):
+            code = self._relay(self._child([sys.executable, "-m", "catsac_jax.policy", run_dir,
+                                            f"out={out}.incomplete"]))
+            if code != 0:
+                self._say(f"{run.name}: its policies could not be exported (exit {code})")
+                return None
+            shutil.rmtree(out, ignore_errors=True)
+            os.rename(f"{out}.incomplete", out)
+        return {name: os.path.join(out, name) for name in sorted(os.listdir(out))}
 
     def _brax(self, task: Task) -> int:
         run, run_dir = task.run, os.path.join(self.runs, task.run.name)

@@ -14,9 +14,10 @@ import time
 
 import campaign  # a sibling script: experiments/ is on sys.path
 import mujoco_campaign
+import numpy as np
 import pytest
 
-from catsac_jax import loop, rundir, train
+from catsac_jax import loop, policy, rundir, train
 from catsac_jax.host import cli
 from tests.helpers import REPO, TINY_ARGS, comparable, tiny_config
 
@@ -59,19 +60,22 @@ def staged(tmp_path_factory):
                           text=True).stdout.strip()
     first = campaign.Campaign(TASKS[:1], results, runs).run()
     after_first = campaign.result_step(results, TINY_RUN)
+    published_first = sorted(os.listdir(campaign.results_dir(results, TINY_RUN)))
     second = campaign.Campaign(TASKS, results, runs).run()
     out = campaign.results_dir(results, TINY_RUN)
     mtimes = {n: os.stat(os.path.join(out, n)).st_mtime_ns for n in os.listdir(out)}
     again = campaign.Campaign(TASKS, results, runs).run()
     return dict(results=results, runs=runs, out=out, codes=(first, second, again),
-                after_first=after_first, mtimes=mtimes, head=head)
+                after_first=after_first, published_first=published_first, mtimes=mtimes, head=head)
 
 
 def test_stages_resume_one_run_and_publish_its_results(staged):
     assert staged["codes"] == (0, 0, 0)
     assert staged["after_first"] == 200
+    assert not any(n.endswith(".policy") for n in staged["published_first"])  # not finished yet
     out = staged["out"]
-    assert sorted(os.listdir(out)) == ["campaign.json", "config.yaml", "metrics.csv", "summary.json"]
+    assert sorted(os.listdir(out)) == ["campaign.json", "config.yaml", "metrics.csv", "seed0.policy",
+                                       "seed1.policy", "summary.json"]
     assert rundir.load_config(os.path.join(out, "config.yaml")).total_steps == 400
     assert json.load(open(os.path.join(out, "summary.json")))["step"] == 400
     steps = sorted({int(r["step"]) for r in _rows(os.path.join(out, "metrics.csv"))})
@@ -83,6 +87,16 @@ def test_stages_resume_one_run_and_publish_its_results(staged):
     assert record["commits"] == [staged["head"]]  # the commit each segment started with
     assert segments[0]["machine"]["cores"] == os.cpu_count()
     assert record["wall_s"] == pytest.approx(sum(s["wall_s"] for s in segments))
+
+
+def test_a_finished_run_publishes_its_final_policies(staged):
+    run_dir = os.path.join(staged["runs"], TINY_RUN.name)
+    obs = np.random.default_rng(0).normal(size=(5, 2)).astype(np.float32)  # `fast`: 2 observations
+    for seed in (0, 1):
+        path = os.path.join(staged["out"], f"seed{seed}.policy")
+        info, _ = policy.read_exported(path)
+        assert (info["step"], info["seed"], info["env"]) == (400, seed, "fast")
+        np.testing.assert_array_equal(policy.load_exported(path)(obs), policy.load(run_dir, seed=seed)(obs))
 
 
 def test_staged_run_equals_one_uninterrupted_run(staged, tmp_path):

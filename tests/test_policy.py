@@ -11,7 +11,7 @@ import pytest
 
 from catsac_jax import policy, train
 from catsac_jax.algo import learner
-from tests.helpers import REPO, SWEPT_BETAS, TINY, cli_env, tiny_config
+from tests.helpers import REPO, SWEPT_BETAS, TINY, cli_env, main_in_process, tiny_config
 
 pytestmark = pytest.mark.slow  # trains a tiny run
 
@@ -109,3 +109,27 @@ def test_paths_as_users_type_them(run, tmp_path, monkeypatch):
     monkeypatch.setenv("HOME", os.path.dirname(run_dir))
     policy.export(f"~/{os.path.basename(run_dir)}", "~/p.policy", point={"beta": SWEPT_BETAS[0]})
     np.testing.assert_array_equal(policy.load_exported("~/p.policy")(OBS), want)
+
+
+def test_the_command_line_exports_every_chosen_run(run, tmp_path, monkeypatch):
+    monkeypatch.chdir(os.path.dirname(os.path.abspath(run.run_dir)))
+    name = os.path.basename(run.run_dir)
+    code, out, err = main_in_process(policy.main, [name + "/"])
+    assert code == 0, err
+    members = [(b, s) for b in SWEPT_BETAS for s in (0, 1)]
+    assert out.splitlines() == [f"wrote {name}/policies/seed{s}_beta{b}.policy (step 300)"
+                                for b, s in members]
+    for index, (beta, seed) in enumerate(members):
+        info, _ = policy.read_exported(f"{name}/policies/seed{seed}_beta{beta}.policy")
+        assert (info["seed"], info["point"]) == (seed, {"beta": beta})
+        np.testing.assert_array_equal(
+            policy.load_exported(f"{name}/policies/seed{seed}_beta{beta}.policy")(OBS),
+            _trainer_actions(run, index, OBS))
+    code, out, _ = main_in_process(policy.main, [name, "seed=1", "beta=0.5", f"out={tmp_path}/one"])
+    assert code == 0 and os.listdir(tmp_path / "one") == ["seed1_beta0.5.policy"]
+    for args, message in ((["nowhere"], "nowhere has no config.yaml"),
+                          ([name, "seed=7"], "seed=7 is not in this run"),
+                          ([name, "seed=x"], "seed=x: seed takes a number"),
+                          ([], "usage: python -m catsac_jax.policy RUN_DIR")):
+        code, out, err = main_in_process(policy.main, args)
+        assert code == 2 and out == "" and err.startswith("error: ") and message in err, (args, err)

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 import os
 import tempfile
 
 import yaml
 from omegaconf import OmegaConf
 
-from catsac_jax.config import Config, ConfigError
+from catsac_jax.config import Config, ConfigError, members, value_text
 
 METRICS_FILE = "metrics.csv"
 CONFIG_FILE = "config.yaml"
@@ -130,3 +131,21 @@ def latest_checkpoint(run_dir: str) -> int | None:
     """The newest finished checkpoint step."""
     steps = checkpoint_steps(run_dir)
     return steps[0] if steps else None
+
+
+def chosen_runs(cfg: Config, seed: int | None, point: dict[str, float]) -> list[int]:
+    """Indices on the run axis of the runs with seed `seed` (None: any) at the grid points
+    that `point` (a value for some swept keys) matches."""
+    if seed is not None and not cfg.seed <= seed < cfg.seed + cfg.seeds:
+        raise RunDirError(f"seed={seed} is not in this run (seeds {cfg.seed}.."
+                          f"{cfg.seed + cfg.seeds - 1})")
+    unknown = sorted(set(point) - set(cfg.sweep))
+    if unknown:
+        raise RunDirError(f"{unknown[0]} is not swept in this run"
+                          + (f" (swept: {', '.join(cfg.sweep)})" if cfg.sweep else ""))
+    index = [i for i, (p, s) in enumerate(members(cfg)) if seed in (None, s)
+             and all(math.isclose(p[k], v, rel_tol=1e-9) for k, v in point.items())]
+    if not index:
+        raise RunDirError("no grid point has "
+                          + ", ".join(f"{k}={value_text(v)}" for k, v in point.items()))
+    return index
