@@ -8,7 +8,7 @@ VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
 SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install system-deps test test-fast train lint docs bench bench-update bench-chunks bench-gpu bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report pooled-report report campaigns clean
+.PHONY: install system-deps test test-fast train lint docs bench bench-update bench-chunks bench-gpu sim-to-sim bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report pooled-report report campaigns clean
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -124,7 +124,13 @@ pooled-report: $(STAMP)
 # Every report, from the results' CSVs alone (no training).
 report: $(STAMP)
 	$(PY) experiments/mujoco_report.py && $(PY) experiments/ablations_report.py && \
-	$(PY) experiments/gym_report.py && $(PY) experiments/pooled_report.py
+	$(PY) experiments/gym_report.py && $(PY) experiments/pooled_report.py && \
+	$(PY) experiments/sim_to_sim.py --report
+
+# The Table 1 campaigns' published policies in the other suite's simulator (evaluates what is
+# new, ~1-2 min per policy pair here), into experiments/results/sim_to_sim/.
+sim-to-sim: $(STAMP)
+	$(PY) experiments/sim_to_sim.py $(ARGS)
 
 # The campaigns, one after the other (one heavy run at a time), committing each result.
 campaigns: $(STAMP)

@@ -114,21 +114,46 @@ def from_run_dir(run_dir: str, seed: int | None, point: dict, step: int | None) 
 
 
 def from_file(path: str) -> Policies:
+    return from_files([path])
+
+
+def from_files(paths: list[str]) -> Policies:
+    """Exported policies of one env, network and precision, stacked to run as one program
+    (one device per policy up to all of them)."""
     from catsac_jax import policy
+    from catsac_jax.loop import sharding
 
-    try:
-        info, params = policy.read_exported(path)
-    except (OSError, ValueError) as err:
-        raise ConfigError(str(err) if isinstance(err, ValueError) else
-                          f"{path} cannot be read ({err.strerror or err})") from None
-    stacked = {"params": _tree_map(lambda x: np.asarray(x)[None], params["params"])}
-    name = {"seed": info["seed"], **info["point"]}
-    return Policies(stacked, [name], None, info["env"], Config().backend, info["precision"], info["step"],
-                    default_episode_length(info["env"]), 1, {"policy_file": path})
+    infos, trees = [], []
+    for path in paths:
+        try:
+            info, params = policy.read_exported(path)
+        except (OSError, ValueError) as err:
+            raise ConfigError(str(err) if isinstance(err, ValueError) else
+                              f"{path} cannot be read ({err.strerror or err})") from None
+        infos.append(info)
+        trees.append(params["params"])
+    shared = ("env", "hidden", "obs_dim", "act_dim", "precision")
+    for path, info in zip(paths[1:], infos[1:], strict=True):
+        differs = [k for k in shared if info[k] != infos[0][k]]
+        if differs:
+            raise ConfigError(f"{path} differs from {paths[0]} in {differs[0]}: only policies of "
+                              "one env, network and precision run together")
+    stacked = {"params": _tree_map(lambda *leaves: np.stack([np.asarray(x) for x in leaves]), *trees)}
+    names = [{"seed": i["seed"], **i["point"]} for i in infos]
+    first = infos[0]
+    return Policies(stacked, names, None, first["env"], Config().backend, first["precision"],
+                    first["step"], default_episode_length(first["env"]),
+                    sharding.device_count(0, len(paths)),
+                    {"policy_file": paths[0]} if len(paths) == 1 else {"policy_files": list(paths)})
 
 
-def _tree_map(fn, tree):
-    return {k: _tree_map(fn, v) if isinstance(v, dict) else fn(v) for k, v in tree.items()}
+def _tree_map(fn, tree, *more):
+    """`fn` over the leaves of nested dicts of the same structure."""
+    out = {}
+    for key, value in tree.items():
+        others = [m[key] for m in more]
+        out[key] = _tree_map(fn, value, *others) if isinstance(value, dict) else fn(value, *others)
+    return out
 
 
 def evaluation_program(env, policies: Policies, deterministic: bool, episodes: int,

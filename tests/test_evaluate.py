@@ -160,3 +160,43 @@ def test_the_command_as_a_user_types_it(run, tmp_path):
     wrote = proc.stdout.strip().splitlines()[-1]
     assert wrote == f"wrote runs/mine/eval/step300_{ENV.replace(':', '-')}_5ep.json"
     assert (tmp_path / wrote.removeprefix("wrote ")).is_file()
+
+
+def test_sim_to_sim_evaluates_each_policy_on_both_simulators_once(run, tmp_path, monkeypatch):
+    """experiments/sim_to_sim.py on the run's two policies as a one-task "suite" whose
+    counterpart is `fast` (2 observations, 1 action as well), then on one whose sizes differ."""
+    import sim_to_sim
+
+    program = tmp_path / "gym" / "fp-catsac-seeds0-1"
+    program.mkdir(parents=True)
+    code, _, err = main_in_process(policy.main, [run.run_dir, f"out={program}"])
+    assert code == 0, err
+    monkeypatch.setattr(sim_to_sim, "TASKS", {"fast": ENV})
+    suites = {"brax": str(tmp_path / "brax"), "gym": str(tmp_path / "gym")}
+    found = sim_to_sim.policy_files(suites)
+    assert [(p["env"], p["algo"], p["seed"]) for p in found] == [(ENV, "catsac", 0), (ENV, "catsac", 1)]
+    kept = str(tmp_path / "evaluations.json")
+    evaluations = sim_to_sim.evaluate_new(found, {}, kept, episodes=6)
+    assert sorted(evaluations) == sorted(f"{p['path']} on {env}" for p in found for env in (ENV, "fast"))
+    files = [str(program / "seed0.policy"), str(program / "seed1.policy")]
+    direct = evaluate.evaluate(evaluate.from_files(files), {"episodes": 6, "eval_seed": 0, "env": "fast"})
+    there = [r["return"] for r in direct["runs"]]
+    assert [evaluations[f"{p['path']} on fast"]["return"] for p in found] == there
+    monkeypatch.setattr(evaluate, "evaluate", lambda *a: pytest.fail("evaluated again"))
+    assert sim_to_sim.evaluate_new(found, sim_to_sim._load(kept), kept, episodes=6) == evaluations
+    row = sim_to_sim.table(found, evaluations)[2]
+    own = [evaluations[f"{p['path']} on {ENV}"]["return"]["mean"] for p in found]
+    there = [r["mean"] for r in there]
+    assert row.startswith(f"| {ENV} | fast | catsac | 2 | {np.mean(own):.1f} ± {np.std(own):.1f} | "
+                          f"{np.mean(there):.1f} ± {np.std(there):.1f} | "
+                          f"{np.mean(there) / np.mean(own):.0%} |")
+    out = tmp_path / "report"
+    first = open(sim_to_sim.write_report(found, evaluations, str(out))).read()
+    again = open(sim_to_sim.write_report(found, evaluations, str(out))).read()
+    assert again == first  # a function of the kept evaluations
+    assert "Cells without published policies yet" in first and "fast sac, fast catsac" in first
+    monkeypatch.undo()
+    monkeypatch.setattr(sim_to_sim, "TASKS", {"inverted_pendulum": ENV})
+    refused = sim_to_sim.evaluate_new(found, {}, str(tmp_path / "other.json"), episodes=6)
+    row = sim_to_sim.table(found, refused)[2]
+    assert "not comparable: env=inverted_pendulum has 4 observations and 1 actions" in row

@@ -1,0 +1,203 @@
+"""Sim-to-sim: the Table 1 campaigns' final policies evaluated in the other suite's simulator.
+
+A policy trained on Brax's `hopper` (MJX) runs on Gymnasium's `Hopper-v5` (MuJoCo's C library)
+and back, where the observation and action sizes match: how much of its return survives the
+change of simulator. Each policy (`seed<k>.policy`, which the campaigns publish beside a
+finished run's metrics) is evaluated on its own env and on the other suite's task, 100
+deterministic episodes each, the same episode starts for every policy (`eval_seed` 0), in one
+compiled program per (task, algorithm, env) through `catsac_jax.evaluate`.
+
+The evaluations are kept in experiments/results/sim_to_sim/evaluations.json (each with the
+SHA-256 of its policy file), so a second run evaluates only what is new and the table is a
+function of that file:
+
+    python experiments/sim_to_sim.py            # evaluate what is new, then write the table
+    python experiments/sim_to_sim.py --report   # the table from the kept evaluations only
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import re
+import statistics
+import sys
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(REPO, "experiments", "results")
+OUT = os.path.join(RESULTS, "sim_to_sim")
+EVALUATIONS = os.path.join(OUT, "evaluations.json")
+SUITES = {"brax": os.path.join(RESULTS, "mujoco", "runs"), "gym": os.path.join(RESULTS, "gym", "runs")}
+# Brax's task -> Gymnasium's (both directions are evaluated)
+TASKS = {"hopper": "gym/Hopper-v5", "walker2d": "gym/Walker2d-v5",
+         "halfcheetah": "gym/HalfCheetah-v5", "ant": "gym/Ant-v5"}
+EPISODES = 100
+EVAL_SEED = 0
+PROGRAM = re.compile(r"^(?P<task>[A-Za-z0-9]+(-v\d+)?)-(?P<algo>sac|catsac)-seeds\d+-\d+$")  # Table 1 cells
+
+
+def counterpart(env: str) -> str:
+    return TASKS[env] if env in TASKS else {g: b for b, g in TASKS.items()}[env]
+
+
+def policy_files(suites: dict[str, str] = SUITES) -> list[dict]:
+    """Every Table 1 program's published policy: {suite, program, path (relative to the
+    repository), env, algo, seed, sha256}."""
+    from catsac_jax import policy
+
+    found = []
+    for suite, runs in suites.items():
+        for program in sorted(os.listdir(runs)) if os.path.isdir(runs) else []:
+            if not PROGRAM.match(program):
+                continue
+            for name in sorted(os.listdir(os.path.join(runs, program))):
+                if not name.endswith(".policy"):
+                    continue
+                path = os.path.join(runs, program, name)
+                info, _ = policy.read_exported(path)
+                with open(path, "rb") as fh:
+                    digest = hashlib.sha256(fh.read()).hexdigest()
+                found.append(dict(suite=suite, program=program, path=os.path.relpath(path, REPO),
+                                  env=info["env"], algo=info["algo"], seed=info["seed"], sha256=digest))
+    return found
+
+
+def _load(path: str) -> dict:
+    if not os.path.exists(path):
+        return {}
+    with open(path) as fh:
+        return json.load(fh)
+
+
+def _save(path: str, evaluations: dict) -> None:
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path + ".incomplete", "w") as fh:
+        json.dump(dict(sorted(evaluations.items())), fh, indent=1, sort_keys=True)
+        fh.write("\n")
+    os.replace(path + ".incomplete", path)
+
+
+def evaluate_new(found: list[dict], evaluations: dict, path: str = EVALUATIONS,
+                 episodes: int = EPISODES) -> dict:
+    """Evaluate each policy on its env and its counterpart where that is not kept yet (or its
+    file changed); saves after every program, so that a stop loses one program at most."""
+    from catsac_jax import evaluate
+    from catsac_jax.config import ConfigError
+
+    groups: dict[tuple[str, str, str], list[dict]] = {}
+    for p in found:
+        for target in (p["env"], counterpart(p["env"])):
+            kept = evaluations.get(f"{p['path']} on {target}")
+            if kept is None or kept["sha256"] != p["sha256"] or kept["episodes"] != episodes:
+                groups.setdefault((p["env"], p["algo"], target), []).append(p)
+    for (env, algo, target), members in sorted(groups.items()):
+        print(f"{algo} on {env}: {len(members)} policies on {target} ...", flush=True)
+        policies = evaluate.from_files([os.path.join(REPO, p["path"]) for p in members])
+        try:
+            report = evaluate.evaluate(policies, {"episodes": episodes, "eval_seed": EVAL_SEED,
+                                                  "env": target})
+            results = [{"return": r["return"], "length": r["length"]} for r in report["runs"]]
+        except ConfigError as err:  # the sizes differ (ant: 27 observations, Ant-v5: 105)
+            results = [{"refused": str(err)}] * len(members)
+        for p, result in zip(members, results, strict=True):
+            evaluations[f"{p['path']} on {target}"] = dict(
+                sha256=p["sha256"], episodes=episodes, eval_seed=EVAL_SEED, **result)
+        _save(path, evaluations)
+    return evaluations
+
+
+def _mean_std(values: list[float]) -> str:
+    if not values:
+        return ""
+    std = statistics.pstdev(values) if len(values) > 1 else 0.0
+    return f"{statistics.mean(values):.1f} ± {std:.1f}"
+
+
+def table(found: list[dict], evaluations: dict) -> list[str]:
+    """One row per (trained suite, task, algorithm): the seeds' mean returns (over 100
+    episodes each) in their own simulator and in the other, and the share that survives."""
+    lines = ["| trained on | evaluated on | algo | seeds | return there (own simulator) | return here "
+             "(other simulator) | retained | episode length own / other |",
+             "|---|---|---|---|---|---|---|---|"]
+    cells: dict[tuple[str, str], list[dict]] = {}
+    for p in found:
+        cells.setdefault((p["env"], p["algo"]), []).append(p)
+    for (env, algo), members in sorted(cells.items(), key=lambda kv: (kv[0][0].startswith("gym/"), kv[0])):
+        other = counterpart(env)
+        own = [evaluations.get(f"{p['path']} on {env}") for p in members]
+        there = [evaluations.get(f"{p['path']} on {other}") for p in members]
+        if any(e is None for e in own + there):
+            lines.append(f"| {env} | {other} | {algo} | {len(members)} | not evaluated yet | | | |")
+            continue
+        if "refused" in there[0]:
+            reason = there[0]["refused"].split(": the sizes differ")[0]
+            lines.append(f"| {env} | {other} | {algo} | {len(members)} | "
+                         f"{_mean_std([e['return']['mean'] for e in own])} | not comparable: {reason} | | |")
+            continue
+        own_r = [e["return"]["mean"] for e in own]
+        there_r = [e["return"]["mean"] for e in there]
+        own_mean = statistics.mean(own_r)
+        retained = statistics.mean(there_r) / own_mean if own_mean else float("nan")
+        lengths = (f"{statistics.mean(e['length']['mean'] for e in own):.0f} / "
+                   f"{statistics.mean(e['length']['mean'] for e in there):.0f}")
+        lines.append(f"| {env} | {other} | {algo} | {len(members)} | {_mean_std(own_r)} | "
+                     f"{_mean_std(there_r)} | {retained:.0%} | {lengths} |")
+    return lines
+
+
+def missing(found: list[dict]) -> list[str]:
+    """The Table 1 cells without published policies (their runs finished before the campaigns
+    exported policies, or have not run yet)."""
+    have = {(p["env"], p["algo"]) for p in found}
+    out = []
+    for brax, gym in TASKS.items():
+        for env in (brax, gym):
+            for algo in ("sac", "catsac"):
+                if (env, algo) not in have:
+                    out.append(f"{env} {algo}")
+    return out
+
+
+def write_report(found: list[dict], evaluations: dict, out: str = OUT) -> str:
+    lines = ["# Sim-to-sim: each suite's Table 1 policies in the other suite's simulator", "",
+             "Brax's MuJoCo ports (MJX) and Gymnasium's MuJoCo tasks (MuJoCo's C library) differ in "
+             "their XMLs, integrators, contacts, observations and healthy ranges. Each final policy of "
+             f"the two Table 1 campaigns is evaluated on its own task and on the other suite's, {EPISODES} "
+             f"deterministic episodes each, the same starts for every policy (eval_seed {EVAL_SEED}); "
+             "returns are the mean over seeds (± std) of each seed's mean over its episodes; "
+             "retained is the other simulator's mean over the own one's. `python "
+             "experiments/sim_to_sim.py` (`make sim-to-sim`) evaluates what is new and rewrites this "
+             "file from `evaluations.json`.", "", *table(found, evaluations), ""]
+    gaps = missing(found)
+    if gaps:
+        lines += ["Cells without published policies yet (finished before the campaigns published "
+                  "policies, or not run yet): " + ", ".join(gaps) + ".", ""]
+    path = os.path.join(out, "README.md")
+    os.makedirs(out, exist_ok=True)
+    with open(path + ".incomplete", "w") as fh:
+        fh.write("\n".join(lines))
+    os.replace(path + ".incomplete", path)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--report", action="store_true", help="no evaluation: the table from the kept ones")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    from catsac_jax import enable_compilation_cache
+    from catsac_jax.loop import sharding
+
+    sharding.one_cpu_device_per_core()
+    enable_compilation_cache()
+    found = policy_files()
+    evaluations = _load(EVALUATIONS)
+    if not args.report:
+        evaluations = evaluate_new(found, evaluations)
+    print(f"wrote {write_report(found, evaluations)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
