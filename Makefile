@@ -8,7 +8,7 @@ VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
 SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install system-deps test test-fast train lint docs bench bench-update bench-chunks bench-gpu sim-to-sim bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report pooled-report report campaigns clean
+.PHONY: install system-deps test test-fast train lint docs bench bench-update bench-chunks bench-gpu sim-to-sim sim-to-sim-report brax-policies bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report pooled-report report campaigns clean
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -131,6 +131,14 @@ report: $(STAMP)
 # new, ~1-2 min per policy pair here), into experiments/results/sim_to_sim/.
 sim-to-sim: $(STAMP)
 	$(PY) experiments/sim_to_sim.py $(ARGS)
+
+sim-to-sim-report: $(STAMP)
+	$(PY) experiments/sim_to_sim.py --report
+
+# Brax's Table 1 hopper, walker2d, halfcheetah programs trained again for their policies (the
+# sim-to-sim table's Brax half; ~16 h here, hopper's cells first): resumable like `make gym`.
+brax-policies: $(STAMP)
+	$(PY) experiments/brax_policies_campaign.py $(ARGS)
 
 # The campaigns, one after the other (one heavy run at a time), committing each result.
 campaigns: $(STAMP)

@@ -13,11 +13,17 @@ function of that file:
 
     python experiments/sim_to_sim.py            # evaluate what is new, then write the table
     python experiments/sim_to_sim.py --report   # the table from the kept evaluations only
+
+Brax's Table 1 campaign ran before policies were published: its hopper, walker2d and
+halfcheetah programs are trained again for them by experiments/brax_policies_campaign.py,
+which runs this script after each finished program (and the table then also says how the
+re-runs compare with Table 1's runs).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import hashlib
 import json
 import os
@@ -29,7 +35,11 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(REPO, "experiments", "results")
 OUT = os.path.join(RESULTS, "sim_to_sim")
 EVALUATIONS = os.path.join(OUT, "evaluations.json")
-SUITES = {"brax": os.path.join(RESULTS, "mujoco", "runs"), "gym": os.path.join(RESULTS, "gym", "runs")}
+TABLE1_BRAX = os.path.join(RESULTS, "mujoco", "runs")
+BRAX_RERUNS = os.path.join(OUT, "brax_runs")  # experiments/brax_policies_campaign.py
+# Where each suite's published policies are: its Table 1 campaign's runs, and for Brax (whose
+# campaign ran before policies were published) its programs trained again.
+SUITES = {"brax": [TABLE1_BRAX, BRAX_RERUNS], "gym": [os.path.join(RESULTS, "gym", "runs")]}
 # Brax's task -> Gymnasium's (both directions are evaluated)
 TASKS = {"hopper": "gym/Hopper-v5", "walker2d": "gym/Walker2d-v5",
          "halfcheetah": "gym/HalfCheetah-v5", "ant": "gym/Ant-v5"}
@@ -42,13 +52,13 @@ def counterpart(env: str) -> str:
     return TASKS[env] if env in TASKS else {g: b for b, g in TASKS.items()}[env]
 
 
-def policy_files(suites: dict[str, str] = SUITES) -> list[dict]:
+def policy_files(suites: dict[str, list[str]] = SUITES) -> list[dict]:
     """Every Table 1 program's published policy: {suite, program, path (relative to the
     repository), env, algo, seed, sha256}."""
     from catsac_jax import policy
 
     found = []
-    for suite, runs in suites.items():
+    for suite, runs in ((s, r) for s, dirs in suites.items() for r in dirs):
         for program in sorted(os.listdir(runs)) if os.path.isdir(runs) else []:
             if not PROGRAM.match(program):
                 continue
@@ -160,6 +170,37 @@ def missing(found: list[dict]) -> list[str]:
     return out
 
 
+def _final_returns(path: str) -> dict[tuple[int, int], str]:
+    """{(step, seed): eval_return as written} of a metrics.csv."""
+    with open(path, newline="") as fh:
+        return {(int(r["step"]), int(r["seed"])): r["eval_return"] for r in csv.DictReader(fh)}
+
+
+def reproduction(reruns: str = BRAX_RERUNS, table1: str = TABLE1_BRAX) -> list[str]:
+    """Each finished re-run against the committed Table 1 program of the same name: how many
+    evaluations have the same bits, and the final returns side by side."""
+    lines = []
+    for program in sorted(os.listdir(reruns)) if os.path.isdir(reruns) else []:
+        mine, theirs = (os.path.join(d, program, "metrics.csv") for d in (reruns, table1))
+        if not (os.path.exists(os.path.join(reruns, program, "summary.json")) and os.path.exists(theirs)):
+            continue
+        a, b = _final_returns(mine), _final_returns(theirs)
+        same = sum(a[k] == b.get(k) for k in a)
+        last = max(step for step, _ in a)
+        finals = ", ".join(f"seed {seed}: {float(b[last, seed]):.1f} -> {float(a[last, seed]):.1f}"
+                           for step, seed in sorted(a) if step == last and (last, seed) in b)
+        lines.append(f"| {program} | {same} of {len(a)} | {finals} |")
+    if not lines:
+        return []
+    return ["## Table 1's Brax programs trained again", "",
+            "The re-runs that give the Brax policies (experiments/brax_policies_campaign.py: the "
+            "same keys and pinned commits as Table 1's) against the committed Table 1 runs: the "
+            "evaluations whose `eval_return` has the same bits, and the final returns (Table 1 -> "
+            "re-run). Bits can differ between CPU kinds (XLA compiles for the vector units it "
+            "finds), and a chaotic 1000-step rollout then drifts.", "",
+            "| program | same evaluations | final eval_return |", "|---|---|---|", *lines, ""]
+
+
 def write_report(found: list[dict], evaluations: dict, out: str = OUT) -> str:
     lines = ["# Sim-to-sim: each suite's Table 1 policies in the other suite's simulator", "",
              "Brax's MuJoCo ports (MJX) and Gymnasium's MuJoCo tasks (MuJoCo's C library) differ in "
@@ -174,6 +215,7 @@ def write_report(found: list[dict], evaluations: dict, out: str = OUT) -> str:
     if gaps:
         lines += ["Cells without published policies yet (finished before the campaigns published "
                   "policies, or not run yet): " + ", ".join(gaps) + ".", ""]
+    lines += reproduction()
     path = os.path.join(out, "README.md")
     os.makedirs(out, exist_ok=True)
     with open(path + ".incomplete", "w") as fh:
@@ -185,6 +227,9 @@ def write_report(found: list[dict], evaluations: dict, out: str = OUT) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--report", action="store_true", help="no evaluation: the table from the kept ones")
+    parser.add_argument("--results", help="passed by the campaign runner after a program of "
+                        "experiments/brax_policies_campaign.py (its results are one of the suites' "
+                        "fixed places)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     from catsac_jax import enable_compilation_cache
     from catsac_jax.loop import sharding

@@ -1,0 +1,50 @@
+"""experiments/sim_to_sim.py's bookkeeping and the Brax re-run campaign's list (the
+evaluations themselves: tests/test_evaluate.py)."""
+
+import csv
+import json
+import os
+
+import brax_policies_campaign
+import mujoco_campaign
+import sim_to_sim
+
+
+def test_the_brax_reruns_are_table_1s_programs_exactly_but_ant():
+    rerun = {t.run.name: t for t in brax_policies_campaign.TASKS}
+    table1 = {t.run.name: t for t in mujoco_campaign.TASKS if t.run.name in rerun}
+    assert len(rerun) == len(table1) == 12  # 3 envs x 2 algos x 2 programs
+    assert {name.split("-")[0] for name in rerun} == {"hopper", "walker2d", "halfcheetah"}
+    assert all(rerun[n] == table1[n] for n in rerun)  # keys, steps and pinned commit
+    assert brax_policies_campaign.RESULTS == sim_to_sim.BRAX_RERUNS != mujoco_campaign.RESULTS
+
+
+def _metrics(path, rows):
+    os.makedirs(path)
+    with open(os.path.join(path, "metrics.csv"), "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=["step", "seed", "eval_return"])
+        writer.writeheader()
+        writer.writerows({"step": s, "seed": k, "eval_return": r} for s, k, r in rows)
+
+
+def test_the_reproduction_table_counts_identical_evaluations(tmp_path):
+    table1, reruns = tmp_path / "table1", tmp_path / "reruns"
+    _metrics(table1 / "hopper-sac-seeds0-1", [(1000, 0, "1.5"), (1000, 1, "2.0"), (2000, 0, "10.25"),
+                                              (2000, 1, "20.0")])
+    _metrics(reruns / "hopper-sac-seeds0-1", [(1000, 0, "1.5"), (1000, 1, "2.0"), (2000, 0, "10.25"),
+                                              (2000, 1, "21.0")])
+    _metrics(reruns / "walker2d-sac-seeds0-1", [(1000, 0, "3.0")])  # not finished: no summary
+    (reruns / "hopper-sac-seeds0-1" / "summary.json").write_text(json.dumps({"step": 2000}))
+    lines = sim_to_sim.reproduction(str(reruns), str(table1))
+    assert lines[-2] == "| hopper-sac-seeds0-1 | 3 of 4 | seed 0: 10.2 -> 10.2, seed 1: 20.0 -> 21.0 |"
+    assert len([line for line in lines if line.startswith("| ") and "seeds" in line]) == 1
+    assert sim_to_sim.reproduction(str(tmp_path / "none"), str(table1)) == []
+
+
+def test_the_cells_without_policies_are_named():
+    found = [dict(env="hopper", algo="sac"), dict(env="gym/Hopper-v5", algo="catsac")]
+    gaps = sim_to_sim.missing(found)
+    assert "hopper sac" not in gaps and "gym/Hopper-v5 catsac" not in gaps
+    assert "hopper catsac" in gaps and len(gaps) == 16 - 2
+    assert sim_to_sim.counterpart("walker2d") == "gym/Walker2d-v5"
+    assert sim_to_sim.counterpart("gym/Ant-v5") == "ant"
