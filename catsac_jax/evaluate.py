@@ -11,8 +11,8 @@ that step (the same returns); `eval_seed=N` draws other episodes, the same for e
 RUN_DIR may also be a file `policy.export` wrote (its env unless `env=`; keys from `eval_seed`,
 default 0).
 
-Prints per run the mean, std, median, min and max of the return and of the episode length and a
-95% bootstrap interval of the mean return; writes them with every episode's return and length to
+Prints per run the mean, std, median, min and max of the return and of the episode length, each
+with a 95% bootstrap interval of its mean; writes them with every episode's return and length to
 JSON (default RUN_DIR/eval/step<step>_<env>_<episodes>ep.json).
 """
 
@@ -204,9 +204,10 @@ def statistics(values: np.ndarray) -> dict:
 def run_results(names: list[dict], returns: np.ndarray, lengths: np.ndarray) -> list[dict]:
     out = []
     for name, ret, length in zip(names, returns, lengths, strict=True):
-        ret_stats = statistics(ret)
+        ret_stats, length_stats = statistics(ret), statistics(length)
         ret_stats["ci95"] = list(bootstrap_interval(ret.astype(np.float64)))
-        out.append({**name, "return": ret_stats, "length": statistics(length),
+        length_stats["ci95"] = list(bootstrap_interval(length.astype(np.float64)))
+        out.append({**name, "return": ret_stats, "length": length_stats,
                     "returns": [float(r) for r in ret], "lengths": [int(n) for n in length]})
     return out
 
@@ -258,8 +259,9 @@ def main(argv: list[str] | None = None) -> int:
                          if k not in ("return", "length", "returns", "lengths"))
         print(f"{name}: return {r['mean']:.2f} +- {r['std']:.2f} (95% interval of the mean "
               f"{r['ci95'][0]:.2f} to {r['ci95'][1]:.2f}; median {r['median']:.2f}, min "
-              f"{r['min']:.2f}, max {r['max']:.2f}); length {n['mean']:.1f} (min {n['min']:.0f}, "
-              f"max {n['max']:.0f})")
+              f"{r['min']:.2f}, max {r['max']:.2f}); length {n['mean']:.1f} +- {n['std']:.1f} "
+              f"({n['ci95'][0]:.1f} to {n['ci95'][1]:.1f}; median {n['median']:.0f}, min "
+              f"{n['min']:.0f}, max {n['max']:.0f})")
     print(f"wrote {out}")
     return 0
 

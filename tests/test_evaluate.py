@@ -72,7 +72,8 @@ def test_statistics_are_those_of_the_episodes(run):
     assert r["return"]["mean"] == float(np.mean(returns))
     assert r["return"]["median"] == float(np.median(returns))
     assert (r["return"]["min"], r["return"]["max"]) == (returns.min(), returns.max())
-    assert r["length"]["max"] == lengths.max()
+    assert r["length"]["max"] == lengths.max() and r["length"]["median"] == np.median(lengths)
+    assert lengths.min() <= r["length"]["ci95"][0] < r["length"]["mean"] < r["length"]["ci95"][1]
     low, high = r["return"]["ci95"]
     assert returns.min() <= low < r["return"]["mean"] < high <= returns.max()
     # The interval is a percentile bootstrap: its width is about 2 x 1.96 standard errors.
