@@ -9,7 +9,7 @@ By default each run's episodes start from its own evaluation key at that step, t
 with `episodes=` the run's `eval_episodes` they are the very episodes of its evaluation at
 that step (the same returns); `eval_seed=N` draws other episodes, the same for every run.
 RUN_DIR may also be a file `policy.export` wrote (its env unless `env=`; keys from `eval_seed`,
-default 0).
+default 0; the output beside it, named for it: <file>_step<step>_...json).
 
 Prints per run the mean, std, median, min and max of the return and of the episode length, each
 with a 95% bootstrap interval of its mean; writes them with every episode's return and length to
@@ -19,6 +19,7 @@ JSON (default RUN_DIR/eval/step<step>_<env>_<episodes>ep.json).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -95,8 +96,7 @@ def from_run_dir(run_dir: str, seed: int | None, point: dict, step: int | None) 
     from catsac_jax.loop import sharding
     from catsac_jax.rundir import checkpoints
 
-    rundir.read_config(run_dir)  # a clear error for a non-run directory
-    cfg = rundir.load_config(os.path.join(run_dir, rundir.CONFIG_FILE))
+    cfg = rundir.run_config(run_dir)
     index = rundir.chosen_runs(cfg, seed, point)
     leaves, step = checkpoints.load_leaves(run_dir, (checkpoints.ACTOR_PREFIX, "eval_key"), step)
     if "eval_key" not in leaves:
@@ -132,17 +132,19 @@ def from_files(paths: list[str]) -> Policies:
                               f"{path} cannot be read ({err.strerror or err})") from None
         infos.append(info)
         trees.append(params["params"])
-    shared = ("env", "hidden", "obs_dim", "act_dim", "precision")
+    shared = ("env", "backend", "episode_length", "hidden", "obs_dim", "act_dim", "precision")
     for path, info in zip(paths[1:], infos[1:], strict=True):
-        differs = [k for k in shared if info[k] != infos[0][k]]
+        differs = [k for k in shared if info.get(k) != infos[0].get(k)]
         if differs:
             raise ConfigError(f"{path} differs from {paths[0]} in {differs[0]}: only policies of "
                               "one env, network and precision run together")
     stacked = {"params": _tree_map(lambda *leaves: np.stack([np.asarray(x) for x in leaves]), *trees)}
     names = [{"seed": i["seed"], **i["point"]} for i in infos]
     first = infos[0]
-    return Policies(stacked, names, None, first["env"], Config().backend, first["precision"],
-                    first["step"], default_episode_length(first["env"]),
+    # files exported before they recorded the backend and time limit get the defaults
+    return Policies(stacked, names, None, first["env"], first.get("backend", Config().backend),
+                    first["precision"], first["step"],
+                    first.get("episode_length") or default_episode_length(first["env"]),
                     sharding.device_count(0, len(paths)),
                     {"policy_file": paths[0]} if len(paths) == 1 else {"policy_files": list(paths)})
 
@@ -195,7 +197,8 @@ def bootstrap_interval(values: np.ndarray, level: float = 0.95) -> tuple[float, 
 
 
 def statistics(values: np.ndarray) -> dict:
-    """Mean (as the trainer's metrics.csv computes it: float32), std, median, min, max."""
+    """Mean (of returns as the trainer's metrics.csv computes it, in float32), std, median, min,
+    max."""
     return {"mean": float(np.mean(values)), "std": float(np.std(values)),
             "median": float(np.median(values)), "min": float(np.min(values)),
             "max": float(np.max(values))}
@@ -242,8 +245,12 @@ def main(argv: list[str] | None = None) -> int:
         enable_compilation_cache()
         policies = from_file(path) if is_file else from_run_dir(
             path, options.get("seed"), point, options.get("step"))
-        out = options.get("out") or os.path.join(
-            os.path.dirname(path) or "." if is_file else path, "eval", output_name(policies, options, point))
+        if is_file:  # beside the file, named for it too (a folder of policies evaluated in turn)
+            where = os.path.dirname(path) or "."
+            name = os.path.splitext(os.path.basename(path))[0] + "_" + output_name(policies, options, point)
+        else:
+            where, name = path, output_name(policies, options, point)
+        out = options.get("out") or os.path.join(where, "eval", name)
         rundir.check_writable(os.path.dirname(os.path.abspath(out)), f"out={out}")  # before the episodes
         report = evaluate(policies, options)
         write_json(out, report)
@@ -321,6 +328,8 @@ def write_json(path: str, report: dict) -> None:
             fh.write(text + "\n")
         os.replace(path + ".incomplete", path)
     except OSError as err:
+        with contextlib.suppress(OSError):
+            os.remove(path + ".incomplete")
         raise rundir.cannot_create(f"out={path}", err) from None
 
 

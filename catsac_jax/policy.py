@@ -8,7 +8,8 @@ to one self-contained file that jax and flax alone read back.
 `act(obs)` is the deterministic action the trainer evaluates (tanh of the Gaussian mean);
 `policy.load(..., deterministic=False)` samples instead, `act(obs, key)`. `policy.export(run_dir,
 "hopper.policy")` writes the actor's parameters with its network sizes, precision, observation
-and action sizes, env, algorithm, step and the exporting checkout's git commit;
+and action sizes, env (with its backend and the run's time limit), algorithm, seed, grid point,
+step and the exporting checkout's git commit;
 `policy.load_exported("hopper.policy")` needs no run directory, no trainer config and no orbax.
 
 From the shell, `python -m catsac_jax.policy RUN_DIR [seed=k] [step=N] [<swept key>=v]
@@ -73,17 +74,17 @@ def _from_run(run_dir: str, seed: int | None, point: Mapping[str, float] | None,
               step: int | None) -> tuple[dict, dict]:
     """(the actor's parameters, what the export records of them) of one run of `run_dir`."""
     from catsac_jax import render, rundir
+    from catsac_jax.config import default_episode_length
     from catsac_jax.rundir import checkpoints
 
-    config = os.path.join(run_dir, rundir.CONFIG_FILE)
-    if not os.path.isfile(config):
-        raise rundir.RunDirError(f"{run_dir} has no {rundir.CONFIG_FILE}: not a catsac_jax run directory")
-    cfg = rundir.load_config(config)
+    cfg = rundir.run_config(run_dir)
     seed = cfg.seed if seed is None else seed
     index = render.run_index(cfg, seed, dict(point or {}))
     params, step = checkpoints.load_actor(run_dir, index, step)
-    return params, dict(env=cfg.env, algo=cfg.algo, precision=cfg.precision, seed=seed,
-                        point=dict(point or {}), step=step)
+    episode_length = cfg.episode_length or default_episode_length(cfg.env)
+    return params, dict(env=cfg.env, backend=cfg.backend, episode_length=episode_length,
+                        algo=cfg.algo, precision=cfg.precision, seed=seed, point=dict(point or {}),
+                        step=step)
 
 
 def load(run_dir: str, seed: int | None = None, point: Mapping[str, float] | None = None,
@@ -147,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
 
     argv = sys.argv[1:] if argv is None else argv
     try:
-        if not argv or argv[0].startswith("-") or "=" in argv[0]:
+        if not argv or argv[0].startswith("-"):
             raise ConfigError("usage: python -m catsac_jax.policy RUN_DIR [seed=k] [step=N] "
                               "[<swept key>=v] [out=DIR]")
         run_dir, options, point = rundir.user_path(argv[0]), {}, {}
@@ -165,17 +166,17 @@ def main(argv: list[str] | None = None) -> int:
             except ValueError:
                 raise ConfigError(f"{arg}: {key} takes a number (seed=, step=, out=, or a swept "
                                   "key)") from None
-        rundir.read_config(run_dir)  # a clear error for a non-run directory
-        cfg = rundir.load_config(os.path.join(run_dir, rundir.CONFIG_FILE))
+        cfg = rundir.run_config(run_dir)
         out = options.get("out") or os.path.join(run_dir, "policies")
         rundir.check_writable(out, f"out={out}")
         os.makedirs(out, exist_ok=True)
         written = []
+        step = options["step"] if "step" in options else rundir.latest_checkpoint(run_dir)  # one for all
         for index in rundir.chosen_runs(cfg, options.get("seed"), point):
             chosen, seed = members(cfg)[index]
             name = f"seed{seed}" + "".join(f"_{k}{value_text(v)}" for k, v in chosen.items())
             path = os.path.join(out, name + ".policy")
-            info = export(run_dir, path, seed=seed, point=chosen, step=options.get("step"))
+            info = export(run_dir, path, seed=seed, point=chosen, step=step)
             written.append(f"wrote {path} (step {info['step']})")
     except ConfigError as err:  # RunDirError is a ConfigError
         print(f"error: {err}", file=sys.stderr)

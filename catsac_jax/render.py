@@ -308,8 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         run_dir, options, point = _parse(sys.argv[1:] if argv is None else argv)
         enable_compilation_cache()
-        rundir.read_config(run_dir)  # a clear error for a non-run directory
-        cfg = rundir.load_config(os.path.join(run_dir, rundir.CONFIG_FILE))
+        cfg = rundir.run_config(run_dir)
         seed = options.get("seed", cfg.seed)
         index = run_index(cfg, seed, point)
         fmt = options.get("format", "html")

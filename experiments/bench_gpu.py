@@ -198,7 +198,18 @@ def _spawn(setting: Setting, sizes: Sizes, timeout_s: float) -> dict:
 
 
 def device_description() -> dict:
-    """The accelerator (JAX's device kind, nvidia-smi's name and driver where there is one)."""
+    """The accelerator (JAX's device kind, nvidia-smi's name and driver where there is one),
+    asked in a process of its own: a driver that started JAX's GPU backend would hold its
+    memory (JAX preallocates most of it) while the settings' workers run."""
+    proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--describe"],
+                          capture_output=True, text=True, cwd=REPO, timeout=300)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(RESULT)]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"the device could not be described: {proc.stderr.strip()[-500:]}")
+    return json.loads(lines[-1][len(RESULT):])
+
+
+def _describe() -> dict:
     import jax
 
     device = jax.devices()[0]
@@ -249,6 +260,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--worker"]:
         run_worker(argv[1:])
+        return 0
+    if argv[:1] == ["--describe"]:
+        print(RESULT + json.dumps(_describe()), flush=True)
         return 0
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--smoke", action="store_true",

@@ -47,7 +47,7 @@ LOCK_FILE = "campaign.lock"
 LOCK = os.environ.get("CATSAC_CAMPAIGN_LOCK",
                       os.path.join(os.path.expanduser("~"), "catsac_runs", LOCK_FILE))
 RESULT_FILES = ("config.yaml", "metrics.csv", "summary.json")
-POLICIES_DIR = "policies"  # a finished run's final policies (seed<k>.policy), published beside them
+POLICIES_DIR = "campaign-policies"  # a finished run's final policies (seed<k>.policy), published
 # The estimates' rates are of a program of this many runs (a program of 4 runs takes twice as
 # long per env step).
 RATE_RUNS = 2
@@ -604,17 +604,29 @@ class Campaign:
         """{file name: path} of the finished run's final policies, one file per seed and grid
         point (`python -m catsac_jax.policy`), published with its results: the checkpoints
         stay behind, and what is evaluated later (sim-to-sim) needs the actors. None if the
-        export failed (said)."""
+        export failed (said). Always exported afresh from the final checkpoint, into a folder
+        only the campaign writes, and checked: one file per run, each of the final step."""
         out = os.path.join(run_dir, POLICIES_DIR)
-        if not os.path.isdir(out) or not os.listdir(out):
-            code = self._relay(self._child([sys.executable, "-m", "catsac_jax.policy", run_dir,
-                                            f"out={out}.incomplete"]))
-            if code != 0:
-                self._say(f"{run.name}: its policies could not be exported (exit {code})")
-                return None
+        staging = out + ".incomplete"
+        shutil.rmtree(staging, ignore_errors=True)
+        code = self._relay(self._child([sys.executable, "-m", "catsac_jax.policy", run_dir,
+                                        f"step={run.total_steps}", f"out={staging}"]))
+        from catsac_jax import rundir  # the config alone: no JAX
+        from catsac_jax.config import runs
+
+        names = sorted(os.listdir(staging)) if os.path.isdir(staging) else []
+        expected = runs(rundir.load_config(os.path.join(run_dir, rundir.CONFIG_FILE)))
+        if code != 0 or len(names) != expected:
+            self._say(f"{run.name}: its policies could not be exported (exit {code}, "
+                      f"{len(names)} of {expected} files)")
+            return None
+        try:
             shutil.rmtree(out, ignore_errors=True)
-            os.rename(f"{out}.incomplete", out)
-        return {name: os.path.join(out, name) for name in sorted(os.listdir(out))}
+            os.rename(staging, out)
+        except OSError as err:
+            self._say(f"{run.name}: its policies could not be put in place ({err})")
+            return None
+        return {name: os.path.join(out, name) for name in names}
 
     def _brax(self, task: Task) -> int:
         run, run_dir = task.run, os.path.join(self.runs, task.run.name)

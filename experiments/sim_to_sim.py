@@ -66,7 +66,9 @@ def policy_files(suites: dict[str, list[str]] = SUITES) -> list[dict]:
                 if not name.endswith(".policy"):
                     continue
                 path = os.path.join(runs, program, name)
-                info, _ = policy.read_exported(path)
+                info, _ = policy.read_exported(path)  # ValueError (one line) for a damaged file
+                if info["env"] not in TASKS and info["env"] not in TASKS.values():
+                    continue  # no counterpart
                 with open(path, "rb") as fh:
                     digest = hashlib.sha256(fh.read()).hexdigest()
                 found.append(dict(suite=suite, program=program, path=os.path.relpath(path, REPO),
@@ -104,13 +106,15 @@ def evaluate_new(found: list[dict], evaluations: dict, path: str = EVALUATIONS,
                 groups.setdefault((p["env"], p["algo"], target), []).append(p)
     for (env, algo, target), members in sorted(groups.items()):
         print(f"{algo} on {env}: {len(members)} policies on {target} ...", flush=True)
-        policies = evaluate.from_files([os.path.join(REPO, p["path"]) for p in members])
         try:
+            policies = evaluate.from_files([os.path.join(REPO, p["path"]) for p in members])
             report = evaluate.evaluate(policies, {"episodes": episodes, "eval_seed": EVAL_SEED,
                                                   "env": target})
             results = [{"return": r["return"], "length": r["length"]} for r in report["runs"]]
-        except ConfigError as err:  # the sizes differ (ant: 27 observations, Ant-v5: 105)
-            results = [{"refused": str(err)}] * len(members)
+        except ConfigError as err:
+            if "the sizes differ" not in str(err):  # kept only for what no retry can change
+                raise
+            results = [{"refused": str(err)}] * len(members)  # ant: 27 observations, Ant-v5 105
         for p, result in zip(members, results, strict=True):
             evaluations[f"{p['path']} on {target}"] = dict(
                 sha256=p["sha256"], episodes=episodes, eval_seed=EVAL_SEED, **result)
@@ -128,8 +132,8 @@ def _mean_std(values: list[float]) -> str:
 def table(found: list[dict], evaluations: dict) -> list[str]:
     """One row per (trained suite, task, algorithm): the seeds' mean returns (over 100
     episodes each) in their own simulator and in the other, and the share that survives."""
-    lines = ["| trained on | evaluated on | algo | seeds | return there (own simulator) | return here "
-             "(other simulator) | retained | episode length own / other |",
+    lines = ["| trained on | evaluated on | algo | seeds | return, own simulator | return, other "
+             "simulator | retained | episode length own / other |",
              "|---|---|---|---|---|---|---|---|"]
     cells: dict[tuple[str, str], list[dict]] = {}
     for p in found:
@@ -236,11 +240,19 @@ def main(argv: list[str] | None = None) -> int:
 
     sharding.one_cpu_device_per_core()
     enable_compilation_cache()
-    found = policy_files()
-    evaluations = _load(EVALUATIONS)
-    if not args.report:
-        evaluations = evaluate_new(found, evaluations)
+    from catsac_jax.config import ConfigError
+
+    try:
+        found = policy_files()
+        evaluations = _load(EVALUATIONS)
+        if not args.report:
+            evaluations = evaluate_new(found, evaluations)
+    except (ConfigError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     print(f"wrote {write_report(found, evaluations)}")
+    if os.path.exists(EVALUATIONS):
+        print(f"wrote {EVALUATIONS}")  # what the table is drawn from: committed with it
     return 0
 
 

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import bench_gpu
+import jax
 import pytest
 
 from tests.helpers import REPO, cli_env, main_in_process
@@ -48,6 +49,7 @@ def test_settings_come_most_wanted_first_and_the_budget_lists_what_it_left_out(t
     assert out.read_text().count("not run: time budget") == len(bench_gpu.settings(bench_gpu.SMOKE, True))
 
 
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="on a GPU it would run the benchmark")
 def test_without_a_gpu_the_real_benchmark_is_refused_in_one_line():
     code, stdout, stderr = main_in_process(bench_gpu.main, [])
     assert code == 2 and stdout == ""

@@ -21,9 +21,10 @@ EPISODES = 4
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    """A finished CAT-SAC run of 2 seeds, evaluated every 100 steps on 4 episodes, with its
-    checkpoints at 100, 200 and 300."""
-    cfg = tiny_config(**{**TINY, "env": ENV, "algo": "catsac", "seeds": 2, "total_steps": 300,
+    """A finished CAT-SAC run of 3 seeds (on 2 devices: padded with a copy of the last, as
+    the evaluation then is too), evaluated every 100 steps on 4 episodes, with its checkpoints
+    at 100, 200 and 300."""
+    cfg = tiny_config(**{**TINY, "env": ENV, "algo": "catsac", "seeds": 3, "total_steps": 300,
                          "checkpoint_every": 100, "eval_episodes": EPISODES,
                          "episode_length": 40,
                          "run_dir": str(tmp_path_factory.mktemp("evaluate") / "run")})
@@ -50,7 +51,7 @@ def test_evaluate_replays_the_runs_own_evaluations_exactly(run):
         name = f"step{step}_{ENV.replace(':', '-')}_{EPISODES}ep.json"
         assert path == os.path.join(run.run_dir, "eval", name)
         assert report["step"] == step and report["episodes"] == EPISODES
-        assert [r["seed"] for r in report["runs"]] == [0, 1]
+        assert [r["seed"] for r in report["runs"]] == [0, 1, 2]
         trained = {r["seed"]: r for r in rows if r["step"] == step}
         for r in report["runs"]:
             assert r["return"]["mean"] == trained[r["seed"]]["eval_return"]  # bitwise
@@ -102,8 +103,10 @@ def test_other_episodes_sampled_actions_and_an_exported_file(run, tmp_path):
     code, out, err = _evaluate(str(tmp_path / "point.policy"), "episodes=8", "eval_seed=3")
     assert code == 0, err
     path, report = _report(out)
-    assert path == str(tmp_path / "eval" / "step300_tests.user_envs-make_falling_point_8ep_evalseed3.json")
+    name = "point_step300_tests.user_envs-make_falling_point_8ep_evalseed3.json"
+    assert path == str(tmp_path / "eval" / name)
     assert report["runs"][0]["returns"] == seeded and report["policy_file"] == str(tmp_path / "point.policy")
+    assert report["episode_length"] == 40  # the run's time limit, recorded in the file
 
 
 def test_another_env_with_the_same_sizes_and_one_without(run, tmp_path):
@@ -130,7 +133,7 @@ def test_every_bad_input_is_one_line_and_exit_2(run, tmp_path):
     cases = {
         (str(tmp_path / "nowhere"),): f"{tmp_path / 'nowhere'} does not exist",
         (str(tmp_path / "not_a_run"),): "has no config.yaml: not a catsac_jax run directory",
-        (run.run_dir, "seed=5"): "seed=5 is not in this run (seeds 0..1)",
+        (run.run_dir, "seed=5"): "seed=5 is not in this run (seeds 0..2)",
         (run.run_dir, "beta=0.5"): "beta is not swept in this run",
         (run.run_dir, "step=150"): "step=150 has no checkpoint in",
         (run.run_dir, "episodes=0"): "episodes=0 must be >= 1",
@@ -161,6 +164,14 @@ def test_the_command_as_a_user_types_it(run, tmp_path):
     wrote = proc.stdout.strip().splitlines()[-1]
     assert wrote == f"wrote runs/mine/eval/step300_{ENV.replace(':', '-')}_5ep.json"
     assert (tmp_path / wrote.removeprefix("wrote ")).is_file()
+    # an exported file named as it is typed in its own folder: the output beside it
+    policy.export(str(tmp_path / "runs" / "mine"), str(tmp_path / "mine.policy"), seed=2)
+    proc = subprocess.run([sys.executable, "-m", "catsac_jax.evaluate", "mine.policy", "episodes=3"],
+                          capture_output=True, text=True, cwd=tmp_path, env=cli_env(), timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    wrote = proc.stdout.strip().splitlines()[-1]
+    assert wrote == f"wrote ./eval/mine_step300_{ENV.replace(':', '-')}_3ep.json"
+    assert (tmp_path / wrote.removeprefix("wrote ")).is_file()
 
 
 def test_sim_to_sim_evaluates_each_policy_on_both_simulators_once(run, tmp_path, monkeypatch):
@@ -175,20 +186,21 @@ def test_sim_to_sim_evaluates_each_policy_on_both_simulators_once(run, tmp_path,
     monkeypatch.setattr(sim_to_sim, "TASKS", {"fast": ENV})
     suites = {"brax": [str(tmp_path / "brax")], "gym": [str(tmp_path / "gym")]}
     found = sim_to_sim.policy_files(suites)
-    assert [(p["env"], p["algo"], p["seed"]) for p in found] == [(ENV, "catsac", 0), (ENV, "catsac", 1)]
+    assert [(p["env"], p["algo"], p["seed"]) for p in found] == [(ENV, "catsac", s) for s in (0, 1, 2)]
     kept = str(tmp_path / "evaluations.json")
     evaluations = sim_to_sim.evaluate_new(found, {}, kept, episodes=6)
     assert sorted(evaluations) == sorted(f"{p['path']} on {env}" for p in found for env in (ENV, "fast"))
-    files = [str(program / "seed0.policy"), str(program / "seed1.policy")]
+    files = [str(program / f"seed{s}.policy") for s in (0, 1, 2)]
     direct = evaluate.evaluate(evaluate.from_files(files), {"episodes": 6, "eval_seed": 0, "env": "fast"})
     there = [r["return"] for r in direct["runs"]]
     assert [evaluations[f"{p['path']} on fast"]["return"] for p in found] == there
     monkeypatch.setattr(evaluate, "evaluate", lambda *a: pytest.fail("evaluated again"))
     assert sim_to_sim.evaluate_new(found, sim_to_sim._load(kept), kept, episodes=6) == evaluations
     row = sim_to_sim.table(found, evaluations)[2]
+    assert row.startswith(f"| {ENV} | fast | catsac | 3 |")
     own = [evaluations[f"{p['path']} on {ENV}"]["return"]["mean"] for p in found]
     there = [r["mean"] for r in there]
-    assert row.startswith(f"| {ENV} | fast | catsac | 2 | {np.mean(own):.1f} ± {np.std(own):.1f} | "
+    assert row.startswith(f"| {ENV} | fast | catsac | 3 | {np.mean(own):.1f} ± {np.std(own):.1f} | "
                           f"{np.mean(there):.1f} ± {np.std(there):.1f} | "
                           f"{np.mean(there) / np.mean(own):.0%} |")
     out = tmp_path / "report"

@@ -89,6 +89,20 @@ def read_config(run_dir: str) -> dict:
         return yaml.safe_load(fh) or {}
 
 
+def run_config(run_dir: str) -> Config:
+    """A run directory's config.yaml as a typed Config; RunDirError (one line) where there is
+    none or it cannot be read (edited, damaged)."""
+    path = os.path.join(run_dir, CONFIG_FILE)
+    if not os.path.isfile(path):
+        raise RunDirError(f"{run_dir} has no {CONFIG_FILE}: not a catsac_jax run directory")
+    try:
+        return load_config(path)
+    except Exception as err:  # OSError, YAML's and OmegaConf's errors
+        lines = str(err).strip().splitlines()
+        raise RunDirError(f"{path} cannot be read ({type(err).__name__}: "
+                          f"{lines[0] if lines else ''})") from None
+
+
 def read_metrics(run_dir: str, last_step: int | None = None) -> list[dict]:
     """metrics.csv rows, typed: int step and seed, float or "" elsewhere (floats are written
     as repr, so the round trip is exact); string columns (none yet) stay strings.
