@@ -42,7 +42,7 @@ class Policies:
     """The actors to evaluate, stacked over runs, and what the output says of them."""
 
     params: dict  # the actor's parameter tree, every leaf [runs, ...]
-    names: list[dict]  # per run: {"seed": s, **grid point} ({} for an exported file)
+    names: list[dict]  # per run: {"seed": s, **grid point} (an exported file records both)
     eval_keys: np.ndarray | None  # [runs, 2] the trainer's evaluation keys, or None
     env: str  # trained on
     backend: str  # the trained env's
