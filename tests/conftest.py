@@ -51,6 +51,7 @@ COSTLIEST_FIRST = ("test_reliability.py",  # 570
                    "test_loop.py", "test_multihost.py", "test_mujoco_campaign.py",  # 150-165
                    "test_anchors.py", "test_train.py", "test_learner.py",  # 120-130
                    "test_sharding.py", "test_swiss_roll.py", "test_resources.py",  # 50-90
+                   "test_bench_gpu.py", "test_evaluate.py",  # ~60, ~35 (wall alone, 2026-12-23)
                    "test_envs.py", "test_sweep.py")  # 40-50
 
 
