@@ -7,7 +7,6 @@ import subprocess
 import sys
 
 import bench_gpu
-import jax
 import pytest
 
 from tests.helpers import REPO, cli_env, main_in_process
@@ -49,8 +48,11 @@ def test_settings_come_most_wanted_first_and_the_budget_lists_what_it_left_out(t
     assert out.read_text().count("not run: time budget") == len(bench_gpu.settings(bench_gpu.SMOKE, True))
 
 
-@pytest.mark.skipif(jax.default_backend() != "cpu", reason="on a GPU it would run the benchmark")
-def test_without_a_gpu_the_real_benchmark_is_refused_in_one_line():
+def test_without_a_gpu_the_real_benchmark_is_refused_in_one_line(monkeypatch):
+    """The device a CPU-only machine describes (this machine's own description, whatever it
+    has, so that the test also runs on a GPU machine without running the benchmark)."""
+    cpu_only = dict(bench_gpu.device_description(), platform="cpu", kind="cpu")
+    monkeypatch.setattr(bench_gpu, "device_description", lambda: cpu_only)
     code, stdout, stderr = main_in_process(bench_gpu.main, [])
     assert code == 2 and stdout == ""
     assert stderr == "error: no GPU here (JAX sees only the CPU): run with --smoke to check the script\n"

@@ -157,21 +157,19 @@ def test_every_bad_input_is_one_line_and_exit_2(run, tmp_path):
 def test_the_command_as_a_user_types_it(run, tmp_path):
     """The real command line from another directory, with a relative run directory; the file
     it says it wrote is there."""
+    def command(*args):  # the file it says it wrote, which must be there
+        proc = subprocess.run([sys.executable, "-m", "catsac_jax.evaluate", *args], capture_output=True,
+                              text=True, cwd=tmp_path, env=cli_env(), timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        wrote = proc.stdout.strip().splitlines()[-1].removeprefix("wrote ")
+        assert (tmp_path / wrote).is_file()
+        return wrote
+
     shutil.copytree(run.run_dir, tmp_path / "runs" / "mine")
-    proc = subprocess.run([sys.executable, "-m", "catsac_jax.evaluate", "runs/mine/", "episodes=5"],
-                          capture_output=True, text=True, cwd=tmp_path, env=cli_env(), timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    wrote = proc.stdout.strip().splitlines()[-1]
-    assert wrote == f"wrote runs/mine/eval/step300_{ENV.replace(':', '-')}_5ep.json"
-    assert (tmp_path / wrote.removeprefix("wrote ")).is_file()
+    assert command("runs/mine/", "episodes=5") == f"runs/mine/eval/step300_{ENV.replace(':', '-')}_5ep.json"
     # an exported file named as it is typed in its own folder: the output beside it
     policy.export(str(tmp_path / "runs" / "mine"), str(tmp_path / "mine.policy"), seed=2)
-    proc = subprocess.run([sys.executable, "-m", "catsac_jax.evaluate", "mine.policy", "episodes=3"],
-                          capture_output=True, text=True, cwd=tmp_path, env=cli_env(), timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    wrote = proc.stdout.strip().splitlines()[-1]
-    assert wrote == f"wrote ./eval/mine_step300_{ENV.replace(':', '-')}_3ep.json"
-    assert (tmp_path / wrote.removeprefix("wrote ")).is_file()
+    assert command("mine.policy", "episodes=3") == f"./eval/mine_step300_{ENV.replace(':', '-')}_3ep.json"
 
 
 def test_sim_to_sim_evaluates_each_policy_on_both_simulators_once(run, tmp_path, monkeypatch):
