@@ -8,7 +8,7 @@ VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
 SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install system-deps test test-fast train lint docs bench bench-update bench-chunks bench-gpu sim-to-sim sim-to-sim-report brax-policies bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report pooled-report report campaigns clean
+.PHONY: install system-deps test test-fast train lint docs bench bench-update bench-chunks bench-gpu sim-to-sim sim-to-sim-report sim-to-sim-runs bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report pooled-report report campaigns clean
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -135,15 +135,16 @@ sim-to-sim: $(STAMP)
 sim-to-sim-report: $(STAMP)
 	$(PY) experiments/sim_to_sim.py --report
 
-# Brax's Table 1 hopper, walker2d, halfcheetah programs trained again for their policies (the
-# sim-to-sim table's Brax half; ~16 h here, hopper's cells first): resumable like `make gym`.
-brax-policies: $(STAMP)
-	$(PY) experiments/brax_policies_campaign.py $(ARGS)
+# The Table 1 programs that finished before policies were published (Brax's hopper, walker2d,
+# halfcheetah; Gymnasium's Hopper-v5) trained again for them (~21 h here, the hoppers first):
+# resumable like `make gym`.
+sim-to-sim-runs: $(STAMP)
+	$(PY) experiments/sim_to_sim_campaign.py $(ARGS)
 
 # The campaigns, one after the other (one heavy run at a time), committing each result.
 campaigns: $(STAMP)
 	$(PY) experiments/mujoco_campaign.py --commit && $(PY) experiments/ablations_campaign.py --commit \
-	&& $(PY) experiments/gym_campaign.py --commit
+	&& $(PY) experiments/gym_campaign.py --commit && $(PY) experiments/sim_to_sim_campaign.py --commit
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     return campaign.command_line(sys.argv[1:] if argv is None else argv, __doc__, TASKS, RESULTS,
                                  RUNS, "$CATSAC_ABLATION_RUNS", "ablations", "make ablations-report",
                                  os.path.join(REPO, "experiments", "ablations_report.py"),
-                                 reference=(mujoco_campaign.RESULTS, mujoco_campaign.TASKS))
+                                 reference=((mujoco_campaign.RESULTS, mujoco_campaign.TASKS),))
 
 
 if __name__ == "__main__":

@@ -89,8 +89,8 @@ class Task:
 DEFAULT_S_PER_STEP = {"sac": 0.028, "catsac": 0.034, "brax": 0.02}
 
 
-# A campaign whose finished runs the estimates fall back on: (its results directory, its tasks).
-Reference = tuple[str, list[Task]]
+# The campaigns whose finished runs the estimates fall back on: (results directory, tasks) each.
+Reference = tuple[tuple[str, list[Task]], ...]
 
 
 # ---------------------------------------------------------------- what is where
@@ -200,13 +200,14 @@ def seconds_per_step(results: str, run, tasks: list[Task], runs: str | None = No
     """Wall seconds per env step of `run`: from the finished runs among `tasks` in `results`
     if they have the same env and cost kind, else from the run's own segments so far (in
     `runs`), else from the finished runs of the same env and kind of the `reference`
-    campaign (the Brax Table 1 runs, which the ablations and the Gymnasium campaign start
-    from), else the rest of `_estimates`, over `tasks` then over the reference at each rung,
-    else DEFAULT_S_PER_STEP. A measurement on the same env beats one on another env wherever
-    it was made."""
+    campaigns (the Brax Table 1 runs, which the ablations and the Gymnasium campaign start
+    from; both suites' Table 1 runs for their re-runs), else the rest of `_estimates`, over
+    `tasks` then over the references at each rung, else DEFAULT_S_PER_STEP. A measurement on
+    the same env beats one on another env wherever it was made."""
     env, kind = _env(run), _cost_kind(run)
     ours = _estimates(_rates(results, tasks), env, kind)
-    fallback = _estimates(_rates(*reference), env, kind) if reference else ours
+    fallback = (_estimates([rate for pair in reference for rate in _rates(*pair)], env, kind)
+                if reference else ours)
     chain = [ours[0], _own_rate(runs, run), fallback[0], ours[1], fallback[1], ours[2],
              fallback[2], DEFAULT_S_PER_STEP[kind]]
     return next(rate for rate in chain if rate is not None) * _seed_share(run)
@@ -788,7 +789,7 @@ def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, run
                  reference: Reference | None = None) -> int:
     """A campaign's command line (--plan, --commit, --runs, --results, --finish-by): `tasks`
     trained into `runs`, their results copied to `results`, `report_script` run after each
-    finished program; the estimates fall back on the `reference` campaign's finished runs."""
+    finished program; the estimates fall back on the `reference` campaigns' finished runs."""
     parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     parser.add_argument("--plan", action="store_true", help="print what is done and what is left")
     parser.add_argument("--commit", action="store_true",

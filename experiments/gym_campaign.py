@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     return campaign.command_line(sys.argv[1:] if argv is None else argv, __doc__, TASKS, RESULTS,
                                  RUNS, "$CATSAC_GYM_RUNS", "gym", "make gym-report",
                                  os.path.join(REPO, "experiments", "gym_report.py"),
-                                 reference=(mujoco_campaign.RESULTS, mujoco_campaign.TASKS))
+                                 reference=((mujoco_campaign.RESULTS, mujoco_campaign.TASKS),))
 
 
 if __name__ == "__main__":

@@ -14,8 +14,8 @@ function of that file:
     python experiments/sim_to_sim.py            # evaluate what is new, then write the table
     python experiments/sim_to_sim.py --report   # the table from the kept evaluations only
 
-Brax's Table 1 campaign ran before policies were published: its hopper, walker2d and
-halfcheetah programs are trained again for them by experiments/brax_policies_campaign.py,
+Brax's Table 1 campaign and Gymnasium's Hopper-v5 cells ran before policies were published:
+those programs (but Brax's ant) are trained again for them by experiments/sim_to_sim_campaign.py,
 which runs this script after each finished program (and the table then also says how the
 re-runs compare with Table 1's runs).
 """
@@ -35,11 +35,10 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(REPO, "experiments", "results")
 OUT = os.path.join(RESULTS, "sim_to_sim")
 EVALUATIONS = os.path.join(OUT, "evaluations.json")
-TABLE1_BRAX = os.path.join(RESULTS, "mujoco", "runs")
-BRAX_RERUNS = os.path.join(OUT, "brax_runs")  # experiments/brax_policies_campaign.py
-# Where each suite's published policies are: its Table 1 campaign's runs, and for Brax (whose
-# campaign ran before policies were published) its programs trained again.
-SUITES = {"brax": [TABLE1_BRAX, BRAX_RERUNS], "gym": [os.path.join(RESULTS, "gym", "runs")]}
+# Each suite's Table 1 programs (experiments/mujoco_campaign.py, experiments/gym_campaign.py)
+TABLE1 = [os.path.join(RESULTS, "mujoco", "runs"), os.path.join(RESULTS, "gym", "runs")]
+RERUNS = os.path.join(OUT, "runs")  # those trained again for their policies: sim_to_sim_campaign.py
+POLICY_DIRS = [*TABLE1, RERUNS]  # where the published policies are
 # Brax's task -> Gymnasium's (both directions are evaluated)
 TASKS = {"hopper": "gym/Hopper-v5", "walker2d": "gym/Walker2d-v5",
          "halfcheetah": "gym/HalfCheetah-v5", "ant": "gym/Ant-v5"}
@@ -52,13 +51,13 @@ def counterpart(env: str) -> str:
     return TASKS[env] if env in TASKS else {g: b for b, g in TASKS.items()}[env]
 
 
-def policy_files(suites: dict[str, list[str]] = SUITES) -> list[dict]:
-    """Every Table 1 program's published policy: {suite, program, path (relative to the
-    repository), env, algo, seed, sha256}."""
+def policy_files(dirs: list[str] = POLICY_DIRS) -> list[dict]:
+    """Every Table 1 program's published policy: {program, path (relative to the repository),
+    env, algo, seed, sha256}."""
     from catsac_jax import policy
 
     found = []
-    for suite, runs in ((s, r) for s, dirs in suites.items() for r in dirs):
+    for runs in dirs:
         for program in sorted(os.listdir(runs)) if os.path.isdir(runs) else []:
             if not PROGRAM.match(program):
                 continue
@@ -71,7 +70,7 @@ def policy_files(suites: dict[str, list[str]] = SUITES) -> list[dict]:
                     continue  # no counterpart
                 with open(path, "rb") as fh:
                     digest = hashlib.sha256(fh.read()).hexdigest()
-                found.append(dict(suite=suite, program=program, path=os.path.relpath(path, REPO),
+                found.append(dict(program=program, path=os.path.relpath(path, REPO),
                                   env=info["env"], algo=info["algo"], seed=info["seed"], sha256=digest))
     return found
 
@@ -180,13 +179,16 @@ def _final_returns(path: str) -> dict[tuple[int, int], str]:
         return {(int(r["step"]), int(r["seed"])): r["eval_return"] for r in csv.DictReader(fh)}
 
 
-def reproduction(reruns: str = BRAX_RERUNS, table1: str = TABLE1_BRAX) -> list[str]:
-    """Each finished re-run against the committed Table 1 program of the same name: how many
-    evaluations have the same bits, and the final returns side by side."""
+def reproduction(reruns: str = RERUNS, table1: list[str] = TABLE1) -> list[str]:
+    """Each finished re-run against the committed Table 1 program of the same name (in one of
+    the `table1` directories): how many evaluations have the same bits, and the final returns
+    side by side."""
     lines = []
     for program in sorted(os.listdir(reruns)) if os.path.isdir(reruns) else []:
-        mine, theirs = (os.path.join(d, program, "metrics.csv") for d in (reruns, table1))
-        if not (os.path.exists(os.path.join(reruns, program, "summary.json")) and os.path.exists(theirs)):
+        mine = os.path.join(reruns, program, "metrics.csv")
+        theirs = next((path for path in (os.path.join(d, program, "metrics.csv") for d in table1)
+                       if os.path.exists(path)), None)
+        if not (os.path.exists(os.path.join(reruns, program, "summary.json")) and theirs):
             continue
         a, b = _final_returns(mine), _final_returns(theirs)
         same = sum(a[k] == b.get(k) for k in a)
@@ -196,9 +198,10 @@ def reproduction(reruns: str = BRAX_RERUNS, table1: str = TABLE1_BRAX) -> list[s
         lines.append(f"| {program} | {same} of {len(a)} | {finals} |")
     if not lines:
         return []
-    return ["## Table 1's Brax programs trained again", "",
-            "The re-runs that give the Brax policies (experiments/brax_policies_campaign.py: the "
-            "same keys and pinned commits as Table 1's) against the committed Table 1 runs: the "
+    return ["## Table 1's programs trained again", "",
+            "The re-runs that give the policies Table 1's campaigns did not publish "
+            "(experiments/sim_to_sim_campaign.py: the same keys and pinned commits as Table 1's) "
+            "against the committed Table 1 runs: the "
             "evaluations whose `eval_return` has the same bits, and the final returns (Table 1 -> "
             "re-run). Bits can differ between CPU kinds (XLA compiles for the vector units it "
             "finds), and a chaotic 1000-step rollout then drifts.", "",
@@ -232,8 +235,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--report", action="store_true", help="no evaluation: the table from the kept ones")
     parser.add_argument("--results", help="passed by the campaign runner after a program of "
-                        "experiments/brax_policies_campaign.py (its results are one of the suites' "
-                        "fixed places)")
+                        "experiments/sim_to_sim_campaign.py (ignored: its results are in one of "
+                        "the fixed places)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     from catsac_jax import enable_compilation_cache
     from catsac_jax.loop import sharding

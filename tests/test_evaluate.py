@@ -182,8 +182,7 @@ def test_sim_to_sim_evaluates_each_policy_on_both_simulators_once(run, tmp_path,
     code, _, err = main_in_process(policy.main, [run.run_dir, f"out={program}"])
     assert code == 0, err
     monkeypatch.setattr(sim_to_sim, "TASKS", {"fast": ENV})
-    suites = {"brax": [str(tmp_path / "brax")], "gym": [str(tmp_path / "gym")]}
-    found = sim_to_sim.policy_files(suites)
+    found = sim_to_sim.policy_files([str(tmp_path / "brax"), str(tmp_path / "gym")])
     assert [(p["env"], p["algo"], p["seed"]) for p in found] == [(ENV, "catsac", s) for s in (0, 1, 2)]
     kept = str(tmp_path / "evaluations.json")
     evaluations = sim_to_sim.evaluate_new(found, {}, kept, episodes=6)

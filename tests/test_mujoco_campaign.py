@@ -127,9 +127,9 @@ def test_a_campaign_with_nothing_finished_estimates_from_this_ones_runs(staged, 
     own = campaign.seconds_per_step(staged["results"], TINY_RUN, TASKS)
     other = dataclasses.replace(TINY_RUN, name="fast-other")
     estimate = campaign.seconds_per_step(str(tmp_path), other, [campaign.Task(other, 200)],
-                                         reference=(staged["results"], TASKS))
+                                         reference=((staged["results"], TASKS),))
     assert estimate == own != campaign.DEFAULT_S_PER_STEP["catsac"]
-    nothing = (str(tmp_path / "none"), TASKS)  # nothing finished anywhere
+    nothing = ((str(tmp_path / "none"), TASKS),)  # nothing finished anywhere
     assert campaign.seconds_per_step(str(tmp_path), other, [campaign.Task(other, 200)],
                                      reference=nothing) == campaign.DEFAULT_S_PER_STEP["catsac"]
 
@@ -181,7 +181,11 @@ def test_a_same_env_rate_from_the_table1_campaign_beats_another_envs_from_this_o
     _finished(results, a, 200.0)  # 1
     tasks = [campaign.Task(a, 200), campaign.Task(ablation, 200)]
     assert campaign.seconds_per_step(str(results), ablation, tasks, str(tmp_path / "d"),
-                                     (str(table1), [campaign.Task(b1, 200)])) == 3.0
+                                     ((str(table1), [campaign.Task(b1, 200)]),)) == 3.0
+    # several reference campaigns are pooled: b's rate is found in the second
+    other_campaign = (str(tmp_path / "other"), [campaign.Task(a, 200)])
+    assert campaign.seconds_per_step(str(results), ablation, tasks, str(tmp_path / "d"), (
+        other_campaign, (str(table1), [campaign.Task(b1, 200)]))) == 3.0
 
 
 def test_finish_by_reads_a_clock_time_or_an_iso_time_and_refuses_the_past():

@@ -1,22 +1,32 @@
-"""experiments/sim_to_sim.py's bookkeeping and the Brax re-run campaign's list (the
-evaluations themselves: tests/test_evaluate.py)."""
+"""experiments/sim_to_sim.py's bookkeeping and the re-run campaign's list (the evaluations
+themselves: tests/test_evaluate.py)."""
 
 import csv
 import json
 import os
 
-import brax_policies_campaign
+import campaign
+import gym_campaign
 import mujoco_campaign
 import sim_to_sim
+import sim_to_sim_campaign
 
 
-def test_the_brax_reruns_are_table_1s_programs_exactly_but_ant():
-    rerun = {t.run.name: t for t in brax_policies_campaign.TASKS}
-    table1 = {t.run.name: t for t in mujoco_campaign.TASKS if t.run.name in rerun}
-    assert len(rerun) == len(table1) == 12  # 3 envs x 2 algos x 2 programs
-    assert {name.split("-")[0] for name in rerun} == {"hopper", "walker2d", "halfcheetah"}
+def test_the_reruns_are_table_1s_programs_exactly_but_brax_ant():
+    rerun = {t.run.name: t for t in sim_to_sim_campaign.TASKS}
+    table1 = {t.run.name: t for t in mujoco_campaign.TASKS + gym_campaign.TASKS if t.run.name in rerun}
+    assert len(rerun) == len(table1) == 16  # (3 Brax envs + Gymnasium's Hopper) x 2 algos x 2 programs
+    assert {name.split("-")[0] for name in rerun} == {"hopper", "Hopper", "walker2d", "halfcheetah"}
     assert all(rerun[n] == table1[n] for n in rerun)  # keys, steps and pinned commit
-    assert brax_policies_campaign.RESULTS == sim_to_sim.BRAX_RERUNS != mujoco_campaign.RESULTS
+    assert all(t.until == t.run.total_steps for t in rerun.values())
+
+
+def test_the_reruns_results_land_where_the_table_looks_for_them():
+    for task in sim_to_sim_campaign.TASKS:
+        where = os.path.dirname(campaign.results_dir(sim_to_sim_campaign.RESULTS, task.run))
+        assert where == sim_to_sim.RERUNS
+    assert sim_to_sim.RERUNS in sim_to_sim.POLICY_DIRS
+    assert sim_to_sim.RERUNS not in sim_to_sim.TABLE1  # never over Table 1's results
 
 
 def _metrics(path, rows):
@@ -35,10 +45,10 @@ def test_the_reproduction_table_counts_identical_evaluations(tmp_path):
                                               (2000, 1, "21.0")])
     _metrics(reruns / "walker2d-sac-seeds0-1", [(1000, 0, "3.0")])  # not finished: no summary
     (reruns / "hopper-sac-seeds0-1" / "summary.json").write_text(json.dumps({"step": 2000}))
-    lines = sim_to_sim.reproduction(str(reruns), str(table1))
+    lines = sim_to_sim.reproduction(str(reruns), [str(tmp_path / "other"), str(table1)])
     assert lines[-2] == "| hopper-sac-seeds0-1 | 3 of 4 | seed 0: 10.2 -> 10.2, seed 1: 20.0 -> 21.0 |"
     assert len([line for line in lines if line.startswith("| ") and "seeds" in line]) == 1
-    assert sim_to_sim.reproduction(str(tmp_path / "none"), str(table1)) == []
+    assert sim_to_sim.reproduction(str(tmp_path / "none"), [str(table1)]) == []
 
 
 def test_the_cells_without_policies_are_named():
