@@ -402,14 +402,14 @@ class Campaign:
 
     def __init__(self, tasks: list[Task], results: str, runs: str, log=None, commit=False,
                  name: str = "mujoco", report: str = "make mujoco-report", lock: str | None = None,
-                 report_argv: list[str] | None = None, finish_by: float | None = None,
+                 reports: list[tuple[list[str], str]] | None = None, finish_by: float | None = None,
                  reference: Reference | None = None):
         # Absolute: a pinned run's trainer works in its code's directory.
         self.tasks, self.results, self.commit = tasks, results, commit
-        # The command that rewrites the report from the results after each finished program
-        # (its "wrote <path>" lines name the files), so that the committed tables and figures
-        # are never behind the committed runs.
-        self.report_argv = report_argv
+        # The commands that rewrite the reports from the results after each finished program
+        # (their "wrote <path>" lines name the files), each with what a user types to run it by
+        # hand, so that the committed tables and figures are never behind the committed runs.
+        self.reports = reports or []
         self.runs = os.path.abspath(runs)
         self.lock = lock or os.path.join(os.path.dirname(os.path.abspath(runs)), LOCK_FILE)
         self.name, self.report = name, report  # in the log's last line and commit messages
@@ -687,22 +687,24 @@ class Campaign:
         return 0
 
     def _refresh_report(self, run) -> None:
-        """The report rewritten (and committed with --commit); a failure is said and the
-        campaign goes on: the report can be made by hand at any time."""
-        if not self.report_argv:
-            return
-        lines: list[str] = []
-        self.reporting = True
-        try:
-            code = self._relay(self._child(self.report_argv), lines)
-        finally:
-            self.reporting = False
-        written = [line[len("wrote "):] for line in lines if line.startswith("wrote ")]
-        if code != 0:
-            self._say(f"the report failed (exit {code}): {lines[-1] if lines else ''}; run "
-                      f"`{self.report}` by hand")
-            return
-        self._say(f"report rewritten after {run.name}: {len(written)} files")
+        """The reports rewritten, one after the other (and what they wrote committed with
+        --commit); a failure is said and the campaign goes on: a report can be made by hand at
+        any time."""
+        written: list[str] = []
+        for argv, by_hand in self.reports:
+            lines: list[str] = []
+            self.reporting = True
+            try:
+                code = self._relay(self._child(argv), lines)
+            finally:
+                self.reporting = False
+            if code != 0:
+                self._say(f"the report failed (exit {code}): {lines[-1] if lines else ''}; run "
+                          f"`{by_hand}` by hand")
+                continue
+            mine = [line[len("wrote "):] for line in lines if line.startswith("wrote ")]
+            self._say(f"report rewritten after {run.name}: {len(mine)} files (`{by_hand}`)")
+            written += mine
         if not self.commit or not written:
             return
         if not self._git_commit(written, f"{self.name} report after {run.name}"):
@@ -786,9 +788,11 @@ def brax_worker(env_name: str, seed: int, steps: int, out: str) -> int:
 
 def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, runs_variable: str,
                  name: str, report: str, report_script: str,
-                 reference: Reference | None = None) -> int:
+                 reference: Reference | None = None,
+                 more_reports: tuple[tuple[str, str], ...] = ()) -> int:
     """A campaign's command line (--plan, --commit, --runs, --results, --finish-by): `tasks`
-    trained into `runs`, their results copied to `results`, `report_script` run after each
+    trained into `runs`, their results copied to `results`, `report_script` (which `report`
+    runs by hand) and then each of `more_reports` ((script, its make command)) run after each
     finished program; the estimates fall back on the `reference` campaigns' finished runs."""
     parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     parser.add_argument("--plan", action="store_true", help="print what is done and what is left")
@@ -811,9 +815,10 @@ def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, run
         return 0
     os.makedirs(args.runs, exist_ok=True)
     with open(os.path.join(args.runs, "campaign.log"), "a") as log:
-        report_argv = [sys.executable, report_script, "--results", args.results]
+        reports = [([sys.executable, script, "--results", args.results], by_hand)
+                   for script, by_hand in ((report_script, report), *more_reports)]
         return Campaign(tasks, args.results, args.runs, log, args.commit, name=name,
-                        report=report, lock=LOCK, report_argv=report_argv,
+                        report=report, lock=LOCK, reports=reports,
                         finish_by=args.finish_by, reference=reference).run()
 
 

@@ -13,7 +13,8 @@ seeds, SAC's and CAT-SAC's seed s sharing initial networks and random-phase data
 to experiments/results/gym/runs/, run directories to ~/catsac_runs/gym (--runs /
 $CATSAC_GYM_RUNS). Only one campaign runs at a time (all hold ~/catsac_runs/campaign.lock).
 The tables and figures come from the copied CSVs alone: experiments/gym_report.py
-(make gym-report).
+(make gym-report), which runs after each finished program, and then experiments/sim_to_sim.py
+(make sim-to-sim: the program's published policies on Brax's task).
 """
 
 from __future__ import annotations
@@ -71,7 +72,10 @@ def main(argv: list[str] | None = None) -> int:
     return campaign.command_line(sys.argv[1:] if argv is None else argv, __doc__, TASKS, RESULTS,
                                  RUNS, "$CATSAC_GYM_RUNS", "gym", "make gym-report",
                                  os.path.join(REPO, "experiments", "gym_report.py"),
-                                 reference=((mujoco_campaign.RESULTS, mujoco_campaign.TASKS),))
+                                 reference=((mujoco_campaign.RESULTS, mujoco_campaign.TASKS),),
+                                 # each cell's policies on Brax's task as soon as they exist
+                                 more_reports=((os.path.join(REPO, "experiments", "sim_to_sim.py"),
+                                                "make sim-to-sim"),))
 
 
 if __name__ == "__main__":

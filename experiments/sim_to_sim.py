@@ -9,7 +9,8 @@ compiled program per (task, algorithm, env) through `catsac_jax.evaluate`.
 
 The evaluations are kept in experiments/results/sim_to_sim/evaluations.json (each with the
 SHA-256 of its policy file), so a second run evaluates only what is new and the table is a
-function of that file:
+function of that file. The Gymnasium campaign (experiments/gym_campaign.py) runs this script
+after each finished program:
 
     python experiments/sim_to_sim.py            # evaluate what is new, then write the table
     python experiments/sim_to_sim.py --report   # the table from the kept evaluations only

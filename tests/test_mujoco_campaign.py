@@ -381,20 +381,23 @@ def test_each_finished_program_rewrites_and_commits_the_report(tmp_path, monkeyp
     git("commit", "-q", "--allow-empty", "-m", "start")
     (tmp_path / "report.py").write_text(FAKE_REPORT)
     report = [sys.executable, str(tmp_path / "report.py"), str(results)]
+    (tmp_path / "second.py").write_text(FAKE_REPORT.replace("fail", "never").replace("table.md", "second.md"))
+    second = [sys.executable, str(tmp_path / "second.py"), str(results)]
     for who in ("AUTHOR", "COMMITTER"):  # the campaign's own commits, on any machine
         monkeypatch.setenv(f"GIT_{who}_NAME", "t")
         monkeypatch.setenv(f"GIT_{who}_EMAIL", "t@t")
     log = tmp_path / "log"
     with open(log, "w") as fh:
         one = campaign.Campaign([], str(results), str(tmp_path / "d"), fh, commit=True,
-                                report_argv=report)
+                                reports=[(report, "make mujoco-report"), (second, "make second")])
         one._refresh_report(TINY_RUN)
         (results / "fail").write_text("")
         one._refresh_report(TINY_RUN)
-    assert git("log", "--format=%s").splitlines() == ["mujoco report after fast-catsac", "start"]
-    assert git("show", "--format=", "--name-only", "HEAD").split() == ["table.md"]
+    assert git("log", "--format=%s").splitlines() == ["mujoco report after fast-catsac"] * 2 + ["start"]
+    assert git("show", "--format=", "--name-only", "HEAD~1").split() == ["second.md", "table.md"]
+    assert git("show", "--format=", "--name-only", "HEAD").split() == ["second.md"]  # the other failed
     said = log.read_text()
-    assert "report rewritten after fast-catsac: 1 files" in said
+    assert "report rewritten after fast-catsac: 1 files (`make mujoco-report`)" in said
     assert "the report failed (exit 1): error: no table today; run `make mujoco-report` by hand" in said
 
 
@@ -409,7 +412,8 @@ def test_finish_by_lets_a_running_report_finish(tmp_path):
     log = tmp_path / "log"
     with open(log, "w") as fh:
         runner = campaign.Campaign([], str(results), str(tmp_path / "d"), fh, finish_by=time.time(),
-                                   report_argv=[sys.executable, str(tmp_path / "report.py"), str(results)])
+                                   reports=[([sys.executable, str(tmp_path / "report.py"), str(results)],
+                                             "make mujoco-report")])
         threading.Timer(0.3, runner._on_finish_by, (signal.SIGALRM, None)).start()
         runner._refresh_report(TINY_RUN)
     assert "report rewritten after fast-catsac: 1 files" in log.read_text()
