@@ -150,8 +150,18 @@ def _env(run) -> str:
     return run.env if run.kind == "brax" else dict(k.split("=", 1) for k in run.keys)["env"]
 
 
-def _rates(results: str, tasks: list[Task]) -> list[tuple[str, str, float]]:
-    """(env, cost kind, seconds per env step of a 2-run program) of each finished run."""
+def _cpu_kind(segments: list[dict]) -> str | None:
+    """The CPU kind (`machine.cpu_kind()`) all `segments` ran on; None for several or none."""
+    kinds = {(s.get("machine") or {}).get("cpu_kind") for s in segments}
+    return kinds.pop() if len(kinds) == 1 else None
+
+
+# (env, cost kind, seconds per env step of a 2-run program, the CPU kind it ran on or None)
+Rate = tuple[str, str, float, str | None]
+
+
+def _rates(results: str, tasks: list[Task]) -> list[Rate]:
+    """The rate of each finished run."""
     rates = []
     for task in tasks:
         other = task.run
@@ -159,7 +169,8 @@ def _rates(results: str, tasks: list[Task]) -> list[tuple[str, str, float]]:
         step = result_step(results, other)
         if record and step and record.get("wall_s"):
             rates.append((_env(other), _cost_kind(other),
-                          record["wall_s"] / step / _seed_share(other)))
+                          record["wall_s"] / step / _seed_share(other),
+                          _cpu_kind(record.get("segments", []))))
     return rates
 
 
@@ -168,26 +179,28 @@ def _rates(results: str, tasks: list[Task]) -> list[tuple[str, str, float]]:
 OWN_RATE_STEPS = 20_000
 
 
-def _own_rate(runs: str | None, run) -> float | None:
-    """Seconds per env step of a 2-run program from the run directory's finished segments."""
+def _own_rate(runs: str | None, run, cpu: str, here: bool) -> float | None:
+    """Seconds per env step of a 2-run program from the run directory's finished segments on
+    this CPU kind (`here`), or on the others."""
     record = _read_json(os.path.join(runs, run.name, CAMPAIGN_FILE)) if runs else None
-    segments = (record or {}).get("segments", [])
+    segments = [s for s in (record or {}).get("segments", [])
+                if (_cpu_kind([s]) == cpu) == here]
     steps = sum(s["to_step"] - s["from_step"] for s in segments)
     if steps < OWN_RATE_STEPS:
         return None
     return sum(s["wall_s"] for s in segments) / steps / _seed_share(run)
 
 
-def _estimates(rates: list[tuple[str, str, float]], env: str, kind: str) -> list[float | None]:
+def _estimates(rates: list[Rate], env: str, kind: str) -> list[float | None]:
     """From `rates`, best first: the same env and cost kind; the same env's other kind times
     the two kinds' mean ratio on the envs that have both (an env's speed is mostly its physics
     and how long its episodes last); the same kind on any env."""
     def mean(env_, kind_):
-        values = [r for e, k, r in rates if k == kind_ and env_ in (None, e)]
+        values = [r for e, k, r, _ in rates if k == kind_ and env_ in (None, e)]
         return sum(values) / len(values) if values else None
 
     other = {"sac": "catsac", "catsac": "sac"}.get(kind)
-    ratios = [mean(e, kind) / mean(e, other) for e in sorted({e for e, _, _ in rates})
+    ratios = [mean(e, kind) / mean(e, other) for e in sorted({e for e, _, _, _ in rates})
               if mean(e, kind) and mean(e, other)]
     same_env_other = mean(env, other)
     scaled = (same_env_other * sum(ratios) / len(ratios)
@@ -195,21 +208,49 @@ def _estimates(rates: list[tuple[str, str, float]], env: str, kind: str) -> list
     return [mean(env, kind), scaled, mean(None, kind)]
 
 
+def cpu_factor(rates: list[Rate], cpu: str) -> float:
+    """How much longer a program takes on CPU kind `cpu` than the runs measured on other CPU
+    kinds say: the geometric mean, over the (env, kind) pairs measured on `cpu`, of the
+    measured rate over the best estimate from the other CPU kinds' runs (1 without such
+    pairs). Machines that call themselves the same differ by 3x here, and a program's wall
+    time also counts whatever ran beside it."""
+    here = [r for r in rates if r[3] == cpu]
+    elsewhere = [r for r in rates if r[3] != cpu]
+    logs = []
+    for env, kind in sorted({(e, k) for e, k, _, _ in here}):
+        measured = _estimates(here, env, kind)[0]
+        predicted = next((r for r in _estimates(elsewhere, env, kind) if r is not None), None)
+        if predicted:
+            logs.append(math.log(measured / predicted))
+    return math.exp(sum(logs) / len(logs)) if logs else 1.0
+
+
 def seconds_per_step(results: str, run, tasks: list[Task], runs: str | None = None,
-                     reference: Reference | None = None) -> float:
-    """Wall seconds per env step of `run`: from the finished runs among `tasks` in `results`
-    if they have the same env and cost kind, else from the run's own segments so far (in
-    `runs`), else from the finished runs of the same env and kind of the `reference`
-    campaigns (the Brax Table 1 runs, which the ablations and the Gymnasium campaign start
-    from; both suites' Table 1 runs for their re-runs), else the rest of `_estimates`, over
-    `tasks` then over the references at each rung, else DEFAULT_S_PER_STEP. A measurement on
-    the same env beats one on another env wherever it was made."""
+                     reference: Reference | None = None, cpu: str | None = None) -> float:
+    """Wall seconds per env step of `run` on CPU kind `cpu` (this machine's by default).
+
+    Best first, each rung measured on this CPU kind before the other kinds' measurements
+    times `cpu_factor`, and the finished runs among `tasks` in `results` before those of the
+    `reference` campaigns (the Brax Table 1 runs, which the ablations and the Gymnasium
+    campaign start from; both suites' Table 1 runs for their re-runs): finished runs of the
+    same env and cost kind (and between them the run's own segments so far, in `runs`); the
+    same env's other kind times the kinds' ratio; the same kind on any env;
+    DEFAULT_S_PER_STEP. A measurement on the same env beats one on another env wherever it
+    was made."""
     env, kind = _env(run), _cost_kind(run)
-    ours = _estimates(_rates(results, tasks), env, kind)
-    fallback = (_estimates([rate for pair in reference for rate in _rates(*pair)], env, kind)
-                if reference else ours)
-    chain = [ours[0], _own_rate(runs, run), fallback[0], ours[1], fallback[1], ours[2],
-             fallback[2], DEFAULT_S_PER_STEP[kind]]
+    cpu = machine.cpu_kind() if cpu is None else cpu
+    ours, refs = _rates(results, tasks), [rate for pair in reference or () for rate in _rates(*pair)]
+    factor = cpu_factor(ours + refs, cpu)
+    here = [_estimates([r for r in rates if r[3] == cpu], env, kind) for rates in (ours, refs)]
+    there = [[None if r is None else r * factor
+              for r in _estimates([r for r in rates if r[3] != cpu], env, kind)]
+             for rates in (ours, refs)]
+    own_there = _own_rate(runs, run, cpu, here=False)
+    chain = [here[0][0], _own_rate(runs, run, cpu, here=True), here[1][0],
+             there[0][0], own_there and own_there * factor, there[1][0]]
+    for rung in (1, 2):
+        chain += [here[0][rung], here[1][rung], there[0][rung], there[1][rung]]
+    chain.append(DEFAULT_S_PER_STEP[kind] * factor)
     return next(rate for rate in chain if rate is not None) * _seed_share(run)
 
 
@@ -267,6 +308,11 @@ def plan(tasks: list[Task], results: str, runs: str, finish_by: float | None = N
                      f"{datetime.timedelta(seconds=int(left))}{mark}")
     lines.append(f"left in all: about {datetime.timedelta(seconds=int(left_s))} "
                  f"(results: {results}, run directories: {runs})")
+    cpu = machine.cpu_kind()
+    factor = cpu_factor(_rates(results, tasks) + [r for pair in reference or () for r in _rates(*pair)], cpu)
+    if factor != 1.0:
+        lines.append(f"this machine ({cpu}): estimates from other CPU kinds' runs are times "
+                     f"{factor:.2f}, as the runs finished on it compare with them")
     if finish_by is not None:
         lines.append(f"before {_clock(finish_by)}: {len(fitting)} task(s) fit (\"fits\"), about "
                      f"{datetime.timedelta(seconds=int(sum(fitting)))}; then the campaign stops")

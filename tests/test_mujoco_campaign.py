@@ -170,6 +170,40 @@ def test_estimates_prefer_the_same_env_then_the_run_itself_then_scale_the_other_
     assert campaign.seconds_per_step(str(results), four, tasks) == 4.0  # twice the runs
 
 
+def test_estimates_from_another_cpu_kind_are_scaled_by_how_this_one_compares(tmp_path):
+    """Rates measured on this CPU kind come first; the others' are scaled by cpu_factor: the
+    geometric mean of measured over predicted on the (env, kind) pairs measured here."""
+    results, tasks = tmp_path / "r", []
+
+    def finished(env, algo, wall_s, cpu):  # a program of 2 seeds x 200 steps on CPU kind `cpu`
+        run = mujoco_campaign._run(f"{env}-{algo}-{cpu}", env, algo, 0, 2, 200)
+        tasks.append(campaign.Task(run, 200))
+        _finished(results, run, wall_s)
+        with open(os.path.join(campaign.results_dir(str(results), run), campaign.CAMPAIGN_FILE), "w") as fh:
+            json.dump({"wall_s": wall_s, "segments": [{"machine": {"cpu_kind": cpu}}] * 2}, fh)
+
+    def rate(env, algo, cpu):
+        run = mujoco_campaign._run(f"{env}-{algo}-new", env, algo, 0, 2, 200)
+        return campaign.seconds_per_step(str(results), run, tasks, cpu=cpu)
+
+    factor = lambda cpu: campaign.cpu_factor(campaign._rates(str(results), tasks), cpu)
+    finished("a", "sac", 400.0, "slow")  # 2 s per step
+    finished("a", "catsac", 600.0, "slow")  # 3
+    finished("b", "sac", 200.0, "slow")  # 1
+    assert rate("b", "catsac", "fast") == 1.5 and factor("fast") == 1.0  # nothing measured on it
+    finished("a", "catsac", 200.0, "fast")  # 1 where "slow" measured 3
+    assert factor("fast") == pytest.approx(1 / 3) and factor("slow") == pytest.approx(3.0)
+    assert rate("b", "catsac", "fast") == pytest.approx(0.5)  # b's SAC x 3/2 on "slow", x 1/3
+    assert rate("a", "catsac", "fast") == 1.0  # measured here
+    assert rate("b", "catsac", "slow") == 1.5  # "slow"'s own runs first
+    finished("c", "catsac", 300.0, "fast")  # 1.5 where "slow"'s CAT-SAC on any env says 3
+    assert factor("fast") == pytest.approx(6 ** -0.5)  # the geometric mean of 1/3 and 1/2
+    # "fast" measured no b, "slow" b's SAC: a same-env measurement elsewhere beats this CPU
+    # kind's CAT-SAC on other envs
+    assert rate("b", "catsac", "fast") == pytest.approx(1.5 * 6 ** -0.5)
+    assert rate("c", "sac", "fast") == pytest.approx(1.5 * 6 ** -0.5)  # "slow"'s SAC anywhere: (2 + 1) / 2
+
+
 def test_a_same_env_rate_from_the_table1_campaign_beats_another_envs_from_this_one(tmp_path):
     """An ablation on env b, before any of its own kind finished: Table 1's b runs say more
     about it than this campaign's finished runs on env a."""
