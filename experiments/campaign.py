@@ -156,39 +156,53 @@ def _cpu_kind(segments: list[dict]) -> str | None:
     return kinds.pop() if len(kinds) == 1 else None
 
 
+# A run's segments on one CPU kind say how fast it goes there once they cover this many env
+# steps (fewer are mostly compilation).
+OWN_RATE_STEPS = 20_000
+
+
+def _segment_rates(segments: list[dict]) -> dict[str | None, float]:
+    """{CPU kind (None: not recorded): seconds per env step of the run's segments on it}, for
+    the kinds whose segments cover OWN_RATE_STEPS env steps."""
+    parts: dict[str | None, list[float]] = {}
+    for segment in segments:
+        part = parts.setdefault(_cpu_kind([segment]), [0.0, 0.0])
+        part[0] += segment["wall_s"]
+        part[1] += segment["to_step"] - segment["from_step"]
+    return {cpu: wall / steps for cpu, (wall, steps) in parts.items() if steps >= OWN_RATE_STEPS}
+
+
 # (env, cost kind, seconds per env step of a 2-run program, the CPU kind it ran on or None)
 Rate = tuple[str, str, float, str | None]
 
 
 def _rates(results: str, tasks: list[Task]) -> list[Rate]:
-    """The rate of each finished run."""
+    """The rate of each finished run; one per CPU kind for a run that ran on several (from
+    its segments on each)."""
     rates = []
     for task in tasks:
         other = task.run
         record = _read_json(os.path.join(results_dir(results, other), CAMPAIGN_FILE))
         step = result_step(results, other)
-        if record and step and record.get("wall_s"):
-            rates.append((_env(other), _cost_kind(other),
-                          record["wall_s"] / step / _seed_share(other),
-                          _cpu_kind(record.get("segments", []))))
+        if not (record and step and record.get("wall_s")):
+            continue
+        segments = record.get("segments", [])
+        cpu = _cpu_kind(segments)
+        if cpu is None and segments and all("to_step" in s for s in segments):
+            per_cpu = _segment_rates(segments).items()
+        else:  # one kind (or a Brax run: its seeds' segments ran side by side)
+            per_cpu = [(cpu, record["wall_s"] / step)]
+        rates += [(_env(other), _cost_kind(other), rate / _seed_share(other), kind)
+                  for kind, rate in per_cpu]
     return rates
 
 
-# A run's own segments say how fast it goes once they cover this many env steps (fewer are
-# mostly compilation).
-OWN_RATE_STEPS = 20_000
-
-
-def _own_rate(runs: str | None, run, cpu: str, here: bool) -> float | None:
-    """Seconds per env step of a 2-run program from the run directory's finished segments on
-    this CPU kind (`here`), or on the others."""
+def _own_rates(runs: str | None, run) -> dict[str | None, float]:
+    """{CPU kind: seconds per env step of a 2-run program} from the run directory's finished
+    segments."""
     record = _read_json(os.path.join(runs, run.name, CAMPAIGN_FILE)) if runs else None
-    segments = [s for s in (record or {}).get("segments", [])
-                if (_cpu_kind([s]) == cpu) == here]
-    steps = sum(s["to_step"] - s["from_step"] for s in segments)
-    if steps < OWN_RATE_STEPS:
-        return None
-    return sum(s["wall_s"] for s in segments) / steps / _seed_share(run)
+    return {cpu: rate / _seed_share(run)
+            for cpu, rate in _segment_rates((record or {}).get("segments", [])).items()}
 
 
 def _estimates(rates: list[Rate], env: str, kind: str) -> list[float | None]:
@@ -208,21 +222,25 @@ def _estimates(rates: list[Rate], env: str, kind: str) -> list[float | None]:
     return [mean(env, kind), scaled, mean(None, kind)]
 
 
-def cpu_factor(rates: list[Rate], cpu: str) -> float:
-    """How much longer a program takes on CPU kind `cpu` than the runs measured on other CPU
-    kinds say: the geometric mean, over the (env, kind) pairs measured on `cpu`, of the
-    measured rate over the best estimate from the other CPU kinds' runs (1 without such
-    pairs). Machines that call themselves the same differ by 3x here, and a program's wall
-    time also counts whatever ran beside it."""
+def cpu_factors(rates: list[Rate], cpu: str) -> dict[str | None, float]:
+    """{another CPU kind (None: not recorded): how much longer a program takes on `cpu` than
+    there}: the geometric mean, over the envs and cost kinds measured on `cpu`, of the rate
+    measured over the one the other kind's runs give for the same env (the same kind, else
+    the other kind times the kinds' ratio); kinds with no such env are left out. Machines that
+    call themselves the same differ by 3x here, and a wall time also counts whatever ran
+    beside the program."""
     here = [r for r in rates if r[3] == cpu]
-    elsewhere = [r for r in rates if r[3] != cpu]
-    logs = []
-    for env, kind in sorted({(e, k) for e, k, _, _ in here}):
-        measured = _estimates(here, env, kind)[0]
-        predicted = next((r for r in _estimates(elsewhere, env, kind) if r is not None), None)
-        if predicted:
-            logs.append(math.log(measured / predicted))
-    return math.exp(sum(logs) / len(logs)) if logs else 1.0
+    factors = {}
+    for other in sorted({r[3] for r in rates} - {cpu}, key=str):
+        there = [r for r in rates if r[3] == other]
+        logs = []
+        for env, kind in sorted({(e, k) for e, k, _, _ in here}):
+            predicted = next((r for r in _estimates(there, env, kind)[:2] if r), None)
+            if predicted:
+                logs.append(math.log(_estimates(here, env, kind)[0] / predicted))
+        if logs:
+            factors[other] = math.exp(sum(logs) / len(logs))
+    return factors
 
 
 def seconds_per_step(results: str, run, tasks: list[Task], runs: str | None = None,
@@ -230,27 +248,27 @@ def seconds_per_step(results: str, run, tasks: list[Task], runs: str | None = No
     """Wall seconds per env step of `run` on CPU kind `cpu` (this machine's by default).
 
     Best first, each rung measured on this CPU kind before the other kinds' measurements
-    times `cpu_factor`, and the finished runs among `tasks` in `results` before those of the
-    `reference` campaigns (the Brax Table 1 runs, which the ablations and the Gymnasium
-    campaign start from; both suites' Table 1 runs for their re-runs): finished runs of the
-    same env and cost kind (and between them the run's own segments so far, in `runs`); the
-    same env's other kind times the kinds' ratio; the same kind on any env;
-    DEFAULT_S_PER_STEP. A measurement on the same env beats one on another env wherever it
-    was made."""
+    (each kind's times its `cpu_factors` where it has one), and the finished runs among
+    `tasks` in `results` before those of the `reference` campaigns (the Brax Table 1 runs,
+    which the ablations and the Gymnasium campaign start from; both suites' Table 1 runs for
+    their re-runs): finished runs of the same env and cost kind (and after them the run's own
+    segments so far, in `runs`); the same env's other kind times the kinds' ratio; the same
+    kind on any env; DEFAULT_S_PER_STEP. A measurement on the same env beats one on another
+    env wherever it was made."""
     env, kind = _env(run), _cost_kind(run)
     cpu = machine.cpu_kind() if cpu is None else cpu
     ours, refs = _rates(results, tasks), [rate for pair in reference or () for rate in _rates(*pair)]
-    factor = cpu_factor(ours + refs, cpu)
+    factors = cpu_factors(ours + refs, cpu)
     here = [_estimates([r for r in rates if r[3] == cpu], env, kind) for rates in (ours, refs)]
-    there = [[None if r is None else r * factor
-              for r in _estimates([r for r in rates if r[3] != cpu], env, kind)]
-             for rates in (ours, refs)]
-    own_there = _own_rate(runs, run, cpu, here=False)
-    chain = [here[0][0], _own_rate(runs, run, cpu, here=True), here[1][0],
-             there[0][0], own_there and own_there * factor, there[1][0]]
+    there = [_estimates([(e, k, r * factors.get(c, 1.0), c) for e, k, r, c in rates if c != cpu],
+                        env, kind) for rates in (ours, refs)]
+    own = _own_rates(runs, run)
+    own_there = [rate * factors.get(c, 1.0) for c, rate in own.items() if c != cpu]
+    chain = [here[0][0], own.get(cpu), here[1][0],
+             there[0][0], sum(own_there) / len(own_there) if own_there else None, there[1][0]]
     for rung in (1, 2):
         chain += [here[0][rung], here[1][rung], there[0][rung], there[1][rung]]
-    chain.append(DEFAULT_S_PER_STEP[kind] * factor)
+    chain.append(DEFAULT_S_PER_STEP[kind])  # whose CPU is not recorded
     return next(rate for rate in chain if rate is not None) * _seed_share(run)
 
 
@@ -309,10 +327,12 @@ def plan(tasks: list[Task], results: str, runs: str, finish_by: float | None = N
     lines.append(f"left in all: about {datetime.timedelta(seconds=int(left_s))} "
                  f"(results: {results}, run directories: {runs})")
     cpu = machine.cpu_kind()
-    factor = cpu_factor(_rates(results, tasks) + [r for pair in reference or () for r in _rates(*pair)], cpu)
-    if factor != 1.0:
-        lines.append(f"this machine ({cpu}): estimates from other CPU kinds' runs are times "
-                     f"{factor:.2f}, as the runs finished on it compare with them")
+    factors = cpu_factors(_rates(results, tasks) + [r for pair in reference or () for r in _rates(*pair)],
+                          cpu)
+    if factors:
+        lines.append(f"this machine ({cpu}): other CPU kinds' runs count times " + ", ".join(
+            f"{factor:.2f} ({other or 'not recorded'})" for other, factor in factors.items())
+            + ", as the runs finished here compare with theirs")
     if finish_by is not None:
         lines.append(f"before {_clock(finish_by)}: {len(fitting)} task(s) fit (\"fits\"), about "
                      f"{datetime.timedelta(seconds=int(sum(fitting)))}; then the campaign stops")
@@ -505,7 +525,7 @@ class Campaign:
         if self.stop_signal:  # a stop was already asked for: a second signal would kill
             return
         self.reached_finish_by = True
-        if self.reporting:  # the report takes seconds: it finishes, then the campaign stops
+        if self.reporting:  # the running report finishes, the rest wait, and the campaign stops
             self.stop_signal, self.stop_asked_at = signal.SIGINT, time.monotonic()
         else:
             self._on_signal(signal.SIGINT, frame)
@@ -738,6 +758,9 @@ class Campaign:
         any time."""
         written: list[str] = []
         for argv, by_hand in self.reports:
+            if self.stop_signal:  # asked to stop (or --finish-by) during an earlier report
+                self._say(f"not rewritten after {run.name} (stopping): run `{by_hand}` by hand")
+                continue
             lines: list[str] = []
             self.reporting = True
             try:

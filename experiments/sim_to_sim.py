@@ -235,9 +235,9 @@ def write_report(found: list[dict], evaluations: dict, out: str = OUT) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--report", action="store_true", help="no evaluation: the table from the kept ones")
-    parser.add_argument("--results", help="passed by the campaign runner after a program of "
-                        "experiments/sim_to_sim_campaign.py (ignored: its results are in one of "
-                        "the fixed places)")
+    parser.add_argument("--results", help="passed by the campaign runner after a finished "
+                        "program (ignored: the policies are read from their fixed places, "
+                        "POLICY_DIRS)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     from catsac_jax import enable_compilation_cache
     from catsac_jax.loop import sharding

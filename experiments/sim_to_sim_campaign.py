@@ -51,7 +51,7 @@ REFERENCE = tuple((source.RESULTS, source.TASKS) for source in SOURCES.values())
 def main(argv: list[str] | None = None) -> int:
     return campaign.command_line(sys.argv[1:] if argv is None else argv, __doc__, TASKS, RESULTS,
                                  RUNS, "$CATSAC_SIM_TO_SIM_RUNS", "sim-to-sim-runs",
-                                 "make sim-to-sim-report",
+                                 "make sim-to-sim",
                                  os.path.join(REPO, "experiments", "sim_to_sim.py"),
                                  reference=REFERENCE)
 

@@ -170,38 +170,85 @@ def test_estimates_prefer_the_same_env_then_the_run_itself_then_scale_the_other_
     assert campaign.seconds_per_step(str(results), four, tasks) == 4.0  # twice the runs
 
 
-def test_estimates_from_another_cpu_kind_are_scaled_by_how_this_one_compares(tmp_path):
-    """Rates measured on this CPU kind come first; the others' are scaled by cpu_factor: the
-    geometric mean of measured over predicted on the (env, kind) pairs measured here."""
-    results, tasks = tmp_path / "r", []
+def _finished_on(results, run, segments, steps=None):
+    """A finished program whose segments ran as `segments` says ([(CPU kind, wall s[, env
+    steps])]), `steps` env steps each unless a segment says (None: segments without step
+    counts, as a Brax run's, and 200 steps in all)."""
+    record, at = [], 0
+    for cpu, wall, *own in segments:
+        segment = {"machine": {"cpu_kind": cpu}, "wall_s": wall}
+        if steps is not None:
+            segment.update(from_step=at, to_step=at + (own[0] if own else steps))
+            at = segment["to_step"]
+        record.append(segment)
+    _finished(results, run, sum(s["wall_s"] for s in record), at or 200)
+    with open(os.path.join(campaign.results_dir(str(results), run), campaign.CAMPAIGN_FILE), "w") as fh:
+        json.dump({"wall_s": sum(s["wall_s"] for s in record), "segments": record}, fh)
 
-    def finished(env, algo, wall_s, cpu):  # a program of 2 seeds x 200 steps on CPU kind `cpu`
+
+def test_estimates_from_another_cpu_kind_are_scaled_by_how_this_one_compares(tmp_path):
+    """Rates measured on this CPU kind come first; each other kind's are scaled by its
+    cpu_factors entry (from the envs measured on both); runs whose CPU is not recorded are
+    not scaled."""
+    results, runs, tasks = tmp_path / "r", tmp_path / "d", []
+
+    def finished(env, algo, wall_s, cpu):  # a 2-seed program of 200 steps on CPU kind `cpu`
         run = mujoco_campaign._run(f"{env}-{algo}-{cpu}", env, algo, 0, 2, 200)
         tasks.append(campaign.Task(run, 200))
-        _finished(results, run, wall_s)
-        with open(os.path.join(campaign.results_dir(str(results), run), campaign.CAMPAIGN_FILE), "w") as fh:
-            json.dump({"wall_s": wall_s, "segments": [{"machine": {"cpu_kind": cpu}}] * 2}, fh)
+        _finished_on(results, run, [(cpu, wall_s)]) if cpu else _finished(results, run, wall_s)
 
-    def rate(env, algo, cpu):
-        run = mujoco_campaign._run(f"{env}-{algo}-new", env, algo, 0, 2, 200)
-        return campaign.seconds_per_step(str(results), run, tasks, cpu=cpu)
-
-    factor = lambda cpu: campaign.cpu_factor(campaign._rates(str(results), tasks), cpu)
+    new = {(env, algo): mujoco_campaign._run(f"{env}-{algo}-new", env, algo, 0, 2, 200)
+           for env in "abcdf" for algo in ("sac", "catsac")}
+    rate = lambda env, algo, cpu: campaign.seconds_per_step(str(results), new[env, algo], tasks,
+                                                            str(runs), cpu=cpu)
+    factors = lambda cpu: campaign.cpu_factors(campaign._rates(str(results), tasks), cpu)
     finished("a", "sac", 400.0, "slow")  # 2 s per step
     finished("a", "catsac", 600.0, "slow")  # 3
     finished("b", "sac", 200.0, "slow")  # 1
-    assert rate("b", "catsac", "fast") == 1.5 and factor("fast") == 1.0  # nothing measured on it
+    finished("d", "sac", 2000.0, None)  # 10, CPU not recorded
+    assert rate("b", "catsac", "fast") == 1.5 and factors("fast") == {}  # nothing measured on it
     finished("a", "catsac", 200.0, "fast")  # 1 where "slow" measured 3
-    assert factor("fast") == pytest.approx(1 / 3) and factor("slow") == pytest.approx(3.0)
+    assert factors("fast") == {"slow": pytest.approx(1 / 3)}  # none to compare with d's
+    assert factors("slow") == {"fast": pytest.approx(3.0)}
     assert rate("b", "catsac", "fast") == pytest.approx(0.5)  # b's SAC x 3/2 on "slow", x 1/3
-    assert rate("a", "catsac", "fast") == 1.0  # measured here
+    assert rate("d", "sac", "fast") == 10.0  # not scaled
     assert rate("b", "catsac", "slow") == 1.5  # "slow"'s own runs first
-    finished("c", "catsac", 300.0, "fast")  # 1.5 where "slow"'s CAT-SAC on any env says 3
-    assert factor("fast") == pytest.approx(6 ** -0.5)  # the geometric mean of 1/3 and 1/2
-    # "fast" measured no b, "slow" b's SAC: a same-env measurement elsewhere beats this CPU
-    # kind's CAT-SAC on other envs
+    finished("c", "catsac", 300.0, "fast")  # 1.5 ("slow" measured no c: the factor stays)
+    assert factors("fast") == {"slow": pytest.approx(1 / 3)}
+    assert rate("c", "catsac", "slow") == pytest.approx(4.5)  # "fast"'s 1.5 x 3
+    finished("b", "sac", 100.0, "fast")  # 0.5 where "slow" measured 1
+    assert factors("fast") == {"slow": pytest.approx(6 ** -0.5)}  # the geometric mean of 1/3, 1/2
+    assert rate("a", "catsac", "fast") == 1.0  # measured here, not slow's 3 x 6^-0.5
+    # "fast" has no ratio of the kinds on one env: "slow"'s b SAC x its ratio (3/2), scaled,
+    # before "fast"'s CAT-SAC on other envs
     assert rate("b", "catsac", "fast") == pytest.approx(1.5 * 6 ** -0.5)
-    assert rate("c", "sac", "fast") == pytest.approx(1.5 * 6 ** -0.5)  # "slow"'s SAC anywhere: (2 + 1) / 2
+    # the run's own segments: on this kind, before the other kinds' finished runs elsewhere
+    os.makedirs(runs / "f-catsac-new")
+    own = [{"from_step": 0, "to_step": campaign.OWN_RATE_STEPS, "wall_s": 2.0 * campaign.OWN_RATE_STEPS,
+            "machine": {"cpu_kind": "slow"}}]
+    write = lambda: (runs / "f-catsac-new" / campaign.CAMPAIGN_FILE).write_text(json.dumps({"segments": own}))
+    write()
+    assert rate("f", "catsac", "fast") == pytest.approx(2.0 * 6 ** -0.5)  # own, on "slow", scaled
+    own.append({"from_step": campaign.OWN_RATE_STEPS, "to_step": 2 * campaign.OWN_RATE_STEPS,
+                "wall_s": 0.25 * campaign.OWN_RATE_STEPS, "machine": {"cpu_kind": "fast"}})
+    write()
+    assert rate("f", "catsac", "fast") == 0.25  # own, here
+
+
+def test_a_run_over_two_cpu_kinds_counts_on_each(tmp_path):
+    results = tmp_path / "r"
+    run = mujoco_campaign._run("e-sac", "e", "sac", 0, 2, 200)
+    steps = campaign.OWN_RATE_STEPS
+    # 2 s per step on "slow"; 1 s on "fast" over two segments; a "tiny" one too short to count
+    _finished_on(results, run, [("slow", 2.0 * steps), ("fast", 0.5 * steps), ("fast", 1.5 * steps),
+                                ("tiny", 0.1 * steps, 100)], steps=steps)
+    tasks = [campaign.Task(run, 3 * steps + 100)]
+    rates = campaign._rates(str(results), tasks)
+    assert sorted(rates) == [("e", "sac", 1.0, "fast"), ("e", "sac", 2.0, "slow")]
+    assert campaign.cpu_factors(rates, "fast") == {"slow": 0.5}
+    fresh = dataclasses.replace(run, name="e-sac-new")
+    assert campaign.seconds_per_step(str(results), fresh, tasks, cpu="fast") == 1.0
+    assert campaign.seconds_per_step(str(results), fresh, tasks, cpu="other") == 1.5  # both, unscaled
 
 
 def test_a_same_env_rate_from_the_table1_campaign_beats_another_envs_from_this_one(tmp_path):
@@ -216,10 +263,14 @@ def test_a_same_env_rate_from_the_table1_campaign_beats_another_envs_from_this_o
     tasks = [campaign.Task(a, 200), campaign.Task(ablation, 200)]
     assert campaign.seconds_per_step(str(results), ablation, tasks, str(tmp_path / "d"),
                                      ((str(table1), [campaign.Task(b1, 200)]),)) == 3.0
-    # several reference campaigns are pooled: b's rate is found in the second
-    other_campaign = (str(tmp_path / "other"), [campaign.Task(a, 200)])
-    assert campaign.seconds_per_step(str(results), ablation, tasks, str(tmp_path / "d"), (
-        other_campaign, (str(table1), [campaign.Task(b1, 200)]))) == 3.0
+    # several reference campaigns are pooled
+    b2 = mujoco_campaign._run("b-catsac-seeds2-3", "b", "catsac", 2, 2, 200)
+    _finished(tmp_path / "other", b2, 200.0)  # 1 s per step
+    for first, second in ((str(tmp_path / "other"), [campaign.Task(b2, 200)]),
+                          (str(table1), [campaign.Task(b1, 200)])), \
+            ((str(table1), [campaign.Task(b1, 200)]), (str(tmp_path / "other"), [campaign.Task(b2, 200)])):
+        assert campaign.seconds_per_step(str(results), ablation, tasks, str(tmp_path / "d"),
+                                         (first, second)) == 2.0  # (3 + 1) / 2
 
 
 def test_finish_by_reads_a_clock_time_or_an_iso_time_and_refuses_the_past():
@@ -432,6 +483,7 @@ def test_each_finished_program_rewrites_and_commits_the_report(tmp_path, monkeyp
     assert git("show", "--format=", "--name-only", "HEAD").split() == ["second.md"]  # the other failed
     said = log.read_text()
     assert "report rewritten after fast-catsac: 1 files (`make mujoco-report`)" in said
+    assert said.count("report rewritten after fast-catsac: 1 files (`make second`)") == 2
     assert "the report failed (exit 1): error: no table today; run `make mujoco-report` by hand" in said
 
 
@@ -445,13 +497,20 @@ def test_finish_by_lets_a_running_report_finish(tmp_path):
     (tmp_path / "report.py").write_text("import time\ntime.sleep(1.0)\n" + FAKE_REPORT)
     log = tmp_path / "log"
     with open(log, "w") as fh:
+        (tmp_path / "second.py").write_text(FAKE_REPORT.replace("table.md", "second.md"))
         runner = campaign.Campaign([], str(results), str(tmp_path / "d"), fh, finish_by=time.time(),
                                    reports=[([sys.executable, str(tmp_path / "report.py"), str(results)],
-                                             "make mujoco-report")])
+                                             "make mujoco-report"),
+                                            ([sys.executable, str(tmp_path / "second.py"), str(results)],
+                                             "make second")])
         threading.Timer(0.3, runner._on_finish_by, (signal.SIGALRM, None)).start()
         runner._refresh_report(TINY_RUN)
-    assert "report rewritten after fast-catsac: 1 files" in log.read_text()
+    said = log.read_text()
+    assert "report rewritten after fast-catsac: 1 files" in said
     assert (results / "table.md").read_text() == "a row\n"
+    # the next report does not start once the campaign is stopping
+    assert "not rewritten after fast-catsac (stopping): run `make second` by hand" in said
+    assert not (results / "second.md").exists()
     assert runner.reached_finish_by and runner.stop_signal == signal.SIGINT
 
 

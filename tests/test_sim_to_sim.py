@@ -26,7 +26,8 @@ def test_the_reruns_results_land_where_the_table_looks_for_them():
         where = os.path.dirname(campaign.results_dir(sim_to_sim_campaign.RESULTS, task.run))
         assert where == sim_to_sim.RERUNS
     assert sim_to_sim.RERUNS in sim_to_sim.POLICY_DIRS
-    assert sim_to_sim.RERUNS not in sim_to_sim.TABLE1  # never over Table 1's results
+    table1 = [os.path.join(c.RESULTS, "runs") for c in (mujoco_campaign, gym_campaign)]
+    assert sim_to_sim.TABLE1 == table1 and sim_to_sim.RERUNS not in table1  # never over Table 1's
 
 
 def _metrics(path, rows):
@@ -45,6 +46,7 @@ def test_the_reproduction_table_counts_identical_evaluations(tmp_path):
                                               (2000, 1, "21.0")])
     _metrics(reruns / "walker2d-sac-seeds0-1", [(1000, 0, "3.0")])  # not finished: no summary
     (reruns / "hopper-sac-seeds0-1" / "summary.json").write_text(json.dumps({"step": 2000}))
+    _metrics(tmp_path / "other" / "walker2d-sac-seeds0-1", [(1000, 0, "3.0")])  # another suite's
     lines = sim_to_sim.reproduction(str(reruns), [str(tmp_path / "other"), str(table1)])
     assert lines[-2] == "| hopper-sac-seeds0-1 | 3 of 4 | seed 0: 10.2 -> 10.2, seed 1: 20.0 -> 21.0 |"
     assert len([line for line in lines if line.startswith("| ") and "seeds" in line]) == 1
