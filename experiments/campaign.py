@@ -858,11 +858,12 @@ def brax_worker(env_name: str, seed: int, steps: int, out: str) -> int:
 def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, runs_variable: str,
                  name: str, report: str, report_script: str,
                  reference: Reference | None = None,
-                 more_reports: tuple[tuple[str, str], ...] = ()) -> int:
+                 more_reports: tuple[tuple[str, str, str], ...] = ()) -> int:
     """A campaign's command line (--plan, --commit, --runs, --results, --finish-by): `tasks`
     trained into `runs`, their results copied to `results`, `report_script` (which `report`
-    runs by hand) and then each of `more_reports` ((script, its make command)) run after each
-    finished program; the estimates fall back on the `reference` campaigns' finished runs."""
+    runs by hand) and then each of `more_reports` ((script, its make command, its option that
+    takes the results directory)) run after each finished program; the estimates fall back on
+    the `reference` campaigns' finished runs."""
     parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     parser.add_argument("--plan", action="store_true", help="print what is done and what is left")
     parser.add_argument("--commit", action="store_true",
@@ -884,8 +885,8 @@ def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, run
         return 0
     os.makedirs(args.runs, exist_ok=True)
     with open(os.path.join(args.runs, "campaign.log"), "a") as log:
-        reports = [([sys.executable, script, "--results", args.results], by_hand)
-                   for script, by_hand in ((report_script, report), *more_reports)]
+        reports = [([sys.executable, script, option, args.results], by_hand)
+                   for script, by_hand, option in ((report_script, report, "--results"), *more_reports)]
         return Campaign(tasks, args.results, args.runs, log, args.commit, name=name,
                         report=report, lock=LOCK, reports=reports,
                         finish_by=args.finish_by, reference=reference).run()

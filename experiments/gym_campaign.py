@@ -14,7 +14,8 @@ to experiments/results/gym/runs/, run directories to ~/catsac_runs/gym (--runs /
 $CATSAC_GYM_RUNS). Only one campaign runs at a time (all hold ~/catsac_runs/campaign.lock).
 The tables and figures come from the copied CSVs alone: experiments/gym_report.py
 (make gym-report), which runs after each finished program, and then experiments/sim_to_sim.py
-(make sim-to-sim: the program's published policies on Brax's task).
+(make sim-to-sim: the program's published policies on Brax's task) and
+experiments/pooled_report.py (make pooled-report: the verdict over both suites).
 """
 
 from __future__ import annotations
@@ -73,9 +74,12 @@ def main(argv: list[str] | None = None) -> int:
                                  RUNS, "$CATSAC_GYM_RUNS", "gym", "make gym-report",
                                  os.path.join(REPO, "experiments", "gym_report.py"),
                                  reference=((mujoco_campaign.RESULTS, mujoco_campaign.TASKS),),
-                                 # each cell's policies on Brax's task as soon as they exist
+                                 # each cell's policies on Brax's task as soon as they exist,
+                                 # and the verdict over both suites
                                  more_reports=((os.path.join(REPO, "experiments", "sim_to_sim.py"),
-                                                "make sim-to-sim"),))
+                                                "make sim-to-sim", "--results"),
+                                               (os.path.join(REPO, "experiments", "pooled_report.py"),
+                                                "make pooled-report", "--gym-results")))
 
 
 if __name__ == "__main__":

@@ -564,3 +564,42 @@ def test_bf16_checks_differ_from_table1_only_in_precision_and_seeds():
         assert (cfg.precision, cfg.seed, cfg.seeds, cfg.buffer_size) == ("bfloat16", 0, 4, 200_000)
         assert run.name == f"{env}-catsac-bf16-seeds0-3"
         assert run.total_steps == 100_000
+
+
+@pytest.mark.parametrize("name", ["mujoco_campaign", "ablations_campaign", "gym_campaign",
+                                  "sim_to_sim_campaign"])
+def test_each_campaigns_report_commands_parse(name, tmp_path, monkeypatch):
+    """The report commands a campaign runs after each finished program (its own, and the
+    other reports it refreshes) take the arguments it gives them: a command that refused its
+    options would only be seen after hours of training."""
+    import argparse
+    import importlib
+    import runpy
+
+    made = {}
+
+    class Recorded:
+        def __init__(self, *args, **kwargs):
+            made.update(kwargs)
+
+        def run(self):
+            return 0
+
+    monkeypatch.setattr(campaign, "Campaign", Recorded)
+    assert importlib.import_module(name).main(["--runs", str(tmp_path / "runs")]) == 0
+    assert made["reports"] and all(by_hand.startswith("make ") for _, by_hand in made["reports"])
+
+    class Parsed(Exception):
+        pass
+
+    parse = argparse.ArgumentParser.parse_args
+
+    def parse_then_stop(self, args=None, namespace=None):
+        parse(self, args, namespace)  # SystemExit(2) for an option the script does not take
+        raise Parsed
+
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_then_stop)
+    for argv, by_hand in made["reports"]:
+        monkeypatch.setattr(sys, "argv", argv[1:])
+        with pytest.raises(Parsed):
+            runpy.run_path(argv[1], run_name="__main__")
