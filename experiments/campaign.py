@@ -1,6 +1,7 @@
 """The campaign engine: a resumable runner of a list of training programs (`Task`s), shared by
-the Brax Table 1 campaign (mujoco_campaign.py), the ablations (ablations_campaign.py) and the
-Gymnasium Table 1 campaign (gym_campaign.py), each of which is its list of runs and its paths.
+the Brax Table 1 campaign (mujoco_campaign.py), the ablations (ablations_campaign.py), the
+Gymnasium Table 1 campaign (gym_campaign.py) and the sim-to-sim re-runs
+(sim_to_sim_campaign.py), each of which is its list of runs and its paths.
 
 What it does for each task, in order: skips it if its results are already copied; resumes
 its run directory if one exists, else starts it (`python -m catsac_jax.train`, in the
@@ -9,7 +10,7 @@ copies config.yaml, metrics.csv, summary.json and campaign.json (each segment's 
 commit, machine, wall time and exit code) into the results, never the checkpoints, and once
 the run is finished each seed's final policy (seed<k>.policy, `python -m catsac_jax.policy`:
 the actor alone, ~0.3 MB at 2x256, for evaluating it later elsewhere); runs the
-campaign's report after each finished program and, with --commit, commits both. Ctrl-C or
+campaign's reports after each finished program and, with --commit, commits them all. Ctrl-C or
 SIGTERM stops the running trainer at the end of its chunk with a checkpoint and exits 130 /
 143; --finish-by starts only what its estimates say fits and stops the running program at
 that time. One campaign runs at a time (`LOCK`). Brax's SAC runs (`BraxRun`) cannot resume:

@@ -599,7 +599,7 @@ def test_each_campaigns_report_commands_parse(name, tmp_path, monkeypatch):
         raise Parsed
 
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_then_stop)
-    for argv, by_hand in made["reports"]:
+    for argv, _ in made["reports"]:
         monkeypatch.setattr(sys, "argv", argv[1:])
         with pytest.raises(Parsed):
             runpy.run_path(argv[1], run_name="__main__")
