@@ -136,7 +136,7 @@ sim-to-sim-report: $(STAMP)
 	$(PY) experiments/sim_to_sim.py --report
 
 # The Table 1 programs that finished before policies were published (Brax's hopper, walker2d,
-# halfcheetah; Gymnasium's Hopper-v5) trained again for them (~21 h here, the hoppers first):
+# halfcheetah; Gymnasium's Hopper-v5) trained again for them (17-21 h here, the hoppers first):
 # resumable like `make gym`.
 sim-to-sim-runs: $(STAMP)
 	$(PY) experiments/sim_to_sim_campaign.py $(ARGS)
