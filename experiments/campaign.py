@@ -198,6 +198,10 @@ def _rates(results: str, tasks: list[Task]) -> list[Rate]:
     return rates
 
 
+def _reference_rates(reference: Reference | None) -> list[Rate]:
+    return [rate for pair in reference or () for rate in _rates(*pair)]
+
+
 def _own_rates(runs: str | None, run) -> dict[str | None, float]:
     """{CPU kind: seconds per env step of a 2-run program} from the run directory's finished
     segments."""
@@ -258,7 +262,7 @@ def seconds_per_step(results: str, run, tasks: list[Task], runs: str | None = No
     env wherever it was made."""
     env, kind = _env(run), _cost_kind(run)
     cpu = machine.cpu_kind() if cpu is None else cpu
-    ours, refs = _rates(results, tasks), [rate for pair in reference or () for rate in _rates(*pair)]
+    ours, refs = _rates(results, tasks), _reference_rates(reference)
     factors = cpu_factors(ours + refs, cpu)
     here = [_estimates([r for r in rates if r[3] == cpu], env, kind) for rates in (ours, refs)]
     there = [_estimates([(e, k, r * factors.get(c, 1.0), c) for e, k, r, c in rates if c != cpu],
@@ -328,8 +332,7 @@ def plan(tasks: list[Task], results: str, runs: str, finish_by: float | None = N
     lines.append(f"left in all: about {datetime.timedelta(seconds=int(left_s))} "
                  f"(results: {results}, run directories: {runs})")
     cpu = machine.cpu_kind()
-    factors = cpu_factors(_rates(results, tasks) + [r for pair in reference or () for r in _rates(*pair)],
-                          cpu)
+    factors = cpu_factors(_rates(results, tasks) + _reference_rates(reference), cpu)
     if factors:
         lines.append(f"this machine ({cpu}): other CPU kinds' runs count times " + ", ".join(
             f"{factor:.2f} ({other or 'not recorded'})" for other, factor in factors.items())
