@@ -11,6 +11,7 @@ learning_curves.{png,svg}, diagnostics.{png,svg}, summary.md.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
 import sys
@@ -117,9 +118,20 @@ def _short(value) -> str:
     return value_text(value) if isinstance(value, float) else str(value)
 
 
+@contextlib.contextmanager
+def _gaps_are_not_news():
+    """Steps where no seed has a value (a level not visited yet) are gaps in a curve, not news:
+    numpy's warnings about them are silenced."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "Mean of empty slice", RuntimeWarning)
+        warnings.filterwarnings("ignore", "Degrees of freedom <= 0", RuntimeWarning)
+        yield
+
+
 def _band(ax, steps, values, label, **style):
-    mean = np.nanmean(values, axis=0) if values.size else values
-    std = np.nanstd(values, axis=0) if values.size else values
+    with _gaps_are_not_news():
+        mean = np.nanmean(values, axis=0) if values.size else values
+        std = np.nanstd(values, axis=0) if values.size else values
     (line,) = ax.plot(steps, mean, label=label, **style)
     if values.shape[0] > 1:
         ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2, lw=0)
@@ -177,7 +189,8 @@ def diagnostics(curves: list[Curve], plt):
         series = [curve.series(c) for c in levels]
         if series and series[0][0].size:
             steps = series[0][0]
-            means = np.nan_to_num(np.array([np.nanmean(v, axis=0) for _, v in series]))
+            with _gaps_are_not_news():
+                means = np.nan_to_num(np.array([np.nanmean(v, axis=0) for _, v in series]))
             ax_levels.stackplot(steps, means, labels=[f"k={c[len('level_'):]}" for c in levels],
                                 colors=_level_colors(cmap, len(levels)))
         ax_levels.set_ylim(0, 1)
@@ -234,10 +247,7 @@ def plot(run_dirs: list[str], out: str, formats=FORMATS) -> list[str]:
     os.makedirs(out, exist_ok=True)
     written = []
     for name, draw in (("learning_curves", learning_curves), ("diagnostics", diagnostics)):
-        with warnings.catch_warnings():  # steps where no seed has a value yet are gaps, not news
-            warnings.filterwarnings("ignore", "Mean of empty slice", RuntimeWarning)
-            warnings.filterwarnings("ignore", "Degrees of freedom <= 0", RuntimeWarning)
-            fig = draw(curves, plt)
+        fig = draw(curves, plt)
         written += _save(fig, out, name, formats)
         plt.close(fig)
     table = os.path.join(out, "summary.md")

@@ -165,12 +165,14 @@ def overhead_section(results: str, suite: Suite) -> list[str]:
              "Sums over the env's two programs per algo. Wall: the runner's time over all "
              "segments (compilation, evaluations and restarts included). Chunks: the training "
              "chunks alone (each evaluation's step gap over its chunk's env-steps/s). Runs made "
-             "hours apart on a noisy machine: a rough figure, not a side-by-side timing.", "",
+             "hours apart on a noisy machine: a rough figure, not a side-by-side timing. An env "
+             "whose SAC and CAT-SAC programs of the same seeds ran on different CPU kinds gets "
+             "no overhead: the kinds differ in speed by more than CAT-SAC's cost.", "",
              "| env | SAC wall (h) | CAT-SAC wall (h) | overhead | SAC chunks (h) | "
              "CAT-SAC chunks (h) | overhead |", "|---|---|---|---|---|---|---|"]
     reported = 0
     for env in suite.envs:
-        totals = {}
+        totals, cpus = {}, {}
         for algo in mujoco_campaign.ALGOS:
             loaded = [load(results, run) for run in suite.runs(env, algo)]
             if not all(loaded) or any(summary.get("step", 0) < run.total_steps for run, (_, summary, _)
@@ -178,11 +180,17 @@ def overhead_section(results: str, suite: Suite) -> list[str]:
                 break
             totals[algo] = (sum(record.get("wall_s", math.nan) for _, _, record in loaded) / 3600,
                             sum(training_seconds(rows) for rows, _, _ in loaded) / 3600)
+            cpus[algo] = [cpu_models(record) for _, _, record in loaded]
         if len(totals) < len(mujoco_campaign.ALGOS):
             continue
         (sac_wall, sac_chunks), (cat_wall, cat_chunks) = totals["sac"], totals["catsac"]
-        lines.append(f"| {env} | {sac_wall:.2f} | {cat_wall:.2f} | {cat_wall / sac_wall - 1:+.1%} | "
-                     f"{sac_chunks:.2f} | {cat_chunks:.2f} | {cat_chunks / sac_chunks - 1:+.1%} |")
+        # Program by program: seed half s of both algorithms on the same CPU kind(s).
+        if cpus["sac"] == cpus["catsac"]:
+            wall, chunk = f"{cat_wall / sac_wall - 1:+.1%}", f"{cat_chunks / sac_chunks - 1:+.1%}"
+        else:
+            wall = chunk = "CPU kinds differ"
+        lines.append(f"| {env} | {sac_wall:.2f} | {cat_wall:.2f} | {wall} | "
+                     f"{sac_chunks:.2f} | {cat_chunks:.2f} | {chunk} |")
         reported += 1
     if not reported:
         lines.append("| (no env has all its programs finished yet) | | | | | | |")

@@ -56,8 +56,10 @@ def _write_run(results, run, offset, seeds, steps, algo="sac", wall_s=3600.0, sp
 def results(tmp_path_factory):
     results = str(tmp_path_factory.mktemp("results"))
     for env in mujoco_campaign.ENVS[:3]:  # ant left out: a campaign not yet complete
+        # walker2d's SAC programs ran on one CPU kind only, its CAT-SAC programs on two
+        sac_cpus = ("Xeon",) if env == "walker2d" else ("Xeon", "EPYC", "Xeon")
         for half, seeds in zip(mujoco_campaign.table1_runs(env, "sac"), (range(2), range(2, 4)), strict=True):
-            _write_run(results, half, 0.0, seeds, STEPS)
+            _write_run(results, half, 0.0, seeds, STEPS, cpus=sac_cpus)
         for half, seeds in zip(mujoco_campaign.table1_runs(env, "catsac"), (range(2), range(2, 4)),
                                strict=True):
             _write_run(results, half, 100.0, seeds, STEPS, algo="catsac", wall_s=7200.0, sps=16.0,
@@ -145,6 +147,10 @@ def test_overhead_of_finished_envs_matches_a_hand_computation(results):
     assert [c.strip() for c in row.strip("|").split("|")] == [
         "hopper", "2.00", "4.00", "+100.0%", f"{sac:.2f}", f"{cat:.2f}", f"{cat / sac - 1:+.1%}"]
     assert f"{cat / sac - 1:+.1%}" == "+24.5%"
+    walker = next(line for line in text.splitlines()
+                  if line.startswith("| walker2d |") and line.count("|") == 8)
+    assert [c.strip() for c in walker.strip("|").split("|")] == [
+        "walker2d", "2.00", "4.00", "CPU kinds differ", f"{sac:.2f}", f"{cat:.2f}", "CPU kinds differ"]
     assert not any(line.startswith("| ant |") and line.count("|") == 8 for line in text.splitlines())
 
 
