@@ -197,6 +197,64 @@ def overhead_section(results: str, suite: Suite) -> list[str]:
     return lines
 
 
+def second_half(rows, column: str, half: int) -> np.ndarray:
+    """Each seed's mean of `column` over the chunks after step `half` (NaN chunks left out)."""
+    steps, values = series(rows, column)
+    with plot._gaps_are_not_news():
+        return np.nanmean(values[:, steps > half], axis=1)
+
+
+def episode_lengths(rows, half: int) -> np.ndarray:
+    """Each seed's mean training-episode length after step `half`: its env steps there over
+    the episodes that ended there."""
+    steps, episodes = series(rows, "episodes")
+    after = steps > half
+    ended = np.nansum(episodes[:, after], axis=1)
+    return np.where(ended > 0, (steps[after][-1] - half) / np.maximum(ended, 1), math.nan)
+
+
+def diagnostics_section(results: str, suite: Suite) -> list[str]:
+    """Where CAT-SAC's update states fall, and its entropy, temperature and training episodes
+    beside SAC's, over the second half of the runs, per env with both cells complete."""
+    half = mujoco_campaign.STEPS // 2
+    lines = ["", f"## CAT-SAC's diagnostics beside SAC's ({half // 1000}K-"
+             f"{mujoco_campaign.STEPS // 1000}K env steps)", "",
+             "Means over the training chunks after step 100K, then over the 4 seeds. k: the "
+             "share of CAT-SAC's update states (the sampled batches) at each curiosity level; "
+             "their target entropy is SAC's -|A| plus k. Target entropy and entropy: the mean "
+             "h(s) and the policy's entropy estimate -log pi over the update states; alpha: the "
+             "mean temperature over them (CAT-SAC: each state's level's); episode: the training "
+             "episodes' mean length in env steps (env steps over the episodes that ended), the "
+             "seeds' range in brackets. CAT-SAC / SAC in each pair; — where a run did not "
+             "record it or no episode ended.", "",
+             "| env | k ≤ -2 | k = -1 | k = 0 | k = +1 | k ≥ +2 | target entropy | entropy | "
+             "alpha | training episode (steps) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    reported = 0
+    for env in suite.envs:
+        rows = {algo: cell_rows(results, env, algo, suite) for algo in mujoco_campaign.ALGOS}
+        if any(isinstance(cell_text(r, mujoco_campaign.STEPS, f"{env} {algo}"), str)
+               for algo, r in rows.items()):
+            continue
+        cat, sac = rows["catsac"], rows["sac"]
+        share = {}
+        for column in sorted({c for r in cat for c in r if c.startswith("level_")}):
+            share[int(column[len("level_"):])] = second_half(cat, column, half).mean()
+        bins = [sum(v for k, v in share.items() if k <= -2), share.get(-1, 0.0), share.get(0, 0.0),
+                share.get(1, 0.0), sum(v for k, v in share.items() if k >= 2)]
+        cells = [env] + [f"{100 * b:.1f}%" for b in bins]
+        for column, digits in (("target_entropy", 2), ("entropy", 2), ("alpha_mean", 3)):
+            pair = [second_half(r, column, half).mean() for r in (cat, sac)]
+            cells.append(" / ".join(f"{v:.{digits}f}" if np.isfinite(v) else "—" for v in pair))
+        lengths = [episode_lengths(r, half) for r in (cat, sac)]
+        cells.append(" / ".join(f"{v.mean():.0f} ({v.min():.0f}-{v.max():.0f})"
+                                if np.isfinite(v).all() else "—" for v in lengths))
+        lines.append("| " + " | ".join(cells) + " |")
+        reported += 1
+    if not reported:
+        lines.append("| (no env has both cells complete yet) | | | | | | | | | |")
+    return lines
+
+
 def paired_t_p(a, b) -> float:
     """Two-sided paired t-test p-value of a against b (same seeds, same order)."""
     from scipy import stats
@@ -313,7 +371,7 @@ def table1(results: str, suite: Suite) -> str:
                 row += ["", ""]
         lines.append("| " + " | ".join(row) + f" | {paper_cells} |")
     return "\n".join(lines + paired_section(cells_by_env) + cost
-                     + overhead_section(results, suite)) + "\n"
+                     + overhead_section(results, suite) + diagnostics_section(results, suite)) + "\n"
 
 
 def progress(rows: list[dict], seeds: set[int]) -> str:

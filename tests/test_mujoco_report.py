@@ -27,12 +27,27 @@ def _value(algo_offset, seed, step):
     return algo_offset + 10.0 * seed + step / 1000.0
 
 
+LEVELS = ("level_-2", "level_-1", "level_0", "level_1", "level_2")
+
+
+def _diagnostics(algo, second_half):
+    """CAT-SAC's levels, temperature, target and episodes differ from SAC's in the second half
+    only; the first half's values would show if the diagnostics table read them."""
+    if algo != "catsac":
+        return {"alpha_mean": "0.1" if second_half else "9.9", "target_entropy": "-6.0",
+                "episodes": "2.0" if second_half else "1.0", **dict.fromkeys(LEVELS, "")}
+    shares = ("0.1", "0.2", "0.4", "0.2", "0.1") if second_half else ("0", "0", "1", "0", "0")
+    return {"alpha_mean": "0.2" if second_half else "9.9",
+            "target_entropy": "-5.8" if second_half else "-6.0",
+            "episodes": "4.0" if second_half else "1.0", **dict(zip(LEVELS, shares, strict=True))}
+
+
 def _write_run(results, run, offset, seeds, steps, algo="sac", wall_s=3600.0, sps=20.0,
                cpus=("Xeon",)):
     out = campaign.results_dir(results, run)
     os.makedirs(out)
-    columns = ["step", "seed", "eval_return", "env_steps_per_s", "level_0", "alpha_level_0",
-               "entropy", "target_entropy"]
+    columns = ["step", "seed", "eval_return", "env_steps_per_s", "alpha_mean", "entropy",
+               "target_entropy", "episodes", *LEVELS, "alpha_level_0"]
     with open(os.path.join(out, "metrics.csv"), "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()
@@ -41,8 +56,8 @@ def _write_run(results, run, offset, seeds, steps, algo="sac", wall_s=3600.0, sp
                 writer.writerow({"step": step, "seed": seed,
                                  "eval_return": repr(_value(offset, seed, step)),
                                  "env_steps_per_s": "5.0" if step <= 5000 else repr(sps),
-                                 "level_0": "1.0", "alpha_level_0": "0.5", "entropy": "-3.0",
-                                 "target_entropy": "-6.0"})
+                                 "alpha_level_0": "0.5", "entropy": "-3.0",
+                                 **_diagnostics(algo, second_half=step > 100_000)})
     with open(os.path.join(out, "config.yaml"), "w") as fh:
         fh.write(rundir.config_yaml(Config(env="hopper", algo=algo, buffer_size=200_000)))
     with open(os.path.join(out, "summary.json"), "w") as fh:
@@ -152,6 +167,17 @@ def test_overhead_of_finished_envs_matches_a_hand_computation(results):
     assert [c.strip() for c in walker.strip("|").split("|")] == [
         "walker2d", "2.00", "4.00", "CPU kinds differ", f"{sac:.2f}", f"{cat:.2f}", "CPU kinds differ"]
     assert not any(line.startswith("| ant |") and line.count("|") == 8 for line in text.splitlines())
+
+
+def test_diagnostics_of_complete_envs_match_a_hand_computation(results):
+    text = open(os.path.join(results[0], "table1.md")).read()
+    rows = [line for line in text.splitlines() if line.count("|") == 11 and "%" in line]
+    # ant (only half of one cell) is left out; the second half's chunks alone count: 10 of
+    # 1000 steps each, 100K env steps over 40 (CAT-SAC) or 20 (SAC) ended episodes
+    assert [r.split("|")[1].strip() for r in rows] == ["halfcheetah", "walker2d", "hopper"]
+    assert [c.strip() for c in rows[2].strip("|").split("|")] == [
+        "hopper", "10.0%", "20.0%", "40.0%", "20.0%", "10.0%", "-5.80 / -6.00", "-3.00 / -3.00",
+        "0.200 / 0.100", "2500 (2500-2500) / 5000 (5000-5000)"]
 
 
 def test_baseline_compares_seeds_0_to_2_at_100k(results):
