@@ -7,8 +7,8 @@ from the campaigns' copied CSVs alone (no training):
 Reads the Table 1 cells of experiments/results/mujoco/runs/ and experiments/results/gym/runs/
 and writes into experiments/results/pooled/: report.md (interquartile mean and mean of
 normalised scores with 95% stratified-bootstrap intervals and the probability of improvement,
-per suite and pooled, on the final evaluation and on the last-10 mean; per task; the seeds a
-cell would need to detect a gain), profiles.png (performance profiles) and
+per suite and pooled, on the final evaluation and on the last-10 mean; per task; robot by
+robot, both suites beside the paper; the seeds a cell would need to detect a gain), profiles.png (performance profiles) and
 aggregate_curves.png (IQM over training). A task enters once both its cells have all seeds at
 the last step; the others are listed as not complete.
 """
@@ -113,6 +113,32 @@ def task_table(tasks: list[dict]) -> list[str]:
     return lines
 
 
+def suites_table(tasks: list[dict]) -> list[str]:
+    """Per robot, SAC's final return and CAT-SAC's relative change on each suite beside the
+    paper's (Gym's tasks), with the Welch p of each suite's difference."""
+    done = {(t["suite"], t["paper_env"]): t["cells"] for t in tasks}
+    lines = ["| robot | SAC: paper | " + " | ".join(f"SAC: {s}" for s in SUITES) + " | Δ: paper | "
+             + " | ".join(f"Δ: {s} (p)" for s in SUITES) + " |",
+             "|---|---|" + "---|" * (2 * len(SUITES) + 1)]
+    for robot, paper in suite_report.PAPER.items():
+        sac_cells, delta_cells = [], []
+        for suite in SUITES:
+            cells = done.get((suite, robot))
+            if cells is None:
+                sac_cells.append("not complete")
+                delta_cells.append("not complete")
+                continue
+            sac, cat = cells["sac"][0], cells["catsac"][0]
+            sac_cells.append(suite_report.mean_std(sac))
+            delta_cells.append(f"{suite_report.relative(cat.mean(), sac.mean())} "
+                               f"({suite_report.p_text(suite_report.welch_p(cat, sac))})")
+        lines.append(f"| {robot} | {paper['sac'][0]:.1f} ± {paper['sac'][1]:.1f} | "
+                     + " | ".join(sac_cells) + " | "
+                     + suite_report.relative(paper["catsac"][0], paper["sac"][0]) + " | "
+                     + " | ".join(delta_cells) + " |")
+    return lines
+
+
 def power_table(tasks: list[dict]) -> list[str]:
     lines = ["| task | SAC sd | CAT-SAC sd | paper's gain | seeds per cell for it | seeds per "
              f"cell for +{GAIN:.0%} |", "|---|---|---|---|---|---|"]
@@ -152,6 +178,14 @@ def report_md(tasks: list[dict], missing: list[str]) -> str:
         "(Agarwal et al., NeurIPS 2021).", "",
         "## Aggregates", "", *aggregate_table(tasks), "",
         "## Per task", "", *task_table(tasks), "",
+        "## The two suites and the paper, robot by robot", "",
+        f"The final evaluation at {STEP // 1000}K (mean ± std over the 4 seeds, the paper's over "
+        "its 6 runs on Gym's v2-era tasks): SAC's return on each suite beside the paper's "
+        "SAC, and CAT-SAC's relative change over SAC with its Welch p. Brax's ports differ from "
+        "Gym's tasks in physics, rewards and observations, so their returns only show the scale; "
+        "Gymnasium's v5 tasks are Gym's maintained successors, so its SAC column is the one "
+        "to set beside the paper's.", "",
+        *suites_table(tasks), "",
         "## Seeds needed", "",
         "How many seeds per cell a two-sided two-sample t-test (alpha 0.05) needs for 80% "
         "power to detect CAT-SAC's mean exceeding SAC's by the paper's relative gain on that "

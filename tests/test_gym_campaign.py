@@ -211,6 +211,12 @@ def pooled(suites):
     return out
 
 
+def stats_p(a, b):
+    from scipy import stats as scipy_stats
+
+    return scipy_stats.ttest_ind(a, b, equal_var=False).pvalue
+
+
 def test_pooled_report_matches_a_hand_computation(pooled):
     out = pooled
     text = open(os.path.join(out, "report.md")).read()
@@ -229,6 +235,13 @@ def test_pooled_report_matches_a_hand_computation(pooled):
         assert improvement.startswith(f"{13 / 16:.2f} ["), key
     task = {r[0]: r for r in _table(text, "Per task")}
     assert task["Gymnasium Hopper-v5"][1:4] == ["3000.0 ± 335.4", "3600.0 ± 402.5", "+20%"]
+    robots = {r[0]: r[1:] for r in _table(text, "The two suites and the paper, robot by robot")
+              if r[0] != "robot"}
+    assert list(robots) == ["halfcheetah", "walker2d", "hopper", "ant"]
+    p_brax = stats_p(2400.0 * SPREAD, 2000.0 * SPREAD)
+    assert robots["hopper"] == ["1341.2 ± 694.9", "2000.0 ± 223.6", "3000.0 ± 335.4", "+125%",
+                                f"+20% ({p_brax:.3f})", f"+20% ({stats_p(3600.0 * SPREAD, 3000.0 * SPREAD):.3f})"]
+    assert robots["walker2d"][2] == robots["walker2d"][5] == "not complete"
     power = {r[0]: r for r in _table(text, "Seeds needed")}
     sac, cat = 2000.0 * SPREAD, 2400.0 * SPREAD
     sd = np.sqrt((sac.var(ddof=1) + cat.var(ddof=1)) / 2)
