@@ -107,7 +107,7 @@ ablations-plan: $(STAMP)
 ablations-report: $(STAMP)
 	$(PY) experiments/ablations_report.py $(ARGS)
 
-# Table 1 on Gymnasium's MuJoCo tasks: resumable, about a day of CPU here.
+# Table 1 on Gymnasium's MuJoCo tasks: resumable, 11 h here (2 cores, two CPU kinds).
 gym: $(STAMP)
 	$(PY) experiments/gym_campaign.py $(ARGS)
 
