@@ -119,7 +119,7 @@ def _short(value) -> str:
 
 
 @contextlib.contextmanager
-def _gaps_are_not_news():
+def gaps_are_not_news():
     """Steps where no seed has a value (a level not visited yet) are gaps in a curve, not news:
     numpy's warnings about them are silenced."""
     with warnings.catch_warnings():
@@ -129,7 +129,7 @@ def _gaps_are_not_news():
 
 
 def _band(ax, steps, values, label, **style):
-    with _gaps_are_not_news():
+    with gaps_are_not_news():
         mean = np.nanmean(values, axis=0) if values.size else values
         std = np.nanstd(values, axis=0) if values.size else values
     (line,) = ax.plot(steps, mean, label=label, **style)
@@ -189,7 +189,7 @@ def diagnostics(curves: list[Curve], plt):
         series = [curve.series(c) for c in levels]
         if series and series[0][0].size:
             steps = series[0][0]
-            with _gaps_are_not_news():
+            with gaps_are_not_news():
                 means = np.nan_to_num(np.array([np.nanmean(v, axis=0) for _, v in series]))
             ax_levels.stackplot(steps, means, labels=[f"k={c[len('level_'):]}" for c in levels],
                                 colors=_level_colors(cmap, len(levels)))

@@ -9,8 +9,9 @@ and writes into experiments/results/pooled/: report.md (interquartile mean and m
 normalised scores with 95% stratified-bootstrap intervals and the probability of improvement,
 per suite and pooled, on the final evaluation and on the last-10 mean; per task; robot by
 robot, both suites beside the paper; the seeds a cell would need to detect a gain),
-profiles.png (performance profiles) and aggregate_curves.png (IQM over training). A task enters once both its cells have all seeds at
-the last step; the others are listed as not complete.
+profiles.png (performance profiles) and aggregate_curves.png (IQM over training). A task
+enters once both its cells have all seeds at the last step; the others are listed as not
+complete.
 """
 
 from __future__ import annotations

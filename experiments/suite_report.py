@@ -200,7 +200,7 @@ def overhead_section(results: str, suite: Suite) -> list[str]:
 def second_half(rows, column: str, half: int) -> np.ndarray:
     """Each seed's mean of `column` over the chunks after step `half` (NaN chunks left out)."""
     steps, values = series(rows, column)
-    with plot._gaps_are_not_news():
+    with plot.gaps_are_not_news():
         return np.nanmean(values[:, steps > half], axis=1)
 
 
@@ -219,7 +219,8 @@ def diagnostics_section(results: str, suite: Suite) -> list[str]:
     half = mujoco_campaign.STEPS // 2
     lines = ["", f"## CAT-SAC's diagnostics beside SAC's ({half // 1000}K-"
              f"{mujoco_campaign.STEPS // 1000}K env steps)", "",
-             "Means over the training chunks after step 100K, then over the 4 seeds. k: the "
+             f"Means over the training chunks after step {half // 1000}K, then over the "
+             f"{mujoco_campaign.SEEDS} seeds. k: the "
              "share of CAT-SAC's update states (the sampled batches) at each curiosity level; "
              "their target entropy is SAC's -|A| plus k. Target entropy and entropy: the mean "
              "h(s) and the policy's entropy estimate -log pi over the update states; alpha: the "

@@ -239,8 +239,9 @@ def test_pooled_report_matches_a_hand_computation(pooled):
               if r[0] != "robot"}
     assert list(robots) == ["halfcheetah", "walker2d", "hopper", "ant"]
     p_brax = stats_p(2400.0 * SPREAD, 2000.0 * SPREAD)
+    p_gym = stats_p(3600.0 * SPREAD, 3000.0 * SPREAD)
     assert robots["hopper"] == ["1341.2 ± 694.9", "2000.0 ± 223.6", "3000.0 ± 335.4", "+125%",
-                                f"+20% ({p_brax:.3f})", f"+20% ({stats_p(3600.0 * SPREAD, 3000.0 * SPREAD):.3f})"]
+                                f"+20% ({p_brax:.3f})", f"+20% ({p_gym:.3f})"]
     assert robots["walker2d"][2] == robots["walker2d"][5] == "not complete"
     power = {r[0]: r for r in _table(text, "Seeds needed")}
     sac, cat = 2000.0 * SPREAD, 2400.0 * SPREAD
