@@ -161,12 +161,17 @@ def table(found: list[dict], evaluations: dict) -> list[str]:
     return lines
 
 
-def missing(found: list[dict]) -> list[str]:
+def missing(found: list[dict], evaluations: dict | None = None) -> list[str]:
     """The Table 1 cells without published policies (their runs finished before the campaigns
-    exported policies, or have not run yet)."""
+    exported policies, or have not run yet), but for the tasks whose policies cannot cross
+    (some policy of the pair was refused by the other suite's env: the sizes differ)."""
     have = {(p["env"], p["algo"]) for p in found}
+    refused = {p["env"] for p in found
+               if "refused" in (evaluations or {}).get(f"{p.get('path')} on {counterpart(p['env'])}", {})}
     out = []
     for brax, gym in TASKS.items():
+        if refused & {brax, gym}:
+            continue
         for env in (brax, gym):
             for algo in ("sac", "catsac"):
                 if (env, algo) not in have:
@@ -219,7 +224,7 @@ def write_report(found: list[dict], evaluations: dict, out: str = OUT) -> str:
              "retained is the other simulator's mean over the own one's. `python "
              "experiments/sim_to_sim.py` (`make sim-to-sim`) evaluates what is new and rewrites this "
              "file from `evaluations.json`.", "", *table(found, evaluations), ""]
-    gaps = missing(found)
+    gaps = missing(found, evaluations)
     if gaps:
         lines += ["Cells without published policies yet (finished before the campaigns published "
                   "policies, or not run yet): " + ", ".join(gaps) + ".", ""]

@@ -58,5 +58,12 @@ def test_the_cells_without_policies_are_named():
     gaps = sim_to_sim.missing(found)
     assert "hopper sac" not in gaps and "gym/Hopper-v5 catsac" not in gaps
     assert "hopper catsac" in gaps and len(gaps) == 16 - 2
+    # a pair whose policies the other suite refused (ant's 27 observations, Ant-v5's 105)
+    # needs none: its cells are not named
+    ant = dict(env="gym/Ant-v5", algo="sac", path="gym/Ant-v5/seed0.policy")
+    refused = {"gym/Ant-v5/seed0.policy on ant": {"refused": "the sizes differ"}}
+    gaps = sim_to_sim.missing(found + [ant], refused)
+    assert not any("ant" in gap.lower() for gap in gaps) and len(gaps) == 16 - 2 - 4
+    assert "ant sac" in sim_to_sim.missing(found + [ant], {})
     assert sim_to_sim.counterpart("walker2d") == "gym/Walker2d-v5"
     assert sim_to_sim.counterpart("gym/Ant-v5") == "ant"
