@@ -161,13 +161,13 @@ def table(found: list[dict], evaluations: dict) -> list[str]:
     return lines
 
 
-def missing(found: list[dict], evaluations: dict | None = None) -> list[str]:
+def missing(found: list[dict], evaluations: dict) -> list[str]:
     """The Table 1 cells without published policies (their runs finished before the campaigns
     exported policies, or have not run yet), but for the tasks whose policies cannot cross
     (some policy of the pair was refused by the other suite's env: the sizes differ)."""
     have = {(p["env"], p["algo"]) for p in found}
     refused = {p["env"] for p in found
-               if "refused" in (evaluations or {}).get(f"{p.get('path')} on {counterpart(p['env'])}", {})}
+               if "refused" in evaluations.get(f"{p['path']} on {counterpart(p['env'])}", {})}
     out = []
     for brax, gym in TASKS.items():
         if refused & {brax, gym}:

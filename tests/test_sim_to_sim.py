@@ -54,8 +54,9 @@ def test_the_reproduction_table_counts_identical_evaluations(tmp_path):
 
 
 def test_the_cells_without_policies_are_named():
-    found = [dict(env="hopper", algo="sac"), dict(env="gym/Hopper-v5", algo="catsac")]
-    gaps = sim_to_sim.missing(found)
+    found = [dict(env="hopper", algo="sac", path="hopper/seed0.policy"),
+             dict(env="gym/Hopper-v5", algo="catsac", path="gym/Hopper-v5/seed0.policy")]
+    gaps = sim_to_sim.missing(found, {})
     assert "hopper sac" not in gaps and "gym/Hopper-v5 catsac" not in gaps
     assert "hopper catsac" in gaps and len(gaps) == 16 - 2
     # a pair whose policies the other suite refused (ant's 27 observations, Ant-v5's 105)
