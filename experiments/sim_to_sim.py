@@ -32,6 +32,8 @@ import re
 import statistics
 import sys
 
+import suite_report  # a sibling script: experiments/ is on sys.path
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(REPO, "experiments", "results")
 OUT = os.path.join(RESULTS, "sim_to_sim")
@@ -122,13 +124,6 @@ def evaluate_new(found: list[dict], evaluations: dict, path: str = EVALUATIONS,
     return evaluations
 
 
-def _mean_std(values: list[float]) -> str:
-    if not values:
-        return ""
-    std = statistics.pstdev(values) if len(values) > 1 else 0.0
-    return f"{statistics.mean(values):.1f} ± {std:.1f}"
-
-
 def table(found: list[dict], evaluations: dict) -> list[str]:
     """One row per (trained suite, task, algorithm): the seeds' mean returns (over 100
     episodes each) in their own simulator and in the other, and the share that survives."""
@@ -147,8 +142,9 @@ def table(found: list[dict], evaluations: dict) -> list[str]:
             continue
         if "refused" in there[0]:
             reason = there[0]["refused"].split(": the sizes differ")[0]
-            lines.append(f"| {env} | {other} | {algo} | {len(members)} | "
-                         f"{_mean_std([e['return']['mean'] for e in own])} | not comparable: {reason} | | |")
+            own_text = suite_report.mean_std([e["return"]["mean"] for e in own])
+            lines.append(f"| {env} | {other} | {algo} | {len(members)} | {own_text} | "
+                         f"not comparable: {reason} | | |")
             continue
         own_r = [e["return"]["mean"] for e in own]
         there_r = [e["return"]["mean"] for e in there]
@@ -156,8 +152,8 @@ def table(found: list[dict], evaluations: dict) -> list[str]:
         retained = statistics.mean(there_r) / own_mean if own_mean else float("nan")
         lengths = (f"{statistics.mean(e['length']['mean'] for e in own):.0f} / "
                    f"{statistics.mean(e['length']['mean'] for e in there):.0f}")
-        lines.append(f"| {env} | {other} | {algo} | {len(members)} | {_mean_std(own_r)} | "
-                     f"{_mean_std(there_r)} | {retained:.0%} | {lengths} |")
+        lines.append(f"| {env} | {other} | {algo} | {len(members)} | {suite_report.mean_std(own_r)} | "
+                     f"{suite_report.mean_std(there_r)} | {retained:.0%} | {lengths} |")
     return lines
 
 
@@ -179,28 +175,40 @@ def missing(found: list[dict], evaluations: dict) -> list[str]:
     return out
 
 
-def _final_returns(path: str) -> dict[tuple[int, int], str]:
+def _eval_returns(path: str) -> dict[tuple[int, int], str]:
     """{(step, seed): eval_return as written} of a metrics.csv."""
     with open(path, newline="") as fh:
         return {(int(r["step"]), int(r["seed"])): r["eval_return"] for r in csv.DictReader(fh)}
 
 
-def reproduction(reruns: str = RERUNS, table1: list[str] = TABLE1) -> list[str]:
-    """Each finished re-run against the committed Table 1 program of the same name (in one of
-    the `table1` directories): how many evaluations have the same bits, and the final returns
-    side by side."""
-    lines = []
+def _finished_reruns(reruns: str, table1: list[str]) -> list[tuple[str, str, str]]:
+    """(program, its re-run's metrics.csv, Table 1's) for each finished re-run whose Table 1
+    program (of the same name, in one of the `table1` directories) is committed."""
+    pairs = []
     for program in sorted(os.listdir(reruns)) if os.path.isdir(reruns) else []:
-        mine = os.path.join(reruns, program, "metrics.csv")
         theirs = next((path for path in (os.path.join(d, program, "metrics.csv") for d in table1)
                        if os.path.exists(path)), None)
-        if not (os.path.exists(os.path.join(reruns, program, "summary.json")) and theirs):
-            continue
-        a, b = _final_returns(mine), _final_returns(theirs)
+        if os.path.exists(os.path.join(reruns, program, "summary.json")) and theirs:
+            pairs.append((program, os.path.join(reruns, program, "metrics.csv"), theirs))
+    return pairs
+
+
+def _finals(returns: dict[tuple[int, int], str]) -> dict[int, float]:
+    """{seed: eval_return at the last step}."""
+    last = max(step for step, _ in returns)
+    return {seed: float(r) for (step, seed), r in returns.items() if step == last}
+
+
+def reproduction(reruns: str = RERUNS, table1: list[str] = TABLE1) -> list[str]:
+    """Each finished re-run against the committed Table 1 program of the same name: how many
+    evaluations have the same bits, and the final returns side by side."""
+    lines = []
+    for program, mine, theirs in _finished_reruns(reruns, table1):
+        a, b = _eval_returns(mine), _eval_returns(theirs)
         same = sum(a[k] == b.get(k) for k in a)
-        last = max(step for step, _ in a)
-        finals = ", ".join(f"seed {seed}: {float(b[last, seed]):.1f} -> {float(a[last, seed]):.1f}"
-                           for step, seed in sorted(a) if step == last and (last, seed) in b)
+        new, old = _finals(a), _finals(b)
+        finals = ", ".join(f"seed {seed}: {old[seed]:.1f} -> {new[seed]:.1f}"
+                           for seed in sorted(new) if seed in old)
         lines.append(f"| {program} | {same} of {len(a)} | {finals} |")
     if not lines:
         return []
@@ -212,6 +220,51 @@ def reproduction(reruns: str = RERUNS, table1: list[str] = TABLE1) -> list[str]:
             "re-run). Bits can differ between CPU kinds (XLA compiles for the vector units it "
             "finds), and a chaotic 1000-step rollout then drifts.", "",
             "| program | same evaluations | final eval_return |", "|---|---|---|", *lines, ""]
+
+
+def replication(reruns: str = RERUNS, table1: list[str] = TABLE1) -> list[str]:
+    """Table 1's cells as the finished re-runs give them, beside Table 1's own runs of the same
+    seeds: each cell's final return, and CAT-SAC's change over SAC where both algorithms'
+    re-runs of a task cover the same seeds, each with its Welch p."""
+    cells: dict[tuple[str, str], dict[int, tuple[float, float]]] = {}
+    for program, mine, theirs in _finished_reruns(reruns, table1):
+        match = PROGRAM.match(program)
+        new, old = _finals(_eval_returns(mine)), _finals(_eval_returns(theirs))
+        cell = cells.setdefault((match["task"], match["algo"]), {})
+        cell.update({seed: (old[seed], new[seed]) for seed in new if seed in old})
+    if not cells:
+        return []
+    rows, deltas = [], []
+    for task in sorted({task for task, _ in cells}, key=lambda t: (t[0].isupper(), t)):
+        for algo in ("sac", "catsac"):
+            if (task, algo) not in cells:
+                continue
+            seeds = cells[task, algo]
+            old, new = ([seeds[k][i] for k in sorted(seeds)] for i in (0, 1))
+            rows.append(f"| {task} | {suite_report.ALGO_NAMES[algo]} | {len(seeds)} | "
+                        f"{suite_report.mean_std(old)} | {suite_report.mean_std(new)} | "
+                        f"{suite_report.p_text(suite_report.welch_p(old, new))} |")
+        sac, cat = cells.get((task, "sac")), cells.get((task, "catsac"))
+        if sac and cat and set(sac) == set(cat):
+            texts = []
+            for i in (0, 1):  # Table 1's runs, then the re-runs
+                a, b = [sac[k][i] for k in sorted(sac)], [cat[k][i] for k in sorted(cat)]
+                texts.append(f"{suite_report.relative(statistics.mean(b), statistics.mean(a))} "
+                             f"(p {suite_report.p_text(suite_report.welch_p(a, b))})")
+            deltas.append(f"| {task} | {len(sac)} | {texts[0]} | {texts[1]} |")
+    lines = ["### Table 1's cells from the re-runs", "",
+             "The same seeds' final evaluation (200K steps) in Table 1's runs and in the re-runs "
+             "(mean ± std over the seeds; p: Welch's t-test, Table 1's seeds against the re-runs'). "
+             "A re-run starts from the same keys, so the same initial parameters and episode "
+             "starts: the two sets of seeds are not independent samples to pool; how far a seed "
+             "ends from its Table 1 run says how little of its result the keys fix. "
+             + suite_report.STD_NOTE, "",
+             "| task | algo | seeds | Table 1 | re-run | p |", "|---|---|---|---|---|---|", *rows, ""]
+    if deltas:
+        lines += ["CAT-SAC's change over SAC at 200K (Δ of the means; p: Welch's t-test over the "
+                  "seeds), where both algorithms' re-runs cover the same seeds:", "",
+                  "| task | seeds | Δ, Table 1 | Δ, re-runs |", "|---|---|---|---|", *deltas, ""]
+    return lines
 
 
 def write_report(found: list[dict], evaluations: dict, out: str = OUT) -> str:
@@ -228,7 +281,7 @@ def write_report(found: list[dict], evaluations: dict, out: str = OUT) -> str:
     if gaps:
         lines += ["Cells without published policies yet (finished before the campaigns published "
                   "policies, or not run yet): " + ", ".join(gaps) + ".", ""]
-    lines += reproduction()
+    lines += reproduction() + replication()
     path = os.path.join(out, "README.md")
     os.makedirs(out, exist_ok=True)
     with open(path + ".incomplete", "w") as fh:

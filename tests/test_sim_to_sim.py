@@ -51,6 +51,7 @@ def test_the_reproduction_table_counts_identical_evaluations(tmp_path):
     assert lines[-2] == "| hopper-sac-seeds0-1 | 3 of 4 | seed 0: 10.2 -> 10.2, seed 1: 20.0 -> 21.0 |"
     assert len([line for line in lines if line.startswith("| ") and "seeds" in line]) == 1
     assert sim_to_sim.reproduction(str(tmp_path / "none"), [str(table1)]) == []
+    assert sim_to_sim.replication(str(tmp_path / "none"), [str(table1)]) == []
 
 
 def test_the_cells_without_policies_are_named():
@@ -68,3 +69,39 @@ def test_the_cells_without_policies_are_named():
     assert "ant sac" in sim_to_sim.missing(found + [ant], {})
     assert sim_to_sim.counterpart("walker2d") == "gym/Walker2d-v5"
     assert sim_to_sim.counterpart("gym/Ant-v5") == "ant"
+
+
+def _finished(path, rows):
+    _metrics(path, rows)
+    (path / "summary.json").write_text(json.dumps({"step": rows[-1][0]}))
+
+
+def test_the_replication_tables_compare_table_1s_cells_with_the_reruns(tmp_path):
+    table1, reruns = tmp_path / "table1", tmp_path / "reruns"
+    finals = {  # program: {seed: (Table 1's final, the re-run's)}
+        "hopper-sac-seeds0-1": {0: (100.0, 110.0), 1: (300.0, 250.0)},
+        "hopper-sac-seeds2-3": {2: (200.0, 200.0), 3: (400.0, 440.0)},
+        "hopper-catsac-seeds0-1": {0: (150.0, 90.0), 1: (250.0, 330.0)},
+        "Hopper-v5-sac-seeds0-1": {0: (10.0, 30.0), 1: (20.0, 20.0)},
+    }
+    for program, seeds in finals.items():
+        for where, i in ((table1, 0), (reruns, 1)):
+            _finished(where / program, [(1000, k, "5.0") for k in seeds]
+                      + [(2000, k, str(v[i])) for k, v in seeds.items()])
+    lines = sim_to_sim.replication(str(reruns), [str(table1)])
+    rows = [line for line in lines if line.startswith("| hopper |") or line.startswith("| Hopper-v5 |")]
+    # the cells, Brax's tasks first: hopper SAC's 4 seeds (Table 1 100, 300, 200, 400: mean
+    # 250, population std sqrt(12500) = 111.8; re-runs 110, 250, 200, 440: 250 and 120.6)
+    assert rows[0].startswith("| hopper | SAC | 4 | 250.0 ± 111.8 | 250.0 ± 120.6 | 1.000 |")
+    assert rows[1].startswith("| hopper | CAT-SAC | 2 | 200.0 ± 50.0 | 210.0 ± 120.0 | ")
+    assert rows[2].startswith("| Hopper-v5 | SAC | 2 | 15.0 ± 5.0 | 25.0 ± 5.0 | ")
+    assert len(rows) == 3  # hopper's CAT-SAC covers seeds 0-1 only: no Δ row for it yet
+    assert not any(line.startswith("| task | seeds | Δ") for line in lines)
+    # once CAT-SAC's seeds 2-3 are in, the Δ of the means: Table 1 SAC 250, CAT-SAC 150, 250,
+    # 150, 400: 237.5 (-5%); re-runs SAC 250, CAT-SAC 90, 330, 250, 380: 262.5 (+5%)
+    seeds = {2: (150.0, 250.0), 3: (400.0, 380.0)}
+    for where, i in ((table1, 0), (reruns, 1)):
+        _finished(where / "hopper-catsac-seeds2-3", [(2000, k, str(v[i])) for k, v in seeds.items()])
+    lines = sim_to_sim.replication(str(reruns), [str(table1)])
+    delta = [line for line in lines if line.startswith("| hopper | 4 |")]
+    assert len(delta) == 1 and delta[0].startswith("| hopper | 4 | -5% (p ") and "| +5% (p " in delta[0]
