@@ -260,11 +260,36 @@ def replication(reruns: str = RERUNS, table1: list[str] = TABLE1) -> list[str]:
              "ends from its Table 1 run says how little of its result the keys fix. "
              + suite_report.STD_NOTE, "",
              "| task | algo | seeds | Table 1 | re-run | p |", "|---|---|---|---|---|---|", *rows, ""]
+    lines += _seed_memory(cells)
     if deltas:
         lines += ["CAT-SAC's change over SAC at 200K (Δ of the means; p: Welch's t-test over the "
                   "seeds), where both algorithms' re-runs cover the same seeds:", "",
                   "| task | seeds | Δ, Table 1 | Δ, re-runs |", "|---|---|---|---|", *deltas, ""]
     return lines
+
+
+def _seed_memory(cells: dict[tuple[str, str], dict[int, tuple[float, float]]]) -> list[str]:
+    """How much of a seed's Table 1 final its re-run keeps: the mean gap to its own Table 1
+    final against the mean gap to the other seeds' of its cell, and the correlation of Table 1's
+    and the re-runs' finals about each cell's means."""
+    own, others, table1, rerun = [], [], [], []
+    for seeds in cells.values():
+        if len(seeds) < 2:
+            continue
+        old_mean = statistics.mean(v[0] for v in seeds.values())
+        new_mean = statistics.mean(v[1] for v in seeds.values())
+        for k, (old, new) in seeds.items():
+            own.append(abs(new - old))
+            others += [abs(new - seeds[j][0]) for j in seeds if j != k]
+            table1.append(old - old_mean)
+            rerun.append(new - new_mean)
+    if len(own) < 3:
+        return []
+    r = statistics.correlation(table1, rerun)
+    return [f"Over these {len(own)} seeds, a re-run's final return lies on average "
+            f"{statistics.mean(own):.0f} from the same seed's in Table 1 and "
+            f"{statistics.mean(others):.0f} from the other seeds' of its cell; about each cell's "
+            f"means, Table 1's finals and the re-runs' correlate at r = {r:.2f}.", ""]
 
 
 def write_report(found: list[dict], evaluations: dict, out: str = OUT) -> str:

@@ -97,6 +97,13 @@ def test_the_replication_tables_compare_table_1s_cells_with_the_reruns(tmp_path)
     assert rows[2].startswith("| Hopper-v5 | SAC | 2 | 15.0 ± 5.0 | 25.0 ± 5.0 | ")
     assert len(rows) == 3  # hopper's CAT-SAC covers seeds 0-1 only: no Δ row for it yet
     assert not any(line.startswith("| task | seeds | Δ") for line in lines)
+    # gaps to the same seed's Table 1 final: 10, 50, 0, 40; 60, 80; 20, 0 (mean 32.5); to the
+    # other seeds' of the cell: 12 gaps of hopper SAC summing to 2040, 160 + 180, 10 + 10
+    # (mean 2400 / 16 = 150); about the cell means (Table 1 -150, 50, -50, 150; -50, 50; -5, 5,
+    # re-runs -140, 0, -50, 190; -120, 120; 5, -5) r = 0.924
+    assert ("Over these 8 seeds, a re-run's final return lies on average 32 from the same seed's "
+            "in Table 1 and 150 from the other seeds' of its cell; about each cell's means, Table "
+            "1's finals and the re-runs' correlate at r = 0.92.") in lines
     # once CAT-SAC's seeds 2-3 are in, the Δ of the means: Table 1 SAC 250, CAT-SAC 150, 250,
     # 150, 400: 237.5 (-5%); re-runs SAC 250, CAT-SAC 90, 330, 250, 380: 262.5 (+5%)
     seeds = {2: (150.0, 250.0), 3: (400.0, 380.0)}
