@@ -67,9 +67,15 @@ class Config:
         AUTO, "auto, global, discrete or real (ablation: interpolated levels); auto follows algo"
     )
     curiosity: str = _doc(
-        AUTO, "auto, none, rnd, xrnd or icm: the curiosity model; auto follows algo and bonus"
+        AUTO, "auto, none, rnd, xrnd or icm: the curiosity model; auto follows algo and bonus; "
+        "with algo=sac and no bonus, a diagnostic model trained beside SAC that acts on nothing"
     )
     rev: bool = _doc(False, "ablation: subtract the curiosity level from the target entropy")
+    level_scale: float = _doc(1.0, "not in the paper: lambda in h(s) = H~ + lambda k (rev: H~ - "
+                              "lambda k); 1 is the paper's")
+    curiosity_obs_norm: bool = _doc(False, "not in the paper: the curiosity model sees "
+                                    "observations standardised by their mean and std over the "
+                                    "states of the last curiosity update, clipped to [-5, 5]")
     bonus: str = _doc("none", "baseline: none, rnd or icm intrinsic reward added to SAC (algo=sac)")
     # Seeds and budget.
     seed: int = _doc(0, "first seed; a K-seed run trains seeds seed..seed+K-1")
@@ -226,11 +232,17 @@ def resolve(cfg: Config) -> Config:
             )
         if cfg.rev:
             raise ConfigError("rev=true needs algo=catsac (algo=sac has no curiosity levels)")
-        wanted = "none" if cfg.bonus == "none" else cfg.bonus
-        if cfg.curiosity not in (AUTO, wanted):
-            why = "no bonus uses it" if cfg.bonus == "none" else f"bonus={cfg.bonus} uses {cfg.bonus}"
-            raise ConfigError(f"curiosity={cfg.curiosity} does not fit algo=sac: {why}")
-        temperature, curiosity = "global", wanted
+        if cfg.level_scale != 1.0:
+            raise ConfigError(f"level_scale={cfg.level_scale} needs algo=catsac (algo=sac has no "
+                              "curiosity levels)")
+        if cfg.bonus == "none":  # any model, or none; a model then only scores (diagnostics)
+            curiosity = "none" if cfg.curiosity == AUTO else cfg.curiosity
+        elif cfg.curiosity in (AUTO, cfg.bonus):
+            curiosity = cfg.bonus
+        else:
+            raise ConfigError(f"curiosity={cfg.curiosity} does not fit algo=sac: bonus={cfg.bonus} "
+                              f"uses {cfg.bonus}")
+        temperature = "global"
     else:
         if cfg.bonus != "none":
             raise ConfigError(f"bonus={cfg.bonus} needs algo=sac (the intrinsic-reward baselines)")
@@ -240,6 +252,9 @@ def resolve(cfg: Config) -> Config:
             raise ConfigError("curiosity=none with algo=catsac leaves no curiosity levels: use algo=sac")
         temperature = "discrete" if cfg.temperature == AUTO else cfg.temperature
         curiosity = "xrnd" if cfg.curiosity == AUTO else cfg.curiosity
+    if cfg.curiosity_obs_norm and curiosity == "none":
+        raise ConfigError("curiosity_obs_norm=true needs a curiosity model (algo=catsac, a "
+                          "bonus, or curiosity=<model> with algo=sac)")
     cache = cfg.curiosity_cache
     if cache == AUTO:
         cache = "buffer" if min(cfg.buffer_size, cfg.total_steps) <= CACHE_AUTO_MAX_FILL else "batch"
@@ -319,7 +334,7 @@ def _check_ranges(cfg: Config) -> None:
     for name in positive_ints:
         if getattr(cfg, name) < 1:
             raise ConfigError(f"{name}={getattr(cfg, name)} must be a positive integer")
-    for name in ("lr", "margin", "init_alpha", "anchor_interval"):
+    for name in ("lr", "margin", "init_alpha", "anchor_interval", "level_scale"):
         if not getattr(cfg, name) > 0:
             raise ConfigError(f"{name}={getattr(cfg, name)} must be > 0")
     for name in ("beta", "bonus_scale"):

@@ -29,6 +29,7 @@ def test_every_field_is_documented():
     (dict(algo="catsac", curiosity="icm", rev=True), "discrete", "icm"),
     (dict(algo="sac", bonus="rnd"), "global", "rnd"),
     (dict(algo="sac", bonus="icm", curiosity="icm"), "global", "icm"),
+    (dict(algo="sac", curiosity="xrnd"), "global", "xrnd"),  # a diagnostic model beside SAC
 ])
 def test_presets_resolve(overrides, temperature, curiosity):
     cfg = resolve(Config(**overrides))
@@ -47,8 +48,10 @@ def test_sac_and_catsac_differ_only_in_temperature_and_curiosity():
     (dict(algo="sac", rev=True), "rev"),
     (dict(algo="sac", temperature="real"), "temperature"),
     (dict(algo="sac", temperature="discrete"), "temperature"),
-    (dict(algo="sac", curiosity="xrnd"), "curiosity"),
     (dict(algo="sac", bonus="rnd", curiosity="icm"), "curiosity"),
+    (dict(algo="sac", level_scale=2.0), "level_scale"),
+    (dict(algo="catsac", level_scale=0.0), "level_scale"),
+    (dict(algo="sac", curiosity_obs_norm=True), "curiosity_obs_norm"),
     (dict(algo="catsac", bonus="rnd"), "bonus"),
     (dict(algo="catsac", temperature="global"), "temperature"),
     (dict(algo="catsac", curiosity="none"), "curiosity"),

@@ -135,6 +135,21 @@ def test_statistics_and_normalisation():
     assert float(flat.sigma) == np.float32(cur.SIGMA_FLOOR)
 
 
+def test_observation_statistics_and_standardisation():
+    obs = jnp.array([[0.0, 10.0, 1.0], [2.0, 10.0, 1.0], [4.0, 10.0, 1.0], [10.0, 10.0, 1.0]])
+    stats = cur.compute_obs_stats(obs)
+    np.testing.assert_allclose(stats.mean, [4.0, 10.0, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(stats.std, [np.std([0, 2, 4, 10]), cur.OBS_STD_FLOOR,
+                                           cur.OBS_STD_FLOOR], rtol=1e-6)
+    sd = np.std([0, 2, 4, 10])
+    probe = jnp.array([[4.0 + sd, 10.0, 1.0], [4.0 - 9 * sd, 10.0 + 1.0, 1.0 - 1e-3]])
+    np.testing.assert_allclose(cur.standardise(probe, stats), [[1.0, 0.0, 0.0], [-5.0, 5.0, -5.0]],
+                               rtol=1e-5)
+    identity = cur.ObsStats.identity(3)
+    np.testing.assert_array_equal(cur.standardise(jnp.array([[0.5, -7.0, 6.0]]), identity),
+                                  [[0.5, -5.0, 5.0]])
+
+
 def test_config_choices_are_the_registry():
     """`curiosity=` accepts exactly the registered models (and none)."""
     assert set(CURIOSITIES) == set(cur.MODELS) | {"none"}

@@ -227,3 +227,52 @@ def test_critic_target_uses_alpha_of_next_state_and_bootstraps_truncations():
     for wrong in (loss(alpha_s, terminated),
                   loss(alpha_next, np.asarray(batch.terminated | batch.truncated, np.float64))):
         assert abs(wrong - float(metrics["critic_loss"])) > 1e-3 * abs(wrong)
+
+
+def test_a_diagnostic_model_beside_sac_changes_nothing_sac_learns():
+    """algo=sac curiosity=xrnd: the model is trained and scores the batch (its level
+    fractions), but SAC's update and key are bitwise plain SAC's, and the model's update draws
+    from the key it is given, leaving the learner's key as it was."""
+    sac, diag = _state(algo="sac"), _state(algo="sac", curiosity="xrnd")
+    assert not diag.spec.curiosity_acts and _state(algo="catsac").spec.curiosity_acts
+    assert _state(algo="sac", bonus="rnd").spec.curiosity_acts
+    trained, _ = curiosity_update(diag, _batches(2), jax.random.PRNGKey(5))
+    np.testing.assert_array_equal(trained.key, diag.key)
+    assert not np.array_equal(jax.tree.leaves(trained.curiosity.params)[0],
+                              jax.tree.leaves(diag.curiosity.params)[0])
+    batch = random_batch(jax.random.PRNGKey(8))
+    (after_sac, m_sac), (after_diag, m_diag) = update(sac, batch), update(trained, batch)
+    for part in ("actor", "critic", "temperature", "key"):
+        chex.assert_trees_all_equal(getattr(after_diag, part), getattr(after_sac, part))
+    for name in ("critic_loss", "actor_loss", "alpha_loss", "entropy", "target_entropy"):
+        assert m_diag[name] == m_sac[name], name
+    # ...while its level fractions are the model's, not all at level 0 as SAC's are
+    assert float(m_sac["level_fraction"][ACT_DIM]) == 1.0
+    assert float(m_diag["level_fraction"][ACT_DIM]) < 1.0
+
+
+def test_observation_standardisation_feeds_the_model_and_is_set_by_its_update():
+    plain, normed = _state(algo="catsac"), _state(algo="catsac", curiosity_obs_norm=True)
+    assert plain.curiosity.obs_stats is None  # the default's checkpoint has no new leaves
+    batches = _batches(3)
+    state, _ = curiosity_update(normed, batches)
+    observed = np.asarray(batches.obs).reshape(-1, OBS_DIM)
+    np.testing.assert_allclose(state.curiosity.obs_stats.mean, observed.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(state.curiosity.obs_stats.std, observed.std(0), rtol=1e-5)
+    # scoring sees clip((obs - mean) / std, -5, 5): the model's own score on those inputs
+    batch = random_batch(jax.random.PRNGKey(9))
+    batch = batch.replace(obs=batch.obs * 40.0)  # far outside: the clip matters
+    scaled = batch.replace(
+        obs=np.clip((batch.obs - observed.mean(0)) / observed.std(0), -5, 5),
+        next_obs=np.clip((batch.next_obs - observed.mean(0)) / observed.std(0), -5, 5))
+    c_s, c_next = learner.curiosity_of(state, batch)
+    model = learner.cur.MODELS["xrnd"]
+    want_s, want_next = model.score(state.curiosity.params, state.curiosity.fixed, scaled,
+                                    state.spec.curiosity)
+    np.testing.assert_allclose(c_s, want_s, rtol=1e-4)
+    np.testing.assert_allclose(c_next, want_next, rtol=1e-4)
+    np.testing.assert_allclose(learner.state_scorer(state)(batch.obs), want_s, rtol=1e-4)
+    # mu, sigma refreshed from the update's states as the model sees them
+    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), batches)
+    c_flat = learner.curiosity_of(state, flat)[0]
+    np.testing.assert_allclose(state.curiosity.stats.mu, np.mean(c_flat), rtol=1e-5)

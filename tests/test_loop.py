@@ -185,3 +185,27 @@ def test_one_update_per_step_equals_a_scan_of_one(seed_runs):
     chex.assert_trees_all_equal(state, state_scan)
     chex.assert_trees_all_close(metrics, metrics_scan, rtol=1e-6, atol=0)
     assert int(state.updates) == int(ts.learner.updates) + 1
+
+
+def test_sac_beside_a_diagnostic_model_trains_bitwise_as_sac():
+    """The mechanism study scores SAC's states with an X-RND model that acts on nothing:
+    SAC's parameters, buffer and evaluations must stay bitwise plain SAC's (both cache modes
+    of the model)."""
+    runs = {}
+    for name, extra in (("sac", {}), ("diag", dict(curiosity="xrnd")),
+                        ("diag_batch", dict(curiosity="xrnd", curiosity_cache="batch"))):
+        cfg, init, chunk = _setup(algo="sac", **extra)
+        state, t = init(loop.seed_keys(0, 2)), jnp.int32(0)
+        for _ in range(3):
+            state, t, summary = chunk(state, t)
+        runs[name] = (state, summary)
+    sac_state, sac_summary = runs["sac"]
+    for name in ("diag", "diag_batch"):
+        state, summary = runs[name]
+        assert state.learner.curiosity is not None and int(state.learner.curiosity_updates[0]) > 0
+        for part in ("actor", "critic", "temperature", "key"):
+            chex.assert_trees_all_equal(getattr(state.learner, part),
+                                        getattr(sac_state.learner, part))
+        chex.assert_trees_all_equal(state.buffer, sac_state.buffer)
+        chex.assert_trees_all_equal(state.env, sac_state.env)
+        np.testing.assert_array_equal(summary["critic_loss"], sac_summary["critic_loss"])

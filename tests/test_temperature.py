@@ -33,6 +33,34 @@ def test_discrete_picks_table_entry_and_target():
     np.testing.assert_allclose(T.target_entropy(z, -3.0, "discrete", K, rev=True), [0, -2, -3, -6])
 
 
+def test_level_scale_multiplies_the_offset_not_the_level():
+    z = jnp.array([-5.0, -1.2, 0.3, 2.7])  # levels -3, -1, 0, 3 (K = 3)
+    np.testing.assert_allclose(T.target_entropy(z, -3.0, "discrete", K, rev=False, scale=2.0),
+                               [-9, -5, -3, 3])
+    np.testing.assert_allclose(T.target_entropy(z, -3.0, "discrete", K, rev=True, scale=4.0),
+                               [9, 1, -3, -15])
+    np.testing.assert_allclose(T.target_entropy(z, -3.0, "real", K, rev=False, scale=2.0),
+                               [-9, -5.4, -2.4, 2.4], rtol=1e-6)
+    # the table entry stays the level's own
+    table = jnp.arange(2 * K + 1, dtype=jnp.float32)
+    np.testing.assert_allclose(T.log_alpha(table, z, "discrete", K), [0, 2, 3, 6])
+
+
+def test_the_papers_lambda_builds_the_program_built_without_it():
+    """level_scale = 1 (the default) traces to the same program as before the key existed,
+    so the default CAT-SAC is bitwise what it was."""
+    def without(z):
+        return -3.0 + T.SCHEMES["discrete"].offset(z, K)
+
+    def with_one(z):
+        return T.target_entropy(z, -3.0, "discrete", K, rev=False, scale=1.0)
+
+    z = jnp.zeros((4,))
+    assert str(jax.make_jaxpr(with_one)(z)) == str(jax.make_jaxpr(without)(z))
+    assert str(jax.make_jaxpr(with_one)(z)) != str(jax.make_jaxpr(
+        lambda z: T.target_entropy(z, -3.0, "discrete", K, rev=False, scale=2.0))(z))
+
+
 def test_global_ignores_curiosity():
     table = jnp.array([0.7])
     z = jnp.array([-5.0, 0.0, 9.0])

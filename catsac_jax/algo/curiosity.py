@@ -56,6 +56,35 @@ class CuriosityStats:
                    ready=jnp.zeros((), jnp.bool_))
 
 
+OBS_CLIP = 5.0  # standardised observations are clipped to [-5, 5], as RND does
+OBS_STD_FLOOR = 1e-6
+
+
+@struct.dataclass
+class ObsStats:
+    """Per-dimension mean and std of the observations of the last curiosity update, which the
+    model's inputs are standardised by (obs_norm; not in the paper: RND whitens its inputs)."""
+
+    mean: jnp.ndarray  # float32 [obs_dim]
+    std: jnp.ndarray  # float32 [obs_dim], floored at OBS_STD_FLOOR
+
+    @classmethod
+    def identity(cls, obs_dim: int) -> ObsStats:
+        """Before the first curiosity update: observations as they are (only clipped)."""
+        return cls(mean=jnp.zeros((obs_dim,), jnp.float32), std=jnp.ones((obs_dim,), jnp.float32))
+
+
+def compute_obs_stats(obs: jnp.ndarray) -> ObsStats:
+    """Statistics of observations [n, obs_dim]."""
+    return ObsStats(mean=jnp.mean(obs, axis=0),
+                    std=jnp.maximum(jnp.std(obs, axis=0), OBS_STD_FLOOR))
+
+
+def standardise(obs: jnp.ndarray, stats: ObsStats) -> jnp.ndarray:
+    """clip((obs - mean) / std, -5, 5) [..., obs_dim]."""
+    return jnp.clip((obs - stats.mean) / stats.std, -OBS_CLIP, OBS_CLIP)
+
+
 def compute_stats(c: jnp.ndarray) -> CuriosityStats:
     """Statistics of a flat array of curiosity values."""
     return CuriosityStats(mu=jnp.mean(c), sigma=jnp.maximum(jnp.std(c), SIGMA_FLOOR),

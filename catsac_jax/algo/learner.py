@@ -39,6 +39,15 @@ class LearnerSpec:
     bonus: bool  # add the intrinsic reward (algo=sac bonus=rnd|icm)
     init_alpha: float
     precision: str  # of every network's matmuls: float32 | bfloat16
+    level_scale: float = 1.0  # lambda: h(s) = H~ + lambda k (not in the paper)
+    obs_norm: bool = False  # the curiosity model sees standardised observations (not in the paper)
+
+    @property
+    def curiosity_acts(self) -> bool:
+        """Whether the curiosity model changes what SAC learns (CAT-SAC's temperatures, or a
+        bonus); a model that does not (algo=sac curiosity=<model>) only scores states, for
+        diagnostics, and draws its randomness apart so that SAC trains as without it."""
+        return self.curiosity is not None and (self.temperature != "global" or self.bonus)
 
     @classmethod
     def from_config(cls, cfg: Config, obs_dim: int, act_dim: int) -> LearnerSpec:
@@ -55,7 +64,8 @@ class LearnerSpec:
             obs_dim=obs_dim, act_dim=act_dim, hidden=(cfg.hidden_size,) * cfg.hidden_layers,
             temperature=cfg.temperature, rev=cfg.rev, target_entropy=base,
             num_levels=temperature.num_levels(base), curiosity=cspec, bonus=cfg.bonus != "none",
-            init_alpha=cfg.init_alpha, precision=cfg.precision,
+            init_alpha=cfg.init_alpha, precision=cfg.precision, level_scale=cfg.level_scale,
+            obs_norm=cfg.curiosity_obs_norm,
         )
 
 
@@ -98,6 +108,7 @@ class CuriosityState:
     fixed: Any  # never updated (RND target network); None for ICM
     opt_state: optax.OptState
     stats: cur.CuriosityStats
+    obs_stats: cur.ObsStats | None = None  # with obs_norm: what the model's inputs are scaled by
 
 
 @struct.dataclass
@@ -136,8 +147,9 @@ def init(cfg: Config, obs_dim: int, act_dim: int, key: jax.Array) -> LearnerStat
     curiosity_state = None
     if spec.curiosity is not None:
         trained, fixed = cur.MODELS[spec.curiosity.name].init(k_curiosity, spec.curiosity)
+        obs_stats = cur.ObsStats.identity(obs_dim) if spec.obs_norm else None
         curiosity_state = CuriosityState(trained, fixed, optim.init(trained),
-                                         cur.CuriosityStats.empty())
+                                         cur.CuriosityStats.empty(), obs_stats)
     return LearnerState(
         spec=spec,
         actor=Trained(actor_params, optim.init(actor_params)),
@@ -153,14 +165,23 @@ def init(cfg: Config, obs_dim: int, act_dim: int, key: jax.Array) -> LearnerStat
     )
 
 
+def _model_inputs(curiosity: CuriosityState, batch: Transition) -> Transition:
+    """The batch as the curiosity model sees it: its observations standardised where the
+    model uses observation statistics (obs_norm), else unchanged."""
+    if curiosity.obs_stats is None:
+        return batch
+    return batch.replace(obs=cur.standardise(batch.obs, curiosity.obs_stats),
+                         next_obs=cur.standardise(batch.next_obs, curiosity.obs_stats))
+
+
 def curiosity_of(state: LearnerState, batch: Transition):
     """Raw curiosity (c(s), c(s')) [B] each under the current model; zeros without one."""
     if state.spec.curiosity is None:
         zeros = jnp.zeros_like(batch.reward)
         return zeros, zeros
     model = cur.MODELS[state.spec.curiosity.name]
-    c_s, c_next = model.score(state.curiosity.params, state.curiosity.fixed, batch,
-                              state.spec.curiosity)
+    c_s, c_next = model.score(state.curiosity.params, state.curiosity.fixed,
+                              _model_inputs(state.curiosity, batch), state.spec.curiosity)
     return jax.lax.stop_gradient(c_s), jax.lax.stop_gradient(c_next)
 
 
@@ -171,8 +192,11 @@ def state_scorer(state: LearnerState):
     score_states = None if spec is None else cur.MODELS[spec.name].score_states
     if score_states is None:
         return None
+    obs_stats = state.curiosity.obs_stats
+    scale = (lambda obs: obs) if obs_stats is None else (  # noqa: E731
+        lambda obs: cur.standardise(obs, obs_stats))
     return lambda obs: jax.lax.stop_gradient(
-        score_states(state.curiosity.params, state.curiosity.fixed, obs, spec))
+        score_states(state.curiosity.params, state.curiosity.fixed, scale(obs), spec))
 
 
 def normalised_curiosity(state: LearnerState, c: jnp.ndarray) -> jnp.ndarray:
@@ -203,7 +227,7 @@ def update(state: LearnerState, batch: Transition,
     alpha_s = jnp.exp(temperature.log_alpha(table, z_s, spec.temperature, spec.num_levels))
     alpha_next = jnp.exp(temperature.log_alpha(table, z_next, spec.temperature, spec.num_levels))
     h_s = temperature.target_entropy(z_s, spec.target_entropy, spec.temperature,
-                                     spec.num_levels, spec.rev)
+                                     spec.num_levels, spec.rev, spec.level_scale)
 
     # Critic (Eq. 2-3), with a' ~ pi(.|s') from the current actor and the target critics.
     next_mean, next_log_std = nets.actor.apply(state.actor.params, batch.next_obs)
@@ -260,15 +284,26 @@ def update(state: LearnerState, batch: Transition,
     return new_state, metrics
 
 
-def train_curiosity(state: LearnerState, batches: Transition) -> tuple[LearnerState, dict]:
+def train_curiosity(state: LearnerState, batches: Transition,
+                    key: jax.Array | None = None) -> tuple[LearnerState, dict]:
     """Train the curiosity model on minibatches [n, B] (Alg. 1 lines 10-11); the statistics
-    are left as they were (see `refresh_statistics`)."""
+    of c are left as they were (see `refresh_statistics`). With obs_norm the observation
+    statistics are first set from the batches' states. The randomness comes from the
+    learner's key, or from `key` where given (the learner's key is then left as it was)."""
     spec, hp = state.spec, state.hp
     if spec.curiosity is None:
         raise ValueError("this learner has no curiosity model (algo=sac without bonus)")
     model = cur.MODELS[spec.curiosity.name]
     fixed = state.curiosity.fixed
-    key, k_loop = jax.random.split(state.key)
+    if key is None:
+        key, k_loop = jax.random.split(state.key)
+    else:
+        key, k_loop = state.key, key
+    if state.curiosity.obs_stats is not None:
+        observed = batches.obs.reshape((-1, batches.obs.shape[-1]))
+        state = state.replace(curiosity=state.curiosity.replace(
+            obs_stats=cur.compute_obs_stats(observed)))
+    batches = _model_inputs(state.curiosity, batches)
 
     def one_batch(carry, batch):
         params, opt_state, k = carry
@@ -295,10 +330,12 @@ def refresh_statistics(state: LearnerState, c: jnp.ndarray) -> tuple[LearnerStat
     return new_state, {"curiosity_mu": stats.mu, "curiosity_sigma": stats.sigma}
 
 
-def curiosity_update(state: LearnerState, batches: Transition) -> tuple[LearnerState, dict]:
+def curiosity_update(state: LearnerState, batches: Transition,
+                     key: jax.Array | None = None) -> tuple[LearnerState, dict]:
     """Train the curiosity model on minibatches [n, B] (Alg. 1 lines 10-11), then refresh
-    mu, sigma from the curiosity of all their states under the updated model (line 12)."""
-    state, metrics = train_curiosity(state, batches)
+    mu, sigma from the curiosity of all their states under the updated model (line 12).
+    `key` as for `train_curiosity`."""
+    state, metrics = train_curiosity(state, batches, key)
     flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), batches)
     state, stats_metrics = refresh_statistics(state, curiosity_of(state, flat)[0])
     return state, {**metrics, **stats_metrics}

@@ -177,11 +177,14 @@ def refresh_cache(learner_state: learner.LearnerState, buf: ReplayBuffer, cache:
 def _curiosity(spec: LoopSpec, ts: TrainState, key: jax.Array):
     idx = buffer.sample_indices(ts.buffer, key, (spec.curiosity_batches, spec.batch_size))
     batches = buffer.gather(ts.buffer, idx)
+    # A model that acts on nothing (diagnostics beside SAC) draws its randomness from the
+    # loop's stream, not the learner's: SAC's updates then see the keys they see without it.
+    model_key = None if ts.learner.spec.curiosity_acts else jax.random.fold_in(key, 1)
     if ts.cache is None:
-        learner_state, metrics = learner.curiosity_update(ts.learner, batches)
+        learner_state, metrics = learner.curiosity_update(ts.learner, batches, model_key)
         return (learner_state, None), metrics
     # With the cache, the statistics' states are scored by the refresh anyway: gather them.
-    learner_state, metrics = learner.train_curiosity(ts.learner, batches)
+    learner_state, metrics = learner.train_curiosity(ts.learner, batches, model_key)
     cache = refresh_cache(learner_state, ts.buffer, ts.cache, spec.num_envs)
     learner_state, stats_metrics = learner.refresh_statistics(learner_state, cache.c_obs[idx])
     return (learner_state, cache), {**metrics, **stats_metrics}
