@@ -8,7 +8,7 @@ VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
 SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install system-deps test test-fast train lint docs bench bench-update bench-chunks bench-gpu sim-to-sim sim-to-sim-report sim-to-sim-runs bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report pooled-report report campaigns clean
+.PHONY: install system-deps test test-fast train lint docs bench bench-update bench-chunks bench-gpu sim-to-sim sim-to-sim-report sim-to-sim-runs bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report mechanism mechanism-plan mechanism-report pooled-report report campaigns clean
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -116,6 +116,18 @@ gym-plan: $(STAMP)
 
 gym-report: $(STAMP)
 	$(PY) experiments/gym_report.py $(ARGS)
+
+# The mechanism study on Gymnasium's tasks: CAT-SAC's curiosity in the states before a fall
+# (danger tables at 50K, 100K, 200K) and the arms that follow from it (rev, level_scale 2 and
+# 4, standardised curiosity inputs, SAC with a diagnostic model): resumable, ~34 h here.
+mechanism: $(STAMP)
+	$(PY) experiments/mechanism_campaign.py $(ARGS)
+
+mechanism-plan: $(STAMP)
+	$(PY) experiments/mechanism_campaign.py --plan $(ARGS)
+
+mechanism-report: $(STAMP)
+	$(PY) experiments/mechanism_report.py $(ARGS)
 
 # One verdict over both suites (rliable's interval estimates), from the committed results.
 pooled-report: $(STAMP)

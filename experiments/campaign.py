@@ -49,6 +49,7 @@ LOCK = os.environ.get("CATSAC_CAMPAIGN_LOCK",
                       os.path.join(os.path.expanduser("~"), "catsac_runs", LOCK_FILE))
 RESULT_FILES = ("config.yaml", "metrics.csv", "summary.json")
 POLICIES_DIR = "campaign-policies"  # a finished run's final policies (seed<k>.policy), published
+ANALYSES_DIR = "campaign-analyses"  # each stage's analyses of its checkpoint (<name>-<step>.csv)
 # The estimates' rates are of a program of this many runs (a program of 4 runs takes twice as
 # long per env step).
 RATE_RUNS = 2
@@ -130,11 +131,12 @@ def run_step(runs: str, run) -> int:
 
 def _cost_kind(run) -> str:
     """Which DEFAULT_S_PER_STEP a run costs: brax, sac, or catsac for any run that trains a
-    curiosity model (CAT-SAC and SAC with an intrinsic bonus)."""
+    curiosity model (CAT-SAC, SAC with an intrinsic bonus or with a diagnostic model)."""
     if run.kind == "brax":
         return "brax"
     keys = dict(k.split("=", 1) for k in run.keys)
-    return "catsac" if keys["algo"] == "catsac" or keys.get("bonus", "none") != "none" else "sac"
+    trains_model = keys.get("bonus", "none") != "none" or keys.get("curiosity", "none") != "none"
+    return "catsac" if keys["algo"] == "catsac" or trains_model else "sac"
 
 
 def _seed_share(run) -> float:
@@ -473,13 +475,18 @@ class Campaign:
     def __init__(self, tasks: list[Task], results: str, runs: str, log=None, commit=False,
                  name: str = "mujoco", report: str = "make mujoco-report", lock: str | None = None,
                  reports: list[tuple[list[str], str]] | None = None, finish_by: float | None = None,
-                 reference: Reference | None = None):
+                 reference: Reference | None = None,
+                 analyses: list[tuple[list[str], str]] | None = None):
         # Absolute: a pinned run's trainer works in its code's directory.
         self.tasks, self.results, self.commit = tasks, results, commit
         # The commands that rewrite the reports from the results after each finished program
         # (their "wrote <path>" lines name the files), each with what a user types to run it by
         # hand, so that the committed tables and figures are never behind the committed runs.
         self.reports = reports or []
+        # (command, name) of each analysis run on the checkpoint that ends each stage of a run
+        # (`command RUN_DIR --step S --out FILE`): its <name>-<S>.csv is published with the
+        # results, since the run directories (and their checkpoints) are not kept.
+        self.analyses = analyses or []
         self.runs = os.path.abspath(runs)
         self.lock = lock or os.path.join(os.path.dirname(os.path.abspath(runs)), LOCK_FILE)
         self.name, self.report = name, report  # in the log's last line and commit messages
@@ -657,7 +664,14 @@ class Campaign:
                 "from_step": from_step, "to_step": run_step(self.runs, run)})
             if code != 0:
                 return code
+        code = self._analyse(run, run_dir, task.until)
+        if code != 0:
+            return code
         files = {name: os.path.join(run_dir, name) for name in RESULT_FILES + (CAMPAIGN_FILE,)}
+        analysed = os.path.join(run_dir, ANALYSES_DIR)
+        if os.path.isdir(analysed):
+            files.update({n: os.path.join(analysed, n) for n in sorted(os.listdir(analysed))
+                          if n.endswith(".csv")})
         if run_step(self.runs, run) >= run.total_steps:
             exported = self._export_policies(run, run_dir)
             if exported is None:
@@ -669,6 +683,23 @@ class Campaign:
         self._commit(run, task.until)
         if result_step(self.results, run) >= run.total_steps:
             self._refresh_report(run)
+        return 0
+
+    def _analyse(self, run, run_dir: str, step: int) -> int:
+        """Each analysis of the checkpoint at `step` that is not done yet (0, or the exit code
+        of the one that failed: said). An analysis writes its file whole or not at all."""
+        for command, name in self.analyses:
+            out = os.path.join(run_dir, ANALYSES_DIR, f"{name}-{step}.csv")
+            if os.path.exists(out):
+                continue
+            if self.stop_signal:  # not published without it: the next start analyses it
+                return 128 + self.stop_signal
+            self._say(f"{run.name}: {name} at step {step}")
+            code = self._relay(self._child(command + [run_dir, "--step", str(step), "--out", out]))
+            if code != 0:
+                if not self.stop_signal:
+                    self._say(f"{run.name}: {name} at step {step} failed (exit {code})")
+                return code
         return 0
 
     def _export_policies(self, run, run_dir: str) -> dict[str, str] | None:
@@ -862,12 +893,14 @@ def brax_worker(env_name: str, seed: int, steps: int, out: str) -> int:
 def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, runs_variable: str,
                  name: str, report: str, report_script: str,
                  reference: Reference | None = None,
-                 more_reports: tuple[tuple[str, str, str], ...] = ()) -> int:
+                 more_reports: tuple[tuple[str, str, str], ...] = (),
+                 analyses: tuple[tuple[str, str], ...] = ()) -> int:
     """A campaign's command line (--plan, --commit, --runs, --results, --finish-by): `tasks`
     trained into `runs`, their results copied to `results`, `report_script` (which `report`
     runs by hand) and then each of `more_reports` ((script, its make command, its option that
     takes the results directory)) run after each finished program; the estimates fall back on
-    the `reference` campaigns' finished runs."""
+    the `reference` campaigns' finished runs; each of `analyses` ((script, name)) runs on
+    the checkpoint that ends each stage of a run (`Campaign.analyses`)."""
     parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     parser.add_argument("--plan", action="store_true", help="print what is done and what is left")
     parser.add_argument("--commit", action="store_true",
@@ -893,7 +926,8 @@ def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, run
                    for script, by_hand, option in ((report_script, report, "--results"), *more_reports)]
         return Campaign(tasks, args.results, args.runs, log, args.commit, name=name,
                         report=report, lock=LOCK, reports=reports,
-                        finish_by=args.finish_by, reference=reference).run()
+                        finish_by=args.finish_by, reference=reference,
+                        analyses=[([sys.executable, script], name) for script, name in analyses]).run()
 
 
 def _finish_by_arg(text: str) -> float:

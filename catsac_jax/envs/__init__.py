@@ -338,6 +338,34 @@ def evaluate_episodes(env: brax_envs.Env, policy, keys: jax.Array, episodes: int
     return total, lengths
 
 
+def record_episodes(env: brax_envs.Env, policy, keys: jax.Array, episodes: int,
+                    episode_length: int) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """Every state of S policies' episodes, for analyses that need more than the returns:
+    (obs [T, S, episodes, obs_dim], alive [T, S, episodes], terminated [T, S, episodes]) over
+    T = `episode_length` steps. `alive` says the state at step t belongs to its episode (it
+    has not terminated before t); `terminated` that the step from it ended the episode by
+    termination. `policy(obs [S, episodes, obs_dim], step) -> action`; keys [S, 2] start the
+    episodes as `evaluate`'s do. All T steps run (a host-stepped env skips the ended
+    episodes), so a state's step index is its time in the episode."""
+    start = jax.vmap(lambda k: reset(env, k, episodes).brax)(keys)
+    if hasattr(env, "step_active"):
+        step_all = jax.vmap(jax.vmap(env.step_active))
+    else:
+        step_all = jax.vmap(jax.vmap(lambda s, a, _: env.step(s, a)))
+
+    def one_step(carry, t):
+        brax_state, alive = carry
+        obs = _obs(brax_state)
+        nxt = _strong(step_all(brax_state, policy(obs, t), alive))
+        terminated = alive & (nxt.done > 0.5)
+        return (nxt, alive & ~terminated), (obs, alive, terminated)
+
+    alive = jnp.ones((keys.shape[0], episodes), jnp.bool_)
+    _, (obs, alive, terminated) = jax.lax.scan(one_step, (start, alive),
+                                               jnp.arange(episode_length, dtype=jnp.int32))
+    return obs, alive, terminated
+
+
 def _episodes(env, policy, keys, episodes: int, episode_length: int, count_lengths: bool):
     start = jax.vmap(lambda k: reset(env, k, episodes).brax)(keys)
     if hasattr(env, "step_active"):  # a host-stepped env skips the episodes that have ended
