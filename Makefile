@@ -137,7 +137,7 @@ pooled-report: $(STAMP)
 report: $(STAMP)
 	$(PY) experiments/mujoco_report.py && $(PY) experiments/ablations_report.py && \
 	$(PY) experiments/gym_report.py && $(PY) experiments/pooled_report.py && \
-	$(PY) experiments/sim_to_sim.py --report
+	$(PY) experiments/sim_to_sim.py --report && $(PY) experiments/mechanism_report.py
 
 # The Table 1 campaigns' published policies in the other suite's simulator (evaluates what is
 # new, ~1-2 min per policy pair here), into experiments/results/sim_to_sim/.

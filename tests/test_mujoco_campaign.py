@@ -567,7 +567,7 @@ def test_bf16_checks_differ_from_table1_only_in_precision_and_seeds():
 
 
 @pytest.mark.parametrize("name", ["mujoco_campaign", "ablations_campaign", "gym_campaign",
-                                  "sim_to_sim_campaign"])
+                                  "sim_to_sim_campaign", "mechanism_campaign"])
 def test_each_campaigns_report_commands_parse(name, tmp_path, monkeypatch):
     """The report commands a campaign runs after each finished program (its own, and the
     other reports it refreshes) take the arguments it gives them: a command that refused its
@@ -599,7 +599,11 @@ def test_each_campaigns_report_commands_parse(name, tmp_path, monkeypatch):
         raise Parsed
 
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_then_stop)
-    for argv, _ in made["reports"]:
+    # ...and so do its analyses (`command RUN_DIR --step S --out FILE`)
+    analyses = [command + ["RUN_DIR", "--step", "1000", "--out", "x.csv"]
+                for command, _ in made.get("analyses") or []]
+    assert bool(analyses) == (name == "mechanism_campaign")
+    for argv in [a for a, _ in made["reports"]] + analyses:
         monkeypatch.setattr(sys, "argv", argv[1:])
         with pytest.raises(Parsed):
             runpy.run_path(argv[1], run_name="__main__")

@@ -1,0 +1,358 @@
+"""The mechanism study's tables and figures from its copied CSVs alone (no training):
+
+    python experiments/mechanism_report.py        # make mechanism-report
+
+Reads experiments/results/mechanism/runs/ (metrics.csv and each stage's danger-<step>.csv,
+which experiments/mechanism_campaign.py copies there) and Gymnasium's Table 1 runs in
+experiments/results/gym/runs/, and writes into experiments/results/mechanism/:
+- danger.md: per env, arm and step, pooled over the seeds (weighted by states): how the
+  states spread over the curiosity levels and how many of each level's states lie within 10
+  and 50 steps of a termination, in the policy's deterministic and sampling episodes and in
+  the replay buffer, with the policy's entropy and temperature there; first a summary of the
+  low levels (k <= 0) against the high ones (k >= +2);
+- danger.csv: the same pooled rows, for other analyses;
+- arms.md: each arm at 200K beside Table 1's SAC and CAT-SAC cells of its env: the final
+  evaluation and the mean of the last 10 per seed, the change, a Welch p-value and rliable's
+  probability of improvement (95% stratified-bootstrap interval) against each, and the seeds
+  a two-sample t-test would need to confirm the change seen against CAT-SAC;
+- curves.png (each arm's learning curve beside Table 1's cells) and danger.png (the share of
+  states within 10 steps of a termination per level, each arm at its latest table).
+Arms and steps not run yet are marked, so the report can be drawn at any point.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+
+import aggregate_stats  # sibling scripts: experiments/ is on sys.path
+import gym_campaign
+import mechanism_campaign as mechanism
+import mechanism_danger as danger
+import numpy as np
+import suite_report
+
+LABELS = {"catsac": "CAT-SAC (re-run)", "sacdiag": "SAC (diagnostic X-RND)",
+          "rev": "CAT-SAC rev: h = H - k", "lambda2": "CAT-SAC lambda 2: h = H + 2k",
+          "lambda4": "CAT-SAC lambda 4: h = H + 4k",
+          "obsnorm": "CAT-SAC, X-RND on standardised obs"}
+REFERENCE = {"sac": "Table 1 SAC", "catsac": "Table 1 CAT-SAC"}
+LOW, HIGH = 0, 2  # the summary's "familiar" (k <= LOW) and "unfamiliar" (k >= HIGH) levels
+STEP = mechanism.STAGES[-1]
+SOURCE_SHORT = {"deterministic": "det.", "sampling": "sampling", "buffer": "buffer"}
+
+
+# ---------------------------------------------------------------- danger tables
+
+def danger_tables(results: str, run) -> dict[int, list[dict]]:
+    """{step: rows} of a program's published danger tables."""
+    out = os.path.join(results, "runs", run.name)
+    tables = {}
+    for step in mechanism.STAGES:
+        path = os.path.join(out, f"danger-{step}.csv")
+        if os.path.exists(path):
+            tables[step] = danger.read_rows(path)
+    return tables
+
+
+def arm_tables(results: str, env: str, arm: str) -> dict[int, list[dict]]:
+    """{step: rows of every seed} over the arm's programs; a step counts once every program
+    that has a table has it (a half-run step would pool two seeds with four)."""
+    per_program = [danger_tables(results, run) for run in mechanism.arm_runs(env, arm)]
+    per_program = [t for t in per_program if t]
+    steps = set.intersection(*(set(t) for t in per_program)) if per_program else set()
+    return {step: [row for t in per_program for row in t[step]] for step in sorted(steps)}
+
+
+def pooled(rows: list[dict]) -> dict[tuple[str, str], dict]:
+    """{(source, level): pooled row} over the seeds, weighted by states (level as written,
+    "all" included): states, share, within_<n>, entropy, alpha, seeds."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for row in rows:
+        groups.setdefault((row["source"], row["level"]), []).append(row)
+    totals = {src: sum(int(r["states"]) for r in g) for (src, lvl), g in groups.items() if lvl == "all"}
+    out = {}
+    for (source, level), group in groups.items():
+        states = np.array([int(r["states"]) for r in group], float)
+
+        def weighted(column, group=group, states=states):
+            return float(np.sum(states * np.array([float(r[column]) for r in group])) / states.sum())
+
+        out[(source, level)] = {"states": int(states.sum()), "share": states.sum() / totals[source],
+                                **{f"within_{n}": weighted(f"within_{n}") for n in danger.NEAR},
+                                "entropy": weighted("entropy"), "alpha": weighted("alpha"),
+                                "seeds": len({r["seed"] for r in group})}
+    return out
+
+
+def band_of(pool: dict, source: str, keep) -> dict | None:
+    """States, share and within_<n> of the levels `keep(k)` selects, pooled; None if none."""
+    rows = [v for (src, lvl), v in pool.items() if src == source and lvl != "all" and keep(int(lvl))]
+    states = sum(v["states"] for v in rows)
+    if not states:
+        return None
+    return {"states": states, "share": sum(v["share"] for v in rows),
+            **{f"within_{n}": sum(v["states"] * v[f"within_{n}"] for v in rows) / states
+               for n in danger.NEAR}}
+
+
+def pct(value: float) -> str:
+    return f"{100 * value:.1f}%"
+
+
+def summary_lines(results: str) -> list[str]:
+    lines = ["| env | arm | step | seeds | " + " | ".join(
+        f"{SOURCE_SHORT[s]}: within 10, k <= {LOW} / k >= +{HIGH} (share of states at k >= +{HIGH})"
+        for s in danger.SOURCES) + " |", "|---|---|---|---|" + "---|" * len(danger.SOURCES)]
+    for env, arms in mechanism.ENV_ARMS.items():
+        for arm in arms:
+            tables = arm_tables(results, env, arm)
+            if not tables:
+                lines.append(f"| {gym_campaign.short_name(env)} | {LABELS[arm]} | not run yet | | "
+                             + " | " * (len(danger.SOURCES) - 1) + " |")
+                continue
+            for step, rows in tables.items():
+                pool = pooled(rows)
+                cells = []
+                for source in danger.SOURCES:
+                    low = band_of(pool, source, lambda k: k <= LOW)
+                    high = band_of(pool, source, lambda k: k >= HIGH)
+                    cells.append(f"{pct(low['within_10']) if low else '—'} / "
+                                 f"{pct(high['within_10']) if high else '—'} "
+                                 f"({pct(high['share']) if high else '0.0%'})")
+                seeds = pool[(danger.SOURCES[0], "all")]["seeds"]
+                lines.append(f"| {gym_campaign.short_name(env)} | {LABELS[arm]} | {step // 1000}K | "
+                             f"{seeds} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def detail_lines(env: str, arm: str, step: int, rows: list[dict]) -> list[str]:
+    pool = pooled(rows)
+    levels = sorted({int(lvl) for (_, lvl) in pool if lvl != "all"})
+    head = " | ".join(f"{SOURCE_SHORT[s]}: share · ≤10 · ≤50" for s in danger.SOURCES)
+    lines = [f"**{gym_campaign.short_name(env)}, {LABELS[arm]}, {step // 1000}K** "
+             f"({pool[(danger.SOURCES[0], 'all')]['seeds']} seeds; entropy and alpha: sampling "
+             "episodes)", "", f"| level | {head} | entropy | alpha |",
+             "|---|" + "---|" * len(danger.SOURCES) + "---|---|"]
+    for level in [*levels, "all"]:
+        cells = []
+        for source in danger.SOURCES:
+            v = pool.get((source, str(level)))
+            cells.append("—" if v is None else
+                         f"{pct(v['share'])} · {pct(v['within_10'])} · {pct(v['within_50'])}")
+        samp = pool.get(("sampling", str(level)))
+        tail = ["—", "—"] if samp is None else [f"{samp['entropy']:.2f}", f"{samp['alpha']:.3g}"]
+        name = level if level == "all" else f"{level:+d}"
+        lines.append(f"| {name} | " + " | ".join(cells + tail) + " |")
+    return lines + [""]
+
+
+def danger_md(results: str) -> str:
+    lines = ["# Where curiosity is high: the states before a termination?", "",
+             "Each run's own curiosity model scores its states as the learner reads them at the "
+             "checkpoint (z = (c - mu) / sigma, level k = clip(round(z), -K, K)); a state is "
+             "within n steps of a termination when its episode ends by the env's `done` at most "
+             "n steps later (not by the time limit). Sources: 30 deterministic and 30 sampling "
+             "episodes per seed of the policy at that step, from the same starts, and the "
+             "replay buffer's transitions (all of training so far, random phase included). "
+             "Pooled over the seeds, each weighted by its states "
+             "(experiments/mechanism_danger.py; per seed in runs/*/danger-<step>.csv). "
+             "HalfCheetah-v5 never terminates: its columns are 0% by construction.", "",
+             "## Summary", "", *summary_lines(results), "", "## Per level", ""]
+    for env, arms in mechanism.ENV_ARMS.items():
+        lines += [f"### {gym_campaign.short_name(env)}", ""]
+        for arm in arms:
+            for step, rows in arm_tables(results, env, arm).items():
+                lines += detail_lines(env, arm, step, rows)
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def danger_csv(results: str) -> str:
+    columns = ["env", "arm", "step", "source", "level", "seeds", "states", "share",
+               *(f"within_{n}" for n in danger.NEAR), "entropy", "alpha"]
+    lines = [",".join(columns)]
+    for env, arms in mechanism.ENV_ARMS.items():
+        for arm in arms:
+            for step, rows in arm_tables(results, env, arm).items():
+                pool = pooled(rows)
+                for source in danger.SOURCES:
+                    levels = sorted(int(lvl) for (src, lvl) in pool if src == source and lvl != "all")
+                    for level in [*map(str, levels), "all"]:
+                        v = pool[(source, level)]
+                        values = [env, arm, step, source, level, v["seeds"], v["states"], v["share"],
+                                  *(v[f"within_{n}"] for n in danger.NEAR), v["entropy"], v["alpha"]]
+                        lines.append(",".join(f"{x:.6g}" if isinstance(x, float) else str(x)
+                                              for x in values))
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------- returns
+
+def arm_rows(results: str, env: str, arm: str) -> list[dict]:
+    rows = []
+    for run in mechanism.arm_runs(env, arm):
+        loaded = suite_report.load(results, run)
+        rows += loaded[0] if loaded else []
+    return rows
+
+
+def reference_rows(gym_results: str, env: str, algo: str) -> list[dict]:
+    rows = []
+    for run in mechanism.table1_reference(env)[algo]:
+        loaded = suite_report.load(gym_results, run)
+        rows += loaded[0] if loaded else []
+    return rows
+
+
+def _stats(rows: list[dict], label: str):
+    seeds = sorted({r["seed"] for r in rows if r["step"] >= STEP})
+    return suite_report.final_stats(rows, STEP, set(seeds), label) if seeds else None
+
+
+def _versus(values, ref) -> list[str]:
+    """Δ, Welch p and P(X > ref) [95% interval] of per-seed values against a reference's."""
+    if ref is None:
+        return ["", "", ""]
+    prob = aggregate_stats.improvement(np.asarray(values)[:, None], np.asarray(ref)[:, None])
+    return [suite_report.relative(np.mean(values), np.mean(ref)),
+            suite_report.p_text(suite_report.welch_p(values, ref)),
+            "{:.2f} [{:.2f}, {:.2f}]".format(*prob)]
+
+
+def seeds_to_confirm(values, ref) -> str:
+    """Seeds a side a two-sample t-test (alpha 0.05, power 0.8) needs to confirm a difference
+    of the size seen, with the two sides' pooled std (ddof 1)."""
+    values, ref = np.asarray(values, float), np.asarray(ref, float)
+    if len(values) < 2 or len(ref) < 2:
+        return ""
+    sd = math.sqrt((np.var(values, ddof=1) + np.var(ref, ddof=1)) / 2)
+    needed = aggregate_stats.seeds_needed(float(np.mean(values) - np.mean(ref)), sd)
+    return "> 1000" if needed is None else str(needed)
+
+
+def arms_md(results: str, gym_results: str) -> str:
+    lines = ["# The arms at 200K beside Table 1", "",
+             "Per arm: the seeds at 200K, the final evaluation (10 deterministic episodes) and each "
+             f"seed's mean of its last {suite_report.LAST} evaluations (mean ± std over the "
+             "seeds); against Table 1's SAC and CAT-SAC cells of the same env (Gymnasium, "
+             "experiments/results/gym/): the change of the last-10 mean, a two-sided Welch "
+             "p-value and rliable's probability that a seed of the arm beats one of the cell "
+             "(95% stratified-bootstrap interval); and the seeds a side a two-sample t-test "
+             "would need to confirm the change seen against CAT-SAC (power 0.8, alpha 0.05; "
+             "SAC's row: against SAC). The arms ran on a later commit than Table 1 (the same "
+             "method by default, but float32 rounds differently across code and CPU kinds), so "
+             "the re-run CAT-SAC row shows how far a re-run of the same experiment lands. "
+             + suite_report.STD_NOTE, ""]
+    for env, arms in mechanism.ENV_ARMS.items():
+        refs = {algo: _stats(reference_rows(gym_results, env, algo), REFERENCE[algo])
+                for algo in REFERENCE}
+        lines += [f"## {gym_campaign.short_name(env)}", "",
+                  f"| arm | seeds | return @200K | last {suite_report.LAST} | Δ vs SAC | p | "
+                  "P(> SAC) | Δ vs CAT-SAC | p | P(> CAT-SAC) | seeds to confirm |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        entries = [(REFERENCE[a], reference_rows(gym_results, env, a), a) for a in REFERENCE]
+        entries += [(LABELS[arm], arm_rows(results, env, arm), arm) for arm in arms]
+        for label, rows, name in entries:
+            stats = refs[name] if label in REFERENCE.values() else _stats(rows, label)
+            if stats is None:
+                status = suite_report.progress(rows, set(range(gym_campaign.SEEDS)))
+                lines.append(f"| {label} | {status} |" + " |" * 9)
+                continue
+            final, last = stats
+            cells = [label, str(len(final)), suite_report.mean_std(final), suite_report.mean_std(last)]
+            for algo in ("sac", "catsac"):
+                own = label == REFERENCE[algo]
+                cells += ["", "", ""] if own or refs[algo] is None else _versus(last, refs[algo][1])
+            against = refs["sac"] if name == "sacdiag" else refs["catsac"]
+            reference_row = label in REFERENCE.values()
+            cells.append("" if reference_row or against is None else seeds_to_confirm(last, against[1]))
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines).rstrip() + "\n"
+
+
+# ---------------------------------------------------------------- figures
+
+def figures(results: str, gym_results: str) -> list[str]:
+    plt, EngFormatter = suite_report.pyplot()
+    envs = list(mechanism.ENV_ARMS)
+    colors = dict(zip(mechanism.ARMS, ("tab:red", "tab:blue", "tab:green", "tab:orange",
+                                       "tab:brown", "tab:purple"), strict=True))
+    written = []
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.6 * len(envs), 3.8))
+    for ax, env in zip(axes, envs, strict=True):
+        for algo, style in (("sac", dict(color="0.35", ls="--")), ("catsac", dict(color="0.6", ls=":"))):
+            rows = reference_rows(gym_results, env, algo)
+            if rows:
+                steps, values = suite_report.series(rows)
+                suite_report.band(ax, steps, values, f"{REFERENCE[algo]} ({values.shape[0]})", **style)
+        for arm in mechanism.ENV_ARMS[env]:
+            rows = arm_rows(results, env, arm)
+            if rows:
+                steps, values = suite_report.series(rows)
+                suite_report.band(ax, steps, values, f"{LABELS[arm]} ({values.shape[0]})",
+                                  color=colors[arm])
+        suite_report.finish_panel(ax, gym_campaign.short_name(env), STEP, EngFormatter)
+    axes[0].set_ylabel("evaluation return")
+    fig.suptitle("The mechanism arms beside Table 1: mean ± 1 std over seeds")
+    fig.tight_layout()
+    written.append(suite_report.save_png(fig, results, "curves.png"))
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.6 * len(envs), 3.6))
+    for ax, env in zip(axes, envs, strict=True):
+        for arm in mechanism.ENV_ARMS[env]:
+            tables = arm_tables(results, env, arm)
+            if not tables:
+                continue
+            step, rows = max(tables.items())
+            pool = pooled(rows)
+            for source, ls in (("deterministic", "-"), ("sampling", "--")):
+                levels = sorted(int(lvl) for (src, lvl) in pool if src == source and lvl != "all")
+                ax.plot(levels, [100 * pool[(source, str(k))]["within_10"] for k in levels],
+                        ls=ls, marker="o", ms=3, color=colors[arm],
+                        label=f"{LABELS[arm]}, {step // 1000}K" if source == "deterministic" else None)
+        if not ax.lines:
+            suite_report.not_run_yet(ax)
+        ax.set_title(f"{gym_campaign.short_name(env)}: states within 10 steps of a termination")
+        ax.set_xlabel("curiosity level k (solid: deterministic, dashed: sampling)")
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    axes[0].set_ylabel("% of the level's states")
+    fig.tight_layout()
+    written.append(suite_report.save_png(fig, results, "danger.png"))
+    plt.close(fig)
+    return written
+
+
+def report_files(results: str, gym_results: str) -> list[str]:
+    os.makedirs(results, exist_ok=True)
+    texts = {"danger.md": danger_md(results), "danger.csv": danger_csv(results),
+             "arms.md": arms_md(results, gym_results)}  # made before anything is written
+    written = [suite_report.write_text(os.path.join(results, name), text)
+               for name, text in texts.items()]
+    return written + figures(results, gym_results)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--results", default=mechanism.RESULTS,
+                        help="the campaign's results directory (default experiments/results/mechanism)")
+    parser.add_argument("--gym-results", default=gym_campaign.RESULTS,
+                        help="Gymnasium's Table 1 results (default experiments/results/gym)")
+    args = parser.parse_args(argv)
+    try:
+        written = report_files(args.results, args.gym_results)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,268 @@
+"""The mechanism study: the danger table (hand computations, and from a real checkpoint), the
+campaign's arms and stages, the engine's per-stage analyses, and the report."""
+
+import csv
+import math
+import os
+import subprocess
+import sys
+
+import campaign  # sibling scripts: experiments/ is on sys.path
+import gym_campaign
+import mechanism_campaign as mechanism
+import mechanism_danger as danger
+import mechanism_report
+import numpy as np
+import pytest
+
+from catsac_jax.host import cli
+from tests.helpers import REPO, TINY_ARGS
+
+INF = math.inf
+
+
+def test_steps_to_termination_by_hand():
+    # two episodes: steps 0-3 terminate at 3; steps 4-6 are truncated at 6; 7-8 never end
+    terminated = np.array([0, 0, 0, 1, 0, 0, 0, 0, 0], bool)
+    truncated = np.array([0, 0, 0, 0, 0, 0, 1, 0, 0], bool)
+    np.testing.assert_array_equal(danger.steps_to_termination(terminated, truncated),
+                                  [4, 3, 2, 1, INF, INF, INF, INF, INF])
+    # a step both flags mark counts as a termination
+    both = np.array([0, 1], bool)
+    np.testing.assert_array_equal(danger.steps_to_termination(both, both), [2, 1])
+
+
+def test_level_rows_by_hand_on_a_tiny_rollout():
+    """Six states of a rollout: their levels, the steps left before a fall, the sampled
+    entropy and the temperature."""
+    levels = np.array([-1, 0, 0, 2, 2, 3])
+    left = np.array([INF, 30, 5, 60, 2, 1])
+    entropy = np.array([1.0, 2.0, 4.0, 0.5, 1.5, 3.0])
+    alpha = np.array([0.1, 0.2, 0.2, 0.4, 0.4, 0.8])
+    rows = {r["level"]: r for r in danger.level_rows(levels, left, entropy, alpha, num_levels=3)}
+    assert list(rows) == [-1, 0, 2, 3, "all"]  # levels without states are left out
+    want = {-1: (1, 1 / 6, 0.0, 0.0, 1.0, 0.1), 0: (2, 2 / 6, 0.5, 1.0, 3.0, 0.2),
+            2: (2, 2 / 6, 0.5, 0.5, 1.0, 0.4), 3: (1, 1 / 6, 1.0, 1.0, 3.0, 0.8),
+            "all": (6, 1.0, 3 / 6, 4 / 6, 2.0, 2.1 / 6)}
+    for level, (states, share, w10, w50, ent, alp) in want.items():
+        r = rows[level]
+        assert r["states"] == states
+        assert r["share"] == pytest.approx(share)
+        assert (r["within_10"], r["within_50"]) == (pytest.approx(w10), pytest.approx(w50))
+        assert (r["entropy"], r["alpha"]) == (pytest.approx(ent), pytest.approx(alp))
+
+
+def test_buffer_streams_follow_each_envs_order_through_a_wrap():
+    """Two envs, a full buffer of 8 slots written from ptr 4: the oldest slot is 4, and env j
+    holds every other slot of that order."""
+    order = [4, 5, 6, 7, 0, 1, 2, 3]  # time order of the slots
+    term, trunc = np.zeros((1, 8), bool), np.zeros((1, 8), bool)
+    term[0, 0] = True  # env 0's third transition (order position 4) terminates
+    trunc[0, 3] = True  # env 1's fourth (position 7) is truncated
+    obs = np.zeros((1, 8, 1), np.float32)
+    obs[0, :, 0] = np.arange(8)
+    buffer = {"size": np.array([8]), "ptr": np.array([4]), "data.obs": obs,
+              "data.terminated": term, "data.truncated": trunc}
+    stream_obs, left, counts = danger.buffer_streams(buffer, num_envs=2)
+    np.testing.assert_array_equal(stream_obs[0, :, 0], order)
+    # env 0 (positions 0, 2, 4, 6): terminates at its third step; env 1: truncated
+    np.testing.assert_array_equal(left[0], [3, INF, 2, INF, 1, INF, INF, INF])
+    assert counts == [(2, 1)]
+
+
+def test_the_arms_are_gym_table1_programs_with_one_change_each():
+    names = [t.run.name for t in mechanism.TASKS]
+    programs = {t.run.name: t.run for t in mechanism.TASKS}
+    arms = sum(len(a) for a in mechanism.ENV_ARMS.values())
+    assert (arms, len(programs), len(mechanism.TASKS)) == (13, 26, 78)
+    for name in programs:  # three stages each, in order
+        assert [t.until for t in mechanism.TASKS if t.run.name == name] == list(mechanism.STAGES)
+    # every arm's seeds 0-1 before any seeds 2-3
+    assert max(i for i, n in enumerate(names) if "seeds0-1" in n) < min(
+        i for i, n in enumerate(names) if "seeds2-3" in n)
+    for env, env_arms in mechanism.ENV_ARMS.items():
+        for arm in env_arms:
+            for run, ref in zip(mechanism.arm_runs(env, arm), gym_campaign.table1_runs(env, "catsac"),
+                                strict=True):
+                assert set(run.keys) - set(ref.keys) == set(mechanism.ARMS[arm]) - {"algo=catsac"}
+                assert set(ref.keys) - set(run.keys) == ({"algo=catsac"} if arm == "sacdiag" else set())
+                assert (run.total_steps, run.code) == (200_000, mechanism.CODE)
+                cfg, _ = cli.parse_args(list(run.keys))
+                assert (cfg.seeds, cfg.buffer_size, cfg.env) == (2, 200_000, env)
+    cfg, _ = cli.parse_args(list(mechanism.arm_runs("gym/Walker2d-v5", "lambda4")[0].keys))
+    assert (cfg.algo, cfg.level_scale) == ("catsac", 4.0)
+    cfg, _ = cli.parse_args(list(mechanism.arm_runs("gym/Walker2d-v5", "sacdiag")[1].keys))
+    assert (cfg.algo, cfg.curiosity, cfg.seed) == ("sac", "xrnd", 2)
+    # a diagnostic SAC costs what CAT-SAC does in the estimates (it trains the model)
+    assert campaign._cost_kind(mechanism.arm_runs("gym/Walker2d-v5", "sacdiag")[0]) == "catsac"
+
+
+def test_the_pinned_commit_has_the_arms_keys():
+    config = subprocess.run(["git", "show", f"{mechanism.CODE}:catsac_jax/config.py"], cwd=REPO,
+                            capture_output=True, text=True, check=True).stdout
+    assert "level_scale: float" in config and "curiosity_obs_norm: bool" in config
+
+
+# ---------------------------------------------------------------- from real checkpoints
+
+FALLING = ("env=tests.user_envs:make_falling_point", "episode_length=100")
+
+
+@pytest.fixture(scope="module")
+def analysed(tmp_path_factory):
+    """A tiny two-stage campaign of SAC with a diagnostic model on an env whose episodes
+    terminate, with the danger table after each stage (the real script, 3 episodes)."""
+    base = tmp_path_factory.mktemp("mechanism")
+    results, runs = str(base / "results"), str(base / "runs")
+    keys = tuple(a for a in TINY_ARGS if not a.startswith(("env=", "episode_length=")))
+    run = campaign.Run("falling-sacdiag", keys + FALLING + ("algo=sac", "curiosity=xrnd", "seeds=2"), 400)
+    tasks = [campaign.Task(run, 200), campaign.Task(run, 400)]
+    command = [sys.executable, mechanism.DANGER, "--episodes", "3"]
+    first = campaign.Campaign(tasks, results, runs, analyses=[(command, "danger")]).run()
+    out = campaign.results_dir(results, run)
+    mtimes = {n: os.stat(os.path.join(out, n)).st_mtime_ns for n in os.listdir(out)}
+    again = campaign.Campaign(tasks, results, runs, analyses=[(command, "danger")]).run()
+    return dict(run=run, results=results, runs=runs, out=out, codes=(first, again), mtimes=mtimes)
+
+
+@pytest.mark.slow
+def test_each_stage_publishes_its_danger_table(analysed):
+    assert analysed["codes"] == (0, 0)
+    out = analysed["out"]
+    assert {"danger-200.csv", "danger-400.csv", "seed0.policy"} <= set(os.listdir(out))
+    assert {n: os.stat(os.path.join(out, n)).st_mtime_ns for n in os.listdir(out)} == analysed["mtimes"]
+    for step in (200, 400):
+        rows = danger.read_rows(os.path.join(out, f"danger-{step}.csv"))
+        assert list(rows[0]) == list(danger.COLUMNS)
+        assert {(r["seed"], r["source"]) for r in rows} == {
+            (s, src) for s in ("0", "1") for src in danger.SOURCES}
+        for seed in ("0", "1"):
+            for source in danger.SOURCES:
+                mine = [r for r in rows if (r["seed"], r["source"]) == (seed, source)]
+                levels, total = mine[:-1], mine[-1]
+                assert total["level"] == "all" and all(-1 <= int(r["level"]) <= 1 for r in levels)  # K = |A| = 1
+                assert sum(int(r["states"]) for r in levels) == int(total["states"])
+                assert sum(float(r["share"]) for r in levels) == pytest.approx(1.0, abs=1e-5)
+                assert all(float(r["within_10"]) <= float(r["within_50"]) for r in mine)
+                if source == "buffer":  # every transition stored so far, every episode it saw
+                    assert int(total["states"]) == step
+                    assert int(total["terminations"]) > 0  # the point falls
+                else:
+                    assert int(total["episodes"]) == 3
+                    assert int(total["states"]) <= 3 * 100
+
+
+@pytest.mark.slow
+def test_the_buffers_danger_rows_match_its_episodes(analysed):
+    """The buffer's episodes as the published metrics count them: each chunk's `episodes`
+    (ended in it) summed over the chunks up to the stage."""
+    rows = danger.read_rows(os.path.join(analysed["out"], "danger-400.csv"))
+    with open(os.path.join(analysed["out"], "metrics.csv"), newline="") as fh:
+        metrics = list(csv.DictReader(fh))
+    for seed in ("0", "1"):
+        ended = sum(float(r["episodes"]) for r in metrics if r["seed"] == seed)
+        total = next(r for r in rows if (r["seed"], r["source"], r["level"]) == (seed, "buffer", "all"))
+        assert int(total["episodes"]) == int(ended)
+
+
+@pytest.mark.slow
+def test_a_stopped_or_failed_analysis_publishes_nothing(analysed, tmp_path):
+    run_dir = os.path.join(analysed["runs"], analysed["run"].name)
+    failing = tmp_path / "fail.py"
+    failing.write_text("import sys\nsys.exit(3)\n")
+    runner = campaign.Campaign([], str(tmp_path / "r"), str(tmp_path / "d"),
+                               analyses=[([sys.executable, str(failing)], "other")])
+    assert runner._analyse(analysed["run"], run_dir, 400) == 3
+    assert not os.path.exists(os.path.join(run_dir, campaign.ANALYSES_DIR, "other-400.csv"))
+    runner.stop_signal = 2  # asked to stop: not run, and not published without it
+    assert runner._analyse(analysed["run"], run_dir, 400) == 130
+
+
+@pytest.mark.slow
+def test_a_sac_run_without_a_model_is_refused_in_one_line(tmp_path):
+    from catsac_jax import train
+
+    keys = [a for a in TINY_ARGS if not a.startswith(("env=", "episode_length="))]
+    cfg, _ = cli.parse_args(keys + list(FALLING) + ["algo=sac", "total_steps=200",
+                                                     f"run_dir={tmp_path / 'sac'}"])
+    train.run(cfg, progress=False)
+    proc = subprocess.run([sys.executable, mechanism.DANGER, str(tmp_path / "sac")], cwd=REPO,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2
+    assert proc.stderr.startswith("error: ") and "algo=sac curiosity=xrnd" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+# ---------------------------------------------------------------- the report
+
+def _danger_file(path, rows):
+    danger.write_rows(path, [dict(zip(danger.COLUMNS, r, strict=True)) for r in rows])
+
+
+def _fake_results(tmp_path):
+    """Walker2d-v5 CAT-SAC's two programs with a danger table at 50K each."""
+    results = tmp_path / "results"
+    first, second = mechanism.arm_runs("gym/Walker2d-v5", "catsac")
+    # step, seed, source, level, states, share, within_10, within_50, entropy, alpha, episodes, terms
+    for run, seeds, w in ((first, (0, 1), 0.5), (second, (2, 3), 0.25)):
+        out = results / "runs" / run.name
+        out.mkdir(parents=True)
+        rows = []
+        for seed in seeds:
+            for source in danger.SOURCES:
+                rows += [(50000, seed, source, -1, 30, 0.75, 0.0, 0.1, 2.0, 0.5, 10, 5),
+                         (50000, seed, source, 2, 10, 0.25, w, 1.0, 1.0, 0.25, 10, 5),
+                         (50000, seed, source, "all", 40, 1.0, w / 4, 0.325, 1.75, 0.4375, 10, 5)]
+        _danger_file(str(out / "danger-50000.csv"), rows)
+    return str(results)
+
+
+def test_the_report_pools_the_seeds_by_their_states(tmp_path):
+    results = _fake_results(tmp_path)
+    tables = mechanism_report.arm_tables(results, "gym/Walker2d-v5", "catsac")
+    assert list(tables) == [50000] and len(tables[50000]) == 4 * 3 * 3
+    pool = mechanism_report.pooled(tables[50000])
+    high = pool[("sampling", "2")]
+    assert (high["states"], high["seeds"]) == (40, 4)
+    assert high["share"] == pytest.approx(0.25)
+    assert high["within_10"] == pytest.approx((2 * 10 * 0.5 + 2 * 10 * 0.25) / 40)
+    band = mechanism_report.band_of(pool, "deterministic", lambda k: k >= 2)
+    assert band["within_10"] == pytest.approx(0.375)
+    summary = "\n".join(mechanism_report.summary_lines(results))
+    assert "| Walker2d-v5 | CAT-SAC (re-run) | 50K | 4 | 0.0% / 37.5% (25.0%)" in summary
+    assert "| Hopper-v5 | CAT-SAC (re-run) | not run yet |" in summary
+
+
+def test_the_report_is_the_same_bytes_twice(tmp_path):
+    results = _fake_results(tmp_path)
+    gym = os.path.join(REPO, "experiments", "results", "gym")
+    assert mechanism_report.main(["--results", results, "--gym-results", gym]) == 0
+    first = {n: open(os.path.join(results, n), "rb").read()
+             for n in ("danger.md", "danger.csv", "arms.md", "curves.png", "danger.png")}
+    assert mechanism_report.main(["--results", results, "--gym-results", gym]) == 0
+    for name, data in first.items():
+        assert open(os.path.join(results, name), "rb").read() == data, name
+    arms = first["arms.md"].decode()
+    # Table 1's Walker2d-v5 cells, as gym/table1.md has them (last-10 means)
+    assert "| Table 1 CAT-SAC | 4 | 759.4 ± 197.9 | 707.6 ± 144.0 | -48% | 0.010 |" in arms
+    assert "| CAT-SAC (re-run) | not run yet |" in arms or "| CAT-SAC (re-run) | at " in arms
+
+
+def test_seeds_to_confirm_is_the_t_tests():
+    a, b = np.array([1.0, 2.0, 3.0, 4.0]), np.array([2.0, 3.0, 4.0, 5.0])
+    sd = math.sqrt((np.var(a, ddof=1) + np.var(b, ddof=1)) / 2)
+    n = int(mechanism_report.seeds_to_confirm(a, b))
+    import aggregate_stats
+
+    assert aggregate_stats.power(n, 1.0, sd) >= 0.8 > aggregate_stats.power(n - 1, 1.0, sd)
+
+
+def test_committed_results_regenerate(tmp_path):
+    """What is committed under experiments/results/mechanism/ is what the report writes from the
+    committed CSVs."""
+    committed = mechanism.RESULTS
+    copy = tmp_path / "mechanism"
+    subprocess.run(["cp", "-r", committed, str(copy)], check=True)
+    assert mechanism_report.main(["--results", str(copy)]) == 0
+    for name in ("danger.md", "danger.csv", "arms.md"):
+        assert open(copy / name, "rb").read() == open(os.path.join(committed, name), "rb").read(), name
