@@ -140,7 +140,8 @@ def test_each_stage_publishes_its_danger_table(analysed):
             for source in danger.SOURCES:
                 mine = [r for r in rows if (r["seed"], r["source"]) == (seed, source)]
                 levels, total = mine[:-1], mine[-1]
-                assert total["level"] == "all" and all(-1 <= int(r["level"]) <= 1 for r in levels)  # K = |A| = 1
+                assert total["level"] == "all"
+                assert all(-1 <= int(r["level"]) <= 1 for r in levels)  # K = |A| = 1
                 assert sum(int(r["states"]) for r in levels) == int(total["states"])
                 assert sum(float(r["share"]) for r in levels) == pytest.approx(1.0, abs=1e-5)
                 assert all(float(r["within_10"]) <= float(r["within_50"]) for r in mine)

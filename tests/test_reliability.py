@@ -438,7 +438,8 @@ def _wait_for_line(proc, prefix):
     raise AssertionError(f"no line {prefix!r}: {proc.stderr.read()}")
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP],
+                         ids=["SIGINT", "SIGTERM", "SIGHUP"])
 def test_a_signal_checkpoints_and_says_how_to_resume(tmp_path, sig):
     run_dir = tmp_path / "run"
     proc = _start(tiny_args(algo="sac", total_steps=100000, run_dir=run_dir), REPO)
@@ -452,6 +453,60 @@ def test_a_signal_checkpoints_and_says_how_to_resume(tmp_path, sig):
     last = max(int(r["step"]) for r in metrics(run_dir))
     assert on_disk_checkpoints(run_dir)[-1] == last >= 200
     assert not (run_dir / "summary.json").exists()
+
+
+def _drain_until(fd, done, timeout: float = 300.0) -> None:
+    """Read the terminal `fd` (so that the child never blocks on a full one) until `done()`."""
+    import select
+
+    end = time.monotonic() + timeout
+    while not done():
+        assert time.monotonic() < end, f"not done within {timeout} s"
+        if select.select([fd], [], [], 0.2)[0]:
+            os.read(fd, 65536)
+
+
+def test_a_closed_terminal_stops_the_run_with_a_checkpoint(tmp_path):
+    """The terminal closes: writes to it fail from then on (EIO) and the kernel sends SIGHUP.
+    The run stops at the end of its chunk with a checkpoint, as for SIGTERM, instead of
+    dying at once (or at its next progress line) with the progress since the last one lost."""
+    run_dir = tmp_path / "run"
+    terminal, tty = os.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "catsac_jax.train",
+                             *tiny_args(algo="sac", total_steps=100000, checkpoint_every=100000,
+                                        run_dir=run_dir)],
+                            cwd=REPO, env=cli_env(), stdin=subprocess.DEVNULL, stdout=tty, stderr=tty)
+    os.close(tty)
+
+    def trained_300():  # a terminal gets a progress bar, not lines: read the run's own metrics
+        return (run_dir / "metrics.csv").exists() and any(
+            int(r["step"]) >= 300 for r in metrics(run_dir))
+
+    try:
+        _drain_until(terminal, trained_300)
+    finally:
+        os.close(terminal)  # from here a write to the terminal is EIO
+    proc.send_signal(signal.SIGHUP)
+    assert proc.wait(timeout=120) == 128 + signal.SIGHUP
+    last = max(int(r["step"]) for r in metrics(run_dir))
+    assert on_disk_checkpoints(run_dir)[-1] == last >= 300  # saved at the stop, not only at 0
+    assert not (run_dir / "summary.json").exists()
+
+
+def test_under_nohup_sighup_changes_nothing(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "catsac_jax.train",
+                             *tiny_args(algo="sac", total_steps=100000, run_dir=run_dir)],
+                            cwd=REPO, env=cli_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
+    _wait_for_line(proc, "step 200/")
+    proc.send_signal(signal.SIGHUP)
+    _wait_for_line(proc, "step 400/")  # it trains on
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGINT, err
+    assert "SIGHUP" not in err
 
 
 def _tree_checksums(path):

@@ -2,6 +2,9 @@
 compiled programs really allocate; the refusal names the key to lower."""
 
 import dataclasses
+import os
+import subprocess
+import sys
 
 import pytest
 
@@ -9,7 +12,7 @@ from catsac_jax import envs
 from catsac_jax.config import Config, ConfigError, grid_points, runs
 from catsac_jax.host import programs, resources
 from catsac_jax.rundir import lifecycle
-from tests.helpers import TINY, tiny_config
+from tests.helpers import REPO, TINY, cli_env, tiny_config
 
 GIB = resources.GIB
 
@@ -101,3 +104,104 @@ def test_a_huge_grid_is_counted_not_built():
                                  "gamma": [v / 2000 for v in values]})
     assert grid_points(cfg) == 10**9 and runs(cfg) == 3 * 10**9  # instantly: no list of 1e9
     assert grid_points(dataclasses.replace(cfg, sweep={})) == 1
+
+
+def _fake_cgroups(tmp_path, version: int, limits: dict[str, str], usage: int = 2**30):
+    """A cgroup hierarchy under tmp_path with the process in /job/step: `limits` maps each
+    cgroup path ("/", "/job", "/job/step") to its limit file's text; /proc files to match."""
+    mount = tmp_path / ("unified" if version == 2 else "memory")
+    limit_name, usage_name = (("memory.max", "memory.current") if version == 2 else
+                              ("memory.limit_in_bytes", "memory.usage_in_bytes"))
+    for path, text in limits.items():
+        d = mount / path.strip("/")
+        d.mkdir(parents=True, exist_ok=True)
+        (d / limit_name).write_text(text + "\n")
+        (d / usage_name).write_text(f"{usage}\n")
+    (tmp_path / "cgroup").write_text("0::/job/step\n" if version == 2 else
+                                     "5:devices:/\n4:memory:/job/step\n1:cpu:/\n")
+    fstype = "cgroup2 cgroup2 rw" if version == 2 else "cgroup cgroup rw,memory"
+    (tmp_path / "mountinfo").write_text(
+        f"32 23 0:29 / /proc rw - proc proc rw\n36 32 0:33 / {mount} rw,relatime - {fstype}\n")
+    (tmp_path / "meminfo").write_text("MemTotal: 24000000 kB\nMemAvailable: 23000000 kB\n")
+    return str(tmp_path / "cgroup"), str(tmp_path / "mountinfo"), str(tmp_path / "meminfo")
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_the_memory_check_reads_the_limits_of_the_processs_own_cgroups(tmp_path, version):
+    """A SLURM job's or a container's limit is on the process's cgroup (or one above it), not
+    on the hierarchy's root; the smallest headroom wins, and the refusal names its file."""
+    unlimited = "max" if version == 2 else str(2**63 - 4096)
+    proc_cgroup, mountinfo, meminfo = _fake_cgroups(
+        tmp_path, version, {"/": unlimited, "/job": str(3 * 2**30), "/job/step": str(8 * 2**30)})
+    limits = resources.cgroup_limits(proc_cgroup, mountinfo)
+    assert sorted(x.limit for x in limits) == [3 * 2**30, 8 * 2**30]  # the root is unlimited
+    available, source = resources._host_available(meminfo, proc_cgroup, mountinfo)
+    rss = available - 2 * 2**30  # 3 GiB limit - 1 GiB used, plus what the process holds
+    assert 0 < rss < 2**30 and "job" in source and "/job/step" not in source
+    assert source.startswith("the memory limit of 3.0 GiB in ") and source.endswith(
+        "memory.max" if version == 2 else "memory.limit_in_bytes")
+    est = dataclasses.replace(_estimate(available=available), available_from=source)
+    with pytest.raises(ConfigError) as err:
+        resources.check_fits(est, "seeds=1")
+    assert f"available: {available / 2**30:.1f} GiB ({source})" in str(err.value)
+    # no limit anywhere: MemAvailable alone, said as before
+    proc_cgroup, mountinfo, meminfo = _fake_cgroups(tmp_path / "free", version, {"/": unlimited})
+    available, source = resources._host_available(meminfo, proc_cgroup, mountinfo)
+    assert source == "" and available >= 23000000 * 1024
+
+
+def _memory_cgroup_dir():
+    """A fresh child of this process's memory cgroup (v1 or v2) where one can be made (root,
+    a writable hierarchy with the memory controller), else None."""
+    for fstype, point, root, options in resources._mounts("/proc/self/mountinfo"):
+        if fstype == "cgroup" and "memory" not in options:
+            continue
+        with open("/proc/self/cgroup") as fh:
+            entries = [line.strip().split(":", 2) for line in fh]
+        mine = [p for h, c, p in entries if (fstype == "cgroup2" and h == "0") or
+                (fstype == "cgroup" and "memory" in c.split(","))]
+        if not mine:
+            continue
+        parent = os.path.join(point, os.path.relpath(mine[0], root))
+        limit = "memory.max" if fstype == "cgroup2" else "memory.limit_in_bytes"
+        child = os.path.join(parent, f"catsac_test_{os.getpid()}")
+        try:
+            os.mkdir(child)
+        except OSError:
+            continue
+        if os.path.exists(os.path.join(child, limit)):
+            return child, limit
+        os.rmdir(child)
+    return None
+
+
+@pytest.mark.slow
+def test_a_run_over_its_cgroups_limit_is_refused_before_it_compiles(tmp_path):
+    """In a real memory cgroup of 3 GiB (what `srun --mem=3G` or `docker --memory 3g` make),
+    ant with 16 seeds of a 1M buffer was accepted and then killed by the kernel (exit 137,
+    nothing said): now it is one line naming the limit, exit 2, nothing written."""
+    made = _memory_cgroup_dir()
+    if made is None:
+        pytest.skip("no memory cgroup can be made here (needs root and a writable cgroup "
+                    "hierarchy with the memory controller)")
+    child, limit_name = made
+    try:
+        with open(os.path.join(child, limit_name), "w") as fh:
+            fh.write(str(3 * 2**30))
+        procs = os.path.join(child, "cgroup.procs")
+
+        def enter():
+            with open(procs, "w") as fh:
+                fh.write(str(os.getpid()))
+
+        proc = subprocess.run([sys.executable, "-m", "catsac_jax.train", "env=ant", "seeds=16",
+                               "buffer_size=1000000", f"run_dir={tmp_path / 'run'}"],
+                              cwd=REPO, env=cli_env(), capture_output=True, text=True,
+                              timeout=300, preexec_fn=enter)
+    finally:
+        os.rmdir(child)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: the run does not fit: "), lines
+    assert f"(the memory limit of 3.0 GiB in {os.path.join(child, limit_name)})" in lines[0]
+    assert not (tmp_path / "run").exists()

@@ -287,17 +287,26 @@ class Progress:
     def update(self, step: int, steps: int, sps: float, evaluation: str) -> None:
         """`evaluation`: the mean return as `eval_text` puts it."""
         self.recent.append((self.clock(), step))
-        if self.bar is not None:
-            self.bar.update(steps)
-            self.bar.set_postfix_str(f"sps={sps:.0f}, eval_return {evaluation}")
-        elif self.enabled:
-            eta = datetime.timedelta(seconds=int(self.eta_seconds()))
-            print(f"step {step}/{self.total}  eval_return {evaluation}  env-steps/s {sps:.0f}  "
-                  f"ETA {eta}", flush=True)
+        try:
+            if self.bar is not None:
+                self.bar.update(steps)
+                self.bar.set_postfix_str(f"sps={sps:.0f}, eval_return {evaluation}")
+            elif self.enabled:
+                eta = datetime.timedelta(seconds=int(self.eta_seconds()))
+                print(f"step {step}/{self.total}  eval_return {evaluation}  env-steps/s "
+                      f"{sps:.0f}  ETA {eta}", flush=True)
+        except OSError:  # the terminal is gone (EIO after a hang-up) or the log's disk is full:
+            self.mute()  # the progress is not worth the run; metrics.csv still has every row
+
+    def mute(self) -> None:
+        self.bar, self.enabled = None, False
 
     def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
+        try:
+            if self.bar is not None:
+                self.bar.close()
+        except OSError:
+            self.mute()
 
 
 class Phase:

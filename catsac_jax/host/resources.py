@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+import os
 from dataclasses import dataclass
 
 import jax
@@ -94,11 +95,14 @@ class Estimate:
     platform: str
     needed_bytes: int  # per device on an accelerator; the whole process on a CPU
     available_bytes: int | None  # None where it cannot be read
+    available_from: str = ""  # what bounds it where that is not the machine itself (a cgroup)
 
     def line(self) -> str:
         where = ("host RAM" if self.platform == "cpu"
                  else f"memory on each of {self.devices} {self.platform} device(s)")
         have = "unknown" if self.available_bytes is None else f"{self.available_bytes / GIB:.1f} GiB"
+        if self.available_from:
+            have += f" ({self.available_from})"
         per_run = self.per_run
         if per_run.partial:  # from the sizes alone
             return (f"needs at least ~{self.needed_bytes / GIB:.1f} GiB of {where} (replay "
@@ -134,31 +138,106 @@ def cpu_info(path: str = CPUINFO) -> dict[str, str]:
     return fields
 
 
-def _host_available() -> int | None:
-    """Memory this process could still use, plus what it already holds: the smaller of the
-    kernel's MemAvailable and the cgroup limit (containers, batch schedulers)."""
+# A cgroup v1 memory limit at or above this is "no limit" (the kernel writes 2^63 rounded to
+# pages); v2 writes "max".
+UNLIMITED = 1 << 60
+
+
+@dataclass(frozen=True)
+class CgroupLimit:
+    limit: int
+    usage: int
+    path: str  # the file the limit was read from
+
+    @property
+    def headroom(self) -> int:
+        return self.limit - self.usage
+
+
+def _mounts(mountinfo: str) -> list[tuple[str, str, str, set[str]]]:
+    """(fstype, mount point, the hierarchy's path mounted there, super options) of every
+    cgroup and cgroup2 mount in /proc/self/mountinfo."""
+    out = []
     try:
-        with open("/proc/meminfo") as fh:
+        with open(mountinfo) as fh:
+            lines = fh.read().splitlines()
+    except OSError:
+        return out
+    for line in lines:
+        left, sep, right = line.partition(" - ")
+        fields, tail = left.split(), right.split()
+        if sep and len(fields) >= 5 and len(tail) >= 3 and tail[0] in ("cgroup", "cgroup2"):
+            out.append((tail[0], fields[4], fields[3], set(tail[2].split(","))))
+    return out
+
+
+def cgroup_limits(proc_cgroup: str = "/proc/self/cgroup",
+                  mountinfo: str = "/proc/self/mountinfo") -> list[CgroupLimit]:
+    """The memory limits over this process: of its own cgroup and of every cgroup above it
+    up to the mounted hierarchy's root, for cgroup v2 (memory.max, memory.current) and v1's
+    memory controller (memory.limit_in_bytes, memory.usage_in_bytes). A container, a SLURM job
+    with --mem or a Kubernetes limit puts the process in such a cgroup; the machine's root
+    cgroup itself is usually unlimited."""
+    try:
+        with open(proc_cgroup) as fh:
+            entries = [line.strip().split(":", 2) for line in fh if line.count(":") >= 2]
+    except OSError:
+        return []
+    limits = []
+    for fstype, point, mount_root, options in _mounts(mountinfo):
+        v2 = fstype == "cgroup2"
+        if not v2 and "memory" not in options:
+            continue
+        mine = [path for hid, controllers, path in entries
+                if (v2 and hid == "0" and controllers == "") or
+                (not v2 and "memory" in controllers.split(","))]
+        if not mine:
+            continue
+        relative = os.path.relpath(mine[0], mount_root) if mine[0].startswith(mount_root) else "."
+        if relative.startswith(".."):  # the process's cgroup is not under this mount
+            continue
+        limit_name, usage_name = (("memory.max", "memory.current") if v2 else
+                                  ("memory.limit_in_bytes", "memory.usage_in_bytes"))
+        directory = os.path.normpath(os.path.join(point, relative))
+        while True:
+            limit_file = os.path.join(directory, limit_name)
+            try:
+                with open(limit_file) as fh:
+                    text = fh.read().strip()
+                with open(os.path.join(directory, usage_name)) as fh:
+                    usage = int(fh.read().strip())
+                if text.isdigit() and int(text) < UNLIMITED:
+                    limits.append(CgroupLimit(int(text), usage, limit_file))
+            except (OSError, ValueError):
+                pass
+            if os.path.normpath(directory) == os.path.normpath(point):
+                break
+            directory = os.path.dirname(directory)
+    return limits
+
+
+def _host_available(meminfo: str = "/proc/meminfo", proc_cgroup: str = "/proc/self/cgroup",
+                    mountinfo: str = "/proc/self/mountinfo") -> tuple[int | None, str]:
+    """(memory this process could still use plus what it already holds, what bounds it): the
+    smaller of the kernel's MemAvailable and the headroom under every memory limit of the
+    cgroups the process is in (`cgroup_limits`; the smallest wins), and "" or the limit that
+    bound it."""
+    try:
+        with open(meminfo) as fh:
             info = {line.split(":")[0]: int(line.split()[1]) * 1024 for line in fh}
         available = info["MemAvailable"]
         with open("/proc/self/status") as fh:
             rss = next(int(line.split()[1]) * 1024 for line in fh if line.startswith("VmRSS:"))
     except (OSError, KeyError, StopIteration, ValueError):
-        return None
-    for limit_file, usage_file in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
-                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
-                                    "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
-        try:
-            with open(limit_file) as fh:
-                limit = fh.read().strip()
-            with open(usage_file) as fh:
-                usage = int(fh.read().strip())
-        except (OSError, ValueError):
-            continue
-        if limit.isdigit():
-            available = min(available, int(limit) - usage)
-        break
-    return max(available, 0) + rss
+        return None, ""
+    available, source = max(available, 0) + rss, ""
+    for limit in cgroup_limits(proc_cgroup, mountinfo):
+        # what the process holds is counted in the cgroup's usage too (never above its limit)
+        under = min(max(limit.headroom, 0) + rss, limit.limit)
+        if under < available:
+            available = under
+            source = f"the memory limit of {limit.limit / GIB:.1f} GiB in {limit.path}"
+    return available, source
 
 
 def estimate(per_run: Footprint, runs: int, devices: int) -> Estimate:
@@ -167,12 +246,13 @@ def estimate(per_run: Footprint, runs: int, devices: int) -> Estimate:
     platform = jax.default_backend()
     if platform == "cpu":
         # this host's share: in a multi-process run each process holds its devices' runs
-        needed, available = total // jax.process_count() + HOST_OVERHEAD_BYTES, _host_available()
+        needed = total // jax.process_count() + HOST_OVERHEAD_BYTES
+        available, source = _host_available()
     else:
         needed = total // devices + DEVICE_OVERHEAD_BYTES
         stats = jax.devices()[0].memory_stats() or {}
-        available = stats.get("bytes_limit")
-    return Estimate(per_run, runs, devices, platform, needed, available)
+        available, source = stats.get("bytes_limit"), ""
+    return Estimate(per_run, runs, devices, platform, needed, available, source)
 
 
 def check_fits(est: Estimate, runs_phrase: str) -> None:

@@ -1,10 +1,13 @@
 """How a run stops early with everything up to its last checkpoint kept: `RunStopped` (and its
-exit code), SIGINT / SIGTERM handling, and the message for non-finite values (divergence)."""
+exit code), SIGINT / SIGTERM / SIGHUP handling, and the message for non-finite values
+(divergence)."""
 
 from __future__ import annotations
 
+import os
 import shlex
 import signal
+import stat
 import sys
 import threading
 
@@ -23,14 +26,16 @@ class RunStopped(Exception):
 
 
 class StopSignals:
-    """SIGINT and SIGTERM while active. Until `start()` (building, compiling, restoring:
-    nothing written yet) a signal stops the run at once, raising RunStopped (`before_start`)
-    wherever the main thread is; long native calls run in `interruptible` so that it is never
-    stuck inside one. After `start()` a signal asks the host loop to stop after the current
-    chunk, which then checkpoints (from the start with `at_once=False`: several processes).
-    A second signal of the same kind acts as usual (kills)."""
+    """SIGINT, SIGTERM and SIGHUP (a closed terminal or ssh connection) while active; SIGHUP
+    only where it is not ignored (`nohup` ignores it: such a run goes on as before). Until
+    `start()` (building, compiling, restoring: nothing written yet) a signal stops the run at
+    once, raising RunStopped (`before_start`) wherever the main thread is; long native calls
+    run in `interruptible` so that it is never stuck inside one. After `start()` a signal
+    asks the host loop to stop after the current chunk, which then checkpoints (from the
+    start with `at_once=False`: several processes). A second signal of the same kind acts as
+    usual (kills)."""
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
     def __init__(self, resume: str | None = None, at_once: bool = True):
         self.received: int | None = None
@@ -40,7 +45,8 @@ class StopSignals:
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():  # only it may set handlers
-            self._previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
+            self._previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS
+                              if signal.getsignal(sig) is not signal.SIG_IGN}
         return self
 
     def start(self) -> None:
@@ -51,18 +57,45 @@ class StopSignals:
         self.received = signum
         signal.signal(signum, signal.SIG_DFL)
         name = signal.Signals(signum).name
+        if signum == signal.SIGHUP:
+            detach_from_closed_terminal()
         if not self.started:
             how = (f"the run directory is as it was; continue with {resume_command(self.resume)}"
                    if self.resume
                    else "nothing was written; start it again with the same command")
             raise RunStopped(f"{name} before the run started: {how}", 128 + signum,
                              before_start=True)
-        print(f"{name}: stopping after the current chunk with a checkpoint (send it again to "
-              "kill at once)", file=sys.stderr, flush=True)
+        try:
+            print(f"{name}: stopping after the current chunk with a checkpoint (send it again "
+                  "to kill at once)", file=sys.stderr, flush=True)
+        except OSError:  # nowhere left to say it: the checkpoint and the exit code still come
+            pass
 
     def __exit__(self, *exc_info):
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
+
+
+def detach_from_closed_terminal() -> None:
+    """After SIGHUP the terminal is gone and a write to it fails (EIO), which would stop the
+    run before its checkpoint: standard output and error that were the terminal now go to
+    /dev/null (files and pipes they were redirected to are kept). A hung-up terminal no
+    longer answers isatty(), so any character device counts as one."""
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                fd = stream.fileno()
+                if stat.S_ISCHR(os.fstat(fd).st_mode):
+                    try:
+                        stream.flush()
+                    except OSError:
+                        pass
+                    os.dup2(null, fd)
+            except (OSError, ValueError, AttributeError):  # closed, or not a real file
+                continue
+    finally:
+        os.close(null)
 
 
 def interruptible(fn, *args):
