@@ -251,7 +251,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             where, name = path, output_name(policies, options, point)
         out = options.get("out") or os.path.join(where, "eval", name)
-        rundir.check_writable(os.path.dirname(os.path.abspath(out)), f"out={out}")  # before the episodes
+        # before the episodes
+        rundir.check_writable(os.path.dirname(os.path.abspath(out)), f"out={out}", probe=True)
         report = evaluate(policies, options)
         write_json(out, report)
     except ConfigError as err:  # RunDirError is a ConfigError
@@ -330,7 +331,7 @@ def write_json(path: str, report: dict) -> None:
     except OSError as err:
         with contextlib.suppress(OSError):
             os.remove(path + ".incomplete")
-        raise rundir.cannot_create(f"out={path}", err) from None
+        raise rundir.cannot_create(f"out={path}", err, path) from None
 
 
 if __name__ == "__main__":

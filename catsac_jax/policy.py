@@ -19,6 +19,7 @@ DIR/seed<k>[_<key><value>].policy (default DIR: RUN_DIR/policies).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -117,9 +118,14 @@ def export(run_dir: str, path: str, seed: int | None = None,
                 commit=commit())
     data = serialization.msgpack_serialize({"info": info, "params": params})
     path = os.path.expanduser(path)
-    with open(path + ".incomplete", "wb") as fh:  # no half-written file under the name
-        fh.write(data)
-    os.replace(path + ".incomplete", path)
+    try:
+        with open(path + ".incomplete", "wb") as fh:  # no half-written file under the name
+            fh.write(data)
+        os.replace(path + ".incomplete", path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.remove(path + ".incomplete")
+        raise
     return info
 
 
@@ -168,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
                                   "key)") from None
         cfg = rundir.run_config(run_dir)
         out = options.get("out") or os.path.join(run_dir, "policies")
-        rundir.check_writable(out, f"out={out}")
+        rundir.check_writable(out, f"out={out}", probe=True)
         os.makedirs(out, exist_ok=True)
         written = []
         step = options["step"] if "step" in options else rundir.latest_checkpoint(run_dir)  # one for all
@@ -182,7 +188,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except OSError as err:
-        print(f"error: {err.filename or out} cannot be written: {err.strerror or err}", file=sys.stderr)
+        print(f"error: out={out} cannot be written: {rundir.write_failure(err.filename or out, err)}",
+              file=sys.stderr)
         return 2
     print("\n".join(written))
     return 0

@@ -312,13 +312,16 @@ def main(argv: list[str] | None = None) -> int:
         seed = options.get("seed", cfg.seed)
         index = run_index(cfg, seed, point)
         fmt = options.get("format", "html")
+        if fmt != "html" and not os.environ.get("DISPLAY"):
+            # Before mujoco is first imported (by brax): it picks its GL backend then.
+            os.environ.setdefault("MUJOCO_GL", "egl")
+        from catsac_jax import envs
+
+        envs.mj_model(envs.from_config(cfg))  # something to draw, before anything runs
         if fmt == "html":
             from catsac_jax.tools import viewer
 
             viewer.check_assets()
-        elif not os.environ.get("DISPLAY"):
-            # Before mujoco is first imported (by brax): it picks its GL backend then.
-            os.environ.setdefault("MUJOCO_GL", "egl")
         from catsac_jax.host.metrics_log import Phase
         from catsac_jax.rundir.checkpoints import load_actor
 
@@ -329,7 +332,8 @@ def main(argv: list[str] | None = None) -> int:
         out = options.get("out") or os.path.join(run_dir, "render", f"seed{seed}{chosen}_step{step}.{fmt}")
         if os.path.isdir(out):
             raise _error(f"out={out} is a directory: name the file to write")
-        rundir.check_writable(os.path.dirname(os.path.abspath(out)), f"out={out}")  # before the rollout
+        # before the rollout
+        rundir.check_writable(os.path.dirname(os.path.abspath(out)), f"out={out}", probe=True)
         params, step = load_actor(run_dir, index, step)
         with Phase("compiling and rolling out the policy", "rolled out"):
             result = rollout(cfg, params, options.get("steps", cfg.episode_length), seed)
@@ -340,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 write_gif(cfg, result.states, out)
         except OSError as err:
-            raise rundir.cannot_create(f"out={out}", err) from None
+            raise rundir.cannot_create(f"out={out}", err, out) from None
     except (AssetsMissing, ConfigError) as err:  # RunDirError is a ConfigError
         print(f"error: {err}", file=sys.stderr)
         return 2

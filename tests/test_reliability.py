@@ -383,9 +383,10 @@ def test_a_failed_checkpoint_write_keeps_the_previous_one(tmp_path, monkeypatch,
     assert train.main(tiny_args(algo="sac", checkpoint_every=100, total_steps=300,
                                 run_dir=run_dir)) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: the checkpoint at step 200 could not be written "
-                                               "(OSError: [Errno 28] No space left on device); the "
-                                               "previous one (step 100) is intact"), err
+    assert len(err) == 1 and err[0].startswith(
+        "error: the checkpoint at step 200 could not be written (no space left on the disk "
+        f"holding {run_dir / 'checkpoints'}, "), err
+    assert " free); the checkpoint at step 100 is intact: free space" in err[0]
     assert on_disk_checkpoints(run_dir) == [0, 100]
     monkeypatch.undo()
     assert train.main(shlex.split(err[0].rsplit("then ", 1)[1])) == 0  # the hint, as printed
@@ -419,7 +420,8 @@ def test_a_run_directory_that_cannot_be_made_is_one_line_and_leaves_nothing(tmp_
     assert train.main(tiny_args(algo="sac", total_steps=200, run_dir="runs/new")) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: run_dir=runs/new cannot be written: "), err
-    assert "No space left on device" in err[0] and "Traceback" not in err[0]
+    assert "no space left on the disk holding " in err[0] and " free" in err[0]
+    assert "Traceback" not in err[0]
     left = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*"))
     assert left in ([], ["runs"])  # neither the run nor its staging directory
 
@@ -832,10 +834,11 @@ def test_a_full_disk_for_the_metrics_stops_then_resumes_without_a_lost_or_repeat
     run_dir = tmp_path / "run"
     assert train.main([*KILL_ARGS, f"run_dir={run_dir}"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0] == (
-        "error: the metrics could not be written (OSError: [Errno 28] No space left on device); "
-        "the checkpoint at step 200 and the rows up to it are intact: free space, then "
-        f"resume={run_dir}"), err
+    assert len(err) == 1 and err[0].startswith(
+        f"error: the metrics could not be written (no space left on the disk holding {run_dir}, "
+        ), err
+    assert err[0].endswith(" free); the checkpoint at step 200 and the rows up to it are "
+                           f"intact: free space, then resume={run_dir}"), err
     assert on_disk_checkpoints(run_dir)[-1] == 200
     monkeypatch.undo()
     assert train.main([f"resume={run_dir}"]) == 0
@@ -843,3 +846,31 @@ def test_a_full_disk_for_the_metrics_stops_then_resumes_without_a_lost_or_repeat
     shown = _visible_scalars(_read_events(run_dir / "tensorboard"))
     assert len(shown) == len(set(shown))  # none twice in TensorBoard either
     assert {step for tag, step in shown if tag.startswith("eval_return/")} == {100, 200, 300, 400, 500, 600}
+
+
+def test_a_summary_that_cannot_be_written_leaves_the_run_unfinished_and_resumable(tmp_path,
+                                                                                  monkeypatch, capsys):
+    """The last write of a run: its failure is one line, no summary.json (which marks a run
+    finished) under its name, and the printed resume writes it without training again."""
+    import json
+    import types
+
+    from catsac_jax.host import metrics_log
+
+    def full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(metrics_log, "json", types.SimpleNamespace(dump=full, dumps=json.dumps))
+    run_dir = tmp_path / "run"
+    assert train.main(tiny_args(algo="sac", total_steps=200, run_dir=run_dir)) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(
+        "error: the run is trained but summary.json could not be written (no space left on the "
+        f"disk holding {run_dir / 'summary.json'}, "), err
+    assert err[0].endswith(f"the final checkpoint (step 200) is intact: free space, then "
+                           f"resume={run_dir} (it only writes the summary)")
+    assert sorted(os.listdir(run_dir)) == ["checkpoints", "config.yaml", "metrics.csv", "tensorboard"]
+    rows = metrics(run_dir)
+    monkeypatch.undo()
+    assert train.main(shlex.split(err[0].split("then ", 1)[1].split(" (it only")[0])) == 0
+    assert (run_dir / "summary.json").exists() and metrics(run_dir) == rows

@@ -228,9 +228,16 @@ def physics(state):
 
 
 def mj_model(env):
-    """The env's mujoco.MjModel (Brax keeps it in its System)."""
+    """The env's mujoco.MjModel (Brax keeps it in its System); ConfigError (one line) for an
+    env without one (a pure-JAX env of one's own: nothing to draw)."""
     system = getattr(env, "sys", None)
-    return system.mj_model if system is not None else env.mj_model
+    model = getattr(system, "mj_model", None) if system is not None else getattr(env, "mj_model", None)
+    if model is None:
+        inner = getattr(env, "unwrapped", env)
+        raise ConfigError(f"this env ({type(inner).__name__}) has no MuJoCo model to draw: render "
+                          "needs one (Brax's, Playground's and Gymnasium's envs have one); a "
+                          "pure-JAX env is evaluated and plotted, not rendered")
+    return model
 
 
 @struct.dataclass

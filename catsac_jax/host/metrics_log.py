@@ -4,6 +4,7 @@ events with the same scalars, and the progress shown on the terminal or in a log
 from __future__ import annotations
 
 import collections
+import contextlib
 import csv
 import dataclasses
 import datetime
@@ -17,6 +18,7 @@ import time
 
 import numpy as np
 
+from catsac_jax import rundir
 from catsac_jax.config import Config, ConfigError, grid, members, value_text
 from catsac_jax.host.stops import RunStopped, first_line, resume_arg
 from catsac_jax.rundir import METRICS_FILE, SUMMARY_FILE
@@ -92,8 +94,18 @@ def write_summary(cfg: Config, rows: list[dict], step: int, devices: int, compil
         summary.update(final_eval_return_mean=float(np.mean(final)),
                        final_eval_return_std=float(np.std(final)))
     summary.update(compile_s=compile_s, wall_s=wall_s)
-    with open(os.path.join(cfg.run_dir, SUMMARY_FILE), "w") as fh:
-        json.dump(summary, fh, indent=2)
+    path = os.path.join(cfg.run_dir, SUMMARY_FILE)
+    try:  # whole or not at all: its presence marks the run finished
+        with open(path + ".tmp", "w") as fh:
+            json.dump(summary, fh, indent=2)
+        os.replace(path + ".tmp", path)
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            os.remove(path + ".tmp")
+        raise RunStopped(f"the run is trained but {SUMMARY_FILE} could not be written "
+                         f"({rundir.write_failure(path, err)}); the final checkpoint (step "
+                         f"{step}) is intact: free space, then {resume_arg(cfg.run_dir)} (it "
+                         "only writes the summary)", 1) from err
 
 
 def done_lines(cfg: Config, rows: list[dict], step: int, compile_s: float, wall_s: float,
@@ -227,8 +239,10 @@ class MetricsLog:
         self.writer = csv.DictWriter(self.file, fieldnames=cols)
 
     def _failed(self, err: OSError, latest) -> RunStopped:
-        return RunStopped(f"the metrics could not be written ({first_line(err)}); the checkpoint "
-                          f"at step {latest} and the rows up to it are intact: free space, then "
+        why = (rundir.write_failure(getattr(err, "filename", None) or self.run_dir, err)
+               if rundir.disk_is_full(err) else first_line(err))
+        return RunStopped(f"the metrics could not be written ({why}); the checkpoint at step "
+                          f"{latest} and the rows up to it are intact: free space, then "
                           f"{resume_arg(self.run_dir)}", 1)
 
     def append(self, new_rows: list[dict], step: int, checkpoints) -> None:

@@ -8,6 +8,7 @@ finished once summary.json exists. metrics.csv may be read while the run is writ
 from __future__ import annotations
 
 import csv
+import errno
 import io
 import math
 import os
@@ -41,13 +42,15 @@ def user_path(path: str | None) -> str | None:
     return path.rstrip(os.sep) or os.sep
 
 
-def check_writable(path: str, what: str) -> None:
+def check_writable(path: str, what: str, probe: bool = False) -> None:
     """RunDirError naming `what` unless this process can write in the directory `path` or, if it
     does not exist yet, create it, so that a read-only filesystem, missing permission or a
     full disk show before a run compiles for minutes. A directory that does not exist yet is
     tried by making and removing one in its nearest existing ancestor (nothing is left behind);
     an existing one (a resume's) is only asked (`access`), so that a refused resume leaves it
-    as it was, modification time included."""
+    as it was, modification time included; with `probe` (an output's directory) a file is
+    made and removed in it, since `access` answers yes for root where nothing can be written
+    (/proc, /sys)."""
     parent = os.path.abspath(path)
     while not os.path.lexists(parent):
         parent = os.path.dirname(parent)
@@ -57,6 +60,14 @@ def check_writable(path: str, what: str) -> None:
         if not os.access(parent, os.W_OK | os.X_OK):
             raise RunDirError(f"{what} cannot be written: no permission to write in it, or its "
                               "filesystem is read-only")
+        if probe:
+            try:
+                fd, name = tempfile.mkstemp(prefix=".catsac_jax-probe-", dir=parent)
+                os.close(fd)
+                os.remove(name)
+            except OSError as err:
+                raise RunDirError(f"{what} cannot be written: making a file in {parent} fails "
+                                  f"({err.strerror or err})") from None
         return
     try:
         os.rmdir(tempfile.mkdtemp(prefix=".catsac_jax-probe-", dir=parent))
@@ -65,10 +76,50 @@ def check_writable(path: str, what: str) -> None:
                           f"({err.strerror or err})") from None
 
 
-def cannot_create(what: str, err: OSError) -> RunDirError:
-    """The one-line error for a run directory or output whose write failed (`err`)."""
-    where = f" ({err.filename})" if getattr(err, "filename", None) else ""
-    return RunDirError(f"{what} cannot be written: {err.strerror or err}{where}")
+def free_bytes(path: str) -> int | None:
+    """Bytes an unprivileged writer may still use on the filesystem holding `path` (or its
+    nearest existing ancestor); None where that cannot be read."""
+    path = os.path.abspath(path)
+    while not os.path.exists(path) and os.path.dirname(path) != path:
+        path = os.path.dirname(path)
+    try:
+        stat = os.statvfs(path)
+    except OSError:
+        return None
+    return stat.f_bavail * stat.f_frsize
+
+
+def size_text(nbytes: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if abs(nbytes) < 1024 or unit == "GiB":
+            return f"{nbytes:.0f} {unit}" if unit == "B" else f"{nbytes:.1f} {unit}"
+        nbytes /= 1024
+    raise AssertionError  # not reached
+
+
+def disk_is_full(err: BaseException) -> bool:
+    """Whether `err` (an OSError, or orbax's and tensorstore's wrappers of one) is ENOSPC."""
+    return getattr(err, "errno", None) == errno.ENOSPC or "No space left on device" in str(err)
+
+
+def write_failure(path: str, err: BaseException) -> str:
+    """How a failed write of `path` reads in a one-line error: the reason, the path and, for a
+    full disk, what is left on it."""
+    reason = getattr(err, "strerror", None) or str(err).strip().splitlines()[0]
+    if disk_is_full(err):
+        free = free_bytes(path)
+        left = "" if free is None else f", {size_text(free)} free"
+        return f"no space left on the disk holding {path}{left}"
+    return f"{reason} ({path})"
+
+
+def cannot_create(what: str, err: OSError, path: str | None = None) -> RunDirError:
+    """The one-line error for a run directory or output whose write failed (`err`); `path`
+    is what was being written where the error does not name it (a write, not an open)."""
+    path = getattr(err, "filename", None) or path
+    if path:
+        return RunDirError(f"{what} cannot be written: {write_failure(path, err)}")
+    return RunDirError(f"{what} cannot be written: {err.strerror or err}")
 
 
 def config_yaml(cfg: Config) -> str:

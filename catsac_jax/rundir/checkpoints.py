@@ -11,11 +11,14 @@ Each write is atomic (orbax renames a finished temporary directory to the step n
 from __future__ import annotations
 
 import contextlib
+import glob
 import json
 import logging
 import math
 import os
 import re
+import shutil
+import sys
 import zlib
 
 import jax
@@ -134,6 +137,61 @@ def _named_leaves(tree) -> dict:
     return {leaf_name(path): leaf for path, leaf in leaves if math.prod(leaf.shape) > 0}
 
 
+# A checkpoint is written only where the disk has room for its predecessor's size (the
+# buffer fills: a checkpoint grows) times this, plus SPACE_SLACK: a write that fills the disk
+# fails in orbax's writer threads, slowly and noisily. The first of a run has no predecessor
+# to go by (its compressed size is far below the state's): it is written into the run's
+# staging directory, which a failure removes.
+SPACE_FACTOR = 1.1
+SPACE_SLACK = 64 * 2**10
+TEMP_SUFFIX = ".orbax-checkpoint-tmp"  # orbax's name for a checkpoint being written
+
+
+def directory_bytes(path: str) -> int:
+    return sum(os.path.getsize(os.path.join(root, n)) for root, _, names in os.walk(path)
+               for n in names)
+
+
+WRITER_LOGS = ("absl", "asyncio", "orbax")
+
+
+def _loop_closed(value) -> bool:
+    return isinstance(value, RuntimeError) and "Event loop is closed" in str(value)
+
+
+def _event_loop_closed(kind, value, tb, previous=sys.excepthook) -> None:
+    if not _loop_closed(value):
+        previous(kind, value, tb)
+
+
+def _event_loop_closed_unraisable(unraisable, previous=sys.unraisablehook) -> None:
+    if not _loop_closed(unraisable.exc_value):
+        previous(unraisable)
+
+
+@contextlib.contextmanager
+def _quiet_writers():
+    """A failing write makes orbax's writer threads and tensorstore's callbacks fail over and
+    over, during the write and for a while after it (ERROR log lines; tracebacks of "Event
+    loop is closed" printed through sys.excepthook or sys.unraisablehook): the run says what
+    happened in one line, so they stay off stderr while a checkpoint is written, and for good
+    once one failed."""
+    levels = {name: logging.getLogger(name).level for name in WRITER_LOGS}
+    hooks = sys.excepthook, sys.unraisablehook
+    for name in WRITER_LOGS:
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+    sys.excepthook, sys.unraisablehook = _event_loop_closed, _event_loop_closed_unraisable
+    failed = True
+    try:
+        yield
+        failed = False
+    finally:
+        if not failed:
+            for name, level in levels.items():
+                logging.getLogger(name).setLevel(level)
+            sys.excepthook, sys.unraisablehook = hooks
+
+
 class Checkpoints:
     """The checkpoints/ directory of one run: save, restore, the latest step."""
 
@@ -151,20 +209,40 @@ class Checkpoints:
         """Read from disk, so it stays right after a failed write."""
         return rundir.latest_checkpoint(os.path.dirname(self.directory))
 
+
     def save(self, step: int, state, run_dir: str) -> None:
-        """Write the state at `step`; RunStopped (exit 1) if the write fails."""
+        """Write the state at `step`; RunStopped (exit 1) if there is no room for it on the
+        disk (nothing is written then) or the write fails (orbax's temporary directory is
+        removed). Either way the newest intact checkpoint is left as it was."""
         previous = self.latest()
-        try:
-            self.manager.save(step, args=self._ocp.args.StandardSave(_named_leaves(state)),
-                              force=True)
-            self.manager.wait_until_finished()
-            if jax.process_index() == 0:  # once every process's shards are in (orbax's commit)
-                write_file_list(os.path.join(self.directory, str(step)))
-        except Exception as err:  # orbax and tensorstore wrap the OSError in their own types
+        kept = (f"the checkpoint at step {previous} is intact" if previous is not None
+                else "nothing of the run was written")
+        if previous is not None:
+            needed = (SPACE_FACTOR * directory_bytes(os.path.join(self.directory, str(previous)))
+                      + SPACE_SLACK)
+            free = rundir.free_bytes(self.directory)
+        if previous is not None and free is not None and free < needed:
             raise RunStopped(
-                f"the checkpoint at step {step} could not be written ({first_line(err)}); the "
-                f"previous one (step {previous}) is intact: free space or fix "
-                f"permissions, then {resume_arg(run_dir)}", 1) from err
+                f"no space for the checkpoint at step {step}: the disk holding {self.directory} "
+                f"has {rundir.size_text(free)} free and it needs about "
+                f"{rundir.size_text(needed)}; {kept}: free space, then {resume_arg(run_dir)}", 1)
+        try:
+            with _quiet_writers():
+                self.manager.save(step, args=self._ocp.args.StandardSave(_named_leaves(state)),
+                                  force=True)
+                self.manager.wait_until_finished()
+                if jax.process_index() == 0:  # once every process's shards are in (orbax's commit)
+                    write_file_list(os.path.join(self.directory, str(step)))
+        except Exception as err:  # orbax and tensorstore wrap the OSError in their own types
+            for temporary in glob.glob(os.path.join(self.directory, f"*{TEMP_SUFFIX}*")):
+                shutil.rmtree(temporary, ignore_errors=True)
+            if rundir.disk_is_full(err):
+                why = rundir.write_failure(self.directory, err)
+            else:
+                why = first_line(err)
+            raise RunStopped(
+                f"the checkpoint at step {step} could not be written ({why}); {kept}: free "
+                f"space or fix permissions, then {resume_arg(run_dir)}", 1) from err
 
     def restore(self, step: int, abstract_state):
         """The checkpoint at `step`, each leaf placed as its abstract leaf's sharding says (the

@@ -111,8 +111,15 @@ def create(run_dir: str, cfg: Config, state, lock: RunLock) -> Checkpoints:
         except RunStopped as err:
             if distributed.is_lead():
                 shutil.rmtree(staging, ignore_errors=True)
+            cause = err.__cause__
+            if cause is None:  # refused before writing: no room for it
+                why = str(err).split(";")[0]
+            elif rundir.disk_is_full(cause):
+                why = rundir.write_failure(os.path.join(staging, CHECKPOINT_DIR), cause)
+            else:
+                why = first_line(cause)
             raise ConfigError(f"{what} cannot be written: its step-0 checkpoint failed "
-                              f"({first_line(err.__cause__ or err)})") from None
+                              f"({why})") from None
         finally:
             ckpts.close()
 
