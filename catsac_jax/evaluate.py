@@ -35,6 +35,7 @@ BOOTSTRAP_RESAMPLES = 10_000
 BOOTSTRAP_SEED = 0  # the interval is a pure function of the returns
 SAMPLING_STREAM = 0x7FFFFFFF  # folded into an episode key for the key of a sampled action
 INTEGER_OPTIONS = ("episodes", "seed", "step", "eval_seed")
+OPTIONS = (*INTEGER_OPTIONS, "env", "deterministic", "out")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,7 +58,7 @@ def _parse(argv: list[str]) -> tuple[str, dict, dict]:
     parser = argparse.ArgumentParser(prog="python -m catsac_jax.evaluate",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("run_dir", metavar="RUN_DIR", help="a run directory, or a file policy.export wrote")
-    parser.add_argument("options", nargs="*", metavar="key=value",
+    parser.add_argument("options", nargs="*", default=[], metavar="key=value",
                         help="episodes=100, seed=<k> (default: every seed), step=<checkpoint>, "
                         "env=<name>, deterministic=true|false, eval_seed=<k>, out=PATH, and for "
                         "a sweep the swept keys (default: every grid point)")
@@ -97,7 +98,7 @@ def from_run_dir(run_dir: str, seed: int | None, point: dict, step: int | None) 
     from catsac_jax.rundir import checkpoints
 
     cfg = rundir.run_config(run_dir)
-    index = rundir.chosen_runs(cfg, seed, point)
+    index = rundir.chosen_runs(cfg, seed, point, OPTIONS)
     leaves, step = checkpoints.load_leaves(run_dir, (checkpoints.ACTOR_PREFIX, "eval_key"), step)
     if "eval_key" not in leaves:
         raise rundir.RunDirError(f"the checkpoint at step {step} of {run_dir} has no eval_key")
@@ -261,6 +262,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("stopped: nothing written", file=sys.stderr)
         return 130
+    kind = "deterministic" if report["deterministic"] else "sampled-action"
+    print(f"{report['env']}, step {report['step']}: {report['episodes']} {kind} episode(s) a "
+          f"policy, starting from {report['keys']}")
     for run in report["runs"]:
         r, n = run["return"], run["length"]
         name = ", ".join(f"{k}={value_text(v)}" if k != "seed" else f"seed {v}" for k, v in run.items()
@@ -299,6 +303,9 @@ def evaluate(policies: Policies, options: dict) -> dict:
         seed = options.get("eval_seed") or 0
         keys = np.tile(np.asarray(jax.random.PRNGKey(seed)), (runs, 1))
         described = f"eval_seed {seed}: the same episodes for every run"
+        if policies.eval_keys is None and options.get("eval_seed") is None:
+            described += (" (an exported file keeps no evaluation key: the run directory's "
+                          "own evaluation replays the trainer's episodes)")
     else:
         keys = np.asarray(jax.vmap(lambda k: jax.random.fold_in(k, policies.step))(
             policies.eval_keys))

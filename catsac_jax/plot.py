@@ -84,16 +84,37 @@ def load(run_dirs: list[str]) -> list[Curve]:
     return curves
 
 
+# Keys that change nothing in a run without a curiosity model (SAC), or with one global
+# temperature: they are no part of such a run's label.
+CURIOSITY_KEYS = ("beta", "margin", "curiosity_hidden_size", "curiosity_layers",
+                  "curiosity_features", "curiosity_batches", "curiosity_update_every",
+                  "curiosity_cache", "curiosity_obs_norm")
+LEVEL_KEYS = ("rev", "level_scale")
+
+
+def _applies(config: dict, key: str) -> bool:
+    """Whether `key` changes anything in a run of `config`."""
+    if key in CURIOSITY_KEYS:
+        return config.get("curiosity", "none") != "none"
+    if key in LEVEL_KEYS:
+        return config.get("temperature") != "global"
+    if key == "bonus_scale":
+        return config.get("bonus", "none") != "none"
+    return True
+
+
 def _label(curves: list[Curve]) -> None:
-    """`env/algo` + the config keys (and swept values) that differ between the curves."""
+    """`env/algo` + the config keys (and swept values) that differ between the curves, each
+    only where it applies (SAC's label names no curiosity-model size)."""
     settings = [{**{k: v for k, v in c.config.items()
-                    if k not in NOT_IN_LABELS and not _follows_algo(c.config, k)}, **c.point}
+                    if k not in NOT_IN_LABELS and not _follows_algo(c.config, k)
+                    and _applies(c.config, k)}, **c.point}
                 for c in curves]
     keys = sorted({k for s in settings for k in s})
-    differing = [k for k in keys if k not in ("env", "algo")
-                 and len({repr(s.get(k)) for s in settings}) > 1]
+    differing = [k for k in keys if k not in ("env", "algo")  # among the curves it applies to
+                 and len({repr(s[k]) for s in settings if k in s}) > 1]
     for curve, setting in zip(curves, settings, strict=True):
-        extra = ", ".join(f"{k}={_short(setting.get(k))}" for k in differing)
+        extra = ", ".join(f"{k}={_short(setting[k])}" for k in differing if k in setting)
         curve.label = f"{setting.get('env')}/{setting.get('algo')}" + (f" {extra}" if extra else "")
     names = [c.label for c in curves]
     for curve in curves:  # identical settings (e.g. the same run twice): tell them apart by path
@@ -183,18 +204,25 @@ def diagnostics(curves: list[Curve], plt):
             steps, values = curve.series(column)
             _band(ax_alpha, steps, values, f"k={column[len('alpha_level_'):]}", color=color)
         ax_alpha.set_yscale("log")
-        ax_alpha.set_title(f"{curve.label}\ntemperature alpha per curiosity level", fontsize=9)
+        one_alpha = curve.config.get("temperature") == "global"
+        ax_alpha.set_title(f"{curve.label}\n" + ("temperature alpha (one, global)" if one_alpha
+                           else "temperature alpha per curiosity level"), fontsize=9)
 
         levels = curve.columns("level_")
         series = [curve.series(c) for c in levels]
-        if series and series[0][0].size:
+        model = curve.config.get("curiosity", "none") != "none"
+        if not model:  # SAC: every state is at level 0 by definition, nothing to show
+            ax_levels.text(0.5, 0.5, "no curiosity model (SAC)", transform=ax_levels.transAxes,
+                           ha="center", va="center", color="0.5")
+        elif series and series[0][0].size:
             steps = series[0][0]
             with gaps_are_not_news():
                 means = np.nan_to_num(np.array([np.nanmean(v, axis=0) for _, v in series]))
             ax_levels.stackplot(steps, means, labels=[f"k={c[len('level_'):]}" for c in levels],
                                 colors=_level_colors(cmap, len(levels)))
         ax_levels.set_ylim(0, 1)
-        ax_levels.set_title("fraction of update states at each level k", fontsize=9)
+        ax_levels.set_title("fraction of update states at each level k" + (
+            " (diagnostic model: acts on nothing)" if model and one_alpha else ""), fontsize=9)
 
         for column, style in (("entropy", "-"), ("target_entropy", "--")):
             steps, values = curve.series(column)

@@ -42,6 +42,7 @@ def _act_function(params, hidden, act_dim: int, precision: str, deterministic: b
     """The jitted `act(obs, key=None)` of an actor (parameters an argument of the program, not
     constants in it: one compiled program per input shape)."""
     actor = Actor(tuple(hidden), act_dim, precision)
+    obs_dim = actor_sizes(params)[1]
 
     @jax.jit
     def action(params, obs, key):
@@ -57,6 +58,9 @@ def _act_function(params, hidden, act_dim: int, precision: str, deterministic: b
         if not deterministic and key is None:
             raise ValueError("a sampling policy (deterministic=False) needs act(obs, key)")
         obs = jnp.asarray(obs)
+        if obs.ndim not in (1, 2) or obs.shape[-1] != obs_dim:
+            raise ValueError(f"obs has shape {tuple(obs.shape)}: this policy takes [{obs_dim}] or "
+                             f"[batch, {obs_dim}] (its env's observation size)")
         if obs.ndim == 1:  # as a batch of one: the same program, and the same bits, as batches
             return action(params, obs[None], key)[0]
         return action(params, obs, key)
@@ -78,6 +82,9 @@ def _from_run(run_dir: str, seed: int | None, point: Mapping[str, float] | None,
     from catsac_jax.config import default_episode_length
     from catsac_jax.rundir import checkpoints
 
+    if os.path.isfile(run_dir):
+        raise ValueError(f"{run_dir} is a file, not a run directory: policy.load_exported"
+                         f"({run_dir!r}) reads a policy that policy.export wrote")
     cfg = rundir.run_config(run_dir)
     seed = cfg.seed if seed is None else seed
     index = render.run_index(cfg, seed, dict(point or {}))
@@ -131,6 +138,9 @@ def export(run_dir: str, path: str, seed: int | None = None,
 
 def read_exported(path: str) -> tuple[dict, dict]:
     """(what an exported file records, the actor's parameters)."""
+    if os.path.isdir(os.path.expanduser(path)):
+        raise ValueError(f"{path} is a directory, not an exported policy: policy.load({path!r}) "
+                         "reads a run directory's")
     with open(os.path.expanduser(path), "rb") as fh:
         try:
             tree = serialization.msgpack_restore(fh.read())
@@ -178,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
         os.makedirs(out, exist_ok=True)
         written = []
         step = options["step"] if "step" in options else rundir.latest_checkpoint(run_dir)  # one for all
-        for index in rundir.chosen_runs(cfg, options.get("seed"), point):
+        for index in rundir.chosen_runs(cfg, options.get("seed"), point, ("seed", "step", "out")):
             chosen, seed = members(cfg)[index]
             name = f"seed{seed}" + "".join(f"_{k}{value_text(v)}" for k, v in chosen.items())
             path = os.path.join(out, name + ".policy")

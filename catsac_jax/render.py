@@ -46,10 +46,14 @@ def _error(message: str) -> rundir.RunDirError:
     return rundir.RunDirError(message)
 
 
-def run_index(cfg: Config, seed: int, point: dict[str, float]) -> int:
+OPTIONS = ("seed", "steps", "format", "out")
+
+
+def run_index(cfg: Config, seed: int, point: dict[str, float],
+              options: tuple[str, ...] = ()) -> int:
     """Index of (grid point, seed) on the run axis of the checkpoint (`config.members`): every
-    key swept over several values must be given."""
-    index = rundir.chosen_runs(cfg, seed, point)
+    key swept over several values must be given. `options`: the calling tool's own."""
+    index = rundir.chosen_runs(cfg, seed, point, options)
     for key, values in cfg.sweep.items():
         if key not in point and len(values) > 1:
             raise _error(f"{key} is swept in this run: give {key}=<one of "
@@ -273,7 +277,7 @@ def _parse(argv: list[str]):
     parser = argparse.ArgumentParser(prog="python -m catsac_jax.render",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("run_dir", metavar="RUN_DIR")
-    parser.add_argument("options", nargs="*", metavar="key=value",
+    parser.add_argument("options", nargs="*", default=[], metavar="key=value",
                         help="seed=<k> (default: the run's first), steps=1000, format=html|gif, "
                         "out=PATH, and for a sweep the swept keys")
     args = parser.parse_args(argv)
@@ -310,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
         enable_compilation_cache()
         cfg = rundir.run_config(run_dir)
         seed = options.get("seed", cfg.seed)
-        index = run_index(cfg, seed, point)
+        index = run_index(cfg, seed, point, OPTIONS)
         fmt = options.get("format", "html")
         if fmt != "html" and not os.environ.get("DISPLAY"):
             # Before mujoco is first imported (by brax): it picks its GL backend then.

@@ -127,7 +127,7 @@ def test_the_command_line_exports_every_chosen_run(run, tmp_path, monkeypatch):
             _trainer_actions(run, index, OBS))
     code, out, _ = main_in_process(policy.main, [name, "seed=1", "beta=0.5", f"out={tmp_path}/one"])
     assert code == 0 and os.listdir(tmp_path / "one") == ["seed1_beta0.5.policy"]
-    for args, message in ((["nowhere"], "nowhere has no config.yaml"),
+    for args, message in ((["nowhere"], "nowhere does not exist"),
                           ([name, "seed=7"], "seed=7 is not in this run"),
                           ([name, "seed=x"], "seed=x: seed takes a number"),
                           ([], "usage: python -m catsac_jax.policy RUN_DIR")):

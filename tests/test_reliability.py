@@ -93,7 +93,8 @@ BAD_INPUTS = [
     (["run_dir=/proc/catsac_jax/run"], "run_dir=/proc/catsac_jax/run cannot be written: making a "
                                        "directory in /proc fails"),
     (["run_dir={run}"], "already exists: pick a new one, or resume="),
-    (["resume={tmp}/nowhere"], "has no config.yaml: not a catsac_jax run directory"),
+    (["resume={tmp}/nowhere"], "/nowhere does not exist"),
+    (["resume={tmp}"], "has no config.yaml: not a catsac_jax run directory"),
     (["resume={bare}"], "has no complete checkpoint to continue from"),
     (["resume={run}", "hidden_size=32"], "hidden_size=32 differs from the resumed run's hidden_size=16"),
     (["resume={run}", "run_dir={tmp}/elsewhere"], "run_dir and resume name different directories"),

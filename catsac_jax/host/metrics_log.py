@@ -11,6 +11,7 @@ import datetime
 import json
 import math
 import os
+import shlex
 import socket
 import sys
 import threading
@@ -123,6 +124,10 @@ def done_lines(cfg: Config, rows: list[dict], step: int, compile_s: float, wall_
         values = ", ".join(f"{k}={value_text(point[k])}" for k in cfg.sweep)
         lines.append(f"  {values}: eval_return {point['final_eval_return_mean']:.2f} +- "
                      f"{point['final_eval_return_std']:.2f} over {cfg.seeds} seed(s)")
+    where = shlex.quote(cfg.run_dir)
+    lines.append(f"next: python -m catsac_jax.plot {where} (curves), python -m catsac_jax.evaluate "
+                 f"{where} (100 episodes a policy), python -m catsac_jax.render {where} "
+                 "format=gif (a video)")
     return lines
 
 

@@ -8,6 +8,7 @@ finished once summary.json exists. metrics.csv may be read while the run is writ
 from __future__ import annotations
 
 import csv
+import difflib
 import errno
 import io
 import math
@@ -17,7 +18,7 @@ import tempfile
 import yaml
 from omegaconf import OmegaConf
 
-from catsac_jax.config import Config, ConfigError, members, value_text
+from catsac_jax.config import SWEEPABLE, Config, ConfigError, members, value_text
 
 METRICS_FILE = "metrics.csv"
 CONFIG_FILE = "config.yaml"
@@ -131,11 +132,20 @@ def load_config(path: str) -> Config:
     return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.load(path)))
 
 
+def no_config(run_dir: str) -> RunDirError:
+    """Why `run_dir` is not a run directory: it does not exist, is a file, or lacks config.yaml."""
+    if not os.path.exists(run_dir):
+        return RunDirError(f"{run_dir} does not exist")
+    if not os.path.isdir(run_dir):
+        return RunDirError(f"{run_dir} is a file, not a run directory")
+    return RunDirError(f"{run_dir} has no {CONFIG_FILE}: not a catsac_jax run directory")
+
+
 def read_config(run_dir: str) -> dict:
     """config.yaml as a plain dict; RunDirError if there is none."""
     path = os.path.join(run_dir, CONFIG_FILE)
     if not os.path.isfile(path):
-        raise RunDirError(f"{run_dir} has no {CONFIG_FILE}: not a catsac_jax run directory")
+        raise no_config(run_dir)
     with open(path) as fh:
         return yaml.safe_load(fh) or {}
 
@@ -145,7 +155,7 @@ def run_config(run_dir: str) -> Config:
     none or it cannot be read (edited, damaged)."""
     path = os.path.join(run_dir, CONFIG_FILE)
     if not os.path.isfile(path):
-        raise RunDirError(f"{run_dir} has no {CONFIG_FILE}: not a catsac_jax run directory")
+        raise no_config(run_dir)
     try:
         return load_config(path)
     except Exception as err:  # OSError, YAML's and OmegaConf's errors
@@ -198,13 +208,20 @@ def latest_checkpoint(run_dir: str) -> int | None:
     return steps[0] if steps else None
 
 
-def chosen_runs(cfg: Config, seed: int | None, point: dict[str, float]) -> list[int]:
+def chosen_runs(cfg: Config, seed: int | None, point: dict[str, float],
+                options: tuple[str, ...] = ()) -> list[int]:
     """Indices on the run axis of the runs with seed `seed` (None: any) at the grid points
-    that `point` (a value for some swept keys) matches."""
+    that `point` (a value for some swept keys) matches. `options` are the calling tool's own
+    options: a key of `point` that no run can sweep is a mistyped one of them."""
     if seed is not None and not cfg.seed <= seed < cfg.seed + cfg.seeds:
         raise RunDirError(f"seed={seed} is not in this run (seeds {cfg.seed}.."
                           f"{cfg.seed + cfg.seeds - 1})")
     unknown = sorted(set(point) - set(cfg.sweep))
+    if unknown and unknown[0] not in SWEEPABLE:
+        near = difflib.get_close_matches(unknown[0], [*options, *SWEEPABLE], n=1)
+        raise RunDirError(f"unknown option {unknown[0]!r}"
+                          + (f", did you mean {near[0]}?" if near else "")
+                          + (f" (options: {', '.join(options)}, or a swept key)" if options else ""))
     if unknown:
         raise RunDirError(f"{unknown[0]} is not swept in this run"
                           + (f" (swept: {', '.join(cfg.sweep)})" if cfg.sweep else ""))

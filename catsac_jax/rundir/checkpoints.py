@@ -294,7 +294,10 @@ def load_leaves(run_dir: str, prefixes: tuple[str, ...], step: int | None = None
         except Exception as err:  # orbax and tensorstore wrap the OSError in their own types
             why = first_line(err)
     if why is not None:
-        raise rundir.RunDirError(f"the checkpoint at step {step} of {run_dir} is damaged: {why}")
+        older = [s for s in steps if s < step]
+        hint = f"; step={older[0]} reads the newest older one kept" if older else ""
+        raise rundir.RunDirError(f"the checkpoint at step {step} of {run_dir} is damaged: "
+                                 f"{why}{hint}")
     return restored, step
 
 

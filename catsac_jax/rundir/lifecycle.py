@@ -141,7 +141,7 @@ def resume_config(cfg: Config, given: set[str]) -> Config:
     run_dir = cfg.resume
     path = os.path.join(run_dir, CONFIG_FILE)
     if not os.path.isfile(path):
-        raise ConfigError(f"resume={run_dir} has no {CONFIG_FILE}: not a catsac_jax run directory")
+        raise ConfigError(f"resume={rundir.no_config(run_dir)}")
     try:
         saved = load_config(path)
     except Exception as err:  # OmegaConf and YAML errors: an edited or damaged file
@@ -335,6 +335,9 @@ def prepare(cfg: Config, given: set[str] | None,
                           "name holds each host's own clock")
     run_dir = cfg.run_dir or default_run_dir(cfg)
     if not cfg.resume and os.path.lexists(run_dir):
+        if not os.path.isfile(os.path.join(run_dir, rundir.CONFIG_FILE)):
+            raise ConfigError(f"run_dir={run_dir} already exists and is not a run directory "
+                              "(no config.yaml): pick a new one")
         raise ConfigError(f"run_dir={run_dir} already exists: pick a new one, or "
                           f"{resume_arg(run_dir)}")
     # Before minutes of compiling: a place the run could not write in is refused now.
