@@ -128,11 +128,17 @@ def worker_ours(s: Setting, sizes: Sizes) -> dict:
                      episode_length=sizes.episode_length,
                      checkpoint_every=total, run_dir=os.path.join(tmp, "run"))
         result = train.run(cfg, progress=False)
-    rows = [r for r in result.rows if int(r["seed"]) == cfg.seed]
-    steady = [float(r["env_steps_per_s"]) for r in rows if int(r["step"]) - s.chunk >= s.learning_starts]
     peak, counted = _peak_memory()
-    return {"sps": statistics.median(steady), "compile_s": result.compile_s,
-            "peak_mib": peak, "memory": counted}
+    return {"sps": steady_sps(result.rows, cfg.seed, s.learning_starts, s.chunk),
+            "compile_s": result.compile_s, "peak_mib": peak, "memory": counted}
+
+
+def steady_sps(rows: list[dict], seed: int, learning_starts: int, chunk: int) -> float:
+    """The median env-steps/s of one seed's chunks that lie entirely past learning_starts
+    (a chunk ends at its row's step): the random phase's chunks run no updates."""
+    steady = [float(r["env_steps_per_s"]) for r in rows
+              if int(r["seed"]) == seed and int(r["step"]) - chunk >= learning_starts]
+    return statistics.median(steady)
 
 
 def worker_brax(s: Setting, sizes: Sizes) -> dict:

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import bench_gpu
+import jax
 import pytest
 
 from tests.helpers import REPO, cli_env, main_in_process
@@ -20,7 +21,8 @@ def test_the_smoke_check_measures_every_kind_of_setting(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().endswith(f"wrote {out}")
     text = out.read_text()
-    assert text.startswith("# GPU benchmark (smoke check") and "Device: cpu" in text
+    assert text.startswith("# GPU benchmark (smoke check")
+    assert f"Device: {jax.default_backend()}" in text  # this machine's, whatever it has
     rows = [line.split("|")[1:-1] for line in text.splitlines() if line.startswith("| paper")
             or line.startswith("| parallel")]
     wanted = bench_gpu.settings(bench_gpu.SMOKE, smoke=True)
@@ -32,6 +34,16 @@ def test_the_smoke_check_measures_every_kind_of_setting(tmp_path):
         assert per_seed > 0 and compile_s >= 0 and abs(all_seeds - per_seed * seeds) <= seeds
         assert re.fullmatch(r" \d+ \(host RSS\) ", row[11])
     assert re.search(r"our catsac \d+\.\d\dx Brax's SAC", text)
+
+
+def test_the_rate_is_the_median_of_the_learning_chunks_alone():
+    """Chunks of 100 env steps, learning from step 200: the chunks ending at 100 and 200 are
+    random-phase chunks (fast: no updates) and are left out, as is the other seed."""
+    rates = {100: 9000.0, 200: 8000.0, 300: 310.0, 400: 290.0, 500: 300.0, 600: 100.0}
+    rows = [{"step": step, "seed": seed, "env_steps_per_s": rate + seed}
+            for step, rate in rates.items() for seed in (0, 1)]
+    assert bench_gpu.steady_sps(rows, 0, 200, 100) == 295.0  # median of 310, 290, 300, 100
+    assert bench_gpu.steady_sps(rows, 1, 200, 100) == 296.0
 
 
 def test_settings_come_most_wanted_first_and_the_budget_lists_what_it_left_out(tmp_path):

@@ -3,15 +3,18 @@ the README stays a short front page, and its quick start is commands the program
 as printed: tests/test_user_paths.py)."""
 
 import glob
+import json
 import os
 import re
 import shlex
+import subprocess
+import sys
 
 import pytest
 
 from catsac_jax.config import check_loop_sizes, resolve
 from catsac_jax.host import cli
-from tests.helpers import REPO
+from tests.helpers import REPO, cli_env
 
 DOCS = [os.path.join(REPO, "README.md"), *sorted(glob.glob(os.path.join(REPO, "docs", "*.md"))),
         *sorted(glob.glob(os.path.join(REPO, "experiments", "results", "**", "README.md"),
@@ -52,6 +55,24 @@ def test_the_quick_start_trains_resumes_plots_and_renders_one_run():
     # what the comments say is written is where plot and render write it
     assert f"{cfg.run_dir}/plots/" in lines[3][1]
     assert f"{cfg.run_dir}/render/seed0_step{resumed.total_steps}.gif" in lines[4][1]
+
+
+@pytest.mark.slow
+def test_the_quick_start_runs_as_printed(tmp_path):
+    """The four commands, as a user pastes them into a fresh directory: each exits 0 and
+    writes what its comment says, where it says (render's default output path included)."""
+    commands = [shlex.split(command) for command, _ in _quick_start()[1:]]
+    for command in commands:
+        proc = subprocess.run([sys.executable, *command[1:]], cwd=tmp_path, env=cli_env(),
+                              capture_output=True, text=True, timeout=900)
+        assert proc.returncode == 0, (command, proc.stderr[-2000:])
+    cfg, _ = cli.parse_args(commands[0][3:])
+    resumed, _ = cli.parse_args(commands[1][3:])
+    run = tmp_path / cfg.run_dir
+    assert json.loads((run / "summary.json").read_text())["step"] == resumed.total_steps
+    assert (run / "plots").is_dir() and any((run / "plots").iterdir())
+    gif = run / "render" / f"seed0_step{resumed.total_steps}.gif"
+    assert gif.read_bytes()[:6] in (b"GIF87a", b"GIF89a")
 
 
 def test_the_docs_site_builds_strictly_and_the_front_page_stays_short(tmp_path):

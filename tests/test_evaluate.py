@@ -73,8 +73,16 @@ def test_statistics_are_those_of_the_episodes(run):
     assert r["return"]["mean"] == float(np.mean(returns))
     assert r["return"]["median"] == float(np.median(returns))
     assert (r["return"]["min"], r["return"]["max"]) == (returns.min(), returns.max())
+    assert r["return"]["std"] == float(np.std(returns))  # ddof 0, as every "+-" of the project
     assert r["length"]["max"] == lengths.max() and r["length"]["median"] == np.median(lengths)
+    assert (r["length"]["mean"], r["length"]["std"], r["length"]["min"]) == (
+        float(np.mean(lengths)), float(np.std(lengths)), float(lengths.min()))
     assert lengths.min() <= r["length"]["ci95"][0] < r["length"]["mean"] < r["length"]["ci95"][1]
+    # A percentile bootstrap, not mean +- 1.96 standard errors: on a skewed sample (one
+    # success in 50) the resampled means are 2k, k ~ Binomial(50, 1/50), so the interval is
+    # [0, 6] exactly, where the normal one would reach below 0 ([-1.9, 5.9]).
+    skewed = np.array([0.0] * 49 + [100.0])
+    assert evaluate.bootstrap_interval(skewed) == (0.0, 6.0)
     low, high = r["return"]["ci95"]
     assert returns.min() <= low < r["return"]["mean"] < high <= returns.max()
     # The interval is a percentile bootstrap: its width is about 2 x 1.96 standard errors.
@@ -98,6 +106,26 @@ def test_other_episodes_sampled_actions_and_an_exported_file(run, tmp_path):
     path_sampled, sampled = returns_of("eval_seed=3", "deterministic=false")
     assert path_sampled.endswith("_8ep_seed0_sampled_evalseed3.json") and sampled != seeded
     assert returns_of("eval_seed=3", "deterministic=false")[1] == sampled  # a fixed key
+    # The sampled actions are the policy's own: with its std at the floor (log_std -20) they
+    # are its deterministic actions to float32's precision, which noise that ignored the
+    # policy's log_std would not give.
+    from flax import serialization
+
+    policy.export(run.run_dir, str(tmp_path / "sure.policy"), seed=0)
+    info, params = policy.read_exported(str(tmp_path / "sure.policy"))
+    head = params["params"]["MLP_0"][f"Dense_{len(info['hidden'])}"]
+    act_dim = info["act_dim"]
+    head["kernel"], head["bias"] = np.array(head["kernel"]), np.array(head["bias"])
+    head["kernel"][:, act_dim:] = 0.0
+    head["bias"][act_dim:] = -20.0
+    (tmp_path / "sure.policy").write_bytes(serialization.msgpack_serialize(
+        {"info": info, "params": params}))
+    code, out, err = _evaluate(str(tmp_path / "sure.policy"), "episodes=8", "eval_seed=3",
+                               "deterministic=false")
+    assert code == 0, err
+    sure = _report(out)[1]["runs"][0]["returns"]
+    np.testing.assert_allclose(sure, seeded, rtol=1e-3)
+    assert not np.allclose(sampled, seeded, rtol=1e-3)
     # An exported file evaluates as its run does, with keys from eval_seed (default 0).
     policy.export(run.run_dir, str(tmp_path / "point.policy"), seed=0)
     code, out, err = _evaluate(str(tmp_path / "point.policy"), "episodes=8", "eval_seed=3")

@@ -162,7 +162,13 @@ def test_interval_estimates_against_hand_computations():
     scores = np.array([[0.0], [1.0], [2.0], [3.0], [100.0], [4.0], [5.0], [6.0]])
     point, low, high = stats.interval(scores, stats.iqm, reps=300)
     assert point == 3.5  # the middle four of eight: 2, 3, 4, 5
-    assert low <= point <= high
+    # a real interval (resamples with the outlier twice or more pull the IQM up): strictly
+    # around the point, inside the data's range
+    assert 0.0 < low < point < high < 100.0
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(size=(6, 2)), rng.normal(size=(6, 2))
+    p, p_low, p_high = stats.improvement(x, y, reps=200)
+    assert p == stats.probability_of_improvement(x, y) and 0.0 < p_low < p < p_high < 1.0
     assert stats.interval(np.full((4, 2), 1.5), stats.mean, reps=100) == (1.5, 1.5, 1.5)
     # every run of X above every run of Y: P = 1 in every resample
     assert stats.improvement(np.ones((4, 2)) + 1, np.ones((4, 2)), reps=100) == (1.0, 1.0, 1.0)
@@ -187,10 +193,18 @@ def test_profile_and_iqm_curve_shapes_and_values():
     prof = stats.profile(scores, np.array([0.0, 0.75, 1.75, 3.0]), reps=100)
     assert prof.shape == (3, 4)
     np.testing.assert_allclose(prof[0], [1.0, 0.75, 0.25, 0.0])  # fraction of runs above tau
-    assert np.all(prof[1] <= prof[0]) and np.all(prof[0] <= prof[2])
+    # The bands by hand: each task's two runs are resampled (stratified); above 0.75, task 0
+    # keeps 0, 1 or 2 of its runs (0.5, 1.0) and task 1 both: 2/4 to 4/4; above 1.75 task 0
+    # none and task 1 0 to 2 of (1.5, 2.0): 0 to 2/4; every run is above 0 and none above 3.
+    np.testing.assert_allclose(prof[1], [1.0, 0.5, 0.0, 0.0])
+    np.testing.assert_allclose(prof[2], [1.0, 1.0, 0.5, 0.0])
     curve = stats.iqm_curve(np.stack([scores, 2 * scores], axis=2), reps=100)
     assert curve.shape == (3, 2)
     np.testing.assert_allclose(curve[0], [1.25, 2.5])  # middle two of 0.5, 1, 1.5, 2: 1.0, 1.5
+    # a resample's middle two are task 0's larger run and task 1's smaller: (0.5 + 1.5) / 2
+    # to (1.0 + 2.0) / 2, and twice that for the doubled scores
+    np.testing.assert_allclose(curve[1], [1.0, 2.0])
+    np.testing.assert_allclose(curve[2], [1.5, 3.0])
 
 
 # ---------------------------------------------------------------- the report over both suites

@@ -45,6 +45,21 @@ def _ours(name, key, actions, reset_keys, episode_length):
     return jax.device_get(jax.jit(run)(key, actions, reset_keys))
 
 
+def _seed(key) -> int:
+    """The reset seed a key stands for, written out: its two uint32 words as one 64-bit number
+    (high word first), independently of `gym_envs.seed_of`."""
+    high, low = (int(w) for w in np.asarray(key, np.uint32))
+    return high * 2**32 + low
+
+
+def test_the_key_to_seed_mapping_is_pinned():
+    assert gym_envs.seed_of(np.array([1, 2], np.uint32)) == 2**32 + 2
+    assert gym_envs.seed_of(np.array([0, 7], np.uint32)) == 7
+    assert gym_envs.seed_of(np.array([2**32 - 1, 0], np.uint32)) == (2**32 - 1) * 2**32
+    key = np.asarray(jax.random.PRNGKey(7))
+    assert gym_envs.seed_of(key) == _seed(key)
+
+
 def _gymnasium(gym_id, first_seeds, actions, reset_seeds, episode_length):
     """The same transitions from Gymnasium's own env and `reset(seed)`: (obs, reward,
     terminated, next_obs) [T, N] in float64."""
@@ -83,8 +98,8 @@ def test_our_env_steps_and_resets_as_gymnasium_does_bit_for_bit(gym_id, episode_
     reset_keys = jax.random.split(k_keys, STEPS * 2).reshape(STEPS, 2, 2)
     transition, done = _ours(gym_tasks.PREFIX + gym_id, k_reset, actions, reset_keys, episode_length)
 
-    first = [gym_envs.seed_of(k) for k in np.asarray(jax.random.split(k_reset, 2))]
-    later = [[gym_envs.seed_of(k) for k in row] for row in np.asarray(reset_keys)]
+    first = [_seed(k) for k in np.asarray(jax.random.split(k_reset, 2))]
+    later = [[_seed(k) for k in row] for row in np.asarray(reset_keys)]
     ref = _gymnasium(gym_id, first, np.asarray(actions), later, episode_length)
     np.testing.assert_array_equal(transition.obs, ref["obs"].astype(np.float32))
     np.testing.assert_array_equal(transition.next_obs, ref["next_obs"].astype(np.float32))
@@ -126,8 +141,17 @@ def test_every_listed_task_is_a_flat_vector_mujoco_env():
                                     "InvertedDoublePendulum", "Pusher", "Reacher",
                                     "Swimmer")} <= set(names)
     assert not [n for n in names if n.endswith(("-v2", "-v3"))]  # mujoco-py's
-    for name in names:
+    for name in names:  # each is Gymnasium's MuJoCo env, with a flat observation
+        spec = gymnasium.registry[name.removeprefix("gym/")]
+        entry = spec.entry_point if isinstance(spec.entry_point, str) else spec.entry_point.__module__
+        assert entry.startswith("gymnasium.envs.mujoco"), (name, entry)
         envs.check(name, "mjx")
+    # ...and what is not one is refused by the same check, in one line
+    for other in ("gym/CartPole-v1", "gym/Pendulum-v1", "gym/Hopper-v2"):
+        assert other not in names
+        with pytest.raises(ConfigError) as err:
+            envs.check(other, "mjx")
+        assert "\n" not in str(err.value) and other in str(err.value)
 
 
 def test_an_image_observation_is_a_one_line_error(monkeypatch):
@@ -182,6 +206,14 @@ def test_a_gym_run_trains_and_its_resume_equals_the_uninterrupted_run(gym_runs):
     # Hopper pays ~1 per step alive; an episode is at most 100 steps here.
     assert all(0 < float(r["eval_return"]) < 400 for r in rows)
     assert all(float(r["episodes"]) > 0 for r in rows)
+    # it learned: one update per env step from learning_starts on, and the temperature (1.0
+    # at the start) and the critics moved (a no-op update would leave both)
+    cfg = whole.config
+    updates = np.asarray(whole.state.learner.updates)
+    assert updates.tolist() == [cfg.total_steps - cfg.learning_starts + 1] * 2
+    last = [r for r in rows if int(r["step"]) == cfg.total_steps]
+    assert all(float(r["alpha_mean"]) != 1.0 and np.isfinite(float(r["critic_loss"])) for r in last)
+    assert len({r["q_mean"] for r in rows if r["q_mean"] != ""}) > 2
     assert metrics(resumed.run_dir) == metrics(whole.run_dir)
 
 

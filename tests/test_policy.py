@@ -55,6 +55,11 @@ def test_a_sampling_policy_needs_a_key_and_samples_within_the_action_bounds(run)
     act = policy.load(run.run_dir, point={"beta": SWEPT_BETAS[0]}, deterministic=False)
     a, b = act(OBS, jax.random.PRNGKey(0)), act(OBS, jax.random.PRNGKey(1))
     assert np.all(np.abs(np.asarray(a)) <= 1) and not np.array_equal(a, b)
+    # the trainer's own sampled action under the same key: the actor's mean and log-std,
+    # not noise that ignores them
+    one = jax.tree.map(lambda x: x[0], run.state.learner)
+    want = jax.jit(learner.policy_action)(one, OBS, jax.random.PRNGKey(0))
+    np.testing.assert_allclose(np.asarray(a), np.asarray(want), rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="needs act\\(obs, key\\)"):
         act(OBS)
     with pytest.raises(ValueError, match="deterministic: it takes no key"):
@@ -67,19 +72,31 @@ def test_an_exported_policy_loads_with_jax_and_flax_alone(run, tmp_path):
     path = tmp_path / "p.policy"
     policy.export(run.run_dir, str(path), point={"beta": SWEPT_BETAS[0]})
     np.save(tmp_path / "obs.npy", OBS)
+    # Every top-level module imported must be jax's, flax's or what they import themselves
+    # (numpy, msgpack, ...): nothing the trainer alone needs (optax, orbax, brax, mujoco,
+    # gymnasium, yaml, omegaconf, tensorboardX, ...), and none of catsac_jax's other layers.
     script = ("import sys\n"
-              "for name in ('orbax', 'brax', 'mujoco', 'catsac_jax.rundir', 'catsac_jax.envs',\n"
-              "             'catsac_jax.loop', 'catsac_jax.host'):\n"
-              "    sys.modules[name] = None\n"
+              "import jax, flax.linen, flax.serialization, numpy\n"
+              "before = set(sys.modules)\n"
               "import numpy as np\n"
               "from catsac_jax import policy\n"
               f"act = policy.load_exported({str(path)!r})\n"
               f"obs = np.load({str(tmp_path / 'obs.npy')!r})\n"
-              f"np.save({str(tmp_path / 'act.npy')!r}, np.asarray(act(obs)))\n")
+              f"np.save({str(tmp_path / 'act.npy')!r}, np.asarray(act(obs)))\n"
+              "print('\\n'.join(sorted(set(sys.modules) - before)))\n")
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                           cwd=REPO, env=cli_env(), timeout=300)
     assert proc.returncode == 0, proc.stderr
     np.testing.assert_array_equal(np.load(tmp_path / "act.npy"), _trainer_actions(run, 0, OBS))
+    imported = set(proc.stdout.split())
+    ours = {m for m in imported if m.startswith("catsac_jax")}
+    assert ours <= {"catsac_jax", "catsac_jax.config", "catsac_jax.policy", "catsac_jax.algo",
+                    "catsac_jax.algo.networks",
+                    "catsac_jax.algo.distributions", "catsac_jax.algo.precision"}, sorted(ours)
+    others = {m.split(".")[0] for m in imported} - {"catsac_jax"}
+    forbidden = {"optax", "orbax", "brax", "mujoco", "mujoco_playground", "gymnasium", "yaml",
+                 "omegaconf", "tensorboardX", "tqdm", "wandb", "matplotlib", "chex", "scipy"}
+    assert not others & forbidden, sorted(others & forbidden)
 
 
 def test_what_is_not_a_run_or_not_in_it_is_refused(run, tmp_path):
@@ -94,10 +111,21 @@ def test_what_is_not_a_run_or_not_in_it_is_refused(run, tmp_path):
 
 
 def test_what_is_not_an_exported_policy_is_refused(tmp_path):
+    from flax import serialization
+
     bad = tmp_path / "bad.policy"
     bad.write_bytes(b"not msgpack at all")
     with pytest.raises(ValueError, match="is not an exported catsac_jax policy"):
         policy.load_exported(str(bad))
+    # valid msgpack of something else (another tool's file, or another format version): the
+    # format check, not the parser, refuses it
+    for tree in ({"params": {}}, {"info": {"format": "catsac_jax.policy/0"}, "params": {}},
+                 [1, 2, 3]):
+        other = tmp_path / "other.policy"
+        other.write_bytes(serialization.msgpack_serialize(tree))
+        with pytest.raises(ValueError, match=r"is not an exported catsac_jax policy \(format "
+                                             r"catsac_jax.policy/1\)"):
+            policy.load_exported(str(other))
 
 
 def test_paths_as_users_type_them(run, tmp_path, monkeypatch):

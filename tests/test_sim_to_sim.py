@@ -11,8 +11,20 @@ import mujoco_campaign
 import sim_to_sim
 import sim_to_sim_campaign
 
+# Written out, not derived from the campaigns' lists: what the re-runs must be.
+RERUN_NAMES = {f"{env}-{algo}-seeds{seeds}" for env in ("hopper", "walker2d", "halfcheetah", "Hopper-v5")
+               for algo in ("sac", "catsac") for seeds in ("0-1", "2-3")}
+PINNED = {"halfcheetah": "3880e6bf4e0ac9de16696e2809ad354204d5ed8f",
+          "hopper": "43bd9b055cff780593ab631376ce401dbd5bb6bb",
+          "walker2d": "43bd9b055cff780593ab631376ce401dbd5bb6bb",
+          "Hopper-v5": "1f180a973d27c471b48c840556a6fca8d89f68bb"}
+
 
 def test_the_reruns_are_table_1s_programs_exactly_but_brax_ant():
+    names = [t.run.name for t in sim_to_sim_campaign.TASKS]
+    assert len(names) == len(set(names)) == 16 and set(names) == RERUN_NAMES  # none twice
+    for task in sim_to_sim_campaign.TASKS:
+        assert task.run.code == PINNED[task.run.name.rsplit("-", 3)[0]], task.run.name
     rerun = {t.run.name: t for t in sim_to_sim_campaign.TASKS}
     table1 = {t.run.name: t for t in mujoco_campaign.TASKS + gym_campaign.TASKS if t.run.name in rerun}
     assert len(rerun) == len(table1) == 16  # (3 Brax envs + Gymnasium's Hopper) x 2 algos x 2 programs

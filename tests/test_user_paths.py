@@ -9,6 +9,7 @@ import shlex
 import signal
 import subprocess
 import sys
+import threading
 
 import pytest
 
@@ -35,15 +36,28 @@ def _until_trained(command: str, cwd) -> subprocess.CompletedProcess:
     once it has trained one chunk past where it began."""
     proc = subprocess.Popen(["bash", "-c", command], cwd=cwd, env=_shell_env(), text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-    lines = []
-    for line in proc.stdout:
-        lines.append(line)
-        if line.startswith("step "):
-            break
+    out, err, trained = [], [], threading.Event()
+
+    def read(stream, into, watch):  # both pipes drained at once: a chatty stderr blocks nothing
+        for line in stream:
+            into.append(line)
+            if watch and line.startswith("step "):
+                trained.set()
+        if watch:
+            trained.set()  # it ended without training a chunk: stop waiting
+
+    readers = [threading.Thread(target=read, args=(proc.stdout, out, True), daemon=True),
+               threading.Thread(target=read, args=(proc.stderr, err, False), daemon=True)]
+    for reader in readers:
+        reader.start()
+    finished = trained.wait(timeout=300)
     with contextlib.suppress(ProcessLookupError):  # it ended by itself (an error: see stderr)
-        os.killpg(proc.pid, signal.SIGINT)
-    out, err = proc.communicate(timeout=300)
-    return subprocess.CompletedProcess(command, proc.returncode, "".join(lines) + out, err)
+        os.killpg(proc.pid, signal.SIGINT if finished else signal.SIGKILL)
+    proc.wait(timeout=300)
+    for reader in readers:
+        reader.join(timeout=60)
+    assert finished, f"no progress line within 300 s: {''.join(err)[-2000:]}"
+    return subprocess.CompletedProcess(command, proc.returncode, "".join(out), "".join(err))
 
 
 def _printed_command(stderr: str) -> str:
