@@ -89,3 +89,12 @@ def test_the_docs_site_builds_strictly_and_the_front_page_stays_short(tmp_path):
     assert 'id="catsac_jax.train.run"' in api and 'id="catsac_jax.algo.learner.update"' in api
     assert (tmp_path / "site" / "experiments" / "results" / "mujoco" / "fig1_learning_curves.png").exists()
     assert len(open(os.path.join(REPO, "README.md")).read().splitlines()) <= 200
+
+
+def test_what_the_readmes_commands_leave_in_a_checkout_is_ignored():
+    """`policy.export("runs/quick", "quick.policy")`, `evaluate quick.policy` (its eval/ beside
+    the file) and plot's default plots/ land in the repository root when typed there."""
+    names = ["quick.policy", "eval/quick_step5000_x.json", "plots/curves.png", "runs/quick/x"]
+    proc = subprocess.run(["git", "check-ignore", "--no-index", *names], cwd=REPO,
+                          capture_output=True, text=True)
+    assert sorted(proc.stdout.split()) == sorted(names), proc.stdout
