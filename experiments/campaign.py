@@ -115,6 +115,20 @@ def result_step(results: str, run) -> int:
     return int(summary["step"]) if summary else 0
 
 
+def stage_done(results: str, runs: str, task: Task) -> bool:
+    """Whether `task` needs no training: its results reach `task.until`, and the run is either
+    finished or still has its run directory. A staged run's directory gone (a new machine)
+    with the run unfinished starts again from 0, so its earlier stages are done again too:
+    the results of a run must all come from one run directory (each stage's analyses
+    included, which the directory holds)."""
+    run = task.run
+    step = result_step(results, run)
+    if step < task.until:
+        return False
+    return (run.kind == "brax" or step >= run.total_steps
+            or os.path.isdir(os.path.join(runs, run.name)))
+
+
 def run_step(runs: str, run) -> int:
     """How far the run directory got: its summary's step, else its newest checkpoint."""
     run_dir = os.path.join(runs, run.name)
@@ -312,7 +326,7 @@ def plan(tasks: list[Task], results: str, runs: str, finish_by: float | None = N
     for task in tasks:
         run = task.run
         done, reached = result_step(results, run), run_step(runs, run)
-        if done >= task.until:
+        if stage_done(results, runs, task):
             lines.append(f"done   {run.name:{width}s} to {task.until:>7d}  (results at step {done})")
             continue
         reached = max(reached, planned.get(run.name, 0))
@@ -566,7 +580,7 @@ class Campaign:
             for task in self.tasks:
                 if self.stop_signal:
                     break
-                if result_step(self.results, task.run) >= task.until or not self._fits(task, deferred):
+                if stage_done(self.results, self.runs, task) or not self._fits(task, deferred):
                     continue
                 code = (self._ours if task.run.kind == "ours" else self._brax)(task)
                 if self.stop_signal:
@@ -681,7 +695,9 @@ class Campaign:
         self._say(f"{run.name}: results at step {result_step(self.results, run)} in "
                   f"{results_dir(self.results, run)}")
         self._commit(run, task.until)
-        if result_step(self.results, run) >= run.total_steps:
+        # A campaign with analyses publishes a table at every stage: its report follows each,
+        # so that the committed report is never behind the committed tables.
+        if self.analyses or result_step(self.results, run) >= run.total_steps:
             self._refresh_report(run)
         return 0
 

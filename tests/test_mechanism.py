@@ -118,11 +118,21 @@ def analysed(tmp_path_factory):
     run = campaign.Run("falling-sacdiag", keys + FALLING + ("algo=sac", "curiosity=xrnd", "seeds=2"), 400)
     tasks = [campaign.Task(run, 200), campaign.Task(run, 400)]
     command = [sys.executable, mechanism.DANGER, "--episodes", "3"]
-    first = campaign.Campaign(tasks, results, runs, analyses=[(command, "danger")]).run()
+    calls = base / "report_calls.txt"  # a report that records what it found at each call
+    (base / "report.py").write_text(
+        "import os, sys\n"
+        f"found = sorted(n for n in os.listdir({str(base / 'results' / 'runs' / run.name)!r}) "
+        "if n.startswith('danger-'))\n"
+        f"open({str(calls)!r}, 'a').write(' '.join(found) + '\\n')\n")
+    report = ([sys.executable, str(base / "report.py")], "make report")
+    first = campaign.Campaign(tasks, results, runs, analyses=[(command, "danger")],
+                              reports=[report]).run()
+    report_calls = calls.read_text().splitlines()
     out = campaign.results_dir(results, run)
     mtimes = {n: os.stat(os.path.join(out, n)).st_mtime_ns for n in os.listdir(out)}
     again = campaign.Campaign(tasks, results, runs, analyses=[(command, "danger")]).run()
-    return dict(run=run, results=results, runs=runs, out=out, codes=(first, again), mtimes=mtimes)
+    return dict(run=run, results=results, runs=runs, out=out, codes=(first, again), mtimes=mtimes,
+                report_calls=report_calls)
 
 
 @pytest.mark.slow
@@ -151,6 +161,11 @@ def test_each_stage_publishes_its_danger_table(analysed):
                 else:
                     assert int(total["episodes"]) == 3
                     assert int(total["states"]) <= 3 * 100
+
+
+@pytest.mark.slow
+def test_the_report_follows_every_stage_so_it_is_never_behind_its_tables(analysed):
+    assert analysed["report_calls"] == ["danger-200.csv", "danger-200.csv danger-400.csv"]
 
 
 @pytest.mark.slow
@@ -267,3 +282,22 @@ def test_committed_results_regenerate(tmp_path):
     assert mechanism_report.main(["--results", str(copy)]) == 0
     for name in ("danger.md", "danger.csv", "arms.md"):
         assert open(copy / name, "rb").read() == open(os.path.join(committed, name), "rb").read(), name
+
+
+def test_a_staged_run_whose_directory_is_gone_is_trained_again_from_its_first_stage(tmp_path):
+    """On a new machine the run directories are gone: an unfinished staged run cannot resume,
+    so its published stages are done again too (its results and tables from one run), while
+    a finished run stays done."""
+    run = campaign.Run("r", ("env=fast", "algo=catsac", "seeds=2"), 300)
+    stages = [campaign.Task(run, 100), campaign.Task(run, 200), campaign.Task(run, 300)]
+    results, runs = tmp_path / "results", tmp_path / "runs"
+    out = results / "runs" / "r"
+    out.mkdir(parents=True)
+    (out / "summary.json").write_text('{"step": 200}')
+    (runs / "r").mkdir(parents=True)
+    assert [campaign.stage_done(str(results), str(runs), t) for t in stages] == [True, True, False]
+    (runs / "r").rmdir()
+    assert [campaign.stage_done(str(results), str(runs), t) for t in stages] == [False, False, False]
+    assert "left   r" in campaign.plan(stages, str(results), str(runs)).splitlines()[0]
+    (out / "summary.json").write_text('{"step": 300}')  # finished: done without its directory
+    assert all(campaign.stage_done(str(results), str(runs), t) for t in stages)

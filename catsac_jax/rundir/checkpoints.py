@@ -209,7 +209,6 @@ class Checkpoints:
         """Read from disk, so it stays right after a failed write."""
         return rundir.latest_checkpoint(os.path.dirname(self.directory))
 
-
     def save(self, step: int, state, run_dir: str) -> None:
         """Write the state at `step`; RunStopped (exit 1) if there is no room for it on the
         disk (nothing is written then) or the write fails (orbax's temporary directory is
@@ -221,11 +220,12 @@ class Checkpoints:
             needed = (SPACE_FACTOR * directory_bytes(os.path.join(self.directory, str(previous)))
                       + SPACE_SLACK)
             free = rundir.free_bytes(self.directory)
-        if previous is not None and free is not None and free < needed:
-            raise RunStopped(
-                f"no space for the checkpoint at step {step}: the disk holding {self.directory} "
-                f"has {rundir.size_text(free)} free and it needs about "
-                f"{rundir.size_text(needed)}; {kept}: free space, then {resume_arg(run_dir)}", 1)
+            if free is not None and free < needed:
+                raise RunStopped(
+                    f"no space for the checkpoint at step {step}: the disk holding "
+                    f"{self.directory} has {rundir.size_text(free)} free and it needs about "
+                    f"{rundir.size_text(needed)}; {kept}: free space, then "
+                    f"{resume_arg(run_dir)}", 1)
         try:
             with _quiet_writers():
                 self.manager.save(step, args=self._ocp.args.StandardSave(_named_leaves(state)),
