@@ -429,9 +429,16 @@ def test_a_run_directory_that_cannot_be_made_is_one_line_and_leaves_nothing(tmp_
 
 # ---------------------------------------------------------------- signals and kill -9
 
+def _as_in_a_terminal():
+    """SIGHUP as a login shell leaves it (a test runner may ignore it, which children inherit:
+    that is `nohup`'s state)."""
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)
+
+
 def _start(args, cwd):
     return subprocess.Popen([sys.executable, "-m", "catsac_jax.train", *args], cwd=cwd,
-                            env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_as_in_a_terminal)
 
 
 def _wait_for_line(proc, prefix):
@@ -478,7 +485,8 @@ def test_a_closed_terminal_stops_the_run_with_a_checkpoint(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "catsac_jax.train",
                              *tiny_args(algo="sac", total_steps=100000, checkpoint_every=100000,
                                         run_dir=run_dir)],
-                            cwd=REPO, env=cli_env(), stdin=subprocess.DEVNULL, stdout=tty, stderr=tty)
+                            cwd=REPO, env=cli_env(), stdin=subprocess.DEVNULL, stdout=tty, stderr=tty,
+                            preexec_fn=_as_in_a_terminal)
     os.close(tty)
 
     def trained_300():  # a terminal gets a progress bar, not lines: read the run's own metrics

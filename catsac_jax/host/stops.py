@@ -45,8 +45,10 @@ class StopSignals:
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():  # only it may set handlers
+            # SIGHUP ignored is `nohup`'s request; an ignored SIGINT is only inherited (a
+            # parent that ignores Ctrl-C), and Ctrl-C must still stop the run
             self._previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS
-                              if signal.getsignal(sig) is not signal.SIG_IGN}
+                              if sig != signal.SIGHUP or signal.getsignal(sig) is not signal.SIG_IGN}
         return self
 
     def start(self) -> None:
