@@ -136,8 +136,10 @@ def test_the_memory_check_reads_the_limits_of_the_processs_own_cgroups(tmp_path,
     limits = resources.cgroup_limits(proc_cgroup, mountinfo)
     assert sorted(x.limit for x in limits) == [3 * 2**30, 8 * 2**30]  # the root is unlimited
     available, source = resources._host_available(meminfo, proc_cgroup, mountinfo)
-    rss = available - 2 * 2**30  # 3 GiB limit - 1 GiB used, plus what the process holds
-    assert 0 < rss < 2**30 and "job" in source and "/job/step" not in source
+    # 3 GiB limit - 1 GiB used, plus what the process holds (counted in the usage too, so
+    # never above the limit: a test worker may hold over 1 GiB)
+    assert 2 * 2**30 < available <= 3 * 2**30
+    assert "job" in source and "/job/step" not in source
     assert source.startswith("the memory limit of 3.0 GiB in ") and source.endswith(
         "memory.max" if version == 2 else "memory.limit_in_bytes")
     est = dataclasses.replace(_estimate(available=available), available_from=source)
