@@ -19,7 +19,8 @@ from tests.helpers import REPO, cli_env, metrics, tiny_args
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
 # A checkpoint of this run takes ~50 KiB at step 0 and ~270 KiB from step 200 (its buffer's
-# 20000 slots compress less as they fill): 600 KiB hold the first two, not the third.
+# 20000 slots compress less as they fill, by an amount that varies between runs): 600 KiB hold
+# the first two; the tests fill the rest of the disk themselves.
 ARGS = tiny_args(algo="sac", buffer_size=20000, total_steps=600, checkpoint_every=200)
 DISK_KIB = 600
 
@@ -37,11 +38,13 @@ def tmpfs(path, kib: int):
         subprocess.run(["umount", str(path)], check=True)
 
 
-def _filled(path):
-    """Fill the filesystem holding `path` to the last block."""
-    with open(os.path.join(path, "filler"), "wb", buffering=0) as fh, contextlib.suppress(OSError):
+def _filled(path, leave_kib: int = 0):
+    """Fill the filesystem holding `path` to the last block, then give back `leave_kib`."""
+    filler = os.path.join(path, "filler")
+    with open(filler, "wb", buffering=0) as fh, contextlib.suppress(OSError):
         while True:
             fh.write(b"\0" * 4096)
+    os.truncate(filler, max(0, os.path.getsize(filler) - leave_kib * 1024))
 
 
 @pytest.fixture(scope="module")
@@ -56,23 +59,44 @@ def _leftovers(run_dir):
             if checkpoints.TEMP_SUFFIX in name]
 
 
-def test_a_run_on_a_disk_that_fills_stops_in_one_line_and_resumes_elsewhere(tmp_path, uninterrupted):
+def _fill_after_checkpoint(monkeypatch, disk, step: int, leave_kib: int) -> None:
+    """Fill `disk` right after the checkpoint at `step` is written, to `leave_kib` free: room
+    for the metrics rows, not for the next checkpoint, however well that one compresses (its
+    size varies from run to run by more than the margin a fixed disk size could leave)."""
+    save = checkpoints.Checkpoints.save
+
+    def save_then_fill(self, at, state, run_dir):
+        save(self, at, state, run_dir)
+        if at == step:
+            _filled(disk, leave_kib)
+
+    monkeypatch.setattr(checkpoints.Checkpoints, "save", save_then_fill)
+
+
+def _stopped_in_one_line(capfd, run_dir) -> str:
+    assert train.main([*ARGS, f"run_dir={run_dir}"]) == 1
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err[:20]
+    return err[0]
+
+
+def test_a_run_on_a_disk_that_fills_stops_in_one_line_and_resumes_elsewhere(tmp_path, monkeypatch,
+                                                                           capfd, uninterrupted):
+    """The room check refuses the checkpoint at step 400 before writing any of it."""
     with tmpfs(tmp_path / "small", DISK_KIB) as small:
+        _fill_after_checkpoint(monkeypatch, small, step=200, leave_kib=96)
         run_dir = small / "run"
-        proc = subprocess.run([sys.executable, "-m", "catsac_jax.train", *ARGS, f"run_dir={run_dir}"],
-                              cwd=REPO, env=cli_env(), capture_output=True, text=True, timeout=600)
-        assert proc.returncode == 1
-        lines = proc.stderr.strip().splitlines()
-        assert len(lines) == 1, proc.stderr[-3000:]
-        assert lines[0].startswith("error: no space for the checkpoint at step 400: the disk "
-                                   f"holding {run_dir / 'checkpoints'} has "), lines
-        assert " KiB free and it needs about " in lines[0]
-        assert lines[0].endswith(f"the checkpoint at step 200 is intact: free space, then "
-                                 f"resume={run_dir}")
+        line = _stopped_in_one_line(capfd, run_dir)
+        assert line.startswith("error: no space for the checkpoint at step 400: the disk "
+                               f"holding {run_dir / 'checkpoints'} has "), line
+        assert " KiB free and it needs about " in line
+        assert line.endswith(f"the checkpoint at step 200 is intact: free space, then "
+                             f"resume={run_dir}")
         assert sorted(os.listdir(run_dir / "checkpoints")) == ["0", "200"]
         assert not _leftovers(run_dir) and checkpoints.damage(str(run_dir / "checkpoints" / "200")) is None
         moved = tmp_path / "run"
         shutil.copytree(run_dir, moved)
+    monkeypatch.undo()
     assert train.main([f"resume={moved}"]) == 0  # on a disk with room
     assert metrics(moved) == uninterrupted
 
@@ -85,14 +109,13 @@ def test_a_disk_that_fills_inside_orbax_is_one_line_and_leaves_no_temporary(tmp_
     monkeypatch.setattr(checkpoints, "SPACE_FACTOR", 0.0)
     monkeypatch.setattr(checkpoints, "SPACE_SLACK", 0)
     with tmpfs(tmp_path / "small", DISK_KIB) as small:
+        _fill_after_checkpoint(monkeypatch, small, step=200, leave_kib=32)
         run_dir = small / "run"
-        assert train.main([*ARGS, f"run_dir={run_dir}"]) == 1
-        err = capfd.readouterr().err.strip().splitlines()
-        assert len(err) == 1, err[:20]
-        assert err[0].startswith("error: the checkpoint at step 400 could not be written (no "
-                                 f"space left on the disk holding {run_dir / 'checkpoints'}, "), err
-        assert err[0].endswith(f"the checkpoint at step 200 is intact: free space or fix "
-                               f"permissions, then resume={run_dir}")
+        line = _stopped_in_one_line(capfd, run_dir)
+        assert line.startswith("error: the checkpoint at step 400 could not be written (no "
+                               f"space left on the disk holding {run_dir / 'checkpoints'}, "), line
+        assert line.endswith(f"the checkpoint at step 200 is intact: free space or fix "
+                             f"permissions, then resume={run_dir}")
         assert sorted(os.listdir(run_dir / "checkpoints")) == ["0", "200"] and not _leftovers(run_dir)
         moved = tmp_path / "run"
         shutil.copytree(run_dir, moved)
