@@ -12,7 +12,7 @@ ARGS ?=
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q -c requirements.lock -e ".[dev,dmc,gym,report,wandb,docs]"
+	$(PY) -m pip install -q -c requirements.lock -e ".[dev,dmc,gym,onnx,report,wandb,docs]"
 	touch $(STAMP)
 
 # The viewer's JS libraries (three.js, lil-gui, pako, es-module-shims), pinned and digest-checked,

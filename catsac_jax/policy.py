@@ -12,9 +12,12 @@ and action sizes, env (with its backend and the run's time limit), algorithm, se
 step and the exporting checkout's git commit;
 `policy.load_exported("hopper.policy")` needs no run directory, no trainer config and no orbax.
 
+`policy.export(run_dir, "hopper.onnx", format="onnx")` writes the deterministic actor as an ONNX
+graph instead (for onnxruntime, a C++ controller, another framework; the `onnx` extra).
+
 From the shell, `python -m catsac_jax.policy RUN_DIR [seed=k] [step=N] [<swept key>=v]
-[out=DIR]` exports every chosen run (default: all of them, from the latest checkpoint) to
-DIR/seed<k>[_<key><value>].policy (default DIR: RUN_DIR/policies).
+[format=policy|onnx] [out=DIR]` exports every chosen run (default: all of them, from the latest
+checkpoint) to DIR/seed<k>[_<key><value>].policy (or .onnx; default DIR: RUN_DIR/policies).
 """
 
 from __future__ import annotations
@@ -115,15 +118,29 @@ def commit() -> str:
     return out.stdout.strip() if out.returncode == 0 else "unknown"
 
 
+FORMATS = ("policy", "onnx")  # export's file formats, also each file's suffix from the shell
+
+
 def export(run_dir: str, path: str, seed: int | None = None,
-           point: Mapping[str, float] | None = None, step: int | None = None) -> dict:
+           point: Mapping[str, float] | None = None, step: int | None = None,
+           format: str = "policy") -> dict:
     """Write the actor of one run of `run_dir` (as `load` picks it) to the single file `path`;
-    returns what the file records besides the parameters."""
+    returns what the file records besides the parameters. `format="policy"`: the msgpack file
+    `load_exported` reads; `format="onnx"`: the deterministic actor as an ONNX graph with the
+    record in its metadata (catsac_jax.tools.onnx_actor; needs the `onnx` extra)."""
+    if format not in FORMATS:
+        raise ValueError(f"format={format} is not one of: {', '.join(FORMATS)}")
     params, info = _from_run(os.path.expanduser(run_dir), seed, point, step)
     hidden, obs_dim, act_dim = actor_sizes(params)
-    info = dict(format=FORMAT, hidden=hidden, obs_dim=obs_dim, act_dim=act_dim, **info,
-                commit=commit())
-    data = serialization.msgpack_serialize({"info": info, "params": params})
+    info = dict(hidden=hidden, obs_dim=obs_dim, act_dim=act_dim, **info, commit=commit())
+    if format == "onnx":
+        from catsac_jax.tools import onnx_actor
+
+        data = onnx_actor.serialized(params, info)
+        info = dict(format="onnx", **info)
+    else:
+        info = dict(format=FORMAT, **info)
+        data = serialization.msgpack_serialize({"info": info, "params": params})
     path = os.path.expanduser(path)
     try:
         with open(path + ".incomplete", "wb") as fh:  # no half-written file under the name
@@ -166,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if not argv or argv[0].startswith("-"):
             raise ConfigError("usage: python -m catsac_jax.policy RUN_DIR [seed=k] [step=N] "
-                              "[<swept key>=v] [out=DIR]")
+                              "[<swept key>=v] [format=policy|onnx] [out=DIR]")
         run_dir, options, point = rundir.user_path(argv[0]), {}, {}
         for arg in argv[1:]:
             key, sep, value = arg.partition("=")
@@ -175,24 +192,37 @@ def main(argv: list[str] | None = None) -> int:
                     raise ConfigError(f"expected key=value, got {arg!r}")
                 if key in ("seed", "step"):
                     options[key] = int(value)
+                elif key == "format":
+                    options[key] = value
                 elif key == "out":
                     options[key] = rundir.user_path(value)
                 else:
                     point[key] = float(value)
             except ValueError:
-                raise ConfigError(f"{arg}: {key} takes a number (seed=, step=, out=, or a swept "
-                                  "key)") from None
+                raise ConfigError(f"{arg}: {key} takes a number (seed=, step=, or a swept key; "
+                                  "format= and out= take a name)") from None
+        file_format = options.get("format", "policy")
+        if file_format not in FORMATS:
+            raise ConfigError(f"format={file_format} is not one of: {', '.join(FORMATS)}")
         cfg = rundir.run_config(run_dir)
+        if file_format == "onnx":
+            from catsac_jax.tools import onnx_actor
+
+            try:
+                onnx_actor.require_onnx()
+            except ImportError as err:
+                raise ConfigError(str(err)) from None
         out = options.get("out") or os.path.join(run_dir, "policies")
         rundir.check_writable(out, f"out={out}", probe=True)
         os.makedirs(out, exist_ok=True)
         written = []
         step = options["step"] if "step" in options else rundir.latest_checkpoint(run_dir)  # one for all
-        for index in rundir.chosen_runs(cfg, options.get("seed"), point, ("seed", "step", "out")):
+        for index in rundir.chosen_runs(cfg, options.get("seed"), point,
+                                        ("seed", "step", "format", "out")):
             chosen, seed = members(cfg)[index]
             name = f"seed{seed}" + "".join(f"_{k}{value_text(v)}" for k, v in chosen.items())
-            path = os.path.join(out, name + ".policy")
-            info = export(run_dir, path, seed=seed, point=chosen, step=step)
+            path = os.path.join(out, f"{name}.{file_format}")
+            info = export(run_dir, path, seed=seed, point=chosen, step=step, format=file_format)
             written.append(f"wrote {path} (step {info['step']})")
     except ConfigError as err:  # RunDirError is a ConfigError
         print(f"error: {err}", file=sys.stderr)

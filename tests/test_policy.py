@@ -161,3 +161,39 @@ def test_the_command_line_exports_every_chosen_run(run, tmp_path, monkeypatch):
                           ([], "usage: python -m catsac_jax.policy RUN_DIR")):
         code, out, err = main_in_process(policy.main, args)
         assert code == 2 and out == "" and err.startswith("error: ") and message in err, (args, err)
+
+
+def test_an_onnx_export_acts_as_the_trainer_in_onnxruntime(run, tmp_path):
+    import onnxruntime
+
+    path = tmp_path / "p.onnx"
+    info = policy.export(run.run_dir, str(path), seed=1, point={"beta": SWEPT_BETAS[1]}, format="onnx")
+    assert info["format"] == "onnx" and os.listdir(tmp_path) == ["p.onnx"]
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    np.testing.assert_allclose(session.run(None, {"obs": OBS})[0], _trainer_actions(run, 3, OBS),
+                               rtol=0, atol=1e-6)
+    meta = session.get_modelmeta().custom_metadata_map
+    assert (meta["seed"], meta["step"], meta["algo"], meta["point"]) == ("1", "300", "catsac",
+                                                                         '{"beta": 0.5}')
+    with pytest.raises(ValueError, match="format=tflite is not one of: policy, onnx"):
+        policy.export(run.run_dir, str(tmp_path / "x"), format="tflite")
+
+
+def test_the_command_line_exports_onnx_files_or_says_what_is_missing(run, tmp_path, monkeypatch):
+    import onnxruntime
+
+    out = tmp_path / "onnx"
+    code, stdout, _ = main_in_process(policy.main, [run.run_dir, "seed=0", "format=onnx", f"out={out}"])
+    assert code == 0 and sorted(os.listdir(out)) == ["seed0_beta0.1.onnx", "seed0_beta0.5.onnx"]
+    assert f"wrote {out / 'seed0_beta0.5.onnx'} (step 300)" in stdout
+    session = onnxruntime.InferenceSession(str(out / "seed0_beta0.5.onnx"),
+                                           providers=["CPUExecutionProvider"])
+    np.testing.assert_allclose(session.run(None, {"obs": OBS})[0], _trainer_actions(run, 2, OBS),
+                               rtol=0, atol=1e-6)
+    code, _, err = main_in_process(policy.main, [run.run_dir, "format=tflite"])
+    assert code == 2 and err == "error: format=tflite is not one of: policy, onnx\n"
+    monkeypatch.setitem(sys.modules, "onnx", None)  # an environment without the extra
+    code, _, err = main_in_process(policy.main, [run.run_dir, "format=onnx", f"out={tmp_path / 'no'}"])
+    assert code == 2 and err.startswith("error: format=onnx needs the onnx package: pip install "
+                                        '"catsac_jax[onnx]"'), err
+    assert not (tmp_path / "no").exists()
