@@ -8,7 +8,7 @@ VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
 SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install system-deps test test-fast train lint docs bench bench-update bench-chunks bench-gpu sim-to-sim sim-to-sim-report sim-to-sim-runs bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report mechanism mechanism-plan mechanism-report pooled-report report campaigns clean
+.PHONY: install install-gpu system-deps test test-fast train lint docs bench bench-update bench-chunks bench-gpu sim-to-sim sim-to-sim-report sim-to-sim-runs bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report mechanism mechanism-plan mechanism-report pooled-report report campaigns clean
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -22,6 +22,12 @@ $(VIEWER): $(STAMP) catsac_jax/tools/viewer.py
 	mkdir -p $(dir $(VIEWER)) && touch $(VIEWER)
 
 install: $(STAMP) $(VIEWER)
+
+# On a machine with an NVIDIA GPU: the CUDA plugin of the pinned jaxlib, then the devices jax sees.
+CUDA ?= cuda12
+install-gpu: install
+	$(PY) -m pip install -q -c requirements.lock -e ".[$(CUDA)]"
+	$(PY) -m catsac_jax.devices
 
 # Debian packages, installed only when missing (with sudo unless root).
 system-deps:

@@ -14,6 +14,7 @@ theme:
   font: false  # nothing fetched from the network when a page is opened
 nav:
   - Home: index.md
+  - Install: install.md
   - Training and every key: usage.md
   - Config keys: config.md
   - The run directory: run-directory.md

@@ -21,7 +21,8 @@ FOLDERS = {
 }
 TOP = {"config": 0, "gym_tasks": 0,  # the typed config and its rules (a gym/ time limit among them)
        "train": 3,  # the host loop, `python -m catsac_jax.train`
-       "plot": 4, "render": 4, "policy": 4, "evaluate": 4}  # the user's tools on finished or running runs
+       # the user's tools on finished or running runs, and on the machine
+       "plot": 4, "render": 4, "policy": 4, "evaluate": 4, "devices": 4}
 
 
 def _only_a_docstring(path: str) -> bool:
