@@ -13,6 +13,8 @@ import itertools
 import math
 from dataclasses import dataclass, field
 
+from catsac_jax.errors import ConfigError
+
 ALGOS = ("sac", "catsac")
 TEMPERATURES = ("global", "discrete", "real")
 CURIOSITIES = ("none", "rnd", "xrnd", "icm")
@@ -39,10 +41,6 @@ EVAL_STEPS_LIMIT = 10_000_000
 SWEEPABLE = ("lr", "gamma", "tau", "beta", "margin", "bonus_scale")
 
 
-class ConfigError(ValueError):
-    """A config value or combination that makes no sense; the message is one line."""
-
-
 def _doc(default, help_text: str, operational: bool = False):
     """A field with its one-line doc. `operational` marks a key that says where or how a run
     runs, not what it trains: a resume may change it (but run_dir), plot labels leave it out."""
@@ -57,7 +55,8 @@ class Config:
     env: str = _doc("ant", "a brax.envs name, dmc/<task> (MuJoCo Playground's DeepMind Control "
                     "Suite), gym/<id> (Gymnasium's MuJoCo tasks, e.g. gym/Hopper-v5), or "
                     "module:callable (your own Brax or Playground env)")
-    backend: str = _doc("mjx", "Brax physics backend: mjx, generalized, positional or spring")
+    backend: str = _doc("mjx", "Brax physics backend: mjx, generalized, positional or spring; "
+                        "gym/ envs record mujoco (Gymnasium's own MuJoCo, on the host)")
     reward: str = _doc("dense", "dense (the env's own) or anchors: +1 per anchor the torso passes, "
                        "its (x, z) appended to the observation (sparse; brax.envs envs, body 0 as the torso)")
     anchor_interval: float = _doc(1.0, "metres between anchors along x (reward=anchors); the "
@@ -200,6 +199,7 @@ def default_checkpoint_every(eval_every: int) -> int:
     return max(1, round(CHECKPOINT_EVERY_NEAR / eval_every)) * eval_every
 
 
+GYM_BACKEND = "mujoco"  # the backend a gym/ run records
 DEFAULT_EPISODE_LENGTH = 1000  # Brax's and Playground's tasks, and the paper's
 
 
@@ -264,9 +264,12 @@ def resolve(cfg: Config) -> Config:
     checkpoint_every = cfg.checkpoint_every
     if checkpoint_every is None:  # eval_every < 1 is refused below, before this is read
         checkpoint_every = default_checkpoint_every(max(cfg.eval_every, 1))
+    # What steps a gym/ env is Gymnasium's MuJoCo whatever backend= says (envs.check refuses
+    # Brax's other backends there): the record says so.
+    backend = GYM_BACKEND if cfg.env.startswith("gym/") and cfg.backend == "mjx" else cfg.backend
     resolved = dataclasses.replace(cfg, temperature=temperature, curiosity=curiosity,
                                    curiosity_cache=cache, checkpoint_every=checkpoint_every,
-                                   episode_length=episode_length)
+                                   episode_length=episode_length, backend=backend)
     _check_ranges(resolved)
     _check_sweep(resolved)
     return resolved

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import difflib
 
-from catsac_jax.config import ConfigError
+from catsac_jax.errors import ConfigError
 
 PREFIX = "gym/"
 _MUJOCO_ENTRY = "gymnasium.envs.mujoco."

@@ -134,6 +134,20 @@ def test_episode_length_defaults_to_gymnasium_s_time_limit():
         assert gym_tasks.time_limit(name) == limit
 
 
+def test_a_gym_run_records_the_backend_it_steps():
+    """Gymnasium's own MuJoCo, whatever the default backend=mjx says; Brax's other backends are
+    refused, and so is `mujoco` for the envs that have backends."""
+    assert resolve(Config(env="gym/Hopper-v5")).backend == "mujoco"
+    assert resolve(Config(env="gym/Hopper-v5", backend="mujoco")).backend == "mujoco"
+    assert resolve(Config(env="ant")).backend == "mjx"
+    for backend in ("mujoco", "mjx"):  # mjx: what gym/ runs recorded before, still resumable
+        envs.check("gym/Hopper-v5", backend)
+    with pytest.raises(ConfigError, match="backend=generalized: gym/ envs step Gymnasium's own MuJoCo"):
+        envs.check("gym/Hopper-v5", "generalized")
+    with pytest.raises(ConfigError, match=r"backend=mujoco is not one of: .*\(mujoco: gym/ envs only\)"):
+        envs.check("ant", "mujoco")
+
+
 def test_every_listed_task_is_a_flat_vector_mujoco_env():
     names = gym_tasks.names()
     assert {f"gym/{t}-v5" for t in ("Hopper", "Walker2d", "HalfCheetah", "Ant", "Humanoid",
@@ -209,6 +223,7 @@ def test_a_gym_run_trains_and_its_resume_equals_the_uninterrupted_run(gym_runs):
     # it learned: one update per env step from learning_starts on, and the temperature (1.0
     # at the start) and the critics moved (a no-op update would leave both)
     cfg = whole.config
+    assert cfg.backend == "mujoco"  # and so is its config.yaml: the resumed copy read it back
     updates = np.asarray(whole.state.learner.updates)
     assert updates.tolist() == [cfg.total_steps - cfg.learning_starts + 1] * 2
     last = [r for r in rows if int(r["step"]) == cfg.total_steps]

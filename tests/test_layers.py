@@ -19,7 +19,8 @@ FOLDERS = {
     "host": 3, "rundir": 3,  # the host side of a run
     "tools": 4,  # tools on top of the algorithm and of runs
 }
-TOP = {"config": 0, "gym_tasks": 0,  # the typed config and its rules (a gym/ time limit among them)
+TOP = {"errors": 0,  # ConfigError, below the two that raise it
+       "config": 0, "gym_tasks": 0,  # the typed config and its rules (a gym/ time limit among them)
        "train": 3,  # the host loop, `python -m catsac_jax.train`
        # the user's tools on finished or running runs, and on the machine
        "plot": 4, "render": 4, "policy": 4, "evaluate": 4, "devices": 4}
@@ -80,6 +81,25 @@ def test_no_module_imports_a_higher_layer():
               for m, path in sorted(_modules().items()) for i in sorted(_imports(path))
               if _layer(i) > _layer(m)]
     assert not upward, upward
+
+
+def test_no_modules_import_each_other():
+    """Not even through a third module or inside a function: a module and what it imports
+    can be read, and tested, in order."""
+    modules = _modules()
+    graph = {m: {i for i in _imports(path) if i in modules and i != m} for m, path in modules.items()}
+    circles = []
+    for start in sorted(graph):
+        seen, todo = set(), [(start, (start,))]
+        while todo:
+            module, route = todo.pop()
+            for nxt in sorted(graph[module]):
+                if nxt == start:
+                    circles.append(" -> ".join((*route, start)))
+                elif nxt not in seen:
+                    seen.add(nxt)
+                    todo.append((nxt, (*route, nxt)))
+    assert not circles, circles
 
 
 def test_the_checker_sees_every_form_of_import():

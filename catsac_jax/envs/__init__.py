@@ -30,7 +30,7 @@ from flax import struct
 
 from catsac_jax import gym_tasks
 from catsac_jax.algo.transition import Transition
-from catsac_jax.config import ConfigError
+from catsac_jax.config import GYM_BACKEND, ConfigError
 
 
 def _import_brax_envs():
@@ -126,15 +126,18 @@ def check(name: str, backend: str, reward: str = "dense") -> None:
     if reward == "anchors" and (":" in name or name.startswith((DMC_PREFIX, GYM_PREFIX))):
         raise ConfigError(f"reward=anchors needs a brax.envs env (it reads Brax's body 0 as the "
                           f"torso): env={name} is not one")
-    if backend not in BACKENDS:
-        raise ConfigError(f"backend={backend} is not one of: {', '.join(BACKENDS)}")
-    if ":" in name:
-        _factory(name)
-    elif name.startswith(GYM_PREFIX):
-        if backend != "mjx":
+    if name.startswith(GYM_PREFIX):
+        # mjx: the default as given (and the record of runs from before gym/ runs recorded mujoco)
+        if backend not in (GYM_BACKEND, "mjx"):
             raise ConfigError(f"backend={backend}: gym/ envs step Gymnasium's own MuJoCo (C, on "
                               "the host), which has no backends: leave backend= at its default")
         gym_tasks.task_id(name)
+        return
+    if backend not in BACKENDS:
+        also = f" ({GYM_BACKEND}: gym/ envs only)" if backend == GYM_BACKEND else ""
+        raise ConfigError(f"backend={backend} is not one of: {', '.join(BACKENDS)}{also}")
+    if ":" in name:
+        _factory(name)
     elif name.startswith(DMC_PREFIX):
         if backend != "mjx":
             raise ConfigError(f"backend={backend}: dmc/ envs run on MJX only (backend=mjx)")

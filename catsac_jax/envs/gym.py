@@ -40,7 +40,7 @@ from brax.envs.base import State
 from jax.experimental.buffer_callback import buffer_callback
 
 from catsac_jax import gym_tasks
-from catsac_jax.config import ConfigError
+from catsac_jax.config import GYM_BACKEND, ConfigError
 
 SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 
@@ -242,7 +242,7 @@ class GymEnv:
         self.mj_model = sim.model
         self.dt = float(sim.env.dt)
         self.state_size = 2 * sim.size  # float64 values of a carried state
-        self.backend = "mujoco"
+        self.backend = GYM_BACKEND
 
     # Host side: each fills its output arrays; every array has the same leading batch dims
     # (vmap_method="broadcast_all"), flattened here to rows.
