@@ -8,7 +8,7 @@ VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
 SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install install-gpu system-deps test test-fast train lint docs bench bench-update bench-chunks bench-gpu sim-to-sim sim-to-sim-report sim-to-sim-runs bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report mechanism mechanism-plan mechanism-report pooled-report report campaigns clean
+.PHONY: install install-gpu system-deps test test-fast train lint docs bench bench-update bench-chunks bench-gpu sim-to-sim sim-to-sim-report sim-to-sim-runs sim-to-sim-plan bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report mechanism mechanism-plan mechanism-report pooled-report report campaigns clean
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -97,7 +97,7 @@ mujoco: $(STAMP)
 	$(PY) experiments/mujoco_campaign.py $(ARGS)
 
 mujoco-plan: $(STAMP)
-	$(PY) experiments/mujoco_campaign.py --plan
+	$(PY) experiments/mujoco_campaign.py --plan $(ARGS)
 
 # Figures and tables from the results' CSVs alone (no training).
 mujoco-report: $(STAMP)
@@ -108,7 +108,7 @@ ablations: $(STAMP)
 	$(PY) experiments/ablations_campaign.py $(ARGS)
 
 ablations-plan: $(STAMP)
-	$(PY) experiments/ablations_campaign.py --plan
+	$(PY) experiments/ablations_campaign.py --plan $(ARGS)
 
 ablations-report: $(STAMP)
 	$(PY) experiments/ablations_report.py $(ARGS)
@@ -118,7 +118,7 @@ gym: $(STAMP)
 	$(PY) experiments/gym_campaign.py $(ARGS)
 
 gym-plan: $(STAMP)
-	$(PY) experiments/gym_campaign.py --plan
+	$(PY) experiments/gym_campaign.py --plan $(ARGS)
 
 gym-report: $(STAMP)
 	$(PY) experiments/gym_report.py $(ARGS)
@@ -158,6 +158,9 @@ sim-to-sim-report: $(STAMP)
 # resumable like `make gym`.
 sim-to-sim-runs: $(STAMP)
 	$(PY) experiments/sim_to_sim_campaign.py $(ARGS)
+
+sim-to-sim-plan: $(STAMP)
+	$(PY) experiments/sim_to_sim_campaign.py --plan $(ARGS)
 
 # The campaigns, one after the other (one heavy run at a time), committing each result.
 campaigns: $(STAMP)

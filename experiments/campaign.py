@@ -314,20 +314,44 @@ def fits(left_s: float, now: float, finish_by: float) -> bool:
     return now + left_s * FIT_FACTOR + FIT_START_S <= finish_by
 
 
+def _recorded(results: str, run, since: int, until: int) -> tuple[float, list[str]]:
+    """(wall seconds, CPU kinds) that the run's published segments from env step `since` to
+    `until` took: what its committed results record of one stage."""
+    record = _read_json(os.path.join(results_dir(results, run), CAMPAIGN_FILE)) or {}
+    segments = [s for s in record.get("segments", [])
+                if s.get("from_step", since) >= since and s.get("to_step", until) <= until]
+    kinds = sorted({(s.get("machine") or {}).get("cpu_kind") or "" for s in segments})
+    return sum(s.get("wall_s", 0.0) for s in segments), kinds
+
+
 def plan(tasks: list[Task], results: str, runs: str, finish_by: float | None = None,
          now: float | None = None, reference: Reference | None = None) -> str:
     """What is done and what is left; with `finish_by` (a time.time()), also which tasks a
-    campaign started `now` would run before it (those marked "fits")."""
-    lines, left_s = [], 0.0
+    campaign started `now` would run before it (those marked "fits"). A done task also says
+    what its results record (the wall time and CPU kind of its segments), and the last lines
+    what running everything again from scratch would take here."""
+    lines, left_s, scratch_s, recorded_s = [], 0.0, 0.0, 0.0
     width = max((len(task.run.name) for task in tasks), default=0)
     planned: dict[str, int] = {}  # where an earlier task of the same run will have left it
+    staged: dict[str, int] = {}  # the step the run's previous task ends at (from scratch)
     clock = time.time() if now is None else now  # when a --finish-by campaign would be
     fitting, deferred = [], set()
     for task in tasks:
         run = task.run
+        stage_from = staged.get(run.name, 0) if run.kind == "ours" else 0
+        staged[run.name] = task.until
+        stage_s = (task.until - stage_from) * seconds_per_step(results, run, tasks, runs, reference)
+        scratch_s += stage_s
         done, reached = result_step(results, run), run_step(runs, run)
         if stage_done(results, runs, task):
-            lines.append(f"done   {run.name:{width}s} to {task.until:>7d}  (results at step {done})")
+            wall, kinds = _recorded(results, run, stage_from, task.until)
+            recorded_s += wall
+            named = ", ".join(k for k in kinds if k)
+            on = (f" on {named}" + (" and a CPU kind not recorded" if "" in kinds else "")
+                  if named else " (CPU kind not recorded)")
+            took = f"; recorded {datetime.timedelta(seconds=int(wall))}{on}" if wall else ""
+            lines.append(f"done   {run.name:{width}s} to {task.until:>7d}  (results at step {done}"
+                         f"{took}; from scratch here about {datetime.timedelta(seconds=int(stage_s))})")
             continue
         reached = max(reached, planned.get(run.name, 0))
         planned[run.name] = task.until
@@ -348,6 +372,10 @@ def plan(tasks: list[Task], results: str, runs: str, finish_by: float | None = N
     lines.append(f"left in all: about {datetime.timedelta(seconds=int(left_s))} "
                  f"(results: {results}, run directories: {runs})")
     cpu = machine.cpu_kind()
+    lines.append(f"from scratch, all {len(tasks)} task(s) here ({cpu}): about "
+                 f"{datetime.timedelta(seconds=int(scratch_s))}"
+                 + (f"; the done ones' results record {datetime.timedelta(seconds=int(recorded_s))}"
+                    if recorded_s else ""))
     factors = cpu_factors(_rates(results, tasks) + _reference_rates(reference), cpu)
     if factors:
         lines.append(f"this machine ({cpu}): other CPU kinds' runs count times " + ", ".join(
@@ -357,6 +385,53 @@ def plan(tasks: list[Task], results: str, runs: str, finish_by: float | None = N
         lines.append(f"before {_clock(finish_by)}: {len(fitting)} task(s) fit (\"fits\"), about "
                      f"{datetime.timedelta(seconds=int(sum(fitting)))}; then the campaign stops")
     return "\n".join(lines)
+
+
+def selected(tasks: list[Task], only: str | None) -> list[Task]:
+    """The tasks whose run name contains one of `only`'s comma-separated parts (all of them
+    without `only`); ValueError (one line) where a part matches none."""
+    if not only:
+        return tasks
+    parts = [p for p in only.split(",") if p]
+    missing = [p for p in parts if not any(p in task.run.name for task in tasks)]
+    if missing or not parts:
+        names = sorted({task.run.name for task in tasks})
+        raise ValueError(f"--only {missing[0] if missing else only} matches no program; "
+                         f"the programs: {', '.join(names[:6])}{', ...' if len(names) > 6 else ''}")
+    return [task for task in tasks if any(p in task.run.name for p in parts)]
+
+
+def by_hand(tasks: list[Task], results: str) -> str:
+    """Each selected program's own command line (at its last stage's total_steps), as one runs
+    it without the campaign: at its pinned commit in a git worktree where it has one, else
+    from this checkout (whose commit its published results record, if any)."""
+    last: dict[str, Task] = {}
+    for task in tasks:
+        last[task.run.name] = task
+    blocks = ["# from the repository root, with its environment active (. .venv/bin/activate: a "
+              "worktree has none of its own); run_dir=runs/<program> is relative to where it runs"]
+    for task in last.values():
+        run = task.run
+        if run.kind != "ours":
+            blocks.append(f"# {run.name}: Brax's own SAC, one process per seed\n" + "\n".join(
+                f"python experiments/campaign.py --brax-worker {run.env} {seed} {task.until} "
+                f"runs/{run.name}/seed{seed}" for seed in run.seeds))
+            continue
+        train = " ".join(["python -m catsac_jax.train", *run.keys, f"total_steps={task.until}",
+                          f"run_dir=runs/{run.name}"])
+        record = _read_json(os.path.join(results_dir(results, run), CAMPAIGN_FILE)) or {}
+        commits = sorted({s.get("commit") for s in record.get("segments", []) if s.get("commit")})
+        if run.code:
+            full = _git("rev-parse", "--verify", "--quiet", f"{run.code}^{{commit}}") or run.code
+            tree = f"../catsac_jax-{full[:10]}"
+            blocks.append(f"# {run.name}: catsac_jax/ of the pinned commit {full}\n"
+                          f"git worktree add {tree} {full} && cd {tree}\n{train}")
+        else:
+            said = (f" (its results were produced at {', '.join(c[:10] for c in commits)}: "
+                    f"git worktree add ../catsac_jax-{commits[-1][:10]} {commits[-1]} for the same code)"
+                    if commits else "")
+            blocks.append(f"# {run.name}: from this checkout{said}\n{train}")
+    return "\n\n".join(blocks)
 
 
 def _clock(when: float) -> str:
@@ -928,10 +1003,25 @@ def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, run
                         help="HH:MM (today) or an ISO date and time: start only programs whose "
                         "estimate fits before it, the first in order, and stop the running "
                         "one at that time with a checkpoint (with --plan: which fit)")
+    parser.add_argument("--only", metavar="NAME[,NAME...]",
+                        help="only the programs whose name contains one of these (e.g. "
+                        "Walker2d-v5, or Walker2d-v5-sac-seeds0-1); with --plan and --commands too")
+    parser.add_argument("--commands", action="store_true",
+                        help="print each (selected) program's own command line, as one runs it "
+                        "by hand (at its pinned commit where it has one), and exit")
     args = parser.parse_args(argv)
-    if args.plan:
+    try:
+        chosen = selected(tasks, args.only)
+    except ValueError as err:
+        parser.exit(2, f"error: {err}\n")
+    if os.path.abspath(args.results) != os.path.abspath(results):
+        # another results directory (an empty one: a rerun from scratch) still estimates
+        # from the committed results' recorded wall times
+        reference = ((results, tasks), *(reference or ()))
+    if args.plan or args.commands:
         try:
-            print(plan(tasks, args.results, args.runs, args.finish_by, reference=reference),
+            print(by_hand(chosen, results) if args.commands else
+                  plan(chosen, args.results, args.runs, args.finish_by, reference=reference),
                   flush=True)
         except BrokenPipeError:  # `--plan | head`: the reader has what it wanted
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
@@ -940,7 +1030,7 @@ def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, run
     with open(os.path.join(args.runs, "campaign.log"), "a") as log:
         reports = [([sys.executable, script, option, args.results], by_hand)
                    for script, by_hand, option in ((report_script, report, "--results"), *more_reports)]
-        return Campaign(tasks, args.results, args.runs, log, args.commit, name=name,
+        return Campaign(chosen, args.results, args.runs, log, args.commit, name=name,
                         report=report, lock=LOCK, reports=reports,
                         finish_by=args.finish_by, reference=reference,
                         analyses=[([sys.executable, script], name) for script, name in analyses]).run()
