@@ -5,11 +5,15 @@ draws the paper's figures and writes the metrics and a plain verdict:
 
     python experiments/swiss_roll.py                       # about a minute on a 2-core CPU
     python experiments/swiss_roll.py --size 7 --seeds 2 --no-robustness --out /tmp/sr
+    python experiments/swiss_roll.py --plot-only           # redraw the figures from the files
 
 Outputs in --out (default experiments/results/swiss_roll/), written to `<out>.incomplete` and
 moved into place at the end, so a stopped run never leaves a half-written directory:
 fig2a_maze.png, fig2b_rnd.png, fig2c_xrnd.png, fig7_rnd_maps.png, fig8_xrnd_maps.png,
-metrics.png, metrics.csv (per visit count), summary.md.
+metrics.png, metrics.csv (per visit count), maps.csv (the seeds' mean of min(c, m) of every
+cell at every visit count: what Fig. 2b/c, 7 and 8 draw), figures.json (the grid side, margin and
+seed count the figures name), summary.md. The figures are always drawn from the written files,
+so `--plot-only` draws the same ones again from a committed directory.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from __future__ import annotations
 import argparse
 import csv
 import datetime
+import json
 import math
 import os
 import platform
@@ -102,17 +107,18 @@ def draw_maze(path: np.ndarray, size: int, file: Path) -> None:
     plt.close(fig)
 
 
-def draw_heatmap(curiosity: np.ndarray, cfg: sr.SwissRollConfig, title: str, file: Path) -> None:
-    """Fig. 2b/2c: mean over seeds of min(c, m), [cell index along the path x visited cells]."""
-    clipped = np.minimum(curiosity, cfg.margin).mean(axis=0).T  # [cell i, visit count n]
+def draw_heatmap(clipped: np.ndarray, margin: float, seeds: int, title: str, file: Path) -> None:
+    """Fig. 2b/2c: `clipped` [visit count n, cell i], the seeds' mean of min(c, m), drawn as
+    cell index along the path x visited cells."""
+    clipped = clipped.T  # [cell i, visit count n]
     cells = clipped.shape[0]
     fig, ax = plt.subplots(figsize=(5.5, 4.5))
-    im = ax.imshow(clipped, vmin=0.0, vmax=cfg.margin, cmap="viridis", aspect="auto",
+    im = ax.imshow(clipped, vmin=0.0, vmax=margin, cmap="viridis", aspect="auto",
                    extent=(0.5, cells + 0.5, cells - 0.5, -0.5), interpolation="nearest")
     ax.plot([0.5, cells + 0.5], [-0.5, cells - 0.5], color="white", lw=0.6, ls="--")
     ax.set_xlabel("number of visited cells n")
     ax.set_ylabel("cell index along the path")
-    ax.set_title(f"{title}: curiosity clipped to m = {cfg.margin:g} (mean of {cfg.seeds} seeds)",
+    ax.set_title(f"{title}: curiosity clipped to m = {margin:g} (mean of {seeds} seeds)",
                  fontsize=9)
     fig.colorbar(im, ax=ax, label="min(c, m)")
     fig.savefig(file, dpi=120, bbox_inches="tight")
@@ -123,19 +129,18 @@ def snapshot_counts(cells: int) -> list[int]:
     return sorted({int(round(n)) for n in np.linspace(1, cells, SNAPSHOTS)})
 
 
-def draw_maps(curiosity: np.ndarray, path: np.ndarray, cfg: sr.SwissRollConfig, title: str,
+def draw_maps(clipped: np.ndarray, path: np.ndarray, size: int, margin: float, title: str,
               file: Path) -> None:
-    """Fig. 7/8: the maze coloured by min(c, m) (mean over seeds) at several visit counts;
-    dots mark the visited cells, the red one the agent."""
+    """Fig. 7/8: the maze coloured by `clipped` (the seeds' mean of min(c, m), [n, i]) at
+    several visit counts; dots mark the visited cells, the red one the agent."""
     counts = snapshot_counts(len(path))
     cols = 4
     rows = math.ceil(len(counts) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols, 2.7 * rows), squeeze=False)
     cmap = matplotlib.colormaps["viridis"].copy()
     cmap.set_bad("0.25")
-    mean = np.minimum(curiosity, cfg.margin).mean(axis=0)  # [n, i]
     for ax, n in zip(axes.flat, counts, strict=False):
-        im = ax.imshow(maze_image(path, cfg.size, mean[n - 1]), vmin=0.0, vmax=cfg.margin,
+        im = ax.imshow(maze_image(path, size, clipped[n - 1]), vmin=0.0, vmax=margin,
                        cmap=cmap, interpolation="nearest")
         ax.scatter(path[:n, 1], path[:n, 0], s=2, color="white")
         ax.scatter(path[n - 1, 1], path[n - 1, 0], s=12, color="red")
@@ -144,20 +149,18 @@ def draw_maps(curiosity: np.ndarray, path: np.ndarray, cfg: sr.SwissRollConfig, 
         ax.set_yticks([])
     for ax in axes.flat[len(counts):]:
         ax.axis("off")
-    fig.suptitle(f"{title}: curiosity of every cell, clipped to m = {cfg.margin:g}")
+    fig.suptitle(f"{title}: curiosity of every cell, clipped to m = {margin:g}")
     fig.colorbar(im, ax=axes, shrink=0.6, label="min(c, m)")
     fig.savefig(file, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
-def draw_metrics(results: dict, file: Path) -> None:
+def draw_metrics(table: dict, file: Path) -> None:
+    """`table`: {method: {metric: (n, mean, std)}} over the n where the metric is defined."""
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     for ax, (name, (short, _)) in zip(axes, sr.METRICS.items(), strict=True):
         for method in sr.METHODS:
-            values = results[method]["metrics"][name]
-            defined = ~np.all(np.isnan(values), axis=0)  # the same n for every seed
-            n = np.arange(1, values.shape[1] + 1)[defined]
-            mean, std = values[:, defined].mean(axis=0), values[:, defined].std(axis=0)
+            n, mean, std = table[method][name]
             ax.plot(n, mean, label=LABELS[method])
             ax.fill_between(n, mean - std, mean + std, alpha=0.25)
         ax.set_xlabel("number of visited cells n")
@@ -167,6 +170,53 @@ def draw_metrics(results: dict, file: Path) -> None:
         ax.legend()
     fig.savefig(file, dpi=110, bbox_inches="tight")
     plt.close(fig)
+
+
+FIGURE_FILES = ("metrics.csv", "maps.csv", "figures.json")  # what the figures are drawn from
+
+
+def write_figure_inputs(results: dict, cfg: sr.SwissRollConfig, out: Path) -> None:
+    write_csv(results, out / "metrics.csv")
+    with (out / "maps.csv").open("w", newline="") as f:
+        writer = csv.writer(f)
+        cells = results["rnd"]["curiosity"].shape[-1]
+        writer.writerow(["method", "n"] + [f"cell_{i}" for i in range(1, cells + 1)])
+        for method in sr.METHODS:
+            clipped = np.minimum(results[method]["curiosity"], cfg.margin).mean(axis=0)
+            for n, row in enumerate(clipped, start=1):
+                writer.writerow([method, n] + [f"{v:.6g}" for v in row])
+    (out / "figures.json").write_text(json.dumps(
+        {"size": cfg.size, "margin": cfg.margin, "seeds": cfg.seeds}, indent=2) + "\n")
+
+
+def draw_figures(out: Path) -> list[str]:
+    """Every figure of `out` from its FIGURE_FILES; the names drawn."""
+    spec = json.loads((out / "figures.json").read_text())
+    size, margin, seeds = spec["size"], spec["margin"], spec["seeds"]
+    maps = {m: [] for m in sr.METHODS}
+    with (out / "maps.csv").open(newline="") as f:
+        for row in csv.DictReader(f):
+            maps[row["method"]].append([float(v) for k, v in row.items() if k.startswith("cell_")])
+    table = {m: {} for m in sr.METHODS}
+    with (out / "metrics.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    for method in sr.METHODS:
+        for name in sr.METRICS:
+            defined = [r for r in rows if r["method"] == method and r[f"{name}_mean"] != ""]
+            table[method][name] = tuple(np.array([float(r[k]) for r in defined]) for k in
+                                        ("n", f"{name}_mean", f"{name}_std"))
+    path = sr.spiral_path(size)
+    drawn = ["fig2a_maze.png"]
+    draw_maze(path, size, out / drawn[0])
+    for method, fig in (("rnd", "fig2b"), ("xrnd", "fig2c")):
+        drawn.append(f"{fig}_{method}.png")
+        draw_heatmap(np.array(maps[method]), margin, seeds, LABELS[method], out / drawn[-1])
+    for method, fig in (("rnd", "fig7"), ("xrnd", "fig8")):
+        drawn.append(f"{fig}_{method}_maps.png")
+        draw_maps(np.array(maps[method]), path, size, margin, LABELS[method], out / drawn[-1])
+    drawn.append("metrics.png")
+    draw_metrics(table, out / drawn[-1])
+    return drawn
 
 
 # ---- tables ----
@@ -293,6 +343,10 @@ def summary(cfg, results, robustness, command, seconds) -> str:
         f"{len(snapshot_counts(cells))} visit counts.",
         "- `metrics.png`: the three metrics against n (mean ± std over seeds).",
         "",
+        "Each is drawn from `metrics.csv`, `maps.csv` (the seeds' mean of min(c, m) of every cell "
+        "at every n) and `figures.json`: `python experiments/swiss_roll.py --plot-only --out "
+        "<this directory>` draws them again.",
+        "",
     ]
     return "\n".join(lines)
 
@@ -328,7 +382,19 @@ def main() -> None:
     parser.add_argument("--robustness", action=argparse.BooleanOptionalAction, default=True,
                         help="also rerun with one setting changed at a time (default: on)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    parser.add_argument("--plot-only", action="store_true",
+                        help="redraw the figures of --out from its metrics.csv, maps.csv and "
+                        "figures.json (no training)")
     args = parser.parse_args()
+    if args.plot_only:
+        out = args.out.resolve()
+        missing = [name for name in FIGURE_FILES if not (out / name).is_file()]
+        if missing:
+            fail(f"{out} has no {', '.join(missing)}: not a Swiss Roll result with its figures' "
+                 "data (run without --plot-only to make one)")
+        drawn = draw_figures(out)
+        print(f"redrew {len(drawn)} figures in {out}: {', '.join(drawn)}")
+        return
     try:
         cfg = sr.SwissRollConfig(size=args.size, seeds=args.seeds, steps_per_cell=args.steps_per_cell,
                                  beta=args.beta, margin=args.margin, seed=args.seed)
@@ -348,16 +414,8 @@ def main() -> None:
     staging = out.with_name(out.name + ".incomplete")
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir(parents=True)
-    path = sr.spiral_path(cfg.size)
-    draw_maze(path, cfg.size, staging / "fig2a_maze.png")
-    for method, fig in (("rnd", "fig2b"), ("xrnd", "fig2c")):
-        draw_heatmap(results[method]["curiosity"], cfg, LABELS[method],
-                     staging / f"{fig}_{method}.png")
-    for method, fig in (("rnd", "fig7"), ("xrnd", "fig8")):
-        draw_maps(results[method]["curiosity"], path, cfg, LABELS[method],
-                  staging / f"{fig}_{method}_maps.png")
-    draw_metrics(results, staging / "metrics.png")
-    write_csv(results, staging / "metrics.csv")
+    write_figure_inputs(results, cfg, staging)
+    draw_figures(staging)
     command = "python experiments/swiss_roll.py " + " ".join(sys.argv[1:])
     text = summary(cfg, results, robustness, command.strip(), seconds)
     (staging / "summary.md").write_text(text)

@@ -2,6 +2,7 @@
 and the script end to end on a tiny maze."""
 
 import csv
+import json
 import math
 import os
 import subprocess
@@ -145,7 +146,8 @@ def test_script_on_a_tiny_maze(tmp_path):
                   "--out", str(out), cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     names = {"fig2a_maze.png", "fig2b_rnd.png", "fig2c_xrnd.png", "fig7_rnd_maps.png",
-             "fig8_xrnd_maps.png", "metrics.png", "metrics.csv", "summary.md"}
+             "fig8_xrnd_maps.png", "metrics.png", "metrics.csv", "maps.csv", "figures.json",
+             "summary.md"}
     assert {p.name for p in out.iterdir()} == names
     for name in names:
         if name.endswith(".png"):
@@ -171,6 +173,27 @@ def test_script_on_a_tiny_maze(tmp_path):
     summary = (out / "summary.md").read_text()
     assert "## Verdict" in summary and "**X-RND" in summary
     assert "--size 7 --seeds 2" in summary  # the exact command
+
+    # maps.csv: the seeds' mean of min(c, m), per visit count and cell, within [0, m]
+    with open(out / "maps.csv", newline="") as f:
+        maps = list(csv.DictReader(f))
+    assert [(r["method"], int(r["n"])) for r in maps] == [(r["method"], int(r["n"])) for r in rows]
+    assert all(0.0 <= float(v) <= TINY.margin for r in maps for k, v in r.items() if k.startswith("cell_"))
+    assert json.loads((out / "figures.json").read_text()) == {"size": 7, "margin": TINY.margin, "seeds": 2}
+
+    # The figures again from the files alone: the same images, nothing else touched.
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    for name in [n for n in before if n.endswith(".png")]:
+        (out / name).unlink()
+    redrawn = script("--plot-only", "--out", str(out), cwd=tmp_path)
+    assert redrawn.returncode == 0, redrawn.stderr
+    assert redrawn.stdout.startswith(f"redrew 6 figures in {out}: fig2a_maze.png, ")
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    refused = script("--plot-only", "--out", str(tmp_path), cwd=tmp_path)
+    assert refused.returncode == 2
+    assert refused.stderr.strip().splitlines() == [
+        f"error: {tmp_path} has no metrics.csv, maps.csv, figures.json: not a Swiss Roll result "
+        "with its figures' data (run without --plot-only to make one)"]
 
     # A rerun replaces the previous result whole.
     (out / "stale.txt").write_text("old")
