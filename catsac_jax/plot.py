@@ -214,6 +214,7 @@ def diagnostics(curves: list[Curve], plt):
         if not model:  # SAC: every state is at level 0 by definition, nothing to show
             ax_levels.text(0.5, 0.5, "no curiosity model (SAC)", transform=ax_levels.transAxes,
                            ha="center", va="center", color="0.5")
+            ax_levels.set_xlim(ax_alpha.get_xlim())  # the run's steps, not an empty axis's 0..1
         elif series and series[0][0].size:
             steps = series[0][0]
             with gaps_are_not_news():

@@ -200,3 +200,6 @@ def test_plot_labels_sac_by_what_it_uses(tmp_path):
     assert any(t.endswith("temperature alpha per curiosity level") for t in titles[:3])
     assert any(t.endswith("temperature alpha (one, global)") for t in titles[3:])
     assert "no curiosity model (SAC)" in texts
+    # the empty panel keeps the run's step axis, not an empty plot's 0..1 (read as "200m")
+    sac_alpha, sac_levels = fig.axes[3], fig.axes[4]
+    assert sac_levels.get_xlim() == sac_alpha.get_xlim() and sac_levels.get_xlim()[1] > 100
