@@ -61,111 +61,111 @@ docs: $(STAMP)
 
 # Brax's SAC beside ours (~15 min); ARGS="--sections all" for every section of bench.md.
 bench: $(STAMP)
-	$(PY) experiments/bench.py $(ARGS)
+	$(PY) experiments/benchmarks/bench.py $(ARGS)
 
 bench-update: $(STAMP)
-	$(PY) experiments/bench_update.py $(ARGS)
+	$(PY) experiments/benchmarks/bench_update.py $(ARGS)
 
 # Real training chunks of several configs, interleaved in one process (robust to drift); by
 # default SAC and CAT-SAC (~6 min), or: make bench-chunks ARGS='--variants "algo=sac" "algo=sac precision=bfloat16"'
 bench-chunks: $(STAMP)
-	$(PY) experiments/bench_chunks.py $(ARGS)
+	$(PY) experiments/benchmarks/bench_chunks.py $(ARGS)
 
 # On a GPU (< 8 min): ant at the paper's protocol for 1, 8, 128 seeds and 1024 envs beside Brax's
 # SAC, f32 and bf16, into experiments/results/gpu.md; ARGS="--smoke" checks it anywhere (tiny sizes).
 bench-gpu: $(STAMP)
-	$(PY) experiments/bench_gpu.py $(ARGS)
+	$(PY) experiments/benchmarks/bench_gpu.py $(ARGS)
 
 bench-memory: $(STAMP)
-	$(PY) experiments/memory.py --algo sac --out experiments/results/memory.md $(ARGS)
+	$(PY) experiments/benchmarks/memory.py --algo sac --out experiments/results/memory.md $(ARGS)
 
 swiss-roll: $(STAMP)
-	$(PY) experiments/swiss_roll.py $(ARGS)
+	$(PY) experiments/studies/swiss_roll.py $(ARGS)
 
 # The README's example curves, SAC and CAT-SAC: inverted_pendulum into experiments/results/curves/;
 # ARGS="--preset dmc-cheetah": dmc/CheetahRun into experiments/results/dmc_curves/ (resumable).
 curves: $(STAMP)
-	$(PY) experiments/curves.py $(ARGS)
+	$(PY) experiments/studies/curves.py $(ARGS)
 
 # Our SAC beside SBX's on Gymnasium's Hopper-v5, 3 seeds x 100K (resumable; ~2 h of CPU here):
 # SBX in its own venv, experiments/.venv-sbx; results in experiments/results/gym/.
 gym-baseline: $(STAMP)
-	$(PY) experiments/gym_baseline.py $(ARGS)
+	$(PY) experiments/studies/gym_baseline.py $(ARGS)
 
 # Table 1 / Fig. 1 (issue 12): resumable, hours of CPU; Ctrl-C stops it with a checkpoint.
 mujoco: $(STAMP)
-	$(PY) experiments/mujoco_campaign.py $(ARGS)
+	$(PY) experiments/campaigns/mujoco_campaign.py $(ARGS)
 
 mujoco-plan: $(STAMP)
-	$(PY) experiments/mujoco_campaign.py --plan $(ARGS)
+	$(PY) experiments/campaigns/mujoco_campaign.py --plan $(ARGS)
 
 # Figures and tables from the results' CSVs alone (no training).
 mujoco-report: $(STAMP)
-	$(PY) experiments/mujoco_report.py $(ARGS)
+	$(PY) experiments/reports/mujoco_report.py $(ARGS)
 
 # Ablations and sparse rewards (issue 17): resumable, days of CPU; after the Table 1 campaign.
 ablations: $(STAMP)
-	$(PY) experiments/ablations_campaign.py $(ARGS)
+	$(PY) experiments/campaigns/ablations_campaign.py $(ARGS)
 
 ablations-plan: $(STAMP)
-	$(PY) experiments/ablations_campaign.py --plan $(ARGS)
+	$(PY) experiments/campaigns/ablations_campaign.py --plan $(ARGS)
 
 ablations-report: $(STAMP)
-	$(PY) experiments/ablations_report.py $(ARGS)
+	$(PY) experiments/reports/ablations_report.py $(ARGS)
 
 # Table 1 on Gymnasium's MuJoCo tasks: resumable, 11 h here (2 cores, two CPU kinds).
 gym: $(STAMP)
-	$(PY) experiments/gym_campaign.py $(ARGS)
+	$(PY) experiments/campaigns/gym_campaign.py $(ARGS)
 
 gym-plan: $(STAMP)
-	$(PY) experiments/gym_campaign.py --plan $(ARGS)
+	$(PY) experiments/campaigns/gym_campaign.py --plan $(ARGS)
 
 gym-report: $(STAMP)
-	$(PY) experiments/gym_report.py $(ARGS)
+	$(PY) experiments/reports/gym_report.py $(ARGS)
 
 # The mechanism study on Gymnasium's tasks: CAT-SAC's curiosity in the states before a fall
 # (danger tables at 50K, 100K, 200K) and the arms that follow from it (rev, level_scale 2 and
 # 4, standardised curiosity inputs, SAC with a diagnostic model): resumable, ~34 h here.
 mechanism: $(STAMP)
-	$(PY) experiments/mechanism_campaign.py $(ARGS)
+	$(PY) experiments/campaigns/mechanism_campaign.py $(ARGS)
 
 mechanism-plan: $(STAMP)
-	$(PY) experiments/mechanism_campaign.py --plan $(ARGS)
+	$(PY) experiments/campaigns/mechanism_campaign.py --plan $(ARGS)
 
 mechanism-report: $(STAMP)
-	$(PY) experiments/mechanism_report.py $(ARGS)
+	$(PY) experiments/reports/mechanism_report.py $(ARGS)
 
 # One verdict over both suites (rliable's interval estimates), from the committed results.
 pooled-report: $(STAMP)
-	$(PY) experiments/pooled_report.py $(ARGS)
+	$(PY) experiments/reports/pooled_report.py $(ARGS)
 
 # Every report, from the results' CSVs alone (no training).
 report: $(STAMP)
-	$(PY) experiments/mujoco_report.py && $(PY) experiments/ablations_report.py && \
-	$(PY) experiments/gym_report.py && $(PY) experiments/pooled_report.py && \
-	$(PY) experiments/sim_to_sim.py --report && $(PY) experiments/mechanism_report.py
+	$(PY) experiments/reports/mujoco_report.py && $(PY) experiments/reports/ablations_report.py && \
+	$(PY) experiments/reports/gym_report.py && $(PY) experiments/reports/pooled_report.py && \
+	$(PY) experiments/studies/sim_to_sim.py --report && $(PY) experiments/reports/mechanism_report.py
 
 # The Table 1 campaigns' published policies in the other suite's simulator (evaluates what is
 # new, ~1-2 min per policy pair here), into experiments/results/sim_to_sim/.
 sim-to-sim: $(STAMP)
-	$(PY) experiments/sim_to_sim.py $(ARGS)
+	$(PY) experiments/studies/sim_to_sim.py $(ARGS)
 
 sim-to-sim-report: $(STAMP)
-	$(PY) experiments/sim_to_sim.py --report
+	$(PY) experiments/studies/sim_to_sim.py --report
 
 # The Table 1 programs that finished before policies were published (Brax's hopper, walker2d,
 # halfcheetah; Gymnasium's Hopper-v5) trained again for them (17-21 h here, the hoppers first):
 # resumable like `make gym`.
 sim-to-sim-runs: $(STAMP)
-	$(PY) experiments/sim_to_sim_campaign.py $(ARGS)
+	$(PY) experiments/campaigns/sim_to_sim_campaign.py $(ARGS)
 
 sim-to-sim-plan: $(STAMP)
-	$(PY) experiments/sim_to_sim_campaign.py --plan $(ARGS)
+	$(PY) experiments/campaigns/sim_to_sim_campaign.py --plan $(ARGS)
 
 # The campaigns, one after the other (one heavy run at a time), committing each result.
 campaigns: $(STAMP)
-	$(PY) experiments/mujoco_campaign.py --commit && $(PY) experiments/ablations_campaign.py --commit \
-	&& $(PY) experiments/gym_campaign.py --commit && $(PY) experiments/sim_to_sim_campaign.py --commit
+	$(PY) experiments/campaigns/mujoco_campaign.py --commit && $(PY) experiments/campaigns/ablations_campaign.py --commit \
+	&& $(PY) experiments/campaigns/gym_campaign.py --commit && $(PY) experiments/campaigns/sim_to_sim_campaign.py --commit
 
 clean:
 	rm -rf $(VENV) .pytest_cache

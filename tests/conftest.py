@@ -3,13 +3,12 @@ persistent compilation cache, the `slow` marker and the shared fixtures (helpers
 tests/helpers.py)."""
 
 import os
-import sys
 
 # Two CPU devices on any machine, so that the seed-axis sharding is tested everywhere; and
 # LLVM's least optimisation of the compiled code, because the suite spends most of its time
 # compiling tiny programs that then run for a few hundred steps (a third less CPU time to
 # compile and run the tiny CAT-SAC run; results move only in float32's last bits, the same
-# for every test and every process it launches; experiments/bench_compile.py measures the
+# for every test and every process it launches; experiments/benchmarks/bench_compile.py measures the
 # other flags tried). Must precede the first import of jax.
 for flag, value in (("--xla_force_host_platform_device_count", "2"),
                     ("--xla_backend_optimization_level", "0")):
@@ -26,9 +25,6 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(REPO, ".jax_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
-# The experiment scripts import each other as siblings (experiments/ is their sys.path[0]);
-# the tests import them the same way.
-sys.path.append(os.path.join(REPO, "experiments"))
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

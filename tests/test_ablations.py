@@ -1,16 +1,12 @@
-"""The ablation campaign (experiments/ablations_campaign.py): its task list (valid keys, the
+"""The ablation campaign (experiments/campaigns/ablations_campaign.py): its task list (valid keys, the
 full method not run again, paired seeds), the one-campaign-at-a-time lock; and its report
-(experiments/ablations_report.py) on synthetic results with known values."""
+(experiments/reports/ablations_report.py) on synthetic results with known values."""
 
 import csv
 import fcntl
 import json
 import os
 
-import ablations_campaign as ablations
-import ablations_report as report
-import campaign
-import mujoco_campaign
 import numpy as np
 import pytest
 from scipy import stats
@@ -18,6 +14,9 @@ from scipy import stats
 from catsac_jax import envs
 from catsac_jax.config import resolve, runs
 from catsac_jax.host import cli
+from experiments.campaigns import ablations_campaign as ablations
+from experiments.campaigns import campaign, mujoco_campaign
+from experiments.reports import ablations_report as report
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

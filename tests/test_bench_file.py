@@ -1,9 +1,8 @@
-"""experiments/bench.py rewrites only the sections it measured in bench.md, keeping the rest."""
+"""experiments/benchmarks/bench.py rewrites only the sections it measured in bench.md, keeping the rest."""
 
 import os
 
-import bench
-
+from experiments.benchmarks import bench
 from tests.helpers import REPO
 
 
@@ -43,7 +42,7 @@ def test_the_committed_file_is_in_the_written_form(tmp_path):
 def test_timings_name_the_cpu_kind_not_only_its_model(tmp_path):
     """Two machines both called "AMD EPYC" (a Zen 3 with AVX2 only, a Zen 4 with AVX512-BF16)
     must record different kinds; the widest unit wins; no cpuinfo falls back to the arch."""
-    import machine
+    from experiments import machine
 
     def kind(flags, family="25", model="1"):
         path = tmp_path / f"cpuinfo-{model}"
@@ -60,7 +59,7 @@ def test_timings_name_the_cpu_kind_not_only_its_model(tmp_path):
 
 
 def test_steal_is_read_from_proc_stat_and_bf16_counts_as_fast_only_with_amx(tmp_path):
-    import machine
+    from experiments import machine
 
     stat = tmp_path / "stat"
     # user nice system idle iowait irq softirq steal guest guest_nice

@@ -1,4 +1,4 @@
-"""experiments/bench_gpu.py, the GPU benchmark no GPU has run yet: its smoke check (tiny sizes,
+"""experiments/benchmarks/bench_gpu.py, the GPU benchmark no GPU has run yet: its smoke check (tiny sizes,
 this CPU) runs every kind of setting through to the table, and the budget and the missing GPU
 are handled."""
 
@@ -6,17 +6,18 @@ import re
 import subprocess
 import sys
 
-import bench_gpu
 import jax
 import pytest
 
+from experiments.benchmarks import bench_gpu
 from tests.helpers import REPO, cli_env, main_in_process
 
 
 @pytest.mark.slow
 def test_the_smoke_check_measures_every_kind_of_setting(tmp_path):
     out = tmp_path / "gpu.md"
-    proc = subprocess.run([sys.executable, "experiments/bench_gpu.py", "--smoke", "--out", str(out)],
+    proc = subprocess.run([sys.executable, "experiments/benchmarks/bench_gpu.py", "--smoke",
+                           "--out", str(out)],
                           capture_output=True, text=True, cwd=REPO, env=cli_env(), timeout=600)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().endswith(f"wrote {out}")

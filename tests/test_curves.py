@@ -1,13 +1,13 @@
-"""experiments/curves.py (the README's example curves) on a tiny preset of the `fast` env:
+"""experiments/studies/curves.py (the README's example curves) on a tiny preset of the `fast` env:
 trains each algorithm once, keeps its CSVs and draws from the copies, does not train a finished
 run again, and refuses a work directory made with other keys in one line."""
 
 import os
 
-import curves
 import pytest
 
 from catsac_jax import train as trainer
+from experiments.studies import curves
 from tests.helpers import TINY
 
 pytestmark = pytest.mark.slow  # trains (make test-fast skips)

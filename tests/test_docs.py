@@ -17,6 +17,7 @@ from catsac_jax.host import cli
 from tests.helpers import REPO, cli_env
 
 DOCS = [os.path.join(REPO, "README.md"), *sorted(glob.glob(os.path.join(REPO, "docs", "*.md"))),
+        os.path.join(REPO, "experiments", "README.md"),
         *sorted(glob.glob(os.path.join(REPO, "experiments", "results", "**", "README.md"),
                           recursive=True))]
 
@@ -39,6 +40,15 @@ def _quick_start() -> list[tuple[str, str]]:
     block = re.search(r"## Quick start[^\n]*\n+```bash\n(.*?)```", readme, re.S).group(1)
     return [tuple(part.strip() for part in (line + "  #").split("  #")[:2])
             for line in block.splitlines() if line.strip()]
+
+
+@pytest.mark.parametrize("path", [*DOCS, os.path.join(REPO, "Makefile")],
+                         ids=[os.path.relpath(p, REPO) for p in [*DOCS, os.path.join(REPO, "Makefile")]])
+def test_every_script_the_docs_and_the_makefile_name_exists(path):
+    """Written paths too, not only links: `python experiments/<folder>/<script>.py` as printed."""
+    named = set(re.findall(r"\bexperiments/[\w/]+\.py\b", open(path).read()))
+    missing = sorted(p for p in named if not os.path.exists(os.path.join(REPO, p)))
+    assert not missing, missing
 
 
 def test_the_quick_start_trains_resumes_plots_and_renders_one_run():

@@ -201,9 +201,9 @@ def test_the_command_as_a_user_types_it(run, tmp_path):
 
 
 def test_sim_to_sim_evaluates_each_policy_on_both_simulators_once(run, tmp_path, monkeypatch):
-    """experiments/sim_to_sim.py on the run's two policies as a one-task "suite" whose
+    """experiments/studies/sim_to_sim.py on the run's two policies as a one-task "suite" whose
     counterpart is `fast` (2 observations, 1 action as well), then on one whose sizes differ."""
-    import sim_to_sim
+    from experiments.studies import sim_to_sim
 
     program = tmp_path / "gym" / "fp-catsac-seeds0-1"
     program.mkdir(parents=True)

@@ -1,6 +1,6 @@
-"""The Gymnasium campaign (experiments/gym_campaign.py: its list of runs), its report
-(experiments/gym_report.py), the pooled statistics (experiments/aggregate_stats.py against
-rliable and hand computations) and the report over both suites (experiments/pooled_report.py)
+"""The Gymnasium campaign (experiments/campaigns/gym_campaign.py: its list of runs), its report
+(experiments/reports/gym_report.py), the pooled statistics (experiments/reports/aggregate_stats.py against
+rliable and hand computations) and the report over both suites (experiments/reports/pooled_report.py)
 on synthetic results with known values."""
 
 import csv
@@ -8,18 +8,15 @@ import json
 import os
 import subprocess
 
-import aggregate_stats as stats
-import campaign  # a sibling script: experiments/ is on sys.path
-import gym_campaign
-import gym_report
-import mujoco_campaign
 import numpy as np
-import pooled_report
 import pytest
 
 from catsac_jax import gym_tasks, rundir
 from catsac_jax.config import Config
 from catsac_jax.host import cli
+from experiments.campaigns import campaign, gym_campaign, mujoco_campaign
+from experiments.reports import aggregate_stats as stats
+from experiments.reports import gym_report, pooled_report
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = [1000, 100_000] + list(range(191_000, 200_001, 1000))

@@ -7,15 +7,14 @@ import os
 import subprocess
 import sys
 
-import campaign  # sibling scripts: experiments/ is on sys.path
-import gym_campaign
-import mechanism_campaign as mechanism
-import mechanism_danger as danger
-import mechanism_report
 import numpy as np
 import pytest
 
 from catsac_jax.host import cli
+from experiments.campaigns import campaign, gym_campaign
+from experiments.campaigns import mechanism_campaign as mechanism
+from experiments.reports import mechanism_report
+from experiments.studies import mechanism_danger as danger
 from tests.helpers import REPO, TINY_ARGS
 
 INF = math.inf
@@ -268,7 +267,7 @@ def test_seeds_to_confirm_is_the_t_tests():
     a, b = np.array([1.0, 2.0, 3.0, 4.0]), np.array([2.0, 3.0, 4.0, 5.0])
     sd = math.sqrt((np.var(a, ddof=1) + np.var(b, ddof=1)) / 2)
     n = int(mechanism_report.seeds_to_confirm(a, b))
-    import aggregate_stats
+    from experiments.reports import aggregate_stats
 
     assert aggregate_stats.power(n, 1.0, sd) >= 0.8 > aggregate_stats.power(n - 1, 1.0, sd)
 

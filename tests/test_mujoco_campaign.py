@@ -1,4 +1,4 @@
-"""The MuJoCo campaign runner (experiments/mujoco_campaign.py) on tiny runs of the `fast` env:
+"""The MuJoCo campaign runner (experiments/campaigns/mujoco_campaign.py) on tiny runs of the `fast` env:
 stages, skipping, resuming, provenance, stops; and that buffer_size = total_steps changes no
 result (what lets the campaign's runs use the smaller buffer)."""
 
@@ -12,18 +12,17 @@ import subprocess
 import sys
 import time
 
-import campaign  # a sibling script: experiments/ is on sys.path
-import mujoco_campaign
 import numpy as np
 import pytest
 
 from catsac_jax import loop, policy, rundir, train
 from catsac_jax.host import cli
+from experiments.campaigns import campaign, mujoco_campaign
 from tests.helpers import REPO, TINY_ARGS, comparable, tiny_config
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
-SCRIPT = os.path.join(REPO, "experiments", "mujoco_campaign.py")
+SCRIPT = os.path.join(REPO, "experiments", "campaigns", "mujoco_campaign.py")
 
 TINY_RUN = campaign.Run("fast-catsac", tuple(TINY_ARGS) + ("algo=catsac", "seeds=2"), 400)
 TASKS = [campaign.Task(TINY_RUN, 200), campaign.Task(TINY_RUN, 400)]
@@ -345,7 +344,7 @@ def test_plan_into_a_closed_pipe_exits_quietly(tmp_path):
 DRIVER = """
 import os, sys
 sys.path.insert(0, os.path.dirname(sys.argv[1]))
-import campaign as c
+from experiments.campaigns import campaign as c
 run = c.Run("fast-sac", tuple(sys.argv[4:]) + ("algo=sac", "seeds=2"), 1200)
 sys.exit(c.Campaign([c.Task(run, 1200)], sys.argv[2], sys.argv[3]).run())
 """
@@ -586,7 +585,8 @@ def test_each_campaigns_report_commands_parse(name, tmp_path, monkeypatch):
             return 0
 
     monkeypatch.setattr(campaign, "Campaign", Recorded)
-    assert importlib.import_module(name).main(["--runs", str(tmp_path / "runs")]) == 0
+    module = importlib.import_module(f"experiments.campaigns.{name}")
+    assert module.main(["--runs", str(tmp_path / "runs")]) == 0
     assert made["reports"] and all(by_hand.startswith("make ") for _, by_hand in made["reports"])
 
     class Parsed(Exception):

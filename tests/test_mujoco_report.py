@@ -1,4 +1,4 @@
-"""The campaign's report (experiments/mujoco_report.py) on synthetic results with known values:
+"""The campaign's report (experiments/reports/mujoco_report.py) on synthetic results with known values:
 Table 1's cells against hand computations, the baseline table, partial campaigns, figures."""
 
 import csv
@@ -6,16 +6,15 @@ import json
 import os
 import warnings
 
-import campaign
-import mujoco_campaign
-import mujoco_report as report
 import numpy as np
 import pytest
-import suite_report
 from scipy import stats
 
 from catsac_jax import rundir
 from catsac_jax.config import Config
+from experiments.campaigns import campaign, mujoco_campaign
+from experiments.reports import mujoco_report as report
+from experiments.reports import suite_report
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

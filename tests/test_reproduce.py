@@ -10,10 +10,9 @@ import re
 import subprocess
 import sys
 
-import campaign  # a sibling script: experiments/ is on sys.path
-import gym_campaign
 import pytest
 
+from experiments.campaigns import campaign, gym_campaign
 from tests.helpers import REPO, cli_env
 
 CAMPAIGNS = ["mujoco_campaign", "ablations_campaign", "gym_campaign", "sim_to_sim_campaign",
@@ -21,7 +20,7 @@ CAMPAIGNS = ["mujoco_campaign", "ablations_campaign", "gym_campaign", "sim_to_si
 
 
 def _plan(name, capsys, *args) -> list[str]:
-    assert importlib.import_module(name).main(["--plan", *args]) == 0
+    assert importlib.import_module(f"experiments.campaigns.{name}").main(["--plan", *args]) == 0
     return capsys.readouterr().out.splitlines()
 
 
@@ -34,7 +33,7 @@ def _duration(line: str) -> int:
 @pytest.mark.parametrize("name", CAMPAIGNS)
 def test_each_plan_on_a_clone_says_what_the_results_record_and_a_rerun_would_take(name, tmp_path,
                                                                                    capsys):
-    module = importlib.import_module(name)
+    module = importlib.import_module(f"experiments.campaigns.{name}")
     lines = _plan(name, capsys, "--runs", str(tmp_path / "no-runs"))
     tasks = [line for line in lines if line.startswith(("done   ", "left   "))]
     assert len(tasks) == len(module.TASKS)
@@ -61,7 +60,7 @@ def test_make_plan_passes_its_arguments(target, script):
     shown = subprocess.run(["make", "-n", target, "ARGS=--only Walker2d-v5 --results /tmp/x"],
                            cwd=REPO, capture_output=True, text=True, timeout=60)
     assert shown.returncode == 0, shown.stderr
-    assert (f"experiments/{script}.py --plan --only Walker2d-v5 --results /tmp/x"
+    assert (f"experiments/campaigns/{script}.py --plan --only Walker2d-v5 --results /tmp/x"
             in shown.stdout.splitlines()[-1]), shown.stdout
 
 
@@ -118,7 +117,7 @@ def test_the_by_hand_command_of_a_cell_runs_at_its_pinned_commit(tmp_path, capsy
 
 def test_the_docs_by_hand_commands_are_what_the_campaigns_print(capsys):
     """docs/experiments.md's Walker2d commands, line for line, from --commands."""
-    import mujoco_campaign
+    from experiments.campaigns import mujoco_campaign
 
     doc = open(os.path.join(REPO, "docs", "experiments.md")).read()
     for module, name in ((mujoco_campaign, "walker2d-sac-seeds0-1"),

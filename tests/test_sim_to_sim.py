@@ -1,15 +1,12 @@
-"""experiments/sim_to_sim.py's bookkeeping and the re-run campaign's list (the evaluations
+"""experiments/studies/sim_to_sim.py's bookkeeping and the re-run campaign's list (the evaluations
 themselves: tests/test_evaluate.py)."""
 
 import csv
 import json
 import os
 
-import campaign
-import gym_campaign
-import mujoco_campaign
-import sim_to_sim
-import sim_to_sim_campaign
+from experiments.campaigns import campaign, gym_campaign, mujoco_campaign, sim_to_sim_campaign
+from experiments.studies import sim_to_sim
 
 # Written out, not derived from the campaigns' lists: what the re-runs must be.
 RERUN_NAMES = {f"{env}-{algo}-seeds{seeds}" for env in ("hopper", "walker2d", "halfcheetah", "Hopper-v5")

@@ -17,7 +17,7 @@ from tests.helpers import REPO, cli_env
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
-SCRIPT = os.path.join(REPO, "experiments", "swiss_roll.py")
+SCRIPT = os.path.join(REPO, "experiments", "studies", "swiss_roll.py")
 
 
 @pytest.mark.parametrize("size", [5, 7, 15])

@@ -1,7 +1,7 @@
 """A run's compiled programs: its init, chunk and evaluation over the run axis (grid points x
 seeds, split over devices by `sharding`, padded with copies of the last run where the runs do
 not fill every device evenly), the inputs they build the runs from, the state's shapes, and
-their ahead-of-time compilation. The trainer and experiments/memory.py use these.
+their ahead-of-time compilation. The trainer and experiments/benchmarks/memory.py use these.
 
 Padding stays inside the programs: checkpoints and results hold the real runs only
 (`real_runs`), so a run resumes on any device count (`pad` rebuilds the copies)."""
@@ -161,7 +161,7 @@ def stored_state(progs: Programs, state_shapes):
 def compile_all(progs: Programs, state_shapes):
     """The chunk and evaluation compiled for `state_shapes`, one after the other: compiling
     them in parallel threads saved ~1 s of ~29 s here but added ~560 MiB to the run's peak
-    memory (experiments/memory.py). The heap compilation freed then goes back to the OS."""
+    memory (experiments/benchmarks/memory.py). The heap compilation freed then goes back to the OS."""
     t_shape = jax.ShapeDtypeStruct((), jnp.int32, sharding=progs.shared)
     evaluate = progs.evaluate.lower(state_shapes, t_shape).compile()
     resources.release_freed_memory()

@@ -15,7 +15,7 @@ from catsac_jax.config import Config, ConfigError
 
 GIB = 1024.0**3
 # Above the TrainState itself: the jax / brax / mujoco runtime and XLA's compilation peak
-# (experiments/memory.py: 1.30 GiB for ant SAC, ~0.2 GiB more for CAT-SAC), on the host.
+# (experiments/benchmarks/memory.py: 1.30 GiB for ant SAC, ~0.2 GiB more for CAT-SAC), on the host.
 HOST_OVERHEAD_BYTES = int(1.5 * GIB)
 # On an accelerator the compiled programs' temporaries at these sizes stay far below this.
 DEVICE_OVERHEAD_BYTES = int(0.5 * GIB)

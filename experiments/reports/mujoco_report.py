@@ -1,8 +1,8 @@
 """Figures and tables of the MuJoCo campaign from its copied CSVs alone (no training):
 
-    python experiments/mujoco_report.py        # make mujoco-report
+    python experiments/reports/mujoco_report.py        # make mujoco-report
 
-Reads experiments/results/mujoco/runs/ (what experiments/mujoco_campaign.py copies there) and
+Reads experiments/results/mujoco/runs/ (what experiments/campaigns/mujoco_campaign.py copies there) and
 writes, next to it: fig1_learning_curves.png (Fig. 1's style: mean +- 1 std over seeds per env),
 diagnostics.png (CAT-SAC's temperature per curiosity level, the fraction of update states at
 each level, entropy against target), table1.md (Table 1, CAT-SAC minus SAC seed by seed,
@@ -18,8 +18,11 @@ import argparse
 import os
 import sys
 
-import mujoco_campaign  # sibling scripts: experiments/ is on sys.path
-from suite_report import (
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+
+from experiments.campaigns import mujoco_campaign
+from experiments.reports.suite_report import (
     STD_NOTE,
     Suite,
     band,

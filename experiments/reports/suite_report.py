@@ -13,11 +13,17 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import campaign  # a sibling script: experiments/ is on sys.path
-import mujoco_campaign  # Table 1's protocol (algorithms, seeds, steps), which every suite follows
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+
 import numpy as np
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from experiments.campaigns import (
+    campaign,
+    mujoco_campaign,  # Table 1's protocol (algorithms, seeds, steps), which every suite follows
+)
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, REPO)
 
 from catsac_jax import plot, rundir  # noqa: E402

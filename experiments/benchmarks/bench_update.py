@@ -6,7 +6,7 @@ minibatches) and the curiosity cache refresh at a few buffer fills, the last two
 the 1000 env steps they cover, alternating the variants in rounds so that machine drift hits
 all alike. Reports medians over rounds and the CAT-SAC / SAC ratio.
 
-    python experiments/bench_update.py [--rounds 7] [--iters 200] [--fills 50000 200000]
+    python experiments/benchmarks/bench_update.py [--rounds 7] [--iters 200] [--fills 50000 200000]
                                        [--out experiments/results/bench_update.md]
 """
 

@@ -1,21 +1,21 @@
 """The mechanism study: does CAT-SAC's curiosity mark the states just before a fall, and do the
 changes that follow from that move the returns as it predicts? With the campaign runner
-(experiments/campaign.py: skipping, resuming, provenance, stops, commits, --finish-by):
+(experiments/campaigns/campaign.py: skipping, resuming, provenance, stops, commits, --finish-by):
 
-    python experiments/mechanism_campaign.py            # run, or continue (make mechanism)
-    python experiments/mechanism_campaign.py --plan     # what is done, what is left
-    python experiments/mechanism_campaign.py --commit --finish-by 12:45
+    python experiments/campaigns/mechanism_campaign.py            # run, or continue (make mechanism)
+    python experiments/campaigns/mechanism_campaign.py --plan     # what is done, what is left
+    python experiments/campaigns/mechanism_campaign.py --commit --finish-by 12:45
 
-Every program is a Gymnasium Table 1 program (experiments/gym_campaign.py: the paper's Table 2
+Every program is a Gymnasium Table 1 program (experiments/campaigns/gym_campaign.py: the paper's Table 2
 settings, float32, 200K env steps, seeds 0-1 and 2-3 as two programs, buffer as long as the
 run) with one arm's keys: CAT-SAC as it is; SAC with a diagnostic X-RND model that acts on
 nothing (`curiosity=xrnd`: SAC bitwise unchanged, its states scored); `rev=true` (h = H - k);
 `level_scale` 2 and 4 (h = H + lambda k); `curiosity_obs_norm=true` (X-RND on standardised
 observations). Each program trains in three stages, to 50K, 100K and 200K steps, and after
-each stage experiments/mechanism_danger.py scores its checkpoint (its own policy's
+each stage experiments/studies/mechanism_danger.py scores its checkpoint (its own policy's
 deterministic and sampling episodes, and its replay buffer) into danger-<step>.csv, published
 with the results in experiments/results/mechanism/runs/. The tables and the verdict come
-from the copied CSVs alone: experiments/mechanism_report.py (make mechanism-report), which
+from the copied CSVs alone: experiments/reports/mechanism_report.py (make mechanism-report), which
 runs after each finished program. Run directories: ~/catsac_runs/mechanism
 ($CATSAC_MECHANISM_RUNS). One campaign runs at a time (the shared lock).
 """
@@ -26,15 +26,17 @@ import dataclasses
 import os
 import sys
 
-import campaign  # a sibling script: experiments/ is on sys.path
-import gym_campaign
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from experiments.campaigns import campaign, gym_campaign
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 Run, Task = campaign.Run, campaign.Task
 RESULTS = os.path.join(REPO, "experiments", "results", "mechanism")
 RUNS = os.environ.get("CATSAC_MECHANISM_RUNS",
                       os.path.join(os.path.expanduser("~"), "catsac_runs", "mechanism"))
-DANGER = os.path.join(REPO, "experiments", "mechanism_danger.py")
+DANGER = os.path.join(REPO, "experiments", "studies", "mechanism_danger.py")
 
 # {arm: its keys in place of Table 1's `algo=`}; each arm is one change to CAT-SAC but the
 # diagnostic SAC, which is Table 1's SAC with its states scored.
@@ -87,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     return campaign.command_line(sys.argv[1:] if argv is None else argv, __doc__, TASKS, RESULTS,
                                  RUNS, "$CATSAC_MECHANISM_RUNS", "mechanism",
                                  "make mechanism-report",
-                                 os.path.join(REPO, "experiments", "mechanism_report.py"),
+                                 os.path.join(REPO, "experiments", "reports", "mechanism_report.py"),
                                  reference=((gym_campaign.RESULTS, gym_campaign.TASKS),),
                                  analyses=((DANGER, "danger"),))
 

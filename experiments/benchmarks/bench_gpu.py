@@ -12,8 +12,8 @@ check): what the budget leaves out is listed as not run, never silently dropped.
 env-steps/s of a run is the median over its chunks that lie entirely past learning_starts
 (the trainer's `env_steps_per_s`; Brax's `training/sps`): compilation and evaluation excluded.
 
-    python experiments/bench_gpu.py                 # on a GPU: experiments/results/gpu.md
-    python experiments/bench_gpu.py --smoke         # tiny sizes on any machine (the test suite's check)
+    python experiments/benchmarks/bench_gpu.py                 # on a GPU: experiments/results/gpu.md
+    python experiments/benchmarks/bench_gpu.py --smoke   # tiny sizes on any machine (the suite's check)
     make bench-gpu ARGS="--budget-s 300"
 """
 
@@ -31,7 +31,7 @@ import sys
 import tempfile
 import time
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 OUT = os.path.join(REPO, "experiments", "results", "gpu.md")
 PAPER_SEEDS = (1, 8, 128)
 RESULT = "RESULT "  # a worker's last stdout line: RESULT {json}
@@ -297,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     card = device.get("nvidia_smi") or device["kind"]
     lines = [f"# GPU benchmark{' (smoke check: tiny sizes, not a measurement)' if args.smoke else ''}",
              "", f"Device: {card} ({device['platform']}, {device['count']} device(s) seen, jax "
-             f"{device['jax']}); commit {_commit()}; {stamp}; `python experiments/bench_gpu.py"
+             f"{device['jax']}); commit {_commit()}; {stamp}; `python experiments/benchmarks/bench_gpu.py"
              f"{' --smoke' if args.smoke else ''}`, budget {args.budget_s:.0f} s, "
              f"{time.time() - start:.0f} s in all.", "",
              f"env `{sizes.env}`, {sizes.hidden}x{sizes.hidden} MLPs, each setting in its own "

@@ -1,8 +1,8 @@
 """One verdict over both suites: CAT-SAC against SAC on Brax's four MuJoCo ports and on
-Gymnasium's four MuJoCo tasks, pooled with rliable's statistics (experiments/aggregate_stats.py),
+Gymnasium's four MuJoCo tasks, pooled with rliable's statistics (experiments/reports/aggregate_stats.py),
 from the campaigns' copied CSVs alone (no training):
 
-    python experiments/pooled_report.py        # make pooled-report
+    python experiments/reports/pooled_report.py        # make pooled-report
 
 Reads the Table 1 cells of experiments/results/mujoco/runs/ and experiments/results/gym/runs/
 and writes into experiments/results/pooled/: report.md (interquartile mean and mean of
@@ -20,15 +20,17 @@ import argparse
 import os
 import sys
 
-import aggregate_stats as stats  # sibling scripts: experiments/ is on sys.path
-import gym_campaign
-import gym_report
-import mujoco_campaign
-import mujoco_report as report
-import numpy as np
-import suite_report
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+import numpy as np
+
+from experiments.campaigns import gym_campaign, mujoco_campaign
+from experiments.reports import aggregate_stats as stats
+from experiments.reports import gym_report, suite_report
+from experiments.reports import mujoco_report as report
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 OUT = os.path.join(REPO, "experiments", "results", "pooled")
 SUITES = {"Brax": (report.BRAX, mujoco_campaign.RESULTS),
           "Gymnasium": (gym_report.GYM, gym_campaign.RESULTS)}

@@ -9,14 +9,14 @@ compiled program per (task, algorithm, env) through `catsac_jax.evaluate`.
 
 The evaluations are kept in experiments/results/sim_to_sim/evaluations.json (each with the
 SHA-256 of its policy file), so a second run evaluates only what is new and the table is a
-function of that file. The Gymnasium campaign (experiments/gym_campaign.py) runs this script
+function of that file. The Gymnasium campaign (experiments/campaigns/gym_campaign.py) runs this script
 after each finished program:
 
-    python experiments/sim_to_sim.py            # evaluate what is new, then write the table
-    python experiments/sim_to_sim.py --report   # the table from the kept evaluations only
+    python experiments/studies/sim_to_sim.py            # evaluate what is new, then write the table
+    python experiments/studies/sim_to_sim.py --report   # the table from the kept evaluations only
 
 Brax's Table 1 campaign and Gymnasium's Hopper-v5 cells ran before policies were published:
-those programs (but Brax's ant) are trained again for them by experiments/sim_to_sim_campaign.py,
+those programs (but Brax's ant) are trained again for them by experiments/campaigns/sim_to_sim_campaign.py,
 which runs this script after each finished program (and the table then also says how the
 re-runs compare with Table 1's runs).
 """
@@ -32,13 +32,16 @@ import re
 import statistics
 import sys
 
-import suite_report  # a sibling script: experiments/ is on sys.path
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from experiments.reports import suite_report
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 RESULTS = os.path.join(REPO, "experiments", "results")
 OUT = os.path.join(RESULTS, "sim_to_sim")
 EVALUATIONS = os.path.join(OUT, "evaluations.json")
-# Each suite's Table 1 programs (experiments/mujoco_campaign.py, experiments/gym_campaign.py)
+# Each suite's Table 1 programs (experiments/campaigns/mujoco_campaign.py and gym_campaign.py)
 TABLE1 = [os.path.join(RESULTS, "mujoco", "runs"), os.path.join(RESULTS, "gym", "runs")]
 RERUNS = os.path.join(OUT, "runs")  # those trained again for their policies: sim_to_sim_campaign.py
 POLICY_DIRS = [*TABLE1, RERUNS]  # where the published policies are
@@ -214,7 +217,7 @@ def reproduction(reruns: str = RERUNS, table1: list[str] = TABLE1) -> list[str]:
         return []
     return ["## Table 1's programs trained again", "",
             "The re-runs that give the policies Table 1's campaigns did not publish "
-            "(experiments/sim_to_sim_campaign.py: the same keys and pinned commits as Table 1's) "
+            "(experiments/campaigns/sim_to_sim_campaign.py: the same keys and pinned commits as Table 1's) "
             "against the committed Table 1 runs: the "
             "evaluations whose `eval_return` has the same bits, and the final returns (Table 1 -> "
             "re-run). Bits can differ between CPU kinds (XLA compiles for the vector units it "
@@ -300,7 +303,7 @@ def write_report(found: list[dict], evaluations: dict, out: str = OUT) -> str:
              f"deterministic episodes each, the same starts for every policy (eval_seed {EVAL_SEED}); "
              "returns are the mean over seeds (± std) of each seed's mean over its episodes; "
              "retained is the other simulator's mean over the own one's. `python "
-             "experiments/sim_to_sim.py` (`make sim-to-sim`) evaluates what is new and rewrites this "
+             "experiments/studies/sim_to_sim.py` (`make sim-to-sim`) evaluates what is new and rewrites this "
              "file from `evaluations.json`.", "", *table(found, evaluations), ""]
     gaps = missing(found, evaluations)
     if gaps:

@@ -1,21 +1,21 @@
 """Table 1 on the paper's own benchmark: Gymnasium's MuJoCo tasks (v5, `env=gym/<id>`), with
 the campaign runner (same skipping, resuming, provenance, stops, commits and
---finish-by; experiments/campaign.py):
+--finish-by; experiments/campaigns/campaign.py):
 
-    python experiments/gym_campaign.py            # run, or continue, whatever is left (make gym)
-    python experiments/gym_campaign.py --plan     # what is done, what is left, the estimated time
-    python experiments/gym_campaign.py --commit   # also `git commit` each finished program
-    python experiments/gym_campaign.py --finish-by 12:45  # only what fits, then stop
+    python experiments/campaigns/gym_campaign.py            # run, or continue, whatever is left (make gym)
+    python experiments/campaigns/gym_campaign.py --plan     # what is done, what is left, the estimated time
+    python experiments/campaigns/gym_campaign.py --commit   # also `git commit` each finished program
+    python experiments/campaigns/gym_campaign.py --finish-by 12:45  # only what fits, then stop
 
 The runs are Table 1's on Brax (experiments/results/mujoco/) but the env: SAC and CAT-SAC at
 the defaults (the paper's Table 2), float32, 200K env steps, seeds 0-3 as two programs of two
 seeds, SAC's and CAT-SAC's seed s sharing initial networks and random-phase data. Results go
 to experiments/results/gym/runs/, run directories to ~/catsac_runs/gym (--runs /
 $CATSAC_GYM_RUNS). Only one campaign runs at a time (all hold ~/catsac_runs/campaign.lock).
-The tables and figures come from the copied CSVs alone: experiments/gym_report.py
-(make gym-report), which runs after each finished program, and then experiments/sim_to_sim.py
+The tables and figures come from the copied CSVs alone: experiments/reports/gym_report.py
+(make gym-report), which runs after each finished program, and then experiments/studies/sim_to_sim.py
 (make sim-to-sim: the program's published policies on Brax's task) and
-experiments/pooled_report.py (make pooled-report: the verdict over both suites).
+experiments/reports/pooled_report.py (make pooled-report: the verdict over both suites).
 """
 
 from __future__ import annotations
@@ -24,10 +24,12 @@ import dataclasses
 import os
 import sys
 
-import campaign  # a sibling script: experiments/ is on sys.path
-import mujoco_campaign
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from experiments.campaigns import campaign, mujoco_campaign
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 Run, Task = campaign.Run, campaign.Task
 
 RESULTS = os.path.join(REPO, "experiments", "results", "gym")
@@ -72,13 +74,14 @@ TASKS = [Task(run, STEPS) for env in ENVS
 def main(argv: list[str] | None = None) -> int:
     return campaign.command_line(sys.argv[1:] if argv is None else argv, __doc__, TASKS, RESULTS,
                                  RUNS, "$CATSAC_GYM_RUNS", "gym", "make gym-report",
-                                 os.path.join(REPO, "experiments", "gym_report.py"),
+                                 os.path.join(REPO, "experiments", "reports", "gym_report.py"),
                                  reference=((mujoco_campaign.RESULTS, mujoco_campaign.TASKS),),
                                  # each cell's policies on Brax's task as soon as they exist,
                                  # and the verdict over both suites
-                                 more_reports=((os.path.join(REPO, "experiments", "sim_to_sim.py"),
+                                 more_reports=((os.path.join(REPO, "experiments", "studies", "sim_to_sim.py"),
                                                 "make sim-to-sim", "--results"),
-                                               (os.path.join(REPO, "experiments", "pooled_report.py"),
+                                               (os.path.join(REPO, "experiments", "reports",
+                                                             "pooled_report.py"),
                                                 "make pooled-report", "--gym-results")))
 
 

@@ -3,7 +3,7 @@ hard intervals): uniform random actions, as in a run's first `learning_starts` s
 Brax env for whole episodes; per interval, the share of episodes that pass at least one anchor
 and the mean anchors passed (anchors every interval metres along x, from x = 0; anchors.py).
 
-    python experiments/anchor_drift.py [--env halfcheetah] [--episodes 256] [--intervals ...]
+    python experiments/studies/anchor_drift.py [--env halfcheetah] [--episodes 256] [--intervals ...]
 
 Writes experiments/results/ablations/anchors.md.
 """
@@ -15,7 +15,7 @@ import os
 import sys
 import time
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, REPO)
 OUT = os.path.join(REPO, "experiments", "results", "ablations", "anchors.md")
 
@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     lines = [f"# The anchor task on {args.env}: what a random policy reaches", "",
-             f"`python experiments/anchor_drift.py --env {args.env} --episodes {args.episodes} "
+             f"`python experiments/studies/anchor_drift.py --env {args.env} --episodes {args.episodes} "
              f"--length {args.length} --seed {args.seed}`: uniform random actions (a run's first "
              f"learning_starts steps) for {args.episodes} episodes of {args.length} steps. "
              f"Furthest torso x per episode: median {np.median(furthest):.2f} m, 90th percentile "

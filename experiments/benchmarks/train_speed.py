@@ -5,7 +5,7 @@ Runs `catsac_jax.train.run` for each (algo, seeds) given, with the paper's setti
 that are entirely past `learning_starts` (so every step does one gradient update), the
 aggregate over seeds, and the compile time.
 
-    python experiments/train_speed.py --env ant --algos sac catsac --seeds 1 4 --total-steps 8000
+    python experiments/benchmarks/train_speed.py --env ant --algos sac catsac --seeds 1 4 --total-steps 8000
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """Figures and tables of the ablation campaign from its copied CSVs alone (no training):
 
-    python experiments/ablations_report.py        # make ablations-report
+    python experiments/reports/ablations_report.py        # make ablations-report
 
-Reads experiments/results/ablations/runs/ (experiments/ablations_campaign.py copies runs there)
+Reads experiments/results/ablations/runs/ (experiments/campaigns/ablations_campaign.py copies runs there)
 and Table 1's hopper runs in experiments/results/mujoco/runs/ (the full method and SAC), and
 writes into experiments/results/ablations/: fig4ab.png, fig3.png, fig4cd.png (hopper) and
 ablations.md; fig5.png (the sparse tasks) and sparse.md. Each table: per arm, the seeds that
@@ -18,13 +18,14 @@ import argparse
 import os
 import sys
 
-import ablations_campaign as ablations  # sibling scripts: experiments/ is on sys.path
-import aggregate_stats
-import mujoco_campaign
-import mujoco_report
-import suite_report
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from experiments.campaigns import ablations_campaign as ablations
+from experiments.campaigns import mujoco_campaign
+from experiments.reports import aggregate_stats, mujoco_report, suite_report
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, REPO)
 
 FULL = "CAT-SAC (full)"
@@ -132,7 +133,7 @@ def ablations_md(results: str, mujoco_results: str) -> str:
              "P(arm > full): the probability that a seed of the arm beats a seed of the full "
              "method on its last-10 mean (the Mann-Whitney U over 4 x 4 pairs, ties half; 0.5: "
              "no difference), with its 95% stratified-bootstrap interval "
-             f"({aggregate_stats.REPS} replications; rliable, experiments/aggregate_stats.py).", ""]
+             f"({aggregate_stats.REPS} replications; rliable, experiments/reports/aggregate_stats.py).", ""]
     for figure in ablations.FIGURES:
         lines += [f"## {intro[figure]}", "",
                   *table(hopper_arms(results, mujoco_results, figure), step, improvement=True), ""]

@@ -1,12 +1,12 @@
 """The ablation campaign (issue 17): which part of CAT-SAC matters (the paper's Fig. 3, 4) and
 whether it helps where rewards are sparse (Fig. 5, and two DeepMind Control sparse tasks). One
 resumable command runs all of it, with the MuJoCo campaign's runner (same skipping, resuming,
-provenance, stops and commits; experiments/campaign.py):
+provenance, stops and commits; experiments/campaigns/campaign.py):
 
-    python experiments/ablations_campaign.py            # run, or continue (make ablations)
-    python experiments/ablations_campaign.py --plan     # what is done, what is left
-    python experiments/ablations_campaign.py --commit   # also `git commit` each finished run
-    python experiments/ablations_campaign.py --finish-by 12:45  # only what fits, then stop
+    python experiments/campaigns/ablations_campaign.py            # run, or continue (make ablations)
+    python experiments/campaigns/ablations_campaign.py --plan     # what is done, what is left
+    python experiments/campaigns/ablations_campaign.py --commit   # also `git commit` each finished run
+    python experiments/campaigns/ablations_campaign.py --finish-by 12:45  # only what fits, then stop
 
 Results go to experiments/results/ablations/runs/, run directories to ~/catsac_runs/ablations
 (--runs / $CATSAC_ABLATION_RUNS). The full method's and SAC's hopper runs are Table 1's (same
@@ -14,7 +14,7 @@ keys, same seeds), read from experiments/results/mujoco/runs/: they are not run 
 it once the Table 1 campaign is complete (`make campaigns` runs the two in order): only one
 campaign runs at a time (both hold ~/catsac_runs/campaign.lock, or $CATSAC_CAMPAIGN_LOCK,
 while they run: a second is refused). The figures and tables come from the copied CSVs
-alone: experiments/ablations_report.py.
+alone: experiments/reports/ablations_report.py.
 """
 
 from __future__ import annotations
@@ -23,10 +23,12 @@ import dataclasses
 import os
 import sys
 
-import campaign  # a sibling script: experiments/ is on sys.path
-import mujoco_campaign
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from experiments.campaigns import campaign, mujoco_campaign
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 Run, Task = campaign.Run, campaign.Task
 
 RESULTS = os.path.join(REPO, "experiments", "results", "ablations")
@@ -128,7 +130,7 @@ TASKS = [
 def main(argv: list[str] | None = None) -> int:
     return campaign.command_line(sys.argv[1:] if argv is None else argv, __doc__, TASKS, RESULTS,
                                  RUNS, "$CATSAC_ABLATION_RUNS", "ablations", "make ablations-report",
-                                 os.path.join(REPO, "experiments", "ablations_report.py"),
+                                 os.path.join(REPO, "experiments", "reports", "ablations_report.py"),
                                  reference=((mujoco_campaign.RESULTS, mujoco_campaign.TASKS),))
 
 

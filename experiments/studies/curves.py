@@ -20,7 +20,7 @@ import shutil
 import sys
 from dataclasses import dataclass, field
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, REPO)
 RESULTS = os.path.join(REPO, "experiments", "results")
 ALGOS = ("catsac", "sac")

@@ -37,9 +37,12 @@ import time
 from dataclasses import dataclass
 from importlib import metadata
 
-import machine  # a sibling script: experiments/ is on sys.path
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from experiments import machine
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 CAMPAIGN_FILE = "campaign.json"
 # Held while a campaign runs, so that a second one (this one again, or the ablations) cannot
 # share the two cores with it: both commands use LOCK; a Campaign made without a lock path
@@ -414,7 +417,7 @@ def by_hand(tasks: list[Task], results: str) -> str:
         run = task.run
         if run.kind != "ours":
             blocks.append(f"# {run.name}: Brax's own SAC, one process per seed\n" + "\n".join(
-                f"python experiments/campaign.py --brax-worker {run.env} {seed} {task.until} "
+                f"python experiments/campaigns/campaign.py --brax-worker {run.env} {seed} {task.until} "
                 f"runs/{run.name}/seed{seed}" for seed in run.seeds))
             continue
         train = " ".join(["python -m catsac_jax.train", *run.keys, f"total_steps={task.until}",
@@ -496,8 +499,8 @@ def provenance(pinned: str | None = None) -> dict:
     if pinned:
         return {"commit": pinned, "uncommitted_changes": [], "machine": _machine()}
     dirty = [line[3:] for line in _git("status", "--porcelain").splitlines()
-             if line[3:].startswith(("catsac_jax/", "experiments/mujoco_", "experiments/ablations_",
-                                     "pyproject", "requirements"))]
+             if line[3:].startswith(("catsac_jax/", "experiments/campaigns/", "pyproject",
+                                     "requirements"))]
     return {"commit": _git("rev-parse", "HEAD"), "uncommitted_changes": dirty,
             "machine": _machine()}
 
@@ -1044,10 +1047,10 @@ def _finish_by_arg(text: str) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python experiments/campaign.py --brax-worker ENV SEED STEPS OUT`: one seed of Brax's
+    """`python experiments/campaigns/campaign.py --brax-worker ENV SEED STEPS OUT`: one seed of Brax's
     SAC (what `Campaign` starts for a `BraxRun`)."""
     argv = sys.argv[1:] if argv is None else argv
-    usage = ("usage: python experiments/campaign.py --brax-worker ENV SEED STEPS OUT (the "
+    usage = ("usage: python experiments/campaigns/campaign.py --brax-worker ENV SEED STEPS OUT (the "
              "campaigns themselves: mujoco_campaign.py, ablations_campaign.py, gym_campaign.py)")
     if argv in (["-h"], ["--help"]):
         print(usage)

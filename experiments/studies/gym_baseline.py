@@ -8,8 +8,8 @@ env steps, 10 deterministic evaluation episodes every 1000 steps on a separate e
 stable-baselines3 and PyTorch, so it lives in its own virtual environment
 (`experiments/.venv-sbx`, git-ignored, made by `setup`), never in the project's.
 
-    python experiments/gym_baseline.py            # setup, ours, sbx, report (resumable)
-    python experiments/gym_baseline.py report     # redraw from the kept results
+    python experiments/studies/gym_baseline.py            # setup, ours, sbx, report (resumable)
+    python experiments/studies/gym_baseline.py report     # redraw from the kept results
 
 Ours trains its 3 seeds as one program in runs/gym_baseline/sac (Ctrl-C checkpoints; the same
 command resumes); SBX trains one seed at a time, each written to
@@ -28,9 +28,12 @@ import subprocess
 import sys
 import time
 
-import machine  # a sibling script: experiments/ is on sys.path
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from experiments import machine
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 OUT = os.path.join(REPO, "experiments", "results", "gym")
 VENV = os.path.join(REPO, "experiments", ".venv-sbx")
 WORK = os.path.join(REPO, "runs", "gym_baseline")  # our runs' directories while they train
@@ -192,7 +195,8 @@ def report() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
-    from mujoco_report import STD_NOTE, p_text, welch_p  # a sibling script
+
+    from experiments.reports.mujoco_report import STD_NOTE, p_text, welch_p  # a sibling script
 
     def segments_of(name):
         with open(os.path.join(OUT, "runs", name, "segments.json")) as fh:
@@ -259,7 +263,7 @@ def report() -> None:
         ratio = sbx_last["wall_s"] / sum(seg["wall_s"] for seg in ours_alone)
         lines += ["", f"Side by side on one machine ({sbx_last['cpu']}), one seed each, one "
                   f"after the other: ours trains {ratio:.2f}x as fast as SBX."]
-    text = (f"_Made by `python experiments/gym_baseline.py`; trained at commit(s) "
+    text = (f"_Made by `python experiments/studies/gym_baseline.py`; trained at commit(s) "
             f"{', '.join(sorted(commits))}, {os.cpu_count()} CPUs; ours trained its 3 seeds in "
             "one program, SBX one seed after another._\n\n" + "\n".join(lines) + "\n")
     with open(os.path.join(OUT, "sbx_baseline.md"), "w") as fh:

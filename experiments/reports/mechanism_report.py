@@ -1,9 +1,9 @@
 """The mechanism study's tables and figures from its copied CSVs alone (no training):
 
-    python experiments/mechanism_report.py        # make mechanism-report
+    python experiments/reports/mechanism_report.py        # make mechanism-report
 
 Reads experiments/results/mechanism/runs/ (metrics.csv and each stage's danger-<step>.csv,
-which experiments/mechanism_campaign.py copies there) and Gymnasium's Table 1 runs in
+which experiments/campaigns/mechanism_campaign.py copies there) and Gymnasium's Table 1 runs in
 experiments/results/gym/runs/, and writes into experiments/results/mechanism/:
 - danger.md: per env, arm and step, pooled over the seeds (weighted by states): how the
   states spread over the curiosity levels and how many of each level's states lie within 10
@@ -27,12 +27,15 @@ import math
 import os
 import sys
 
-import aggregate_stats  # sibling scripts: experiments/ is on sys.path
-import gym_campaign
-import mechanism_campaign as mechanism
-import mechanism_danger as danger
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+
 import numpy as np
-import suite_report
+
+from experiments.campaigns import gym_campaign
+from experiments.campaigns import mechanism_campaign as mechanism
+from experiments.reports import aggregate_stats, suite_report
+from experiments.studies import mechanism_danger as danger
 
 LABELS = {"catsac": "CAT-SAC (re-run)", "sacdiag": "SAC (diagnostic X-RND)",
           "rev": "CAT-SAC rev: h = H - k", "lambda2": "CAT-SAC lambda 2: h = H + 2k",
@@ -158,7 +161,7 @@ def danger_md(results: str) -> str:
              "episodes per seed of the policy at that step, from the same starts, and the "
              "replay buffer's transitions (all of training so far, random phase included). "
              "Pooled over the seeds, each weighted by its states "
-             "(experiments/mechanism_danger.py; per seed in runs/*/danger-<step>.csv). "
+             "(experiments/studies/mechanism_danger.py; per seed in runs/*/danger-<step>.csv). "
              "HalfCheetah-v5 never terminates: its columns are 0% by construction.", "",
              "## Summary", "", *summary_lines(results), "", "## Per level", ""]
     for env, arms in mechanism.ENV_ARMS.items():

@@ -3,9 +3,9 @@
 Runs `catsac_jax.tools.swiss_roll` for both methods (vmapped over seeds, one jitted program each),
 draws the paper's figures and writes the metrics and a plain verdict:
 
-    python experiments/swiss_roll.py                       # about a minute on a 2-core CPU
-    python experiments/swiss_roll.py --size 7 --seeds 2 --no-robustness --out /tmp/sr
-    python experiments/swiss_roll.py --plot-only           # redraw the figures from the files
+    python experiments/studies/swiss_roll.py                       # about a minute on a 2-core CPU
+    python experiments/studies/swiss_roll.py --size 7 --seeds 2 --no-robustness --out /tmp/sr
+    python experiments/studies/swiss_roll.py --plot-only           # redraw the figures from the files
 
 Outputs in --out (default experiments/results/swiss_roll/), written to `<out>.incomplete` and
 moved into place at the end, so a stopped run never leaves a half-written directory:
@@ -39,7 +39,7 @@ import numpy as np  # noqa: E402
 
 from catsac_jax.tools import swiss_roll as sr  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DEFAULT_OUT = REPO / "experiments" / "results" / "swiss_roll"
 LABELS = {"rnd": "RND", "xrnd": "X-RND"}
 SNAPSHOTS = 12  # maps per method in Fig. 7 / 8
@@ -344,7 +344,7 @@ def summary(cfg, results, robustness, command, seconds) -> str:
         "- `metrics.png`: the three metrics against n (mean ± std over seeds).",
         "",
         "Each is drawn from `metrics.csv`, `maps.csv` (the seeds' mean of min(c, m) of every cell "
-        "at every n) and `figures.json`: `python experiments/swiss_roll.py --plot-only --out "
+        "at every n) and `figures.json`: `python experiments/studies/swiss_roll.py --plot-only --out "
         "<this directory>` draws them again.",
         "",
     ]
@@ -416,7 +416,7 @@ def main() -> None:
     staging.mkdir(parents=True)
     write_figure_inputs(results, cfg, staging)
     draw_figures(staging)
-    command = "python experiments/swiss_roll.py " + " ".join(sys.argv[1:])
+    command = "python experiments/studies/swiss_roll.py " + " ".join(sys.argv[1:])
     text = summary(cfg, results, robustness, command.strip(), seconds)
     (staging / "summary.md").write_text(text)
     if out.exists():  # a previous result of this script (checked above): replaced whole

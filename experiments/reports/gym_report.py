@@ -1,9 +1,9 @@
 """Figures and tables of the Gymnasium campaign from its copied CSVs alone (no training):
 
-    python experiments/gym_report.py        # make gym-report
+    python experiments/reports/gym_report.py        # make gym-report
 
-Reads experiments/results/gym/runs/ (what experiments/gym_campaign.py copies there) and writes,
-next to it, what experiments/mujoco_report.py writes for Brax's tasks: table1.md (Table 1 with
+Reads experiments/results/gym/runs/ (what experiments/campaigns/gym_campaign.py copies there) and writes,
+next to it, what experiments/reports/mujoco_report.py writes for Brax's tasks: table1.md (Table 1 with
 the paper's numbers beside ours, CAT-SAC minus SAC seed by seed, each program's cost),
 fig1_learning_curves.png and diagnostics.png. Cells not run yet are marked as such.
 """
@@ -14,8 +14,11 @@ import argparse
 import os
 import sys
 
-import gym_campaign as campaign  # sibling scripts: experiments/ is on sys.path
-import suite_report
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+
+from experiments.campaigns import gym_campaign as campaign
+from experiments.reports import suite_report
 
 GYM = suite_report.Suite(
     "Gymnasium MuJoCo (v5)", tuple(campaign.ENVS), campaign.table1_runs, campaign.ENVS.get,

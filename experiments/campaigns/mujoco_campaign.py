@@ -1,13 +1,13 @@
 """The MuJoCo campaign (issue 12): the paper's Table 1 and Fig. 1 on Brax/MJX, and the SAC
 baseline check against Brax's own SAC trainer. One resumable command runs all of it:
 
-    python experiments/mujoco_campaign.py            # run, or continue, whatever is left (make mujoco)
-    python experiments/mujoco_campaign.py --plan     # what is done, what is left, the estimated time
-    python experiments/mujoco_campaign.py --commit   # also `git commit` each finished run's results
-    python experiments/mujoco_campaign.py --finish-by 12:45  # only what fits before, then stop
+    python experiments/campaigns/mujoco_campaign.py          # run, or continue, what is left (make mujoco)
+    python experiments/campaigns/mujoco_campaign.py --plan   # what is done, what is left, the estimate
+    python experiments/campaigns/mujoco_campaign.py --commit   # also `git commit` each finished run's results
+    python experiments/campaigns/mujoco_campaign.py --finish-by 12:45  # only what fits before, then stop
 
 This module is the campaign's list of runs (`TASKS`, in order) and its paths; the runner is
-experiments/campaign.py. A task whose results are already in
+experiments/campaigns/campaign.py. A task whose results are already in
 experiments/results/mujoco/runs/ is skipped; a run whose run directory exists (under
 ~/catsac_runs/mujoco, or --runs / $CATSAC_RUNS) is resumed (`resume=`); otherwise it starts.
 After every training segment the run's config.yaml, metrics.csv, summary.json and
@@ -16,7 +16,7 @@ copied into the results, never its checkpoints. Ctrl-C or SIGTERM stops the curr
 the end of its chunk with a checkpoint (so a stop costs at most one chunk) and exits 130 / 143;
 the next start continues it. Brax's SAC runs cannot resume: a stopped one starts again (its
 seeds run at once, one process each, about 20 minutes in all). The figures and tables come
-from the copied CSVs alone: `python experiments/mujoco_report.py` (make mujoco-report), which
+from the copied CSVs alone: `python experiments/reports/mujoco_report.py` (make mujoco-report), which
 the campaign also runs after each finished program (and, with --commit, commits what it
 wrote), so that the committed tables never lag the committed runs.
 """
@@ -27,8 +27,11 @@ import dataclasses
 import os
 import sys
 
-import campaign  # a sibling script: experiments/ is on sys.path
-from campaign import REPO, BraxRun, Run, Task
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+
+from experiments.campaigns import campaign
+from experiments.campaigns.campaign import REPO, BraxRun, Run, Task
 
 RESULTS = os.path.join(REPO, "experiments", "results", "mujoco")
 RUNS = os.environ.get("CATSAC_RUNS", os.path.join(os.path.expanduser("~"), "catsac_runs", "mujoco"))
@@ -125,7 +128,7 @@ TASKS = [
 def main(argv: list[str] | None = None) -> int:
     return campaign.command_line(sys.argv[1:] if argv is None else argv, __doc__, TASKS, RESULTS,
                                  RUNS, "$CATSAC_RUNS", "mujoco", "make mujoco-report",
-                                 os.path.join(REPO, "experiments", "mujoco_report.py"))
+                                 os.path.join(REPO, "experiments", "reports", "mujoco_report.py"))
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """The danger table of one checkpoint: does curiosity mark the states just before a fall?
 
-    python experiments/mechanism_danger.py RUN_DIR [--step S] [--episodes 30] [--out FILE]
+    python experiments/studies/mechanism_danger.py RUN_DIR [--step S] [--episodes 30] [--out FILE]
 
 For every run of RUN_DIR (each seed) and three sources of states: `deterministic` and
 `sampling` episodes of the run's own policy at checkpoint S (default: the latest), in the
@@ -15,7 +15,7 @@ sample per state) and mean temperature alpha(s); a row `all` per source, and eac
 episode and termination counts. SAC runs need a model to be scored by: train them with a
 diagnostic one (`algo=sac curiosity=xrnd`, which leaves SAC bitwise as it is).
 
-The experiments/mechanism_campaign.py programs run this at 50K, 100K and 200K steps and
+The experiments/campaigns/mechanism_campaign.py programs run this at 50K, 100K and 200K steps and
 publish each table with their results (run directories are not kept); experiments/
 mechanism_report.py reads the tables.
 """
@@ -29,7 +29,7 @@ import sys
 
 import numpy as np
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SOURCES = ("deterministic", "sampling", "buffer")
 NEAR = (10, 50)  # "within N steps of a termination"
 EPISODES = 30  # per source and run

@@ -8,7 +8,7 @@ off so that every process compiles, interleaved over repeats so that drift hits 
 variant alike; it prints the median CPU seconds of each (process and children, the whole
 command: imports, compiling, training, checkpoints) and the compile line the command prints.
 
-    python experiments/bench_compile.py [--repeats 3] [--env fast] [--variants base suite]
+    python experiments/benchmarks/bench_compile.py [--repeats 3] [--env fast] [--variants base suite]
 """
 
 from __future__ import annotations
@@ -21,9 +21,12 @@ import subprocess
 import sys
 import tempfile
 
-import machine
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from experiments import machine
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, REPO)
 
 from tests.helpers import tiny_args  # noqa: E402 (after the repository is importable)

@@ -17,9 +17,9 @@ By default (`make bench`) only the trainers, 2 alternating repeats, bfloat16 onl
 with AMX (elsewhere it is known slower): ~15 minutes on a 2-core AMD EPYC. A run that lost
 over 1% of its CPU time to steal is run again once.
 
-    python experiments/bench.py                      # the trainers, into experiments/results/bench.md
-    python experiments/bench.py --sections all       # every section
-    python experiments/bench.py --sections trainers flops --repeats 3 --precisions float32 bfloat16
+    python experiments/benchmarks/bench.py       # the trainers, into experiments/results/bench.md
+    python experiments/benchmarks/bench.py --sections all       # every section
+    python experiments/benchmarks/bench.py --sections trainers flops --repeats 3 --precisions float32 bfloat16
 """
 
 from __future__ import annotations
@@ -36,11 +36,13 @@ import sys
 import tempfile
 import time
 
-import machine  # a sibling script: experiments/ is on sys.path
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
 from catsac_jax.config import PRECISIONS  # no JAX import: the workers start JAX themselves
+from experiments import machine
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 OUT = os.path.join(REPO, "experiments", "results", "bench.md")
 
 
@@ -363,7 +365,7 @@ def main() -> None:
 
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True, cwd=REPO).stdout.strip()
-    stamp = (f"_Section made by `python experiments/bench.py {' '.join(sys.argv[1:])}`, commit "
+    stamp = (f"_Section made by `python experiments/benchmarks/bench.py {' '.join(sys.argv[1:])}`, commit "
              f"{commit}, {datetime.date.today()}, {machine.cpu_kind()} (amx_bf16 "
              f"{'yes' if machine.fast_bf16() else 'no'}), {os.cpu_count()} CPUs; "
              f"learning_starts {args.learning_starts}, {args.learning_chunks} timed 1000-step "
@@ -559,7 +561,7 @@ def _gym_section(args, stamp: str) -> list[str]:
 
 HEADER = """# Benchmark: Brax SAC vs catsac_jax (`make bench`)
 
-Written by `experiments/bench.py` only: each run rewrites the sections it measures on its CPU
+Written by `experiments/benchmarks/bench.py` only: each run rewrites the sections it measures on its CPU
 kind (named in the heading) and keeps the others, other kinds' included; every section names
 the command, commit, date and CPU that made it (headings without a kind predate them). Setting
 of all sections: env=ant backend=mjx (the Gymnasium section also gym/Ant-v5), 1 env, 1 update

@@ -1,7 +1,7 @@
 """Where a run's host memory goes: resident set size after each phase of a real run, the peak,
 and XLA's own accounting of the compiled chunk.
 
-    python experiments/memory.py --algo sac            # ant/mjx, 1 seed, buffer 1e6
+    python experiments/benchmarks/memory.py --algo sac            # ant/mjx, 1 seed, buffer 1e6
     make bench-memory                                  # the same, written to results/memory.md
 
 The issue-4 target is peak RSS <= raw replay-buffer bytes + 1.5 GiB.
@@ -99,11 +99,12 @@ def main() -> None:
                  f"(target: buffer + 1.5 GiB = {buffer_mib + 1536:.0f} MiB)")
     print("\n".join(lines))
     if args.out:
-        repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                                 text=True, cwd=repo).stdout.strip()
         head = ["# Host memory of a run, by phase (`make bench-memory`)", "",
-                f"_Made by `python experiments/memory.py {' '.join(sys.argv[1:])}`, commit {commit}, "
+                f"_Made by `python experiments/benchmarks/memory.py {' '.join(sys.argv[1:])}`, "
+                                f"commit {commit}, "
                 f"{datetime.date.today()}, {os.cpu_count()} CPUs._", ""]
         with open(args.out + ".tmp", "w") as fh:
             fh.write("\n".join(head + lines) + "\n")

@@ -4,7 +4,7 @@ machine's drift (whole-run repeats minutes apart differed by up to 1.7x here) hi
 variant alike. Reports, per variant, the median env-steps/s per seed and the median over
 rounds of its time ratio to the first variant in the same round.
 
-    python experiments/bench_chunks.py [--variants "algo=sac" "algo=sac precision=bfloat16"] \\
+    python experiments/benchmarks/bench_chunks.py [--variants "algo=sac" "algo=sac precision=bfloat16"] \\
         [--env ant] [--seeds 1] [--rounds 9] [--set KEY=VALUE ...] [--out FILE]
 
 The default variants (`make bench-chunks`) are float32 SAC and CAT-SAC, and bfloat16 SAC on a
@@ -29,12 +29,15 @@ import time
 
 import jax
 import jax.numpy as jnp
-import machine  # a sibling script: experiments/ is on sys.path
+
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
 from catsac_jax import enable_compilation_cache, envs
 from catsac_jax.config import Config, check_loop_sizes, resolve
 from catsac_jax.host import cli, programs
 from catsac_jax.loop import sharding
+from experiments import machine
 
 
 def _program(cfg: Config):
@@ -109,7 +112,7 @@ def main() -> None:
     first = args.variants[0]
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
-    command = " ".join(["python", "experiments/bench_chunks.py"]
+    command = " ".join(["python", "experiments/benchmarks/bench_chunks.py"]
                        + [f'"{a}"' if " " in a else a for a in sys.argv[1:]])
     lines = [f"_Made by `{command}`, commit {commit}, {datetime.date.today()}, "
              f"{machine.cpu_kind()} (amx_bf16 {'yes' if machine.fast_bf16() else 'no'}); "
@@ -129,7 +132,7 @@ def main() -> None:
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, "w") as fh:
-            fh.write("# Interleaved training chunks (`experiments/bench_chunks.py`)\n\n" + table)
+            fh.write("# Interleaved training chunks (`experiments/benchmarks/bench_chunks.py`)\n\n" + table)
 
 
 if __name__ == "__main__":

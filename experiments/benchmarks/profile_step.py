@@ -1,8 +1,8 @@
 """Where a learning env step's time goes: per-op times of our compiled chunk and of Brax's SAC
 training epoch, from XLA's own per-op trace events, grouped by what the ops compute.
 
-    python experiments/profile_step.py                         # ours sac, catsac; Brax's SAC
-    python experiments/profile_step.py --trainers sac --steps 500
+    python experiments/benchmarks/profile_step.py                         # ours sac, catsac; Brax's SAC
+    python experiments/benchmarks/profile_step.py --trainers sac --steps 500
 
 Each trainer runs in its own process on `ant` (MJX), 1 env, 1 seed, 1 update per env step,
 float32, Table 2's networks and batch: it trains past `learning_starts`, times `--repeats`
@@ -28,9 +28,12 @@ import sys
 import tempfile
 import time
 
-import machine  # a sibling script: experiments/ is on sys.path
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from experiments import machine
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 def _lines(path: str, first: str, last: str) -> str:
     """A regex alternation of the line numbers from the line holding `first` to the one
@@ -440,7 +443,7 @@ def main() -> None:
             print(f"{trainer}: {results[trainer]['ms_per_step']:.2f} ms per env step", flush=True)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True, cwd=REPO).stdout.strip()
-    stamp = (f"_Made by `python experiments/profile_step.py {' '.join(sys.argv[1:])}`, commit "
+    stamp = (f"_Made by `python experiments/benchmarks/profile_step.py {' '.join(sys.argv[1:])}`, commit "
              f"{commit}, {time.strftime('%Y-%m-%d')}, {machine.cpu_kind()}, {os.cpu_count()} "
              "CPUs; ant/mjx, 1 seed, 1 env, float32, learning from step 5000; ms per env step "
              "(untraced: median of 1000-step periods; traced: one chunk with XLA's per-op "

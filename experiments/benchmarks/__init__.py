@@ -1,0 +1,1 @@
+"""Speed and memory measurements, each into a Markdown file under experiments/results/."""
