@@ -196,7 +196,7 @@ def report() -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from experiments.reports.mujoco_report import STD_NOTE, p_text, welch_p  # a sibling script
+    from experiments.reports.mujoco_report import STD_NOTE, p_text, welch_p
 
     def segments_of(name):
         with open(os.path.join(OUT, "runs", name, "segments.json")) as fh:
