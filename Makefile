@@ -140,10 +140,14 @@ pooled-report: $(STAMP)
 	$(PY) experiments/reports/pooled_report.py $(ARGS)
 
 # Every report, from the results' CSVs alone (no training).
+# Every table and figure of experiments/results/ again from the committed files, no training.
 report: $(STAMP)
 	$(PY) experiments/reports/mujoco_report.py && $(PY) experiments/reports/ablations_report.py && \
 	$(PY) experiments/reports/gym_report.py && $(PY) experiments/reports/pooled_report.py && \
-	$(PY) experiments/studies/sim_to_sim.py --report && $(PY) experiments/reports/mechanism_report.py
+	$(PY) experiments/studies/sim_to_sim.py --report && $(PY) experiments/reports/mechanism_report.py && \
+	$(PY) experiments/studies/gym_baseline.py report && $(PY) experiments/studies/curves.py --plot-only && \
+	$(PY) experiments/studies/curves.py --preset dmc-cheetah --plot-only && \
+	$(PY) experiments/studies/swiss_roll.py --plot-only
 
 # The Table 1 campaigns' published policies in the other suite's simulator (evaluates what is
 # new, ~1-2 min per policy pair here), into experiments/results/sim_to_sim/.
