@@ -24,12 +24,14 @@ import datetime
 import json
 import math
 import os
-import platform
 import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
 import matplotlib
 
@@ -38,6 +40,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from catsac_jax.tools import swiss_roll as sr  # noqa: E402
+from experiments import machine  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_OUT = REPO / "experiments" / "results" / "swiss_roll"
@@ -257,7 +260,7 @@ def summary(cfg, results, robustness, command, seconds) -> str:
         TITLE + " (paper Sec. 5.2, Fig. 2, 7, 8)",
         "",
         f"Command: `{command}`  ",
-        f"Commit {commit()}, {datetime.date.today()}, {platform.machine()} "
+        f"Commit {commit()}, {datetime.date.today()}, {machine.cpu_kind()} "
         f"with {os.cpu_count()} CPU cores; whole run {seconds:.0f} s (compilation included).",
         "",
         f"Setup: {cfg.size}x{cfg.size} grid, one spiral corridor of {cells} cells from the outer "
