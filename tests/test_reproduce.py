@@ -57,11 +57,12 @@ def test_each_plan_on_a_clone_says_what_the_results_record_and_a_rerun_would_tak
     ("gym-plan", "gym_campaign"), ("sim-to-sim-plan", "sim_to_sim_campaign"),
     ("mechanism-plan", "mechanism_campaign")])
 def test_make_plan_passes_its_arguments(target, script):
-    shown = subprocess.run(["make", "-n", target, "ARGS=--only Walker2d-v5 --results /tmp/x"],
+    shown = subprocess.run(["make", "-n", "--no-print-directory", target,
+                            "ARGS=--only Walker2d-v5 --results /tmp/x"],
                            cwd=REPO, capture_output=True, text=True, timeout=60)
     assert shown.returncode == 0, shown.stderr
-    assert (f"experiments/campaigns/{script}.py --plan --only Walker2d-v5 --results /tmp/x"
-            in shown.stdout.splitlines()[-1]), shown.stdout
+    assert shown.stdout.splitlines()[-1].endswith(
+        f"experiments/campaigns/{script}.py --plan --only Walker2d-v5 --results /tmp/x"), shown.stdout
 
 
 def test_an_empty_results_directory_estimates_each_env_from_its_own_committed_runs(tmp_path, capsys):

@@ -343,7 +343,7 @@ def plan(tasks: list[Task], results: str, runs: str, finish_by: float | None = N
         run = task.run
         stage_from = staged.get(run.name, 0) if run.kind == "ours" else 0
         staged[run.name] = task.until
-        stage_s = (task.until - stage_from) * seconds_per_step(results, run, tasks, runs, reference)
+        stage_s = seconds_left(task, results, runs, tasks, stage_from, reference)
         scratch_s += stage_s
         done, reached = result_step(results, run), run_step(runs, run)
         if stage_done(results, runs, task):
