@@ -1,7 +1,8 @@
 """Which CPU a timing was taken on. lscpu's model name alone does not tell this project's
-machines apart: "AMD EPYC" has been a Zen 3 with AVX2 only and a Zen 4 with AVX512-BF16, and
-the same program runs at very different speeds on the two. So timings record `cpu_kind()`:
-the model name, the family and model numbers, and the widest vector or matrix unit.
+machines apart: "AMD EPYC" has been one of family 25 with AVX2 only and ones of families 25 and
+26 with AVX512-BF16, and the same program runs at very different speeds on them. So timings
+record `cpu_kind()`, which is also how the docs name a machine: the model name, the family and
+model numbers, and the widest vector or matrix unit, e.g. "AMD EPYC (family 25 model 1, AVX2)".
 Standard library only: the SBX worker of gym_baseline.py imports it in a venv without
 catsac_jax (whose runs read the same file: `catsac_jax.host.resources.cpu_info`)."""
 
