@@ -67,7 +67,7 @@ bench-update: $(STAMP)
 	$(PY) experiments/benchmarks/bench_update.py $(ARGS)
 
 # Real training chunks of several configs, interleaved in one process (robust to drift); by
-# default SAC and CAT-SAC (~6 min), or: make bench-chunks ARGS='--variants "algo=sac" "algo=sac precision=bfloat16"'
+# default SAC, CAT-SAC and SAC in bfloat16, or: make bench-chunks ARGS='--variants "algo=sac" "algo=sac precision=bfloat16"'
 bench-chunks: $(STAMP)
 	$(PY) experiments/benchmarks/bench_chunks.py $(ARGS)
 

@@ -23,9 +23,8 @@ import jax
 import jax.numpy as jnp
 
 from catsac_jax import enable_compilation_cache, envs, loop
-from catsac_jax.algo import precision
 from catsac_jax.config import Config, ConfigError, run_names
-from catsac_jax.host import distributed, launch, metrics_log, programs, resources, stops
+from catsac_jax.host import distributed, launch, metrics_log, precision_probe, programs, resources, stops
 from catsac_jax.host.cli import parse_args, usage, wants_help
 from catsac_jax.host.stops import RunStopped
 from catsac_jax.loop import sharding
@@ -148,10 +147,13 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
               f"{cfg.env} {cfg.algo}, {programs.runs_description(cfg)} on {progs.devices} "
               f"{jax.default_backend()} device(s){progs.padding_description()}; memory: "
               f"{memory.line()}", flush=True)
-        flags = set(resources.cpu_info().get("flags", "").split())
-        notice = precision.slow_bf16_notice(cfg.precision, jax.default_backend(), flags)
-        if notice:
-            print(notice, flush=True)
+        if cfg.precision == "bfloat16" and jax.default_backend() == "cpu":
+            timed = precision_probe.Shapes.of_run(cfg.batch_size, (cfg.hidden_size,) * cfg.hidden_layers,
+                                                  env.observation_size, env.action_size)
+            ratio = precision_probe.bf16_speed(timed, precision_probe.cpu_kind(resources.cpu_info()))
+            notice = precision_probe.notice(ratio)
+            if notice:
+                print(notice, flush=True)
     # Compiled ahead of time, once each, before the state exists: compilation is the run's
     # memory peak, which then does not stack on the replay buffer; a later call with other
     # shapes fails instead of silently recompiling.

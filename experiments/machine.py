@@ -47,9 +47,9 @@ def cpu_flags(path: str = CPUINFO) -> set[str]:
     return set(_cpuinfo(path).get("flags", "").split())
 
 
-def fast_bf16(path: str = CPUINFO) -> bool:
-    """Whether bfloat16 matmuls ran faster than float32 ones on this kind of CPU: only with
-    AMX (docs/performance.md; AVX512-BF16 and AVX2 machines ran bf16 slower)."""
+def has_amx(path: str = CPUINFO) -> bool:
+    """Whether this CPU has AMX's bfloat16 units (recorded beside timings; whether bfloat16 is
+    the faster precision is measured, not read from a flag: catsac_jax.host.precision_probe)."""
     return "amx_bf16" in cpu_flags(path)
 
 

@@ -76,6 +76,6 @@ def test_steal_is_read_from_proc_stat_and_bf16_counts_as_fast_only_with_amx(tmp_
         path.write_text(f"processor\t: 0\nmodel name\t: X\nflags\t\t: {flags}\n")
         return str(path)
 
-    assert machine.fast_bf16(cpuinfo("avx2 avx512f avx512_bf16 amx_bf16"))
-    assert not machine.fast_bf16(cpuinfo("avx2 avx512f avx512_bf16"))
-    assert not machine.fast_bf16(str(tmp_path / "missing"))
+    assert machine.has_amx(cpuinfo("avx2 avx512f avx512_bf16 amx_bf16"))
+    assert not machine.has_amx(cpuinfo("avx2 avx512f avx512_bf16"))
+    assert not machine.has_amx(str(tmp_path / "missing"))

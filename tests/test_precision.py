@@ -12,7 +12,7 @@ from catsac_jax import train
 from catsac_jax.algo import learner, losses, precision
 from catsac_jax.algo.networks import Actor, Dense, TwinCritic
 from catsac_jax.config import Config, ConfigError, resolve
-from catsac_jax.host import resources
+from catsac_jax.host import precision_probe, resources
 from tests.helpers import TINY, random_batch, tiny_config
 
 M, K, N = 12, 9, 5
@@ -138,17 +138,55 @@ def test_bfloat16_dense_under_vmap_and_with_leading_axes():
     np.testing.assert_allclose(g3[1], g2[1], rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("asked, backend, flags, says", [
-    ("bfloat16", "cpu", {"avx2", "avx512_bf16"}, True),  # an EPYC: no AMX
-    ("bfloat16", "cpu", {"avx512_bf16", "amx_bf16"}, False),  # a Xeon with AMX
-    ("float32", "cpu", {"avx2"}, False),
-    ("bfloat16", "gpu", {"avx2"}, False),
-    ("bfloat16", "cpu", set(), False),  # flags unknown (no /proc/cpuinfo)
-])
-def test_slow_bf16_notice_on_a_cpu_without_amx_only(asked, backend, flags, says):
-    notice = precision.slow_bf16_notice(asked, backend, flags)
-    assert (notice is not None) == says
-    assert notice is None or ("\n" not in notice and "bfloat16" in notice)
+# /proc/cpuinfo's fields of the CPU kinds this project has run on
+KINDS = {
+    "AMD EPYC (family 25 model 1, avx2)": {"model name": "AMD EPYC", "cpu family": "25",
+                                           "model": "1", "flags": "fpu avx avx2"},
+    "AMD EPYC (family 26 model 2, avx512_bf16)": {"model name": "AMD EPYC", "cpu family": "26",
+                                                  "model": "2", "flags": "avx2 avx512f avx512_bf16"},
+    "Intel Xeon (family 6 model 143, amx_bf16)": {"model name": "Intel Xeon", "cpu family": "6",
+                                                  "model": "143",
+                                                  "flags": "avx2 avx512_bf16 amx_bf16 amx_tile"},
+}
+
+
+@pytest.mark.parametrize("kind", sorted(KINDS))
+def test_each_cpu_kind_has_its_own_probe_cache_entry(kind, tmp_path, monkeypatch):
+    assert precision_probe.cpu_kind(KINDS[kind]) == kind
+    monkeypatch.setenv("CATSAC_JAX_PROBE_CACHE", str(tmp_path / "probe.json"))
+    shapes = precision_probe.Shapes.of_run(256, (256, 256), 17, 6)
+    calls = []
+    timer = lambda s: calls.append(s) or 0.62
+    assert precision_probe.bf16_speed(shapes, kind, timer) == 0.62
+    assert precision_probe.bf16_speed(shapes, kind, timer) == 0.62  # read back, not timed again
+    assert calls == [shapes]
+    other = precision_probe.Shapes.of_run(256, (64, 64), 17, 6)
+    assert precision_probe.bf16_speed(other, kind, lambda s: 1.3) == 1.3  # other shapes: probed
+    assert precision_probe.bf16_speed(shapes, "another CPU", lambda s: 1.4) == 1.4
+
+
+def test_the_notice_says_only_what_the_probe_saw():
+    """No claim of a slowdown the probe did not measure: a bf16 that ran as fast or faster
+    (or within the probe's noise) gets no line."""
+    for ratio in (0.95, 1.0, 1.31, 3.0):
+        assert precision_probe.notice(ratio) is None
+    line = precision_probe.notice(0.62)
+    assert line.startswith("note: precision=bfloat16 ran this run's matmuls at 0.62x float32's "
+                           "speed on this CPU") and "\n" not in line
+
+
+def test_an_unwritable_probe_cache_costs_only_the_next_probe(tmp_path, monkeypatch):
+    blocked = tmp_path / "file"
+    blocked.write_text("not a directory")
+    monkeypatch.setenv("CATSAC_JAX_PROBE_CACHE", str(blocked / "probe.json"))
+    shapes = precision_probe.Shapes.of_run(32, (16, 16), 2, 1)
+    assert precision_probe.bf16_speed(shapes, "cpu", lambda s: 0.8) == 0.8
+    assert precision_probe.bf16_speed(shapes, "cpu", lambda s: 0.9) == 0.9
+
+
+def test_the_probe_times_both_precisions_of_the_shapes():
+    ratio = precision_probe._timed(precision_probe.Shapes.of_run(32, (16, 16), 3, 2))
+    assert np.isfinite(ratio) and 0.05 < ratio < 20
 
 
 def test_cpu_info_reads_the_first_processor(tmp_path):
@@ -161,10 +199,12 @@ def test_cpu_info_reads_the_first_processor(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_bf16_run_on_a_cpu_without_amx_says_so_once_and_trains(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(resources, "cpu_info", lambda path=None: {"flags": "fpu avx2 avx512_bf16"})
+@pytest.mark.parametrize("measured, says", [(0.62, True), (1.31, False)])
+def test_a_bf16_run_says_a_measured_slowdown_once_and_trains(tmp_path, monkeypatch, capsys,
+                                                            measured, says):
+    monkeypatch.setattr(precision_probe, "bf16_speed", lambda shapes, kind, timer=None: measured)
     cfg = tiny_config(precision="bfloat16", total_steps=200, run_dir=str(tmp_path / "run"), **TINY)
     result = train.run(cfg, progress=True)
     out = capsys.readouterr().out
-    assert out.count(precision.slow_bf16_notice("bfloat16", "cpu", {"avx2"})) == 1
+    assert out.count("note: precision=bfloat16 ran") == (1 if says else 0)
     assert result.step == 200

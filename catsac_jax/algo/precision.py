@@ -5,8 +5,8 @@
 (`preferred_element_type`), in the forward pass and in both backward products; parameters,
 biases, layer outputs and everything computed from them (losses, targets, log-probabilities,
 temperatures, curiosity statistics) stay float32. An Intel Xeon's AMX units and GPUs run such
-matmuls several times faster than float32 ones; on CPUs without AMX XLA ran them slower, and
-a run there says so (`slow_bf16_notice`; experiments/results/bench-notes.md).
+matmuls several times faster than float32 ones; on some CPUs without AMX XLA ran them slower,
+and a bf16 run on a CPU measures which (catsac_jax.host.precision_probe).
 """
 
 from __future__ import annotations
@@ -65,13 +65,3 @@ def dense(x: jnp.ndarray, kernel: jnp.ndarray, bias: jnp.ndarray, precision: str
     lead = x.shape[:-1]
     y = _dense(x.reshape(-1, x.shape[-1]), kernel, bias, _COMPUTE[precision])
     return y.reshape(lead + (kernel.shape[1],))
-
-
-def slow_bf16_notice(precision: str, backend: str, cpu_flags: set[str]) -> str | None:
-    """The line a run prints when `precision=bfloat16` is asked for on a CPU without AMX:
-    there bf16 matmuls ran slower than float32 ones (docs/performance.md, per CPU kind).
-    None elsewhere, and where the CPU's flags are unknown (`cpu_flags` empty)."""
-    if precision != "bfloat16" or backend != "cpu" or not cpu_flags or "amx_bf16" in cpu_flags:
-        return None
-    return ("note: precision=bfloat16 on a CPU without AMX trains slower than float32 "
-            "(docs/performance.md: 0.62-0.83x its speed on AMD EPYCs); going on in bfloat16 as asked")

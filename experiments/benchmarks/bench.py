@@ -346,9 +346,9 @@ def main() -> None:
     parser.add_argument("--sections", nargs="+", default=["trainers"],
                         choices=sections + ["all"])
     parser.add_argument("--precisions", nargs="+", choices=PRECISIONS,
-                        default=list(PRECISIONS) if machine.fast_bf16() else ["float32"],
+                        default=list(PRECISIONS),
                         help="ours in these precisions (Brax's SAC runs in float32); default "
-                             "float32, and bfloat16 on a CPU with AMX")
+                             "both, on every CPU: which is faster differs by CPU kind")
     parser.add_argument("--seed-counts", nargs="+", type=int, default=[1, 2, 3, 4, 8])
     parser.add_argument("--seed-algos", nargs="+", default=["sac", "catsac"],
                         choices=["sac", "catsac"])
@@ -367,7 +367,7 @@ def main() -> None:
                             text=True, cwd=REPO).stdout.strip()
     stamp = (f"_Section made by `python experiments/benchmarks/bench.py {' '.join(sys.argv[1:])}`, commit "
              f"{commit}, {datetime.date.today()}, {machine.cpu_kind()} (amx_bf16 "
-             f"{'yes' if machine.fast_bf16() else 'no'}), {os.cpu_count()} CPUs; "
+             f"{'yes' if machine.has_amx() else 'no'}), {os.cpu_count()} CPUs; "
              f"learning_starts {args.learning_starts}, {args.learning_chunks} timed 1000-step "
              f"epochs per run, {args.repeats} alternating repeats._")
     print(stamp, flush=True)

@@ -7,9 +7,9 @@ rounds of its time ratio to the first variant in the same round.
     python experiments/benchmarks/bench_chunks.py [--variants "algo=sac" "algo=sac precision=bfloat16"] \\
         [--env ant] [--seeds 1] [--rounds 9] [--set KEY=VALUE ...] [--out FILE]
 
-The default variants (`make bench-chunks`) are float32 SAC and CAT-SAC, and bfloat16 SAC on a
-CPU with AMX: two programs compile in ~3 minutes on a 2-core AMD EPYC and the whole run takes
-~6. A round that lost over 1% of its CPU time to steal is run again (up to --rounds times).
+The default variants (`make bench-chunks`) are float32 SAC and CAT-SAC and bfloat16 SAC, on
+every CPU (which precision is faster differs by CPU kind); two float32 programs compiled in ~3
+minutes on a 2-core AMD EPYC and took ~6 in all, before bfloat16 joined the defaults. A round that lost over 1% of its CPU time to steal is run again (up to --rounds times).
 
 Each variant is a space-separated list of keys over the paper's defaults (and --set); all
 share env, learning_starts and eval_every, and --seeds unless a variant sets `seeds=`
@@ -52,8 +52,7 @@ def _program(cfg: Config):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    default = ["algo=sac", "algo=catsac"] + (
-        ["algo=sac precision=bfloat16"] if machine.fast_bf16() else [])
+    default = ["algo=sac", "algo=catsac", "algo=sac precision=bfloat16"]  # bf16 on every CPU
     parser.add_argument("--variants", nargs="+", default=default)
     parser.add_argument("--env", default="ant")
     parser.add_argument("--seeds", type=int, default=1)
@@ -115,7 +114,7 @@ def main() -> None:
     command = " ".join(["python", "experiments/benchmarks/bench_chunks.py"]
                        + [f'"{a}"' if " " in a else a for a in sys.argv[1:]])
     lines = [f"_Made by `{command}`, commit {commit}, {datetime.date.today()}, "
-             f"{machine.cpu_kind()} (amx_bf16 {'yes' if machine.fast_bf16() else 'no'}); "
+             f"{machine.cpu_kind()} (amx_bf16 {'yes' if machine.has_amx() else 'no'}); "
              f"{args.env}, {args.seeds} seed(s) unless set, {args.rounds} interleaved 1000-step "
              f"chunks per variant from step {args.learning_starts + 1000}, "
              f"{jax.device_count()} devices; CPU steal per kept round at most {max(steals):.1%} "
