@@ -103,7 +103,9 @@ class Config:
     target_entropy: float | None = _doc(None, "base target entropy H~; empty means -|A|")
     precision: str = _doc("float32", "float32 (the paper's protocol) or bfloat16: every network's "
                           "matmul inputs in bfloat16, accumulated in float32; parameters, Adam "
-                          "state, losses and statistics stay float32")
+                          "state, losses and statistics stay float32; auto: the run picks one "
+                          "at its start and records it (float32 until bfloat16 is shown to "
+                          "learn as well)")
     # Curiosity (Table 2).
     beta: float = _doc(0.1, "X-RND importance weight of the hinge on synthesised states")
     margin: float = _doc(10.0, "X-RND curiosity margin m")
@@ -223,7 +225,7 @@ def resolve(cfg: Config) -> Config:
     _choice("curiosity", cfg.curiosity, CURIOSITIES + (AUTO,))
     _choice("bonus", cfg.bonus, BONUSES)
     _choice("curiosity_cache", cfg.curiosity_cache, CURIOSITY_CACHES + (AUTO,))
-    _choice("precision", cfg.precision, PRECISIONS)
+    _choice("precision", cfg.precision, PRECISIONS + (AUTO,))  # auto: train._prepare_run picks
     _choice("reward", cfg.reward, REWARDS)
     if cfg.algo == "sac":
         if cfg.temperature not in (AUTO, "global"):

@@ -15,6 +15,7 @@ if __name__ == "__main__":  # before the imports below: --help and bad arguments
 
     answer_at_once(sys.argv[1:])
 
+import dataclasses
 import os
 import time
 from dataclasses import dataclass
@@ -135,6 +136,16 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
     newest intact checkpoint for a resume): everything before the run writes anything."""
     cfg, usable, skipped = lifecycle.prepare(cfg, given, lock)
     env = envs.from_config(cfg)
+    ratio = None  # bfloat16's speed as a share of float32's, probed on a CPU where it matters
+    if cfg.precision in ("bfloat16", "auto") and jax.default_backend() == "cpu" and (
+            progress or cfg.precision == "auto") and jax.process_count() == 1:
+        timed = precision_probe.Shapes.of_run(cfg.batch_size, (cfg.hidden_size,) * cfg.hidden_layers,
+                                              env.observation_size, env.action_size)
+        ratio = precision_probe.bf16_speed(timed, precision_probe.cpu_kind(resources.cpu_info()))
+    chosen_line = None
+    if cfg.precision == "auto":  # a new run's choice; config.yaml records it, a resume keeps it
+        chosen, chosen_line = precision_probe.auto(ratio)
+        cfg = dataclasses.replace(cfg, precision=chosen)
     memory = programs.check_memory(cfg, env)
     progs = programs.build(cfg, env)
     inputs = programs.run_inputs(cfg, progs)
@@ -147,13 +158,9 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
               f"{cfg.env} {cfg.algo}, {programs.runs_description(cfg)} on {progs.devices} "
               f"{jax.default_backend()} device(s){progs.padding_description()}; memory: "
               f"{memory.line()}", flush=True)
-        if cfg.precision == "bfloat16" and jax.default_backend() == "cpu":
-            timed = precision_probe.Shapes.of_run(cfg.batch_size, (cfg.hidden_size,) * cfg.hidden_layers,
-                                                  env.observation_size, env.action_size)
-            ratio = precision_probe.bf16_speed(timed, precision_probe.cpu_kind(resources.cpu_info()))
-            notice = precision_probe.notice(ratio)
-            if notice:
-                print(notice, flush=True)
+        notice = chosen_line or (precision_probe.notice(ratio) if ratio is not None else None)
+        if notice:
+            print(notice, flush=True)
     # Compiled ahead of time, once each, before the state exists: compilation is the run's
     # memory peak, which then does not stack on the replay buffer; a later call with other
     # shapes fails instead of silently recompiling.

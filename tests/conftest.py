@@ -24,6 +24,8 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # 40 CPU-s instead of compiling them in 64 (only programs of 0.5 s or more cached).
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(REPO, ".jax_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+# bfloat16 runs' precision probe caches its results beside it, not in the user's home.
+os.environ.setdefault("CATSAC_JAX_PROBE_CACHE", os.path.join(REPO, ".jax_cache", "precision-probe.json"))
 
 
 import jax  # noqa: E402

@@ -13,7 +13,7 @@ from catsac_jax.algo import learner, losses, precision
 from catsac_jax.algo.networks import Actor, Dense, TwinCritic
 from catsac_jax.config import Config, ConfigError, resolve
 from catsac_jax.host import precision_probe, resources
-from tests.helpers import TINY, random_batch, tiny_config
+from tests.helpers import TINY, metrics, random_batch, tiny_config
 
 M, K, N = 12, 9, 5
 
@@ -175,6 +175,23 @@ def test_the_notice_says_only_what_the_probe_saw():
                            "speed on this CPU") and "\n" not in line
 
 
+def test_auto_keeps_float32_until_bf16_is_shown_to_learn_as_well():
+    for ratio in (0.62, 1.31, None):
+        chosen, line = precision_probe.auto(ratio)  # the shipped setting: not settled
+        assert chosen == "float32" and line.startswith("precision=auto: float32 (") and "\n" not in line
+        assert "not settled" in line
+    assert "bfloat16 probed at 1.31x float32's speed here" in precision_probe.auto(1.31)[1]
+    assert precision_probe.auto(1.31, learns_as_well=True) == (
+        "bfloat16", "precision=auto: bfloat16 (bfloat16 probed at 1.31x float32's speed here)")
+    assert precision_probe.auto(1.1, learns_as_well=True)[0] == "float32"  # not clearly faster
+    assert precision_probe.auto(None, learns_as_well=True)[0] == "float32"
+    assert precision_probe.auto(1.5, learns_as_well=False)[1].endswith(
+        "it learned worse than float32: docs/usage.md)")
+    assert resolve(Config(precision="auto")).precision == "auto"  # the run picks, not resolve
+    with pytest.raises(ConfigError, match="precision=half is not one of: float32, bfloat16, auto"):
+        resolve(Config(precision="half"))
+
+
 def test_an_unwritable_probe_cache_costs_only_the_next_probe(tmp_path, monkeypatch):
     blocked = tmp_path / "file"
     blocked.write_text("not a directory")
@@ -208,3 +225,22 @@ def test_a_bf16_run_says_a_measured_slowdown_once_and_trains(tmp_path, monkeypat
     out = capsys.readouterr().out
     assert out.count("note: precision=bfloat16 ran") == (1 if says else 0)
     assert result.step == 200
+
+
+@pytest.mark.slow
+def test_an_auto_run_records_its_choice_and_trains_bitwise_as_that_precision(tmp_path, monkeypatch,
+                                                                             capsys):
+    """A resume reads the choice from config.yaml (never "auto"), so it cannot flip mid-run."""
+    from catsac_jax import rundir
+
+    monkeypatch.setattr(precision_probe, "bf16_speed", lambda shapes, kind, timer=None: 1.4)
+    runs = {}
+    for asked in ("auto", "float32"):
+        cfg = tiny_config(precision=asked, total_steps=200, run_dir=str(tmp_path / asked), **TINY)
+        runs[asked] = train.run(cfg, progress=True)
+    out = capsys.readouterr().out
+    assert out.count("precision=auto: float32 (bfloat16 probed at 1.40x float32's speed here; "
+                     "whether it learns as well as float32 is not settled: docs/usage.md)") == 1
+    assert rundir.run_config(str(tmp_path / "auto")).precision == "float32"
+    assert runs["auto"].config.precision == "float32"
+    assert metrics(str(tmp_path / "auto")) == metrics(str(tmp_path / "float32"))

@@ -22,6 +22,13 @@ from dataclasses import dataclass
 
 # bfloat16 counts as slower only below this share of float32's speed: the probe's noise.
 SLOWER_BELOW = 0.95
+# ...and as clearly faster, for precision=auto, from this share on.
+FASTER_FROM = 1.15
+# Whether bfloat16 has been shown to learn as well as float32 (None: not settled). CAT-SAC in
+# bfloat16 ended 12% and 39% below float32 at 100K on halfcheetah and hopper, 4 seeds each,
+# p 0.52 and 0.74 (experiments/results/mujoco/precision.md): no difference 4 seeds detect, and
+# no reassurance either. Until a longer check settles it, precision=auto keeps float32.
+BF16_LEARNS_AS_WELL: bool | None = None
 ROUNDS = 5  # alternating rounds; each times a few calls of each precision
 CALLS = 3
 
@@ -138,3 +145,17 @@ def notice(ratio: float) -> str | None:
         return None
     return (f"note: precision=bfloat16 ran this run's matmuls at {ratio:.2f}x float32's speed on "
             "this CPU (a probe of its shapes; docs/performance.md); going on in bfloat16 as asked")
+
+
+def auto(ratio: float | None, learns_as_well: bool | None = BF16_LEARNS_AS_WELL) -> tuple[str, str]:
+    """(the precision precision=auto picks, the line that says why) from the probe's `ratio`
+    (None: not probed, e.g. not on a CPU or several processes)."""
+    speed = (f"bfloat16 probed at {ratio:.2f}x float32's speed here" if ratio is not None
+             else "bfloat16's speed not probed here")
+    if learns_as_well is not True:
+        why = ("whether it learns as well as float32 is not settled: docs/usage.md"
+               if learns_as_well is None else "it learned worse than float32: docs/usage.md")
+        return "float32", f"precision=auto: float32 ({speed}; {why})"
+    if ratio is not None and ratio >= FASTER_FROM:
+        return "bfloat16", f"precision=auto: bfloat16 ({speed})"
+    return "float32", f"precision=auto: float32 ({speed}, not {FASTER_FROM:.2f}x or more)"

@@ -9,7 +9,8 @@ rounds of its time ratio to the first variant in the same round.
 
 The default variants (`make bench-chunks`) are float32 SAC and CAT-SAC and bfloat16 SAC, on
 every CPU (which precision is faster differs by CPU kind); two float32 programs compiled in ~3
-minutes on a 2-core AMD EPYC and took ~6 in all, before bfloat16 joined the defaults. A round that lost over 1% of its CPU time to steal is run again (up to --rounds times).
+minutes on a 2-core AMD EPYC and took ~6 in all, before bfloat16 joined the defaults. A round
+that lost over 1% of its CPU time to steal is run again (up to --rounds times).
 
 Each variant is a space-separated list of keys over the paper's defaults (and --set); all
 share env, learning_starts and eval_every, and --seeds unless a variant sets `seeds=`
