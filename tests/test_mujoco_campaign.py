@@ -273,12 +273,16 @@ def test_a_same_env_rate_from_the_table1_campaign_beats_another_envs_from_this_o
 
 
 def test_finish_by_reads_a_clock_time_or_an_iso_time_and_refuses_the_past():
-    now = datetime.datetime(2026, 12, 18, 10, 0).timestamp()  # local time
-    at = lambda *hm: datetime.datetime(2026, 12, 18, *hm).timestamp()
-    assert campaign.finish_by_time("12:50", now) == at(12, 50)
-    assert campaign.finish_by_time("2026-12-18T10:30", now) == at(10, 30)
+    """HH:MM is its next occurrence (a session that ends after midnight types 01:20 at 23:00);
+    an ISO time names its day, so a past one is refused."""
+    now = datetime.datetime(2026, 12, 18, 23, 0).timestamp()  # local time
+    at = lambda *dhm: datetime.datetime(2026, 12, *dhm).timestamp()
+    assert campaign.finish_by_time("23:50", now) == at(18, 23, 50)
+    assert campaign.finish_by_time("01:20", now) == at(19, 1, 20)
+    assert campaign.finish_by_time("23:00", now) == at(19, 23, 0)  # now itself: tomorrow's
+    assert campaign.finish_by_time("2026-12-18T23:30", now) == at(18, 23, 30)
     with pytest.raises(ValueError, match="already past"):
-        campaign.finish_by_time("9:59", now)
+        campaign.finish_by_time("2026-12-18T22:59", now)
     for bad in ("25:00", "noon", "12:xx"):
         with pytest.raises(ValueError, match="is not a time"):
             campaign.finish_by_time(bad, now)

@@ -443,18 +443,21 @@ def _clock(when: float) -> str:
 
 
 def finish_by_time(text: str, now: float | None = None) -> float:
-    """--finish-by's value as a time.time(): HH:MM (today, local time) or an ISO 8601 date and
-    time (local unless it names a zone). ValueError says what is wrong in one line."""
+    """--finish-by's value as a time.time(): HH:MM (its next occurrence, local time: 01:20
+    typed at 23:00 is tomorrow's, as `at` reads it) or an ISO 8601 date and time (local unless
+    it names a zone). ValueError says what is wrong in one line."""
     now = time.time() if now is None else now
     today = datetime.datetime.fromtimestamp(now)
     try:
         if len(text) <= 5 and ":" in text:
             hour, minute = (int(part) for part in text.split(":"))
             when = today.replace(hour=hour, minute=minute, second=0, microsecond=0)
+            if when.timestamp() <= now:
+                when += datetime.timedelta(days=1)
         else:
             when = datetime.datetime.fromisoformat(text)
     except ValueError:
-        raise ValueError(f"{text!r} is not a time: give HH:MM (today) or an ISO date and time, "
+        raise ValueError(f"{text!r} is not a time: give HH:MM or an ISO date and time, "
                          "e.g. 2026-12-18T12:50") from None
     stamp = when.timestamp()
     if stamp <= now:
@@ -1003,8 +1006,8 @@ def command_line(argv, doc: str, tasks: list[Task], results: str, runs: str, run
                         f"(default {runs_variable} or {runs})")
     parser.add_argument("--results", default=results, help=f"where results are copied (default {results})")
     parser.add_argument("--finish-by", metavar="TIME", type=_finish_by_arg,
-                        help="HH:MM (today) or an ISO date and time: start only programs whose "
-                        "estimate fits before it, the first in order, and stop the running "
+                        help="HH:MM (its next occurrence) or an ISO date and time: start only "
+                        "programs whose estimate fits before it, the first in order, and stop the running "
                         "one at that time with a checkpoint (with --plan: which fit)")
     parser.add_argument("--only", metavar="NAME[,NAME...]",
                         help="only the programs whose name contains one of these (e.g. "
