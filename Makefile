@@ -8,7 +8,7 @@ VIEWER := $(VENV)/share/catsac_jax/viewer/.fetched
 SYSTEM_DEPS := chromium libegl1 libgl1-mesa-dri
 ARGS ?=
 
-.PHONY: install install-gpu system-deps test test-fast train lint docs bench bench-update bench-chunks bench-gpu sim-to-sim sim-to-sim-report sim-to-sim-runs sim-to-sim-plan bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report mechanism mechanism-plan mechanism-report pooled-report report campaigns clean
+.PHONY: install install-gpu system-deps test test-fast train lint docs bench bench-update bench-chunks bench-gpu sim-to-sim sim-to-sim-report sim-to-sim-runs sim-to-sim-plan bench-memory swiss-roll curves gym-baseline mujoco mujoco-plan mujoco-report ablations ablations-plan ablations-report gym gym-plan gym-report mechanism mechanism-plan mechanism-report precision precision-plan precision-report pooled-report report campaigns clean
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -135,16 +135,28 @@ mechanism-plan: $(STAMP)
 mechanism-report: $(STAMP)
 	$(PY) experiments/reports/mechanism_report.py $(ARGS)
 
+# Does bfloat16 learn as well as float32? SAC and CAT-SAC in bf16 on Brax's hopper and
+# halfcheetah, seeds 0-3, 200K, beside the Table 1 cells: resumable, ~12-20 h here; its verdict
+# decides what precision=auto may pick.
+precision: $(STAMP)
+	$(PY) experiments/campaigns/precision_campaign.py $(ARGS)
+
+precision-plan: $(STAMP)
+	$(PY) experiments/campaigns/precision_campaign.py --plan $(ARGS)
+
+precision-report: $(STAMP)
+	$(PY) experiments/reports/precision_report.py $(ARGS)
+
 # One verdict over both suites (rliable's interval estimates), from the committed results.
 pooled-report: $(STAMP)
 	$(PY) experiments/reports/pooled_report.py $(ARGS)
 
-# Every report, from the results' CSVs alone (no training).
 # Every table and figure of experiments/results/ again from the committed files, no training.
 report: $(STAMP)
 	$(PY) experiments/reports/mujoco_report.py && $(PY) experiments/reports/ablations_report.py && \
 	$(PY) experiments/reports/gym_report.py && $(PY) experiments/reports/pooled_report.py && \
 	$(PY) experiments/studies/sim_to_sim.py --report && $(PY) experiments/reports/mechanism_report.py && \
+	$(PY) experiments/reports/precision_report.py && \
 	$(PY) experiments/studies/gym_baseline.py report && $(PY) experiments/studies/curves.py --plot-only && \
 	$(PY) experiments/studies/curves.py --preset dmc-cheetah --plot-only && \
 	$(PY) experiments/studies/swiss_roll.py --plot-only
@@ -169,7 +181,8 @@ sim-to-sim-plan: $(STAMP)
 # The campaigns, one after the other (one heavy run at a time), committing each result.
 campaigns: $(STAMP)
 	$(PY) experiments/campaigns/mujoco_campaign.py --commit && $(PY) experiments/campaigns/ablations_campaign.py --commit \
-	&& $(PY) experiments/campaigns/gym_campaign.py --commit && $(PY) experiments/campaigns/sim_to_sim_campaign.py --commit
+	&& $(PY) experiments/campaigns/gym_campaign.py --commit && $(PY) experiments/campaigns/sim_to_sim_campaign.py --commit \
+	&& $(PY) experiments/campaigns/mechanism_campaign.py --commit && $(PY) experiments/campaigns/precision_campaign.py --commit
 
 clean:
 	rm -rf $(VENV) .pytest_cache
