@@ -27,7 +27,9 @@ FASTER_FROM = 1.15
 # Whether bfloat16 has been shown to learn as well as float32 (None: not settled). CAT-SAC in
 # bfloat16 ended 12% and 39% below float32 at 100K on halfcheetah and hopper, 4 seeds each,
 # p 0.52 and 0.74 (experiments/results/mujoco/precision.md): no difference 4 seeds detect, and
-# no reassurance either. Until a longer check settles it, precision=auto keeps float32.
+# no reassurance either. The check that settles it is experiments/results/precision/ (make
+# precision: SAC and CAT-SAC, 200K); its report's verdict line names the value this must take
+# (tests/test_precision_campaign.py holds them together). Until then precision=auto keeps float32.
 BF16_LEARNS_AS_WELL: bool | None = None
 ROUNDS = 5  # alternating rounds; each times a few calls of each precision
 CALLS = 3
