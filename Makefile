@@ -59,7 +59,8 @@ docs: $(STAMP)
 	$(PY) -m catsac_jax.host.cli docs/config.md
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
 
-# Brax's SAC beside ours (~15 min); ARGS="--sections all" for every section of bench.md.
+# Brax's SAC beside ours: the trainers (both precisions, and what precision=auto picks), time to a
+# result, seeds as one program or processes (~35 min on 2 cores); ARGS="--sections all": every section.
 bench: $(STAMP)
 	$(PY) experiments/benchmarks/bench.py $(ARGS)
 

@@ -79,3 +79,76 @@ def test_steal_is_read_from_proc_stat_and_bf16_counts_as_fast_only_with_amx(tmp_
     assert machine.has_amx(cpuinfo("avx2 avx512f avx512_bf16 amx_bf16"))
     assert not machine.has_amx(cpuinfo("avx2 avx512f avx512_bf16"))
     assert not machine.has_amx(str(tmp_path / "missing"))
+
+
+def test_the_time_section_runs_what_a_user_types():
+    """Its training command is a valid run of the stated setting (half random, half learning,
+    one evaluation episode, the paper's sizes), and the other tools are pointed at that run."""
+    from catsac_jax.config import Config, resolve
+    from catsac_jax.host import cli
+
+    commands = bench.time_commands("/tmp/r", "catsac", steps=2000)
+    assert commands["train"][1:3] == ["-m", "catsac_jax.train"]
+    cfg, given = cli.parse_args(commands["train"][3:])
+    cfg = resolve(cfg)
+    assert (cfg.env, cfg.algo, cfg.total_steps, cfg.learning_starts, cfg.eval_every,
+            cfg.eval_episodes, cfg.run_dir) == ("ant", "catsac", 2000, 1000, 1000, 1, "/tmp/r")
+    defaults = Config()
+    assert (cfg.batch_size, cfg.hidden_size, cfg.buffer_size) == (
+        defaults.batch_size, defaults.hidden_size, defaults.buffer_size)
+    assert commands["resume"][3:] == ["resume=/tmp/r", "total_steps=3000"]
+    assert commands["evaluate"][2:4] == ["catsac_jax.evaluate", "/tmp/r"]
+    assert commands["render"][2:4] == ["catsac_jax.render", "/tmp/r"]
+    assert bench.brax_time_command(2000)[-4:] == ["--learning-starts", "1000", "--learning-chunks", "1"]
+
+
+def test_processes_beyond_the_cores_run_in_waves_and_sum_per_wave(monkeypatch):
+    """5 one-seed processes on 2 cores: waves of 2, 2 and 1; the aggregate is a full wave's
+    summed rate (averaged over full waves), not the lone last process's."""
+    started = []
+
+    def fake(kind, args, count, **extra):
+        started.append(count)
+        return [{"sps": 100.0 + 10 * len(started)} for _ in range(count)]
+
+    monkeypatch.setattr(bench, "_spawn_at_once", fake)
+    out = bench.sweep_processes("sac", None, seeds=5, cores=2)
+    assert started == [2, 2, 1]
+    assert out["aggregate"] == (2 * 110 + 2 * 120) / 2
+    assert bench.sweep_processes("sac", None, seeds=1, cores=2)["aggregate"] == 140.0
+
+
+def test_the_new_sections_take_their_place_in_the_file(tmp_path):
+    path = str(tmp_path / "bench.md")
+    bench.write_sections(path, "\n## FLOP bound\n\nf\n\n## Seeds: one program or one process each\n\ns\n")
+    bench.write_sections(path, "\n## Time to a result\n\nt\n\n## Trainers side by side\n\nx\n")
+    text = open(path).read()
+    assert (text.index("## Trainers") < text.index("## Time to a result")
+            < text.index("## Seeds: one program") < text.index("## FLOP bound"))
+
+
+def test_the_time_and_sweeps_tables_from_known_timings(monkeypatch):
+    """Each row's median and its ratio to Brax's row, from fake process timings: Brax's
+    training 40 s, ours 20 s (0.50x); the tools have no Brax counterpart."""
+    import argparse
+
+    def process(cmd, cache):
+        brax = "--worker" in cmd
+        tool = next((t for t in ("resume", "evaluate", "render") if any(t in c for c in cmd[2:4])), "")
+        return {"wall_s": 40.0 if brax else {"evaluate": 5.0, "render": 3.0}.get(
+            tool, 12.0 if cmd[3].startswith("resume=") else 20.0), "steal": 0.0}
+
+    monkeypatch.setattr(bench, "_process", process)
+    table = "\n".join(bench._time_section(argparse.Namespace(repeats=2, time_steps=2000), "stamp"))
+    assert "| train, cold cache | Brax's SAC | 40.0 | 1.00x | 40.0, 40.0 | 0.0% |" in table
+    assert "| train, warm cache | our CAT-SAC | 20.0 | 0.50x |" in table
+    assert "| resume | our SAC | 12.0 |  |" in table and "| render | our SAC | 3.0 |  |" in table
+
+    monkeypatch.setattr(bench, "_spawn", lambda kind, args, **extra: {"sps": 60.0, "devices": 2})
+    monkeypatch.setattr(bench, "_spawn_at_once", lambda kind, args, count, **extra: [
+        {"sps": 50.0 if kind == "sac" else 45.0} for _ in range(count)])
+    args = argparse.Namespace(repeats=1, sweep_seeds=[2], learning_starts=5000, learning_chunks=3)
+    table = "\n".join(bench._sweeps_section(args, "stamp"))
+    cores = os.cpu_count()
+    assert "| 2 | our SAC, seeds=N in one program | 120.0 | " in table
+    assert f"| 2 | Brax's SAC, N one-seed processes | {45.0 * min(2, cores):.1f} |" in table

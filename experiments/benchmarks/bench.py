@@ -13,11 +13,13 @@ entirely past learning_starts; it excludes compilation and evaluation on both si
 reports it as `training/sps`). Compile time: ours is the ahead-of-time compilation of the
 chunk and evaluation programs; Brax's is the excess of its first epoch over a steady one.
 
-By default (`make bench`) only the trainers, 2 alternating repeats, bfloat16 only on a CPU
-with AMX (elsewhere it is known slower): ~15 minutes on a 2-core AMD EPYC. A run that lost
-over 1% of its CPU time to steal is run again once.
+By default (`make bench`) the trainers in both precisions (on every CPU: which is faster
+differs by CPU kind) with the precision probe's verdict, time to a result (whole processes:
+cold and warm compilation cache, a resume, an evaluate, a render) and N seeds as one program
+against N processes, 2 alternating repeats each: ~35 minutes on a 2-core AMD EPYC. A run that
+lost over 1% of its CPU time to steal is run again once.
 
-    python experiments/benchmarks/bench.py       # the trainers, into experiments/results/bench.md
+    python experiments/benchmarks/bench.py       # the default sections, into experiments/results/bench.md
     python experiments/benchmarks/bench.py --sections all       # every section
     python experiments/benchmarks/bench.py --sections trainers flops --repeats 3 --precisions float32 bfloat16
 """
@@ -288,7 +290,22 @@ def worker_envstep(args) -> dict:
             "obs": env.observation_size, "act": env.action_size}
 
 
-WORKERS = {"brax": worker_brax, "brax-native": worker_brax, "sac": worker_ours,
+def worker_probe(args) -> dict:
+    """precision_probe's measurement of the trainers' shapes (ant, batch 256, 2x256), not
+    cached, and what it cost: the whole probe (two compilations included) and its timed part."""
+    from catsac_jax.host import precision_probe
+    from catsac_jax.loop import sharding
+
+    sharding.one_cpu_device_per_core()  # the devices a run gets
+    shapes = precision_probe.Shapes.of_run(256, (256, 256), 27, 8)
+    start = time.perf_counter()
+    ratio = precision_probe._timed(shapes)
+    whole = time.perf_counter() - start
+    chosen, line = precision_probe.auto(ratio)
+    return {"ratio": ratio, "probe_s": whole, "auto": chosen, "auto_line": line}
+
+
+WORKERS = {"probe": worker_probe, "brax": worker_brax, "brax-native": worker_brax, "sac": worker_ours,
            "catsac": worker_ours, "flops": worker_flops, "eval": worker_eval,
            "envstep": worker_envstep}
 
@@ -342,9 +359,13 @@ def main() -> None:
     parser.add_argument("--learning-starts", type=int, default=5000)
     parser.add_argument("--learning-chunks", type=int, default=3)
     parser.add_argument("--eval-every", type=int, default=1000)
-    sections = ["trainers", "flops", "seeds", "envs", "gym", "gym-env"]
-    parser.add_argument("--sections", nargs="+", default=["trainers"],
+    sections = ["trainers", "time", "sweeps", "flops", "seeds", "envs", "gym", "gym-env"]
+    parser.add_argument("--sections", nargs="+", default=["trainers", "time", "sweeps"],
                         choices=sections + ["all"])
+    parser.add_argument("--time-steps", type=int, default=TIME_STEPS,
+                        help="the time section's run length (half random, half learning)")
+    parser.add_argument("--sweep-seeds", nargs="+", type=int, default=[2],
+                        help="the seed counts N of the sweeps section")
     parser.add_argument("--precisions", nargs="+", choices=PRECISIONS,
                         default=list(PRECISIONS),
                         help="ours in these precisions (Brax's SAC runs in float32); default "
@@ -419,6 +440,13 @@ def main() -> None:
                 speedup = (_median(runs[algo, "bfloat16"], "sps")
                            / _median(runs[algo, "float32"], "sps"))
                 table.append(f"{algo}: bfloat16 / float32 env-steps/s {speedup:.2f}x.")
+        probes = [_spawn("probe", args) for _ in range(args.repeats)]
+        ratios = ", ".join(f"{p['ratio']:.2f}x" for p in probes)
+        table.append(f"The precision probe (`catsac_jax.host.precision_probe`, these shapes, not "
+                     f"cached): bfloat16 at {ratios} "
+                     f"float32's speed, {statistics.median(p['probe_s'] for p in probes):.2f} s a "
+                     f"probe (two small compilations included; once per CPU kind and shapes); "
+                     f"{probes[-1]['auto_line']}.")
         lines += table
         print("\n".join(table), flush=True)
         results["trainers"] = runs
@@ -489,6 +517,10 @@ def main() -> None:
                     print(table[-1], flush=True)
         lines += table
 
+    if "time" in args.sections:
+        lines += _time_section(args, stamp)
+    if "sweeps" in args.sections:
+        lines += _sweeps_section(args, stamp)
     if "gym" in args.sections:
         lines += _gym_section(args, stamp)
     if "gym-env" in args.sections:
@@ -496,6 +528,179 @@ def main() -> None:
 
     write_sections(args.out, on_cpu("\n".join(lines), machine.cpu_kind()))
     cache.cleanup()
+
+
+# ---------------------------------------------------------------- time to a result
+
+# What a user types, as whole processes: training (ant, the paper's sizes and buffer, 1000
+# random then 1000 learning steps, one evaluation episode after each 1000 steps; Brax's SAC
+# evaluates before and after instead), a resume for 1000 steps more, an evaluation of 10
+# episodes and a rendered page of the trained run.
+TIME_STEPS = 2000
+
+
+def _process(cmd: list[str], cache: str) -> dict:
+    """Wall seconds of one whole process (start-up, imports, compilation, the work, exit) with
+    `cache` as its compilation cache, and the CPU steal meanwhile; RuntimeError on failure."""
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache)
+    for attempt in range(2):
+        before, start = machine.cpu_ticks(), time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=env)
+        wall = time.perf_counter() - start
+        steal = machine.steal_share(before, machine.cpu_ticks())
+        if proc.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd[1:4])} failed:\n{proc.stderr[-3000:]}")
+        if steal <= machine.STEAL_LIMIT or attempt == 1:
+            return {"wall_s": wall, "steal": steal}
+        print(f"  {steal:.1%} of the CPU time stolen, running it again", flush=True)
+    raise AssertionError("unreachable")
+
+
+def time_commands(run_dir: str, algo: str, steps: int = TIME_STEPS) -> dict[str, list[str]]:
+    """Our commands of the section, as a user types them (run_dir absolute)."""
+    py = [sys.executable, "-m"]
+    train = [*py, "catsac_jax.train", "env=ant", "backend=mjx", f"algo={algo}", f"total_steps={steps}",
+             f"learning_starts={steps // 2}", f"eval_every={steps // 2}", "eval_episodes=1",
+             f"run_dir={run_dir}"]
+    return {"train": train,
+            "resume": [*py, "catsac_jax.train", f"resume={run_dir}", f"total_steps={steps + steps // 2}"],
+            "evaluate": [*py, "catsac_jax.evaluate", run_dir, "episodes=10"],
+            "render": [*py, "catsac_jax.render", run_dir, "format=html"]}
+
+
+def brax_time_command(steps: int = TIME_STEPS) -> list[str]:
+    return [sys.executable, os.path.abspath(__file__), "--worker", "brax-native",
+            "--learning-starts", str(steps // 2), "--learning-chunks", "1"]
+
+
+def _time_section(args, stamp: str) -> list[str]:
+    """Time to a result, whole processes alternating: each round gives every trainer a fresh
+    compilation cache (cold), runs it again on that cache (warm), then ours resumes, evaluates
+    and renders the warm SAC run (each tool's first call on that cache)."""
+    steps = args.time_steps
+    rows = {}  # (what, trainer) -> runs
+    for rnd in range(args.repeats):
+        with tempfile.TemporaryDirectory(prefix="bench-time-") as tmp:
+            for trainer in ("brax", "sac", "catsac"):
+                cache = os.path.join(tmp, f"xla-{trainer}")
+                for warmth in ("cold", "warm"):
+                    if trainer == "brax":
+                        cmd = brax_time_command(steps)
+                    else:
+                        run_dir = os.path.join(tmp, f"{trainer}-{warmth}")
+                        cmd = time_commands(run_dir, trainer, steps)["train"]
+                    rows.setdefault((f"train, {warmth} cache", trainer), []).append(_process(cmd, cache))
+                    print(f"  round {rnd} {trainer} {warmth}: "
+                          f"{rows[f'train, {warmth} cache', trainer][-1]['wall_s']:.1f} s", flush=True)
+            ours = time_commands(os.path.join(tmp, "sac-warm"), "sac", steps)
+            for tool in ("resume", "evaluate", "render"):
+                rows.setdefault((tool, "sac"), []).append(_process(ours[tool], os.path.join(tmp, "xla-sac")))
+                print(f"  round {rnd} {tool}: {rows[tool, 'sac'][-1]['wall_s']:.1f} s", flush=True)
+    brax = {what: _median(rs, "wall_s") for (what, trainer), rs in rows.items() if trainer == "brax"}
+    table = ["", "## Time to a result", "", stamp, "",
+             f"Whole processes, as a user runs them (start-up, imports, compilation, the work, "
+             f"exit): ant on MJX at the paper's sizes (batch 256, 2x256 MLPs, buffer 1e6), "
+             f"{steps // 2} random then {steps // 2} learning env steps, one evaluation episode "
+             f"after each {steps // 2} (Brax's SAC: before and after; `brax.envs.get_environment`'s "
+             f"env, one device), a checkpoint at the end (ours). Cold: an empty compilation cache; "
+             f"warm: the cache the cold run filled. Then `resume=` for {steps // 2} steps more, "
+             "`evaluate` (10 episodes) and `render` (an HTML page) of the warm SAC run, each on the "
+             "SAC runs' cache. Medians of "
+             f"{args.repeats} alternating rounds.", "",
+             "| what | trainer | seconds | vs Brax's SAC | runs (s) | CPU steal (most) |",
+             "|---|---|---|---|---|---|"]
+    for (what, trainer), rs in rows.items():
+        ratio = f"{_median(rs, 'wall_s') / brax[what]:.2f}x" if what in brax else ""
+        each = ", ".join(f"{r['wall_s']:.1f}" for r in rs)
+        name = {"brax": "Brax's SAC", "sac": "our SAC", "catsac": "our CAT-SAC"}[trainer]
+        table.append(f"| {what} | {name} | {_median(rs, 'wall_s'):.1f} | {ratio} | {each} | "
+                     f"{max(r['steal'] for r in rs):.1%} |")
+    print("\n".join(table), flush=True)
+    return table
+
+
+# ---------------------------------------------------------------- one program or processes
+
+def _spawn_at_once(kind: str, args, count: int, **extra) -> list[dict]:
+    """`count` workers of `kind` started together (as a user starts one process per seed),
+    each a 1-seed run; their results."""
+    procs = []
+    for _ in range(count):
+        cmd = [sys.executable, os.path.abspath(__file__), "--worker", kind,
+               "--learning-starts", str(args.learning_starts),
+               "--learning-chunks", str(args.learning_chunks), "--eval-every", "1000"]
+        for key, value in extra.items():
+            cmd += [f"--{key}", str(value)]
+        procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                      text=True, cwd=REPO))
+    out = []
+    for proc in procs:
+        stdout, stderr = proc.communicate()
+        lines = [ln for ln in stdout.splitlines() if ln.startswith("RESULT ")]
+        if proc.returncode != 0 or not lines:
+            raise RuntimeError(f"{kind} worker failed:\n{stderr[-3000:]}")
+        out.append(json.loads(lines[-1][len("RESULT "):]))
+    return out
+
+
+def sweep_processes(kind: str, args, seeds: int, cores: int, **extra) -> dict:
+    """`seeds` one-seed processes, `cores` at a time (waves): aggregate env-steps/s (each
+    wave's processes' steady rates summed, the waves averaged) and the whole sweep's wall
+    seconds."""
+    before, start = machine.cpu_ticks(), time.perf_counter()
+    waves = []
+    for first in range(0, seeds, cores):
+        waves.append(_spawn_at_once(kind, args, min(cores, seeds - first), **extra))
+    wall = time.perf_counter() - start
+    full = [wave for wave in waves if len(wave) == len(waves[0])]  # a last, smaller wave runs alone
+    aggregate = statistics.mean(sum(r["sps"] for r in wave) for wave in full)
+    return {"aggregate": aggregate, "wall_s": wall,
+            "steal": machine.steal_share(before, machine.cpu_ticks())}
+
+
+def sweep_program(args, seeds: int, algo: str) -> dict:
+    """Our `seeds=N` in one program (its devices as a run gets them)."""
+    before, start = machine.cpu_ticks(), time.perf_counter()
+    r = _spawn(algo, args, algo=algo, seeds=seeds)
+    return {"aggregate": r["sps"] * seeds, "wall_s": time.perf_counter() - start,
+            "steal": machine.steal_share(before, machine.cpu_ticks()), "devices": r["devices"]}
+
+
+def _sweeps_section(args, stamp: str) -> list[str]:
+    """N seeds as one vmapped program against N one-seed processes, as many at once as there
+    are cores, ours and Brax's SAC; alternating rounds."""
+    cores = os.cpu_count() or 1
+    ways = [("our SAC, seeds=N in one program", lambda n: sweep_program(args, n, "sac")),
+            ("our SAC, N one-seed processes", lambda n: sweep_processes("sac", args, n, cores, algo="sac")),
+            ("Brax's SAC, N one-seed processes",
+             lambda n: sweep_processes("brax-native", args, n, cores))]
+    runs = {}
+    for rnd in range(args.repeats):
+        for n in args.sweep_seeds:
+            for name, measure in ways:
+                runs.setdefault((n, name), []).append(measure(n))
+                print(f"  round {rnd} N={n} {name}: {runs[n, name][-1]['aggregate']:.1f} env-steps/s "
+                      f"aggregate, {runs[n, name][-1]['wall_s']:.0f} s", flush=True)
+    first = args.learning_starts // 1000
+    table = ["", "## Seeds: one program or one process each", "", stamp, "",
+             f"N seeds of ant SAC (float32, the trainers' setting) on {cores} cores: our `seeds=N` "
+             f"as one vmapped program (sharded over its devices), against N one-seed processes "
+             f"started {cores} at a time, ours and Brax's (`get_environment`'s env, one device "
+             f"each). Aggregate: env-steps/s of all seeds together over steps {first}K-"
+             f"{first + args.learning_chunks}K (processes: each wave's rates summed); wall: the "
+             f"whole sweep, start-up and compilation included (one compilation cache, shared). "
+             f"Medians of {args.repeats} alternating rounds.", "",
+             "| N | way | aggregate env-steps/s | vs the best of the others | wall s | runs (aggregate) |",
+             "|---|---|---|---|---|---|"]
+    for n in args.sweep_seeds:
+        medians = {name: _median(runs[n, name], "aggregate") for name, _ in ways}
+        for name, _ in ways:
+            best_other = max(v for k, v in medians.items() if k != name)
+            each = ", ".join(f"{r['aggregate']:.0f}" for r in runs[n, name])
+            table.append(f"| {n} | {name} | {medians[name]:.1f} | {medians[name] / best_other:.2f}x "
+                         f"| {_median(runs[n, name], 'wall_s'):.0f} | {each} |")
+    print("\n".join(table), flush=True)
+    return table
 
 
 GYM_PAIR = ("ant", "gym/Ant-v5")  # Brax's port on MJX, and Gymnasium's task on MuJoCo's C library
@@ -569,7 +774,8 @@ per env step, batch 256, 2x256 MLPs, learning_starts 5000, 3 timed 1000-step epo
 medians of alternating repeats; 2-core x86_64 CPU, no GPU. Hand analysis of these figures:
 `bench-notes.md`.
 """
-SECTION_ORDER = ("Trainers side by side", "FLOP bound", "Vmapped seeds (ours)",
+SECTION_ORDER = ("Trainers side by side", "Time to a result", "Seeds: one program or one process each",
+                 "FLOP bound", "Vmapped seeds (ours)",
                  "Vectorised envs (ours, 1 seed, eval_every 1024)",
                  "Gymnasium's MuJoCo beside Brax's (ours)",
                  "The env alone: Gymnasium's MuJoCo beside Brax's")
