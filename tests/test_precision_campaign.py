@@ -113,3 +113,24 @@ def test_the_shipped_auto_rule_is_what_the_committed_results_support():
     found = precision_report.cells(precision_campaign.RESULTS, mujoco_campaign.RESULTS)
     assert precision_probe.BF16_LEARNS_AS_WELL is precision_report.verdict(found)
 
+
+
+def test_the_report_command_writes_or_says_why_not_in_one_line(tmp_path, capsys):
+    """Every report script's main() (suite_report.report_command): the written paths on
+    stdout, exit 0; results that cannot be reported: one line on stderr, exit 2, nothing
+    written."""
+    results, table1 = _results(tmp_path, lambda env, algo: 0.0)
+    assert precision_report.main(["--results", results, "--table1", table1]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        f"wrote {os.path.join(results, name)}" for name in ("precision.md", "precision.png")]
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    with open(os.path.join(table1, "runs", "hopper-sac-seeds0-1", "metrics.csv")) as fh:
+        rows = fh.read().splitlines()
+    # the evaluation at 195K gone: the last 10 are not every 1000 steps
+    with open(os.path.join(table1, "runs", "hopper-sac-seeds0-1", "metrics.csv"), "w") as fh:
+        fh.write("\n".join(r for r in rows if not r.startswith("195000,")) + "\n")
+    assert precision_report.main(["--results", str(broken), "--table1", table1]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: hopper sac float32: the last 10 evaluations") and err.count("\n") == 1
+    assert os.listdir(broken) == []

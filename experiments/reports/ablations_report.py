@@ -14,7 +14,6 @@ report can be drawn at any point of the campaign.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
@@ -216,20 +215,10 @@ def write_report(results: str, mujoco_results: str) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--results", default=ablations.RESULTS,
-                        help="the ablation campaign's results (default experiments/results/ablations)")
-    parser.add_argument("--mujoco-results", default=mujoco_campaign.RESULTS,
-                        help="Table 1's results (default experiments/results/mujoco)")
-    args = parser.parse_args(argv)
-    try:
-        written = write_report(args.results, args.mujoco_results)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    for path in written:
-        print(f"wrote {path}")
-    return 0
+    return suite_report.report_command(argv, __doc__, {
+        "--results": (ablations.RESULTS, "the ablation campaign's results"),
+        "--mujoco-results": (mujoco_campaign.RESULTS, "Table 1's results"),
+    }, lambda args: write_report(args.results, args.mujoco_results))
 
 
 if __name__ == "__main__":

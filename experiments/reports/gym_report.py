@@ -10,7 +10,6 @@ fig1_learning_curves.png and diagnostics.png. Cells not run yet are marked as su
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
@@ -37,18 +36,9 @@ def report_files(results: str) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--results", default=campaign.RESULTS, help="the campaign's results "
-                        "directory (default experiments/results/gym)")
-    args = parser.parse_args(argv)
-    try:
-        written = report_files(args.results)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    for path in written:
-        print(f"wrote {path}")
-    return 0
+    return suite_report.report_command(argv, __doc__, {
+        "--results": (campaign.RESULTS, "the campaign's results directory"),
+    }, lambda args: report_files(args.results))
 
 
 if __name__ == "__main__":

@@ -22,7 +22,6 @@ Arms and steps not run yet are marked, so the report can be drawn at any point.
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import sys
@@ -341,20 +340,10 @@ def report_files(results: str, gym_results: str) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--results", default=mechanism.RESULTS,
-                        help="the campaign's results directory (default experiments/results/mechanism)")
-    parser.add_argument("--gym-results", default=gym_campaign.RESULTS,
-                        help="Gymnasium's Table 1 results (default experiments/results/gym)")
-    args = parser.parse_args(argv)
-    try:
-        written = report_files(args.results, args.gym_results)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    for path in written:
-        print(f"wrote {path}")
-    return 0
+    return suite_report.report_command(argv, __doc__, {
+        "--results": (mechanism.RESULTS, "the campaign's results directory"),
+        "--gym-results": (gym_campaign.RESULTS, "Gymnasium's Table 1 results"),
+    }, lambda args: report_files(args.results, args.gym_results))
 
 
 if __name__ == "__main__":

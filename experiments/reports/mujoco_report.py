@@ -14,7 +14,6 @@ report can be drawn at any point of the campaign.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
@@ -36,6 +35,7 @@ from experiments.reports.suite_report import (
     progress,
     pyplot,
     relative,
+    report_command,
     save_png,
     series,
     suite_figures,
@@ -190,18 +190,9 @@ def report(results: str) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--results", default=mujoco_campaign.RESULTS, help="the campaign's results "
-                        "directory (default experiments/results/mujoco)")
-    args = parser.parse_args(argv)
-    try:
-        written = report(args.results)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    for path in written:
-        print(f"wrote {path}")
-    return 0
+    return report_command(argv, __doc__, {
+        "--results": (mujoco_campaign.RESULTS, "the campaign's results directory"),
+    }, lambda args: report(args.results))
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ complete.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
@@ -260,19 +259,11 @@ def report_files(results: dict[str, str], out: str) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--brax-results", default=mujoco_campaign.RESULTS)
-    parser.add_argument("--gym-results", default=gym_campaign.RESULTS)
-    parser.add_argument("--out", default=OUT, help=f"where to write (default {OUT})")
-    args = parser.parse_args(argv)
-    try:
-        written = report_files({"Brax": args.brax_results, "Gymnasium": args.gym_results}, args.out)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    for path in written:
-        print(f"wrote {path}")
-    return 0
+    return suite_report.report_command(argv, __doc__, {
+        "--brax-results": (mujoco_campaign.RESULTS, "Brax's Table 1 results"),
+        "--gym-results": (gym_campaign.RESULTS, "Gymnasium's Table 1 results"),
+        "--out": (OUT, "where to write"),
+    }, lambda args: report_files({"Brax": args.brax_results, "Gymnasium": args.gym_results}, args.out))
 
 
 if __name__ == "__main__":

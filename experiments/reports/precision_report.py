@@ -18,7 +18,6 @@ holds the two together).
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import sys
@@ -45,6 +44,7 @@ from experiments.reports.suite_report import (
     progress,
     pyplot,
     relative,
+    report_command,
     save_png,
     series,
     welch_p,
@@ -198,20 +198,10 @@ def report(results: str, table1_results: str = mujoco_campaign.RESULTS) -> list[
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--results", default=precision_campaign.RESULTS,
-                        help="the campaign's results directory (default experiments/results/precision)")
-    parser.add_argument("--table1", default=mujoco_campaign.RESULTS,
-                        help="the float32 Table 1 results (default experiments/results/mujoco)")
-    args = parser.parse_args(argv)
-    try:
-        written = report(args.results, args.table1)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    for path in written:
-        print(f"wrote {path}")
-    return 0
+    return report_command(argv, __doc__, {
+        "--results": (precision_campaign.RESULTS, "the campaign's results directory"),
+        "--table1": (mujoco_campaign.RESULTS, "the float32 Table 1 results"),
+    }, lambda args: report(args.results, args.table1))
 
 
 if __name__ == "__main__":

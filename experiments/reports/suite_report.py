@@ -7,6 +7,7 @@ the bf16 check), gym_report.py (Gymnasium), ablations_report.py and pooled_repor
 
 from __future__ import annotations
 
+import argparse
 import math
 import os
 import sys
@@ -481,3 +482,23 @@ def write_text(path: str, text: str) -> str:
         fh.write(text)
     os.replace(path + ".tmp", path)
     return path
+
+
+def report_command(argv: list[str] | None, doc: str, options: dict[str, tuple[str, str]],
+                   write: Callable[[argparse.Namespace], list[str]]) -> int:
+    """A report script's command line: `options` {flag: (default, help)} (the help names the
+    default), `write(args)` the
+    paths it wrote, each printed; a ValueError (results that cannot be reported) is one line
+    on stderr and exit 2, and the last report stays whole."""
+    parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    for flag, (default, text) in options.items():
+        parser.add_argument(flag, default=default, help=f"{text} (default: %(default)s)")
+    args = parser.parse_args(argv)
+    try:
+        written = write(args)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    for path in written:
+        print(f"wrote {path}")
+    return 0
