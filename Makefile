@@ -60,7 +60,7 @@ docs: $(STAMP)
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
 
 # Brax's SAC beside ours: the trainers (both precisions, and what precision=auto picks), time to a
-# result, seeds as one program or processes (~35 min on 2 cores); ARGS="--sections all": every section.
+# result, seeds as one program or processes (~1 h on a 2-core AMD EPYC); ARGS="--sections all": every section.
 bench: $(STAMP)
 	$(PY) experiments/benchmarks/bench.py $(ARGS)
 

@@ -16,7 +16,7 @@ chunk and evaluation programs; Brax's is the excess of its first epoch over a st
 By default (`make bench`) the trainers in both precisions (on every CPU: which is faster
 differs by CPU kind) with the precision probe's verdict, time to a result (whole processes:
 cold and warm compilation cache, a resume, an evaluate, a render) and N seeds as one program
-against N processes, 2 alternating repeats each: ~35 minutes on a 2-core AMD EPYC. A run that
+against N processes, 2 alternating repeats each: ~1 hour on a 2-core AMD EPYC. A run that
 lost over 1% of its CPU time to steal is run again once.
 
     python experiments/benchmarks/bench.py       # the default sections, into experiments/results/bench.md
@@ -688,17 +688,20 @@ def _sweeps_section(args, stamp: str) -> list[str]:
              f"started {cores} at a time, ours and Brax's (`get_environment`'s env, one device "
              f"each). Aggregate: env-steps/s of all seeds together over steps {first}K-"
              f"{first + args.learning_chunks}K (processes: each wave's rates summed); wall: the "
-             f"whole sweep, start-up and compilation included (one compilation cache, shared). "
-             f"Medians of {args.repeats} alternating rounds.", "",
-             "| N | way | aggregate env-steps/s | vs the best of the others | wall s | runs (aggregate) |",
+             f"whole sweep, start-up and compilation included, round by round (one compilation "
+             f"cache, shared: a way's first round compiles what no earlier section did, e.g. the "
+             f"N-seed program). Medians of {args.repeats} alternating rounds.", "",
+             "| N | way | aggregate env-steps/s | vs the best of the others | wall s per round "
+             "| runs (aggregate) |",
              "|---|---|---|---|---|---|"]
     for n in args.sweep_seeds:
         medians = {name: _median(runs[n, name], "aggregate") for name, _ in ways}
         for name, _ in ways:
             best_other = max(v for k, v in medians.items() if k != name)
             each = ", ".join(f"{r['aggregate']:.0f}" for r in runs[n, name])
+            walls = ", ".join(f"{r['wall_s']:.0f}" for r in runs[n, name])
             table.append(f"| {n} | {name} | {medians[name]:.1f} | {medians[name] / best_other:.2f}x "
-                         f"| {_median(runs[n, name], 'wall_s'):.0f} | {each} |")
+                         f"| {walls} | {each} |")
     print("\n".join(table), flush=True)
     return table
 
