@@ -139,7 +139,9 @@ def test_the_time_and_sweeps_tables_from_known_timings(monkeypatch):
             tool, 12.0 if cmd[3].startswith("resume=") else 20.0), "steal": 0.0}
 
     monkeypatch.setattr(bench, "_process", process)
-    table = "\n".join(bench._time_section(argparse.Namespace(repeats=2, time_steps=2000), "stamp"))
+    stamp = "_Section made by ..., 2 CPUs; learning_starts 5000, 3 timed 1000-step epochs per run._"
+    table = "\n".join(bench._time_section(argparse.Namespace(repeats=2, time_steps=2000), stamp))
+    assert "\n_Section made by ..., 2 CPUs._\n" in table and "learning_starts 5000" not in table
     assert "| train, cold cache | Brax's SAC | 40.0 | 1.00x | 40.0, 40.0 | 0.0% |" in table
     assert "| train, warm cache | our CAT-SAC | 20.0 | 0.50x |" in table
     assert "| resume | our SAC | 12.0 |  |" in table and "| render | our SAC | 3.0 |  |" in table

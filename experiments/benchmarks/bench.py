@@ -597,6 +597,8 @@ def _time_section(args, stamp: str) -> list[str]:
                 rows.setdefault((tool, "sac"), []).append(_process(ours[tool], os.path.join(tmp, "xla-sac")))
                 print(f"  round {rnd} {tool}: {rows[tool, 'sac'][-1]['wall_s']:.1f} s", flush=True)
     brax = {what: _median(rs, "wall_s") for (what, trainer), rs in rows.items() if trainer == "brax"}
+    # the stamp without the trainers' run length: this section's own is in its paragraph
+    stamp = stamp.split("; learning_starts")[0] + "._"
     table = ["", "## Time to a result", "", stamp, "",
              f"Whole processes, as a user runs them (start-up, imports, compilation, the work, "
              f"exit): ant on MJX at the paper's sizes (batch 256, 2x256 MLPs, buffer 1e6), "
