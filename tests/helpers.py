@@ -5,6 +5,7 @@ the environment for launching the command line, and metrics rows without timing 
 import contextlib
 import csv
 import io
+import json
 import os
 import subprocess
 import sys
@@ -12,10 +13,12 @@ import sys
 import jax
 import jax.numpy as jnp
 
+from catsac_jax import rundir
 from catsac_jax.algo.transition import Transition
 from catsac_jax.config import Config
 from catsac_jax.envs import brax_envs  # brax as the trainer imports it (without MJX's warp)
 from catsac_jax.host import metrics_log
+from experiments.campaigns import campaign
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OBS_DIM, ACT_DIM, BATCH = 5, 3, 32
@@ -139,3 +142,52 @@ def metrics(run_dir):
     """A run's metrics.csv rows (strings), without the timing columns."""
     with open(os.path.join(run_dir, "metrics.csv"), newline="") as fh:
         return comparable(csv.DictReader(fh))
+
+
+# ---------------------------------------------------------------- synthetic campaign results
+
+def campaign_value(algo_offset, seed, step):
+    """A synthetic campaign run's evaluation return, known at every seed and step."""
+    return algo_offset + 10.0 * seed + step / 1000.0
+
+
+CAMPAIGN_LEVELS = ("level_-2", "level_-1", "level_0", "level_1", "level_2")
+
+
+def _campaign_diagnostics(algo, second_half):
+    """CAT-SAC's levels, temperature, target and episodes differ from SAC's in the second half
+    only; the first half's values would show if the diagnostics table read them."""
+    if algo != "catsac":
+        return {"alpha_mean": "0.1" if second_half else "9.9", "target_entropy": "-6.0",
+                "episodes": "2.0" if second_half else "1.0", **dict.fromkeys(CAMPAIGN_LEVELS, "")}
+    shares = ("0.1", "0.2", "0.4", "0.2", "0.1") if second_half else ("0", "0", "1", "0", "0")
+    return {"alpha_mean": "0.2" if second_half else "9.9",
+            "target_entropy": "-5.8" if second_half else "-6.0",
+            "episodes": "4.0" if second_half else "1.0", **dict(zip(CAMPAIGN_LEVELS, shares, strict=True))}
+
+
+def write_campaign_run(results, run, offset, seeds, steps, algo="sac", wall_s=3600.0, sps=20.0,
+                       cpus=("Xeon",)):
+    """A campaign's copied results of `run` (metrics.csv of campaign_value, config.yaml,
+    summary.json, campaign.json) as the reports read them."""
+    out = campaign.results_dir(results, run)
+    os.makedirs(out)
+    columns = ["step", "seed", "eval_return", "env_steps_per_s", "alpha_mean", "entropy",
+               "target_entropy", "episodes", *CAMPAIGN_LEVELS, "alpha_level_0"]
+    with open(os.path.join(out, "metrics.csv"), "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns)
+        writer.writeheader()
+        for step in steps:
+            for seed in seeds:
+                writer.writerow({"step": step, "seed": seed,
+                                 "eval_return": repr(campaign_value(offset, seed, step)),
+                                 "env_steps_per_s": "5.0" if step <= 5000 else repr(sps),
+                                 "alpha_level_0": "0.5", "entropy": "-3.0",
+                                 **_campaign_diagnostics(algo, second_half=step > 100_000)})
+    with open(os.path.join(out, "config.yaml"), "w") as fh:
+        fh.write(rundir.config_yaml(Config(env="hopper", algo=algo, buffer_size=200_000)))
+    with open(os.path.join(out, "summary.json"), "w") as fh:
+        json.dump({"step": max(steps)}, fh)
+    with open(os.path.join(out, "campaign.json"), "w") as fh:
+        json.dump({"wall_s": wall_s, "commits": ["abcdef0123"],
+                   "segments": [{"machine": {"cpu": cpu}} for cpu in cpus]}, fh)

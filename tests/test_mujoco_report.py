@@ -1,8 +1,6 @@
 """The campaign's report (experiments/reports/mujoco_report.py) on synthetic results with known values:
 Table 1's cells against hand computations, the baseline table, partial campaigns, figures."""
 
-import csv
-import json
 import os
 import warnings
 
@@ -10,60 +8,16 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from catsac_jax import rundir
-from catsac_jax.config import Config
-from experiments.campaigns import campaign, mujoco_campaign
+from experiments.campaigns import mujoco_campaign
 from experiments.reports import mujoco_report as report
 from experiments.reports import suite_report
+from tests.helpers import campaign_value as _value
+from tests.helpers import write_campaign_run as _write_run
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 STEPS = [1000, 50_000] + list(range(91_000, 100_001, 1000)) + list(range(191_000, 200_001, 1000))
 LAST_10_TO_100K = [1000] + list(range(91_000, 100_001, 1000))
-
-
-def _value(algo_offset, seed, step):
-    return algo_offset + 10.0 * seed + step / 1000.0
-
-
-LEVELS = ("level_-2", "level_-1", "level_0", "level_1", "level_2")
-
-
-def _diagnostics(algo, second_half):
-    """CAT-SAC's levels, temperature, target and episodes differ from SAC's in the second half
-    only; the first half's values would show if the diagnostics table read them."""
-    if algo != "catsac":
-        return {"alpha_mean": "0.1" if second_half else "9.9", "target_entropy": "-6.0",
-                "episodes": "2.0" if second_half else "1.0", **dict.fromkeys(LEVELS, "")}
-    shares = ("0.1", "0.2", "0.4", "0.2", "0.1") if second_half else ("0", "0", "1", "0", "0")
-    return {"alpha_mean": "0.2" if second_half else "9.9",
-            "target_entropy": "-5.8" if second_half else "-6.0",
-            "episodes": "4.0" if second_half else "1.0", **dict(zip(LEVELS, shares, strict=True))}
-
-
-def _write_run(results, run, offset, seeds, steps, algo="sac", wall_s=3600.0, sps=20.0,
-               cpus=("Xeon",)):
-    out = campaign.results_dir(results, run)
-    os.makedirs(out)
-    columns = ["step", "seed", "eval_return", "env_steps_per_s", "alpha_mean", "entropy",
-               "target_entropy", "episodes", *LEVELS, "alpha_level_0"]
-    with open(os.path.join(out, "metrics.csv"), "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=columns)
-        writer.writeheader()
-        for step in steps:
-            for seed in seeds:
-                writer.writerow({"step": step, "seed": seed,
-                                 "eval_return": repr(_value(offset, seed, step)),
-                                 "env_steps_per_s": "5.0" if step <= 5000 else repr(sps),
-                                 "alpha_level_0": "0.5", "entropy": "-3.0",
-                                 **_diagnostics(algo, second_half=step > 100_000)})
-    with open(os.path.join(out, "config.yaml"), "w") as fh:
-        fh.write(rundir.config_yaml(Config(env="hopper", algo=algo, buffer_size=200_000)))
-    with open(os.path.join(out, "summary.json"), "w") as fh:
-        json.dump({"step": max(steps)}, fh)
-    with open(os.path.join(out, "campaign.json"), "w") as fh:
-        json.dump({"wall_s": wall_s, "commits": ["abcdef0123"],
-                   "segments": [{"machine": {"cpu": cpu}} for cpu in cpus]}, fh)
 
 
 @pytest.fixture(scope="module")

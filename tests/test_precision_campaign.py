@@ -10,7 +10,7 @@ from scipy import stats
 from catsac_jax.host import precision_probe
 from experiments.campaigns import mujoco_campaign, precision_campaign
 from experiments.reports import precision_report
-from tests.test_mujoco_report import _write_run
+from tests.helpers import write_campaign_run
 
 STEPS = [1000, 50_000] + list(range(91_000, 100_001, 1000)) + list(range(191_000, 200_001, 1000))
 
@@ -43,12 +43,12 @@ def _results(tmp_path, bf16_offset, cells=None, bf16_steps=STEPS):
         for algo, offset in (("sac", 0.0), ("catsac", 100.0)):
             for run, seeds in zip(mujoco_campaign.table1_runs(env, algo), (range(2), range(2, 4)),
                                   strict=True):
-                _write_run(table1, run, offset, seeds, STEPS, algo=algo, sps=20.0,
+                write_campaign_run(table1, run, offset, seeds, STEPS, algo=algo, sps=20.0,
                            cpus=("EPYC",))
             if cells is None or (env, algo) in cells:
                 # seeds 2-3 a further 2 below: the seed-by-seed differences have some spread
                 for half, run in enumerate(precision_campaign.bf16_runs(env, algo)):
-                    _write_run(results, run, offset + bf16_offset(env, algo) - 2.0 * half,
+                    write_campaign_run(results, run, offset + bf16_offset(env, algo) - 2.0 * half,
                                range(2 * half, 2 * half + 2), bf16_steps, algo=algo, sps=12.5,
                                cpus=("EPYC",))
     return results, table1
