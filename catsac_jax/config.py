@@ -104,8 +104,8 @@ class Config:
     precision: str = _doc("float32", "float32 (the paper's protocol) or bfloat16: every network's "
                           "matmul inputs in bfloat16, accumulated in float32; parameters, Adam "
                           "state, losses and statistics stay float32; auto: the run picks one "
-                          "at its start and records it (float32 until bfloat16 is shown to "
-                          "learn as well)")
+                          "at its start and records it (float32 until a check finds bfloat16 "
+                          "learning no worse)")
     # Curiosity (Table 2).
     beta: float = _doc(0.1, "X-RND importance weight of the hinge on synthesised states")
     margin: float = _doc(10.0, "X-RND curiosity margin m")

@@ -146,9 +146,10 @@ def test_the_time_and_sweeps_tables_from_known_timings(monkeypatch):
     assert "| train, warm cache | our CAT-SAC | 20.0 | 0.50x |" in table
     assert "| resume | our SAC | 12.0 |  |" in table and "| render | our SAC | 3.0 |  |" in table
 
-    monkeypatch.setattr(bench, "_spawn", lambda kind, args, **extra: {"sps": 60.0, "devices": 2})
+    # the one program (seeds=2): 60 env-steps/s per seed; one-seed processes: ours 50, Brax's 45
     monkeypatch.setattr(bench, "_spawn_at_once", lambda kind, args, count, **extra: [
-        {"sps": 50.0 if kind == "sac" else 45.0} for _ in range(count)])
+        {"sps": 60.0 if "seeds" in extra else 50.0 if kind == "sac" else 45.0, "devices": 2}
+        for _ in range(count)])
     args = argparse.Namespace(repeats=1, sweep_seeds=[2], learning_starts=5000, learning_chunks=3)
     table = "\n".join(bench._sweeps_section(args, "stamp"))
     cores = os.cpu_count()

@@ -79,7 +79,7 @@ def test_a_bf16_cell_far_below_float32_loses_and_auto_keeps_float32(tmp_path):
     assert "loses beyond noise on hopper CAT-SAC. BF16_LEARNS_AS_WELL = False" in text
     assert precision_report.verdict(precision_report.cells(results, table1)) is False
     # the cost table: 20 vs 12.5 env-steps/s is 50 vs 80 s per 1K steps
-    assert _row(text, "hopper", "SAC", section=1)[2:5] == ["50.0", "80.0", "1.60x"]
+    assert _row(text, "hopper", "SAC", section=1)[2:7] == ["50.0", "80.0", "1.60x", "EPYC", "EPYC"]
     assert os.path.exists(os.path.join(results, "precision.png"))
 
 

@@ -541,19 +541,15 @@ TIME_STEPS = 2000
 
 def _process(cmd: list[str], cache: str) -> dict:
     """Wall seconds of one whole process (start-up, imports, compilation, the work, exit) with
-    `cache` as its compilation cache, and the CPU steal meanwhile; RuntimeError on failure."""
+    `cache` as its compilation cache, and the CPU steal meanwhile (reported, not retried: a
+    rerun would find its cache warm and its run directory taken); RuntimeError on failure."""
     env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache)
-    for attempt in range(2):
-        before, start = machine.cpu_ticks(), time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=env)
-        wall = time.perf_counter() - start
-        steal = machine.steal_share(before, machine.cpu_ticks())
-        if proc.returncode != 0:
-            raise RuntimeError(f"{' '.join(cmd[1:4])} failed:\n{proc.stderr[-3000:]}")
-        if steal <= machine.STEAL_LIMIT or attempt == 1:
-            return {"wall_s": wall, "steal": steal}
-        print(f"  {steal:.1%} of the CPU time stolen, running it again", flush=True)
-    raise AssertionError("unreachable")
+    before, start = machine.cpu_ticks(), time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=env)
+    wall = time.perf_counter() - start
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd[1:4])} failed:\n{proc.stderr[-3000:]}")
+    return {"wall_s": wall, "steal": machine.steal_share(before, machine.cpu_ticks())}
 
 
 def time_commands(run_dir: str, algo: str, steps: int = TIME_STEPS) -> dict[str, list[str]]:
@@ -624,25 +620,29 @@ def _time_section(args, stamp: str) -> list[str]:
 # ---------------------------------------------------------------- one program or processes
 
 def _spawn_at_once(kind: str, args, count: int, **extra) -> list[dict]:
-    """`count` workers of `kind` started together (as a user starts one process per seed),
-    each a 1-seed run; their results."""
+    """`count` workers of `kind` started together (as a user starts one process per seed);
+    their results. Output goes to files, so that no process waits on a full pipe."""
     procs = []
-    for _ in range(count):
-        cmd = [sys.executable, os.path.abspath(__file__), "--worker", kind,
-               "--learning-starts", str(args.learning_starts),
-               "--learning-chunks", str(args.learning_chunks), "--eval-every", "1000"]
-        for key, value in extra.items():
-            cmd += [f"--{key}", str(value)]
-        procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                      text=True, cwd=REPO))
-    out = []
-    for proc in procs:
-        stdout, stderr = proc.communicate()
-        lines = [ln for ln in stdout.splitlines() if ln.startswith("RESULT ")]
-        if proc.returncode != 0 or not lines:
-            raise RuntimeError(f"{kind} worker failed:\n{stderr[-3000:]}")
-        out.append(json.loads(lines[-1][len("RESULT "):]))
-    return out
+    with tempfile.TemporaryDirectory(prefix="bench-sweep-") as tmp:
+        for i in range(count):
+            cmd = [sys.executable, os.path.abspath(__file__), "--worker", kind,
+                   "--learning-starts", str(args.learning_starts),
+                   "--learning-chunks", str(args.learning_chunks), "--eval-every", "1000"]
+            for key, value in extra.items():
+                cmd += [f"--{key}", str(value)]
+            out, err = (open(os.path.join(tmp, f"{i}.{name}"), "w+") for name in ("out", "err"))
+            procs.append((subprocess.Popen(cmd, stdout=out, stderr=err, text=True, cwd=REPO), out, err))
+        results = []
+        for proc, out, err in procs:
+            proc.wait()
+            out.seek(0), err.seek(0)
+            lines = [ln for ln in out.read().splitlines() if ln.startswith("RESULT ")]
+            stderr = err.read()
+            out.close(), err.close()
+            if proc.returncode != 0 or not lines:
+                raise RuntimeError(f"{kind} worker failed:\n{stderr[-3000:]}")
+            results.append(json.loads(lines[-1][len("RESULT "):]))
+    return results
 
 
 def sweep_processes(kind: str, args, seeds: int, cores: int, **extra) -> dict:
@@ -663,7 +663,7 @@ def sweep_processes(kind: str, args, seeds: int, cores: int, **extra) -> dict:
 def sweep_program(args, seeds: int, algo: str) -> dict:
     """Our `seeds=N` in one program (its devices as a run gets them)."""
     before, start = machine.cpu_ticks(), time.perf_counter()
-    r = _spawn(algo, args, algo=algo, seeds=seeds)
+    (r,) = _spawn_at_once(algo, args, 1, algo=algo, seeds=seeds)  # one attempt: its wall is one run's
     return {"aggregate": r["sps"] * seeds, "wall_s": time.perf_counter() - start,
             "steal": machine.steal_share(before, machine.cpu_ticks()), "devices": r["devices"]}
 
@@ -694,8 +694,8 @@ def _sweeps_section(args, stamp: str) -> list[str]:
              f"cache, shared: a way's first round compiles what no earlier section did, e.g. the "
              f"N-seed program). Medians of {args.repeats} alternating rounds.", "",
              "| N | way | aggregate env-steps/s | vs the best of the others | wall s per round "
-             "| runs (aggregate) |",
-             "|---|---|---|---|---|---|"]
+             "| runs (aggregate) | CPU steal (most) |",
+             "|---|---|---|---|---|---|---|"]
     for n in args.sweep_seeds:
         medians = {name: _median(runs[n, name], "aggregate") for name, _ in ways}
         for name, _ in ways:
@@ -703,7 +703,7 @@ def _sweeps_section(args, stamp: str) -> list[str]:
             each = ", ".join(f"{r['aggregate']:.0f}" for r in runs[n, name])
             walls = ", ".join(f"{r['wall_s']:.0f}" for r in runs[n, name])
             table.append(f"| {n} | {name} | {medians[name]:.1f} | {medians[name] / best_other:.2f}x "
-                         f"| {walls} | {each} |")
+                         f"| {walls} | {each} | {max(r['steal'] for r in runs[n, name]):.1%} |")
     print("\n".join(table), flush=True)
     return table
 
@@ -774,10 +774,10 @@ HEADER = """# Benchmark: Brax SAC vs catsac_jax (`make bench`)
 Written by `experiments/benchmarks/bench.py` only: each run rewrites the sections it measures on its CPU
 kind (named in the heading) and keeps the others, other kinds' included; every section names
 the command, commit, date and CPU that made it (headings without a kind predate them). Setting
-of all sections: env=ant backend=mjx (the Gymnasium section also gym/Ant-v5), 1 env, 1 update
-per env step, batch 256, 2x256 MLPs, learning_starts 5000, 3 timed 1000-step epochs per run,
-medians of alternating repeats; 2-core x86_64 CPU, no GPU. Hand analysis of these figures:
-`bench-notes.md`.
+of all sections but Time to a result (which gives its own): env=ant backend=mjx (the Gymnasium
+section also gym/Ant-v5), 1 env, 1 update per env step, batch 256, 2x256 MLPs, learning_starts
+5000, 3 timed 1000-step epochs per run, medians of alternating repeats; 2-core x86_64 CPU, no
+GPU. Hand analysis of these figures: `bench-notes.md`.
 """
 SECTION_ORDER = ("Trainers side by side", "Time to a result", "Seeds: one program or one process each",
                  "FLOP bound", "Vmapped seeds (ours)",

@@ -32,7 +32,6 @@ from experiments.reports.suite_report import (
     RANDOM_STEPS,
     STD_NOTE,
     band,
-    cell_rows,
     chunks,
     cpu_models,
     final_stats,
@@ -56,10 +55,10 @@ SEEDS = set(range(mujoco_campaign.SEEDS))
 ALPHA = 0.05
 
 
-def bf16_rows(results: str, env: str, algo: str) -> tuple[list[dict], list[dict]]:
-    """The bf16 cell's metrics rows and campaign records over its programs."""
+def cell(results: str, runs) -> tuple[list[dict], list[dict]]:
+    """A cell's metrics rows and campaign records over its programs `runs`."""
     rows, records = [], []
-    for run in precision_campaign.bf16_runs(env, algo):
+    for run in runs:
         loaded = load(results, run)
         if loaded:
             rows += loaded[0]
@@ -84,13 +83,15 @@ def cells(results: str, table1_results: str) -> list[dict]:
     out = []
     for env in precision_campaign.ENVS:
         for algo in precision_campaign.ALGOS:
-            f32 = [r for r in cell_rows(table1_results, env, algo, BRAX) if r["seed"] in SEEDS]
-            b16, records = bf16_rows(results, env, algo)
+            f32, f32_records = cell(table1_results, BRAX.runs(env, algo))
+            f32 = [r for r in f32 if r["seed"] in SEEDS]
+            b16, records = cell(results, precision_campaign.bf16_runs(env, algo))
             stats = {p: final_stats(rows, STEP, SEEDS, f"{env} {algo} {p}") if rows else None
                      for p, rows in (("float32", f32), ("bfloat16", b16))}
             done = all(s is not None and len(s[0]) == len(SEEDS) for s in stats.values())
             out.append({"env": env, "algo": algo, "rows": {"float32": f32, "bfloat16": b16},
-                        "records": records, "sides": stats, "stats": stats if done else None})
+                        "records": {"float32": f32_records, "bfloat16": records},
+                        "sides": stats, "stats": stats if done else None})
     return out
 
 
@@ -135,18 +136,19 @@ def text(found: list[dict]) -> str:
                      f"{'yes' if loses(c) else 'no'} |")
     lines += ["", "## What each precision cost", "",
               "Training seconds per 1K env steps past the random phase (evaluations and "
-              "compilation left out), per seed of a two-seed program, and the CPU kinds the "
-              "programs ran on; the float32 programs' from Table 1. Compare only rows of the "
-              "same CPU kind.", "",
+              "compilation left out), per seed of a two-seed program, and the CPU kinds each "
+              "precision's programs ran on (float32's: Table 1's). The ratio means a speed only "
+              "where both name one and the same kind.", "",
               "| env | algo | float32 s / 1K steps | bfloat16 s / 1K steps | bf16 / float32 | "
-              "bfloat16's CPU kinds |", "|---|---|---|---|---|---|"]
+              "float32's CPU kinds | bfloat16's CPU kinds |", "|---|---|---|---|---|---|---|"]
     for c in found:
         f32, b16 = (seconds_per_1k(c["rows"][p]) for p in ("float32", "bfloat16"))
         if math.isnan(b16):
             continue
-        kinds = ", ".join(dict.fromkeys(cpu_models(r) for r in c["records"]))
+        kinds = {p: ", ".join(dict.fromkeys(cpu_models(r) for r in c["records"][p]))
+                 for p in ("float32", "bfloat16")}
         lines.append(f"| {c['env']} | {ALGO_NAMES[c['algo']]} | {f32:.1f} | {b16:.1f} | "
-                     f"{b16 / f32:.2f}x | {kinds} |")
+                     f"{b16 / f32:.2f}x | {kinds['float32']} | {kinds['bfloat16']} |")
     settled = verdict(found)
     lines += ["", "## Verdict", ""]
     if settled is None:
