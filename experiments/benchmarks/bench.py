@@ -16,8 +16,9 @@ chunk and evaluation programs; Brax's is the excess of its first epoch over a st
 By default (`make bench`) the trainers in both precisions (on every CPU: which is faster
 differs by CPU kind) with the precision probe's verdict, time to a result (whole processes:
 cold and warm compilation cache, a resume, an evaluate, a render) and N seeds as one program
-against N processes, 2 alternating repeats each: ~1 hour on a 2-core AMD EPYC. A run that
-lost over 1% of its CPU time to steal is run again once.
+against N processes, 2 alternating repeats each: ~1 hour on a 2-core AMD EPYC. A trainer run
+that lost over 1% of its CPU time to steal is run again once; the time and sweeps sections
+report each run's steal instead (a rerun would not repeat the same conditions).
 
     python experiments/benchmarks/bench.py       # the default sections, into experiments/results/bench.md
     python experiments/benchmarks/bench.py --sections all       # every section
@@ -292,7 +293,7 @@ def worker_envstep(args) -> dict:
 
 def worker_probe(args) -> dict:
     """precision_probe's measurement of the trainers' shapes (ant, batch 256, 2x256), not
-    cached, and what it cost: the whole probe (two compilations included) and its timed part."""
+    cached, and what the whole probe cost (its two compilations included)."""
     from catsac_jax.host import precision_probe
     from catsac_jax.loop import sharding
 
