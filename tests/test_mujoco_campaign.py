@@ -426,6 +426,85 @@ def test_a_stop_signal_the_trainer_did_not_hear_is_sent_again_once(tmp_path, cap
     assert lines.count("SIGINT: stopping after the current chunk with a checkpoint") == 1
 
 
+# A campaign whose one program is a trainer in miniature that stops as a real one does on any
+# of the three signals (catsac_jax.host.stops): a word at once, its chunk's end, exit 128 + n.
+HANGUP_TRAINER = """
+import signal, sys, time
+def handle(signum, frame):
+    name = signal.Signals(signum).name
+    print(f"{name}: stopping after the current chunk with a checkpoint", flush=True)
+    time.sleep(0.5)
+    print(f"stopped: {name} at step 1: checkpoint saved", flush=True)
+    sys.exit(128 + signum)
+for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+    signal.signal(sig, handle)
+for step in range(300):
+    print(f"step {step}/300", flush=True)
+    time.sleep(0.1)
+sys.exit(1)
+"""
+HANGUP_DRIVER = """
+import sys
+sys.path.insert(0, sys.argv[1])
+from experiments.campaigns import campaign as c
+class Miniature(c.Campaign):
+    def _ours(self, task):
+        code = self._relay(self._child([sys.executable, "-c", sys.argv[3]]))
+        self._say(f"trainer exit {code}")
+        return code
+with open(sys.argv[2], "w") as log:
+    run = c.Run("hangup", (), 200)
+    sys.exit(Miniature([c.Task(run, 200)], sys.argv[2] + ".results", sys.argv[2] + ".runs",
+                       log).run())
+"""
+
+
+def _miniature_campaign(log, sighup, stdout):
+    return subprocess.Popen([sys.executable, "-c", HANGUP_DRIVER, REPO, str(log), HANGUP_TRAINER],
+                            stdin=subprocess.DEVNULL, stdout=stdout, stderr=stdout,
+                            preexec_fn=lambda: signal.signal(signal.SIGHUP, sighup))
+
+
+def _wait_for(log, text, timeout=60.0):
+    end = time.monotonic() + timeout
+    while not (log.exists() and text in log.read_text()):
+        assert time.monotonic() < end, f"{text!r} not in the log: {log.read_text()}"
+        time.sleep(0.05)
+
+
+def test_a_closed_terminal_stops_the_campaign_as_sigterm_would(tmp_path):
+    """The terminal closes (writes to it fail with EIO, then SIGHUP): the trainer, in its own
+    session, hears of it from the campaign, stops with a checkpoint, and the campaign records
+    that and exits 129; killed at once, it would leave the trainer writing into a closed pipe
+    and no record of the segment."""
+    log = tmp_path / "log"
+    terminal, tty = os.openpty()
+    proc = _miniature_campaign(log, signal.SIG_DFL, tty)
+    os.close(tty)
+    try:
+        _wait_for(log, "step 3/300")
+    finally:
+        os.close(terminal)
+    proc.send_signal(signal.SIGHUP)
+    assert proc.wait(timeout=60) == 128 + signal.SIGHUP
+    said = log.read_text()
+    assert "stopped: SIGHUP at step 1: checkpoint saved" in said
+    assert "trainer exit 129" in said
+    assert said.rstrip().endswith("stopped by SIGHUP: start the campaign again to continue")
+
+
+def test_under_nohup_sighup_leaves_the_campaign_running(tmp_path):
+    log = tmp_path / "log"
+    proc = _miniature_campaign(log, signal.SIG_IGN, subprocess.DEVNULL)
+    _wait_for(log, "step 3/300")
+    proc.send_signal(signal.SIGHUP)
+    _wait_for(log, "step 13/300")  # a second later it still trains
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=60) == 128 + signal.SIGINT
+    said = log.read_text()
+    assert "SIGHUP" not in said and "stopped: SIGINT at step 1: checkpoint saved" in said
+
+
 def test_a_pinned_run_trains_with_its_commits_code(tmp_path, staged):
     """A run pinned to a commit trains with catsac_jax/ extracted from it (here HEAD, into the
     run directories' .code/, once), whatever the checkout holds, and records that commit; a

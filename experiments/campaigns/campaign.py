@@ -10,9 +10,10 @@ copies config.yaml, metrics.csv, summary.json and campaign.json (each segment's 
 commit, machine, wall time and exit code) into the results, never the checkpoints, and once
 the run is finished each seed's final policy (seed<k>.policy, `python -m catsac_jax.policy`:
 the actor alone, ~0.3 MB at 2x256, for evaluating it later elsewhere); runs the
-campaign's reports after each finished program and, with --commit, commits them all. Ctrl-C or
-SIGTERM stops the running trainer at the end of its chunk with a checkpoint and exits 130 /
-143; --finish-by starts only what its estimates say fits and stops the running program at
+campaign's reports after each finished program and, with --commit, commits them all. Ctrl-C,
+SIGTERM or a closed terminal (SIGHUP, unless ignored as under `nohup`) stops the running trainer
+at the end of its chunk with a checkpoint, records the segment and exits 130 / 143 / 129;
+--finish-by starts only what its estimates say fits and stops the running program at
 that time. One campaign runs at a time (`LOCK`). Brax's SAC runs (`BraxRun`) cannot resume:
 a stopped one starts again, its seeds at once, one process each (`brax_worker`).
 """
@@ -40,6 +41,7 @@ from importlib import metadata
 if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
+from catsac_jax.host.stops import detach_from_closed_terminal  # no JAX
 from experiments import machine
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -559,13 +561,14 @@ def _publish(files: dict[str, str], out: str) -> None:
 
 # What a trainer prints once it has heard a stop signal (catsac_jax.host.stops), and how long after
 # the signal its next progress line may still have been on its way.
-STOP_HEARD = ("SIGINT: stopping", "SIGTERM: stopping", "stopped:")
+STOP_HEARD = ("SIGINT: stopping", "SIGTERM: stopping", "SIGHUP: stopping", "stopped:")
 LOST_STOP_AFTER_S = 2.0
 
 
 class Campaign:
-    """Runs tasks one after the other; a SIGINT / SIGTERM goes to the running trainers once
-    (they are in their own process group, so a terminal's Ctrl-C does not reach them twice)."""
+    """Runs tasks one after the other; a SIGINT / SIGTERM / SIGHUP goes to the running trainers
+    once (they are in their own session, so a terminal's Ctrl-C or hang-up does not reach them
+    twice, and reaches them only through the campaign, which then records their segment)."""
 
     def __init__(self, tasks: list[Task], results: str, runs: str, log=None, commit=False,
                  name: str = "mujoco", report: str = "make mujoco-report", lock: str | None = None,
@@ -600,12 +603,17 @@ class Campaign:
 
     def _say(self, text: str) -> None:
         line = f"[{_now()}] {text}"
-        print(line, flush=True)
+        try:
+            print(line, flush=True)
+        except OSError:  # the terminal or the pipe read it is gone: the log still has it
+            pass
         if self.log:
             self.log.write(line + "\n")
             self.log.flush()
 
     def _on_signal(self, signum, _frame) -> None:
+        if signum == signal.SIGHUP:  # the terminal is gone: writes to it would fail (EIO)
+            detach_from_closed_terminal()
         first = not self.stop_signal
         self.stop_signal = self.stop_signal or signum
         if first:
@@ -650,7 +658,10 @@ class Campaign:
         return False
 
     def _run_tasks(self) -> int:
-        handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        stops = [signal.SIGINT, signal.SIGTERM]
+        if signal.getsignal(signal.SIGHUP) is not signal.SIG_IGN:  # ignored: `nohup`'s request
+            stops.append(signal.SIGHUP)
+        handlers = {s: signal.signal(s, self._on_signal) for s in stops}
         if self.finish_by is not None:
             handlers[signal.SIGALRM] = signal.signal(signal.SIGALRM, self._on_finish_by)
             signal.setitimer(signal.ITIMER_REAL, max(self.finish_by - time.time(), 0.001))
