@@ -108,11 +108,21 @@ def load(run_dir: str, seed: int | None = None, point: Mapping[str, float] | Non
     return _act_function(params, hidden, act_dim, info["precision"], deterministic)
 
 
-def commit() -> str:
-    """This checkout's git commit, or "unknown" outside a git checkout."""
+def commit(package_dir: str | None = None) -> str:
+    """The git commit of the checkout that holds this package (`package_dir`: its folder), or
+    "unknown": outside a git checkout, and where the package is an untracked copy inside some
+    other repository (an install in a project's virtual environment), whose commit would say
+    nothing of this code."""
+    package_dir = package_dir or os.path.dirname(os.path.abspath(__file__))
+
+    def git(*args):
+        return subprocess.run(["git", *args], capture_output=True, text=True, cwd=package_dir,
+                              timeout=10)
+
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                             cwd=os.path.dirname(os.path.abspath(__file__)), timeout=10)
+        if git("ls-files", "--error-unmatch", "__init__.py").returncode != 0:
+            return "unknown"
+        out = git("rev-parse", "HEAD")
     except (OSError, subprocess.TimeoutExpired):
         return "unknown"
     return out.stdout.strip() if out.returncode == 0 else "unknown"

@@ -198,3 +198,27 @@ def test_the_command_line_exports_onnx_files_or_says_what_is_missing(run, tmp_pa
     assert code == 2 and err.startswith("error: format=onnx needs the onnx package: pip install "
                                         '"catsac_jax[onnx]"'), err
     assert not (tmp_path / "no").exists()
+
+
+def test_the_recorded_commit_is_this_codes_or_unknown(tmp_path):
+    """An export records the commit of the checkout the package is in; a copy of the package
+    inside another repository (an install in a project's .venv) is not that repository's code."""
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True,
+                          text=True).stdout.strip()
+    assert policy.commit() == head
+    project = tmp_path / "project"
+    installed = project / ".venv" / "lib" / "site-packages" / "catsac_jax"
+    installed.mkdir(parents=True)
+    (installed / "__init__.py").write_text("")
+    (project / "train.py").write_text("")
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t"]
+    subprocess.run([*git, "init", "-q"], cwd=project, check=True)
+    subprocess.run([*git, "add", "train.py"], cwd=project, check=True)
+    subprocess.run([*git, "commit", "-qm", "project"], cwd=project, check=True)
+    assert policy.commit(str(installed)) == "unknown"
+    assert policy.commit(str(tmp_path)) == "unknown"  # no repository at all
+    subprocess.run([*git, "add", "-f", "."], cwd=project, check=True)  # vendored: tracked
+    subprocess.run([*git, "commit", "-qm", "vendored"], cwd=project, check=True)
+    vendored = subprocess.run(["git", "rev-parse", "HEAD"], cwd=project, capture_output=True,
+                              text=True).stdout.strip()
+    assert policy.commit(str(installed)) == vendored
