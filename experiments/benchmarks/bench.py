@@ -298,6 +298,9 @@ def worker_probe(args) -> dict:
     from catsac_jax.loop import sharding
 
     sharding.one_cpu_device_per_core()  # the devices a run gets
+    import jax
+
+    jax.devices()  # a run has started the backend before it probes: not the probe's cost
     shapes = precision_probe.Shapes.of_run(256, (256, 256), 27, 8)
     start = time.perf_counter()
     ratio = precision_probe._timed(shapes)
@@ -387,7 +390,8 @@ def main() -> None:
 
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True, cwd=REPO).stdout.strip()
-    stamp = (f"_Section made by `python experiments/benchmarks/bench.py {' '.join(sys.argv[1:])}`, commit "
+    command = " ".join(["python experiments/benchmarks/bench.py", *sys.argv[1:]])
+    stamp = (f"_Section made by `{command}`, commit "
              f"{commit}, {datetime.date.today()}, {machine.cpu_kind()} (amx_bf16 "
              f"{'yes' if machine.has_amx() else 'no'}), {os.cpu_count()} CPUs; "
              f"learning_starts {args.learning_starts}, {args.learning_chunks} timed 1000-step "
