@@ -473,10 +473,11 @@ def _wait_for(log, text, timeout=60.0):
 
 
 def test_a_closed_terminal_stops_the_campaign_as_sigterm_would(tmp_path):
-    """The terminal closes (writes to it fail with EIO, then SIGHUP): the trainer, in its own
-    session, hears of it from the campaign, stops with a checkpoint, and the campaign records
-    that and exits 129; killed at once, it would leave the trainer writing into a closed pipe
-    and no record of the segment."""
+    """The terminal closes (writes to it fail with EIO, then SIGHUP, twice: from the kernel and
+    from the shell): the trainer, in its own session, hears of it once from the campaign, stops
+    with a checkpoint, and the campaign records that and exits 129. Killed at once, it would
+    leave the trainer writing into a closed pipe and no record of the segment; taking the
+    second SIGHUP for a second Ctrl-C, it would kill the trainer."""
     log = tmp_path / "log"
     terminal, tty = os.openpty()
     proc = _miniature_campaign(log, signal.SIG_DFL, tty)
@@ -485,6 +486,8 @@ def test_a_closed_terminal_stops_the_campaign_as_sigterm_would(tmp_path):
         _wait_for(log, "step 3/300")
     finally:
         os.close(terminal)
+    proc.send_signal(signal.SIGHUP)
+    time.sleep(0.05)
     proc.send_signal(signal.SIGHUP)
     assert proc.wait(timeout=60) == 128 + signal.SIGHUP
     said = log.read_text()

@@ -477,9 +477,11 @@ def _drain_until(fd, done, timeout: float = 300.0) -> None:
 
 
 def test_a_closed_terminal_stops_the_run_with_a_checkpoint(tmp_path):
-    """The terminal closes: writes to it fail from then on (EIO) and the kernel sends SIGHUP.
-    The run stops at the end of its chunk with a checkpoint, as for SIGTERM, instead of
-    dying at once (or at its next progress line) with the progress since the last one lost."""
+    """The terminal closes: writes to it fail from then on (EIO) and SIGHUP comes twice (the
+    kernel sends it to the terminal's foreground process group, the shell to its jobs). The
+    run stops at the end of its chunk with a checkpoint, as for SIGTERM, instead of dying at
+    once, at its next progress line or at the second SIGHUP with the progress since its last
+    checkpoint lost."""
     run_dir = tmp_path / "run"
     terminal, tty = os.openpty()
     proc = subprocess.Popen([sys.executable, "-m", "catsac_jax.train",
@@ -497,6 +499,8 @@ def test_a_closed_terminal_stops_the_run_with_a_checkpoint(tmp_path):
         _drain_until(terminal, trained_300)
     finally:
         os.close(terminal)  # from here a write to the terminal is EIO
+    proc.send_signal(signal.SIGHUP)
+    time.sleep(0.05)
     proc.send_signal(signal.SIGHUP)
     assert proc.wait(timeout=120) == 128 + signal.SIGHUP
     last = max(int(r["step"]) for r in metrics(run_dir))

@@ -32,8 +32,8 @@ class StopSignals:
     once, raising RunStopped (`before_start`) wherever the main thread is; long native calls
     run in `interruptible` so that it is never stuck inside one. After `start()` a signal
     asks the host loop to stop after the current chunk, which then checkpoints (from the
-    start with `at_once=False`: several processes). A second signal of the same kind acts as
-    usual (kills)."""
+    start with `at_once=False`: several processes). A second SIGINT or SIGTERM acts as usual
+    (kills); a second SIGHUP is the same hang-up again and is ignored."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
@@ -56,11 +56,17 @@ class StopSignals:
         self.started = True
 
     def _handle(self, signum, frame):
-        self.received = signum
-        signal.signal(signum, signal.SIG_DFL)
-        name = signal.Signals(signum).name
         if signum == signal.SIGHUP:
             detach_from_closed_terminal()
+            # One hang-up arrives more than once (the kernel signals the terminal's foreground
+            # process group, the shell its jobs): it never kills, whatever came first.
+            signal.signal(signum, signal.SIG_IGN)
+            if self.received is not None:
+                return
+        else:
+            signal.signal(signum, signal.SIG_DFL)
+        self.received = signum
+        name = signal.Signals(signum).name
         if not self.started:
             how = (f"the run directory is as it was; continue with {resume_command(self.resume)}"
                    if self.resume
@@ -68,8 +74,9 @@ class StopSignals:
             raise RunStopped(f"{name} before the run started: {how}", 128 + signum,
                              before_start=True)
         try:
-            print(f"{name}: stopping after the current chunk with a checkpoint (send it again "
-                  "to kill at once)", file=sys.stderr, flush=True)
+            again = "" if signum == signal.SIGHUP else " (send it again to kill at once)"
+            print(f"{name}: stopping after the current chunk with a checkpoint{again}",
+                  file=sys.stderr, flush=True)
         except OSError:  # nowhere left to say it: the checkpoint and the exit code still come
             pass
 

@@ -614,6 +614,8 @@ class Campaign:
     def _on_signal(self, signum, _frame) -> None:
         if signum == signal.SIGHUP:  # the terminal is gone: writes to it would fail (EIO)
             detach_from_closed_terminal()
+            if self.stop_signal:  # one hang-up arrives more than once: it never kills
+                return
         first = not self.stop_signal
         self.stop_signal = self.stop_signal or signum
         if first:
