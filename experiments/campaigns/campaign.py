@@ -21,6 +21,7 @@ a stopped one starts again, its seeds at once, one process each (`brax_worker`).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import datetime
 import fcntl
@@ -608,8 +609,15 @@ class Campaign:
         except OSError:  # the terminal or the pipe read it is gone: the log still has it
             pass
         if self.log:
-            self.log.write(line + "\n")
-            self.log.flush()
+            try:
+                self.log.write(line + "\n")
+                self.log.flush()
+            except OSError as err:  # a full disk: the campaign goes on, its lines here only
+                log, self.log = self.log, None
+                with contextlib.suppress(OSError):
+                    log.close()
+                self._say(f"the campaign log {log.name} cannot be written ({err}): its lines "
+                          "go on here only")
 
     def _on_signal(self, signum, _frame) -> None:
         if signum == signal.SIGHUP:  # the terminal is gone: writes to it would fail (EIO)
@@ -683,6 +691,11 @@ class Campaign:
                     self._say(f"{task.run.name} failed (exit {code}): the campaign stops here; "
                               "see the log above, fix it, and start the campaign again")
                     return 1
+        except OSError as err:  # a write of the campaign's own (a record, the results) failed
+            self._stop_children()
+            self._say(f"the campaign stops: {err}; what ran stopped with a checkpoint: fix it "
+                      "(a full disk?) and start the campaign again")
+            return 1
         finally:
             if self.finish_by is not None:
                 signal.setitimer(signal.ITIMER_REAL, 0)
@@ -705,6 +718,18 @@ class Campaign:
             return 0
         self._say(f"the campaign is complete: {self.report} draws the figures and tables")
         return 0
+
+    def _stop_children(self) -> None:
+        """Each running child stopped as a SIGINT stops it (a trainer: with a checkpoint), its
+        output read to the end and discarded, and waited for."""
+        for child in list(self.children):
+            if child.poll() is None:
+                child.send_signal(signal.SIGINT)
+            with contextlib.suppress(OSError, ValueError):
+                for _ in child.stdout or ():
+                    pass
+            child.wait()
+            self.children.remove(child)
 
     def _child(self, cmd: list[str], output=subprocess.PIPE, cwd: str = REPO) -> subprocess.Popen:
         proc = subprocess.Popen(cmd, cwd=cwd, stdout=output, stderr=subprocess.STDOUT,
