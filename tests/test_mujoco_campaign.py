@@ -336,6 +336,24 @@ def test_finish_by_stops_the_running_trainer_with_a_checkpoint(tmp_path, monkeyp
     assert signal.getitimer(signal.ITIMER_REAL) == (0.0, 0.0)  # no alarm left behind
 
 
+def test_a_trainer_killed_by_a_signal_is_named_as_such(tmp_path, monkeypatch):
+    """exit -9 is a SIGKILL, which on a machine short of memory is the kernel's: said in
+    words, with where to look and that the run resumes."""
+    kill_self = "import os, signal; os.kill(os.getpid(), signal.SIGKILL)"
+    monkeypatch.setattr(campaign.Campaign, "_ours",
+                        lambda self, task: self._relay(self._child([sys.executable, "-c", kill_self])))
+    log = tmp_path / "log"
+    with open(log, "w") as fh:
+        runner = campaign.Campaign([campaign.Task(TINY_RUN, 200)], str(tmp_path / "r"),
+                                   str(tmp_path / "d"), fh)
+        assert runner.run() == 1
+    assert ("fast-catsac failed (killed by SIGKILL: by the kernel's out-of-memory killer if no "
+            "one sent it (`dmesg` says); the run resumes from its last checkpoint): the campaign "
+            "stops here") in log.read_text()
+    assert campaign.exit_text(1) == "exit 1"
+    assert campaign.exit_text(-signal.SIGTERM) == "killed by SIGTERM"
+
+
 def test_plan_into_a_closed_pipe_exits_quietly(tmp_path):
     """`--plan | head`: the reader leaves before the plan is written; no traceback."""
     args = [sys.executable, SCRIPT, "--plan", "--results", str(tmp_path / "r"), "--runs", str(tmp_path / "d")]

@@ -560,6 +560,19 @@ def _publish(files: dict[str, str], out: str) -> None:
 
 # ---------------------------------------------------------------- running
 
+def exit_text(code: int) -> str:
+    """A child's exit code in words: a negative one is the signal that killed it."""
+    if code >= 0:
+        return f"exit {code}"
+    try:
+        name = signal.Signals(-code).name
+    except ValueError:
+        name = f"signal {-code}"
+    why = (": by the kernel's out-of-memory killer if no one sent it (`dmesg` says); the "
+           "run resumes from its last checkpoint" if -code == signal.SIGKILL else "")
+    return f"killed by {name}{why}"
+
+
 # What a trainer prints once it has heard a stop signal (catsac_jax.host.stops), and how long after
 # the signal its next progress line may still have been on its way.
 STOP_HEARD = ("SIGINT: stopping", "SIGTERM: stopping", "SIGHUP: stopping", "stopped:")
@@ -688,7 +701,7 @@ class Campaign:
                 if self.stop_signal:
                     break
                 if code != 0:
-                    self._say(f"{task.run.name} failed (exit {code}): the campaign stops here; "
+                    self._say(f"{task.run.name} failed ({exit_text(code)}): the campaign stops here; "
                               "see the log above, fix it, and start the campaign again")
                     return 1
         except OSError as err:  # a write of the campaign's own (a record, the results) failed
