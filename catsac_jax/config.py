@@ -70,8 +70,8 @@ class Config:
         "with algo=sac and no bonus, a diagnostic model trained beside SAC that acts on nothing"
     )
     rev: bool = _doc(False, "ablation: subtract the curiosity level from the target entropy")
-    level_scale: float = _doc(1.0, "not in the paper: lambda in h(s) = H~ + lambda k (rev: H~ - "
-                              "lambda k); 1 is the paper's")
+    level_scale: float = _doc(1.0, "not in the paper: lambda in h(s) = min(H~ + lambda k, H~ + K) "
+                              "(rev: H~ - lambda k, same cap); 1 is the paper's")
     curiosity_obs_norm: bool = _doc(False, "not in the paper: the curiosity model sees "
                                     "observations standardised by their mean and std over the "
                                     "states of the last curiosity update, clipped to [-5, 5]")

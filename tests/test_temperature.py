@@ -35,12 +35,15 @@ def test_discrete_picks_table_entry_and_target():
 
 def test_level_scale_multiplies_the_offset_not_the_level():
     z = jnp.array([-5.0, -1.2, 0.3, 2.7])  # levels -3, -1, 0, 3 (K = 3)
+    # h = H~ + lambda k, capped at H~ + K = 0: the paper's highest target (its level +3)
     np.testing.assert_allclose(T.target_entropy(z, -3.0, "discrete", K, rev=False, scale=2.0),
-                               [-9, -5, -3, 3])
+                               [-9, -5, -3, 0])
     np.testing.assert_allclose(T.target_entropy(z, -3.0, "discrete", K, rev=True, scale=4.0),
-                               [9, 1, -3, -15])
+                               [0, 0, -3, -15])
     np.testing.assert_allclose(T.target_entropy(z, -3.0, "real", K, rev=False, scale=2.0),
-                               [-9, -5.4, -2.4, 2.4], rtol=1e-6)
+                               [-9, -5.4, -2.4, 0], rtol=1e-6)
+    np.testing.assert_allclose(T.target_entropy(z, -3.0, "discrete", K, rev=False, scale=0.5),
+                               [-4.5, -3.5, -3, -1.5])  # below the cap: untouched
     # the table entry stays the level's own
     table = jnp.arange(2 * K + 1, dtype=jnp.float32)
     np.testing.assert_allclose(T.log_alpha(table, z, "discrete", K), [0, 2, 3, 6])

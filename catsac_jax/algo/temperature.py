@@ -6,7 +6,8 @@ scalars for levels k = -K..K (entry k + K), K = ceil(|H~|); `global` (plain SAC)
 
 - global:   log alpha(s) = log_alpha[0];                 h(s) = H~
 - discrete: k = clip(round(z), -K, K); log alpha = log_alpha[k];    h(s) = H~ + k  (rev: H~ - k)
-            (with level_scale lambda, not in the paper: h(s) = H~ + lambda k, rev H~ - lambda k)
+            (with level_scale lambda, not in the paper: h(s) = min(H~ + lambda k, H~ + K), rev
+            min(H~ - lambda k, H~ + K): no target above the paper's highest)
 - real:     z' = clip(z, -K, K), k0 = floor(z'), w = z' - k0 (at z' = K: k0 = K-1, w = 1);
             log alpha = (1-w) log_alpha[k0] + w log_alpha[k0+1] [choice: interpolate in log
             space];                                              h(s) = H~ + z' (rev: H~ - z')
@@ -91,11 +92,14 @@ def target_entropy(
     scale: float = 1.0,
 ) -> jnp.ndarray:
     """The curiosity-augmented target entropy h(s) [...] (Eq. 7 with the scheme's offset,
-    times `scale`, lambda: not in the paper, whose lambda is 1)."""
+    times `scale`, lambda: not in the paper, whose lambda is 1). With lambda != 1 no target
+    exceeds the paper's highest, H~ + K: a target above the squashed Gaussian's entropy (at
+    most |A| log 2) cannot be met, and its level's temperature would grow without bound."""
     offset = _scheme(scheme).offset(z, num_levels_k)
-    if scale != 1.0:  # the paper's lambda = 1 compiles to the same program as without it
-        offset = offset * scale
-    return base - offset if rev else base + offset
+    if scale == 1.0:  # the paper's lambda = 1 compiles to the same program as without it
+        return base - offset if rev else base + offset
+    offset = offset * scale
+    return jnp.minimum(base - offset if rev else base + offset, base + num_levels_k)
 
 
 def loss(
