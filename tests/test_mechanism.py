@@ -85,7 +85,8 @@ def test_the_arms_are_gym_table1_programs_with_one_change_each():
                                 strict=True):
                 assert set(run.keys) - set(ref.keys) == set(mechanism.ARMS[arm]) - {"algo=catsac"}
                 assert set(ref.keys) - set(run.keys) == ({"algo=catsac"} if arm == "sacdiag" else set())
-                assert (run.total_steps, run.code) == (200_000, mechanism.CODE)
+                code = mechanism.CAPPED_CODE if arm.startswith("lambda") else mechanism.CODE
+                assert (run.total_steps, run.code) == (200_000, code)
                 cfg, _ = cli.parse_args(list(run.keys))
                 assert (cfg.seeds, cfg.buffer_size, cfg.env) == (2, 200_000, env)
     cfg, _ = cli.parse_args(list(mechanism.arm_runs("gym/Walker2d-v5", "lambda4")[0].keys))
@@ -100,6 +101,14 @@ def test_the_pinned_commit_has_the_arms_keys():
     config = subprocess.run(["git", "show", f"{mechanism.CODE}:catsac_jax/config.py"], cwd=REPO,
                             capture_output=True, text=True, check=True).stdout
     assert "level_scale: float" in config and "curiosity_obs_norm: bool" in config
+    # level_scale's arms train with the commit that caps their targets; the others without
+    def source(commit, path):
+        return subprocess.run(["git", "show", f"{commit}:{path}"], cwd=REPO, capture_output=True,
+                              text=True, check=True).stdout
+
+    cap = "base + num_levels_k)"  # the cap in temperature.target_entropy
+    assert cap in source(mechanism.CAPPED_CODE, "catsac_jax/algo/temperature.py")
+    assert cap not in source(mechanism.CODE, "catsac_jax/algo/temperature.py")
 
 
 # ---------------------------------------------------------------- from real checkpoints

@@ -526,6 +526,24 @@ def test_under_nohup_sighup_leaves_the_campaign_running(tmp_path):
     assert "SIGHUP" not in said and "stopped: SIGINT at step 1: checkpoint saved" in said
 
 
+def test_a_run_started_with_other_code_than_its_pin_is_not_resumed(tmp_path, monkeypatch, capsys):
+    """A program whose pin changed after its run directory trained: resuming it would train one
+    run with two codes. Refused in one line naming both commits, the directory untouched."""
+    runs = tmp_path / "runs"
+    pinned = dataclasses.replace(TINY_RUN, code="b" * 40)
+    run_dir = runs / pinned.name
+    run_dir.mkdir(parents=True)
+    segment = {"commit": "a" * 40, "wall_s": 1.0, "exit_code": 0, "from_step": 0, "to_step": 200}
+    (run_dir / campaign.CAMPAIGN_FILE).write_text(json.dumps({"segments": [segment]}))
+    monkeypatch.setattr(campaign, "code_tree", lambda code, runs: (code, str(tmp_path)))
+    runner = campaign.Campaign([], str(tmp_path / "results"), str(runs))
+    assert runner._ours(campaign.Task(pinned, 400)) == 1
+    said = capsys.readouterr().out
+    assert (f"{run_dir} trained with commit {'a' * 40}, and the program is now pinned to "
+            f"{'b' * 40}: one run, one code; move the directory away") in said
+    assert sorted(os.listdir(run_dir)) == [campaign.CAMPAIGN_FILE]
+
+
 def test_a_pinned_run_trains_with_its_commits_code(tmp_path, staged):
     """A run pinned to a commit trains with catsac_jax/ extracted from it (here HEAD, into the
     run directories' .code/, once), whatever the checkout holds, and records that commit; a

@@ -791,6 +791,14 @@ class Campaign:
                 except (ValueError, OSError, subprocess.CalledProcessError, tarfile.TarError) as err:
                     self._say(f"{run.name}: its code could not be set up: {err}")
                     return 1
+                record = _read_json(os.path.join(run_dir, CAMPAIGN_FILE)) or {}
+                other = sorted({s.get("commit") for s in record.get("segments", [])
+                                if s.get("commit")} - {commit})
+                if os.path.isdir(run_dir) and other:  # a pin changed under a started run
+                    self._say(f"{run.name}: {run_dir} trained with commit {', '.join(other)}, "
+                              f"and the program is now pinned to {commit}: one run, one code; "
+                              "move the directory away to start it again")
+                    return 1
                 self._say(f"{run.name}: trains with catsac_jax/ of commit {commit} ({cwd})")
             base = [sys.executable, "-m", "catsac_jax.train"]
             if os.path.isdir(run_dir):

@@ -10,7 +10,7 @@ Every program is a Gymnasium Table 1 program (experiments/campaigns/gym_campaign
 settings, float32, 200K env steps, seeds 0-1 and 2-3 as two programs, buffer as long as the
 run) with one arm's keys: CAT-SAC as it is; SAC with a diagnostic X-RND model that acts on
 nothing (`curiosity=xrnd`: SAC bitwise unchanged, its states scored); `rev=true` (h = H - k);
-`level_scale` 2 and 4 (h = H + lambda k); `curiosity_obs_norm=true` (X-RND on standardised
+`level_scale` 2 and 4 (h = min(H + lambda k, H + K)); `curiosity_obs_norm=true` (X-RND on standardised
 observations). Each program trains in three stages, to 50K, 100K and 200K steps, and after
 each stage experiments/studies/mechanism_danger.py scores its checkpoint (its own policy's
 deterministic and sampling episodes, and its replay buffer) into danger-<step>.csv, published
@@ -60,17 +60,22 @@ STAGES = (50_000, 100_000, 200_000)  # each stage's checkpoint gets its danger t
 # The code of the commit that added the arms' keys (defaults bitwise the Table 1 code's
 # method; SAC with the diagnostic model bitwise SAC): no later change splits an arm.
 CODE = "44a000527db3e1d257498d328988d29e99bdf1f2"
+# level_scale's arms: the commit that caps their targets at the paper's highest, H~ + K
+# (docs/algorithm.md). Uncapped, lambda = 2 diverged on Walker2d-v5: results/mechanism/uncapped/.
+CAPPED_CODE = "c6a84a56fda8596857d5489eb01a1f995f8036ce"
+ARM_CODE = {"lambda2": CAPPED_CODE, "lambda4": CAPPED_CODE}
 
 
 def arm_runs(env: str, arm: str) -> list[Run]:
     """The arm's programs on `env`, seeds 0-1 and 2-3: the Gymnasium Table 1 CAT-SAC program's
-    keys with the arm's instead of `algo=`, pinned to CODE."""
+    keys with the arm's instead of `algo=`, pinned to the arm's code (CODE but for ARM_CODE)."""
     runs = []
     for run in gym_campaign.table1_runs(env, "catsac"):
         keys = tuple(k for k in run.keys if not k.startswith("algo=")) + ARMS[arm]
         seeds = run.name.rsplit("-seeds", 1)[1]
         runs.append(dataclasses.replace(
-            run, name=f"{gym_campaign.short_name(env)}-{arm}-seeds{seeds}", keys=keys, code=CODE))
+            run, name=f"{gym_campaign.short_name(env)}-{arm}-seeds{seeds}", keys=keys,
+            code=ARM_CODE.get(arm, CODE)))
     return runs
 
 

@@ -37,8 +37,8 @@ from experiments.reports import aggregate_stats, suite_report
 from experiments.studies import mechanism_danger as danger
 
 LABELS = {"catsac": "CAT-SAC (re-run)", "sacdiag": "SAC (diagnostic X-RND)",
-          "rev": "CAT-SAC rev: h = H - k", "lambda2": "CAT-SAC lambda 2: h = H + 2k",
-          "lambda4": "CAT-SAC lambda 4: h = H + 4k",
+          "rev": "CAT-SAC rev: h = H - k", "lambda2": "CAT-SAC lambda 2: h = min(H + 2k, H + K)",
+          "lambda4": "CAT-SAC lambda 4: h = min(H + 4k, H + K)",
           "obsnorm": "CAT-SAC, X-RND on standardised obs"}
 REFERENCE = {"sac": "Table 1 SAC", "catsac": "Table 1 CAT-SAC"}
 LOW, HIGH = 0, 2  # the summary's "familiar" (k <= LOW) and "unfamiliar" (k >= HIGH) levels
