@@ -1,5 +1,6 @@
-"""How fast this machine runs a run's own matmuls in bfloat16 against float32: a probe of well
-under a second (after two small compilations), cached per CPU kind.
+"""How fast this machine runs a run's own matmuls in bfloat16 against float32: a probe of about
+a second on two cores (1.0-1.1 s at the paper's sizes on an AMD EPYC of family 25, most of it the
+two small compilations, run side by side), cached per CPU kind.
 
 Which precision is faster depends on the CPU kind, and no one flag says which: an Intel Xeon's
 AMX ran bfloat16 faster, an AMD EPYC of family 25 with AVX2 only ran a bf16 training chunk at
@@ -14,6 +15,7 @@ once.
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import os
 import statistics
@@ -80,9 +82,11 @@ def _timed(shapes: Shapes) -> float:
     params = []
     for inputs, outputs in shapes.mlps:
         widths = (inputs, *shapes.hidden, outputs)
-        params.append([(jnp.asarray(rng.normal(size=(a, b)) / np.sqrt(a), jnp.float32),
-                        jnp.zeros(b, jnp.float32)) for a, b in zip(widths[:-1], widths[1:], strict=True)])
-    xs = [jnp.asarray(rng.normal(size=(shapes.batch, i)), jnp.float32) for i, _ in shapes.mlps]
+        params.append([((rng.normal(size=(a, b)) / np.sqrt(a)).astype(np.float32),
+                        np.zeros(b, np.float32)) for a, b in zip(widths[:-1], widths[1:], strict=True)])
+    xs = [rng.normal(size=(shapes.batch, i)).astype(np.float32) for i, _ in shapes.mlps]
+    # Made in numpy and copied over: a jnp op per array would compile (and cost) one more program.
+    params, xs = jax.device_put((params, xs))
 
     def program(compute: str):
         def loss(params, xs):
@@ -94,9 +98,14 @@ def _timed(shapes: Shapes) -> float:
                 total = total + jnp.sum(x * x)
             return total
 
-        return jax.jit(jax.grad(loss)).lower(params, xs).compile()
+        return jax.jit(jax.grad(loss)).lower(params, xs)
 
-    compiled = {p: program(p) for p in ("float32", "bfloat16")}
+    # Traced here, compiled side by side: XLA compiles without the GIL, and the two
+    # compilations are most of the probe's time.
+    lowered = {p: program(p) for p in ("float32", "bfloat16")}
+    with concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
+        compiled = dict(zip(lowered, pool.map(lambda low: low.compile(), lowered.values()),
+                            strict=True))
     for fn in compiled.values():
         jax.block_until_ready(fn(params, xs))
     seconds = {p: [] for p in compiled}
