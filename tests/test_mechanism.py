@@ -2,6 +2,7 @@
 campaign's arms and stages, the engine's per-stage analyses, and the report."""
 
 import csv
+import json
 import math
 import os
 import subprocess
@@ -15,7 +16,7 @@ from experiments.campaigns import campaign, gym_campaign
 from experiments.campaigns import mechanism_campaign as mechanism
 from experiments.reports import mechanism_report
 from experiments.studies import mechanism_danger as danger
-from tests.helpers import REPO, TINY_ARGS
+from tests.helpers import REPO, TINY_ARGS, write_campaign_run
 
 INF = math.inf
 
@@ -270,6 +271,20 @@ def test_the_report_is_the_same_bytes_twice(tmp_path):
     # Table 1's Walker2d-v5 cells, as gym/table1.md has them (last-10 means)
     assert "| Table 1 CAT-SAC | 4 | 759.4 ± 197.9 | 707.6 ± 144.0 | -48% | 0.010 |" in arms
     assert "| CAT-SAC (re-run) | not run yet |" in arms or "| CAT-SAC (re-run) | at " in arms
+
+
+def test_an_arm_with_a_diverged_program_says_so_in_the_arms_table(tmp_path):
+    results = _fake_results(tmp_path)
+    first = mechanism.arm_runs("gym/Walker2d-v5", "rev")[0]
+    write_campaign_run(results, first, 0.0, (0, 1), [100_000, 150_000], algo="catsac")
+    record = {"message": "non-finite values ...", "first_nonfinite_step": 195000,
+              "results_to_step": 194000}
+    with open(os.path.join(campaign.results_dir(results, first), campaign.DIVERGED_FILE), "w") as fh:
+        json.dump(record, fh)
+    arms = mechanism_report.arms_md(results, os.path.join(REPO, "experiments", "results", "gym"))
+    assert ("| CAT-SAC rev: h = H - k | diverged: Walker2d-v5-rev-seeds0-1 from step 195000 "
+            "(non-finite values) |") in arms
+    assert "| CAT-SAC (re-run) | at 50K" in arms or "| CAT-SAC (re-run) | not run yet" in arms
 
 
 def test_seeds_to_confirm_is_the_t_tests():

@@ -526,6 +526,34 @@ def test_under_nohup_sighup_leaves_the_campaign_running(tmp_path):
     assert "SIGHUP" not in said and "stopped: SIGINT at step 1: checkpoint saved" in said
 
 
+def test_a_program_that_diverges_is_published_as_such_and_the_campaign_goes_on(tmp_path, capsys):
+    """A trainer that stops on non-finite values would diverge again on every resume: its
+    results so far are published with diverged.json, its later stages are skipped (now and at
+    the next start) and the next program trains, where the campaign used to stop there."""
+    results, runs = str(tmp_path / "results"), str(tmp_path / "runs")
+    keys = tuple(a for a in TINY_ARGS if not a.startswith("lr="))
+    exploding = campaign.Run("fast-exploding", keys + ("algo=sac", "seeds=1", "lr=1e30"), 400)
+    calm = campaign.Run("fast-calm", keys + ("algo=sac", "seeds=1"), 200)
+    tasks = [campaign.Task(exploding, 200), campaign.Task(exploding, 400), campaign.Task(calm, 200)]
+    assert campaign.Campaign(tasks, results, runs).run() == 0
+    said = capsys.readouterr().out
+    assert "fast-exploding diverged (non-finite from step 101): its results to step 100" in said
+    assert "the campaign is complete" in said
+    out = campaign.results_dir(results, exploding)
+    record = json.load(open(os.path.join(out, campaign.DIVERGED_FILE)))
+    assert (record["first_nonfinite_step"], record["results_to_step"]) == (101, 100)
+    assert record["message"].startswith("non-finite values in seed(s) 0 from env step 101")
+    assert {"config.yaml", "metrics.csv", campaign.CAMPAIGN_FILE} <= set(os.listdir(out))
+    segments = json.load(open(os.path.join(out, campaign.CAMPAIGN_FILE)))["segments"]
+    assert [s["exit_code"] for s in segments] == [1]  # trained once: the 400K stage was skipped
+    assert campaign.result_step(results, calm) == 200
+    assert campaign.Campaign(tasks, results, runs).run() == 0  # nothing left to do
+    assert "fast-exploding: -m catsac_jax.train" not in capsys.readouterr().out
+    plan = campaign.plan(tasks, results, runs).splitlines()
+    assert plan[0].startswith("diverged fast-exploding") and "non-finite from step 101" in plan[0]
+    assert plan[1].startswith("diverged fast-exploding") and plan[2].startswith("done")
+
+
 def test_a_run_started_with_other_code_than_its_pin_is_not_resumed(tmp_path, monkeypatch, capsys):
     """A program whose pin changed after its run directory trained: resuming it would train one
     run with two codes. Refused in one line naming both commits, the directory untouched."""

@@ -54,6 +54,10 @@ LOCK_FILE = "campaign.lock"
 LOCK = os.environ.get("CATSAC_CAMPAIGN_LOCK",
                       os.path.join(os.path.expanduser("~"), "catsac_runs", LOCK_FILE))
 RESULT_FILES = ("config.yaml", "metrics.csv", "summary.json")
+# Written by the campaign beside a program's results when its trainer stopped on non-finite
+# values: resuming would diverge again (a run is deterministic), so the program counts as done.
+DIVERGED_FILE = "diverged.json"
+DIVERGED_SAID = "non-finite values in "  # in the trainer's one-line message (catsac_jax.host.stops)
 POLICIES_DIR = "campaign-policies"  # a finished run's final policies (seed<k>.policy), published
 ANALYSES_DIR = "campaign-analyses"  # each stage's analyses of its checkpoint (<name>-<step>.csv)
 # The estimates' rates are of a program of this many runs (a program of 4 runs takes twice as
@@ -128,11 +132,18 @@ def stage_done(results: str, runs: str, task: Task) -> bool:
     the results of a run must all come from one run directory (each stage's analyses
     included, which the directory holds)."""
     run = task.run
+    if diverged(results, run):
+        return True
     step = result_step(results, run)
     if step < task.until:
         return False
     return (run.kind == "brax" or step >= run.total_steps
             or os.path.isdir(os.path.join(runs, run.name)))
+
+
+def diverged(results: str, run) -> dict | None:
+    """The record of a program whose training diverged (its published diverged.json), or None."""
+    return _read_json(os.path.join(results_dir(results, run), DIVERGED_FILE))
 
 
 def run_step(runs: str, run) -> int:
@@ -349,6 +360,12 @@ def plan(tasks: list[Task], results: str, runs: str, finish_by: float | None = N
         stage_s = seconds_left(task, results, runs, tasks, stage_from, reference)
         scratch_s += stage_s
         done, reached = result_step(results, run), run_step(runs, run)
+        record = diverged(results, run)
+        if record:
+            lines.append(f"diverged {run.name:{width}s} to {task.until:>7d}  (non-finite from "
+                         f"step {record.get('first_nonfinite_step')}; results to step "
+                         f"{record.get('results_to_step')})")
+            continue
         if stage_done(results, runs, task):
             wall, kinds = _recorded(results, run, stage_from, task.until)
             recorded_s += wall
@@ -531,6 +548,15 @@ def _now() -> str:
     return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
 
 
+def rundir_metrics(run_dir: str) -> list[dict]:
+    """A run directory's metrics.csv rows ([] if none)."""
+    try:
+        with open(os.path.join(run_dir, "metrics.csv"), newline="") as fh:
+            return list(csv.DictReader(fh))
+    except OSError:
+        return []
+
+
 def _add_segment(path: str, segment: dict) -> dict:
     """Append one segment to a campaign.json and refresh its totals; returns the record."""
     record = _read_json(path) or {"segments": []}
@@ -614,6 +640,7 @@ class Campaign:
         self.reference = reference  # whose finished runs the estimates fall back on
         self.reached_finish_by = False
         self.reporting = False  # while the report command runs
+        self.divergence: str | None = None  # the running trainer's non-finite-values line
 
     def _say(self, text: str) -> None:
         line = f"[{_now()}] {text}"
@@ -764,6 +791,8 @@ class Campaign:
                     self._say(f"the trainer goes on as if it had not heard the "
                               f"{signal.Signals(self.stop_signal).name}: sent again")
                     proc.send_signal(self.stop_signal)
+            if DIVERGED_SAID in line:
+                self.divergence = line
             if lines is not None:
                 lines.append(line)
             elif line and "settotalmass" not in line:  # MuJoCo's deprecation note on every start
@@ -809,6 +838,7 @@ class Campaign:
             from_step = run_step(self.runs, run)
             self._say(f"{run.name}: {' '.join(cmd[1:])}")
             started, start, code_and_machine = _now(), time.time(), provenance(commit)
+            self.divergence = None
             code = self._relay(self._child(cmd, cwd=cwd))
             if not os.path.isdir(run_dir):  # stopped before the run directory was born
                 return code
@@ -816,6 +846,8 @@ class Campaign:
                 "command": " ".join(["python"] + cmd[1:]), **code_and_machine, "started": started,
                 "ended": _now(), "wall_s": round(time.time() - start, 1), "exit_code": code,
                 "from_step": from_step, "to_step": run_step(self.runs, run)})
+            if code == 1 and self.divergence and not self.stop_signal:
+                return self._publish_diverged(run, run_dir, self.divergence)
             if code != 0:
                 return code
         code = self._analyse(run, run_dir, task.until)
@@ -839,6 +871,36 @@ class Campaign:
         # so that the committed report is never behind the committed tables.
         if self.analyses or result_step(self.results, run) >= run.total_steps:
             self._refresh_report(run)
+        return 0
+
+    def _publish_diverged(self, run, run_dir: str, said: str) -> int:
+        """A program whose trainer stopped on non-finite values: a result, not a fault of the
+        campaign. Its results so far are published with diverged.json (the trainer's line,
+        the first non-finite step, the last step published), its later stages are skipped
+        (`stage_done`) and the campaign goes on."""
+        message = said.split("error: ", 1)[-1]
+        first = message.split("from env step ", 1)[-1].split(":", 1)[0]
+        rows = rundir_metrics(run_dir)
+        record = {"message": message, "first_nonfinite_step": int(first) if first.isdigit() else None,
+                  "results_to_step": max((int(r["step"]) for r in rows), default=0)}
+        with open(os.path.join(run_dir, DIVERGED_FILE + ".tmp"), "w") as fh:
+            json.dump(record, fh, indent=2)
+        os.replace(os.path.join(run_dir, DIVERGED_FILE + ".tmp"), os.path.join(run_dir, DIVERGED_FILE))
+        files = {name: os.path.join(run_dir, name)
+                 for name in RESULT_FILES + (CAMPAIGN_FILE, DIVERGED_FILE)
+                 if os.path.exists(os.path.join(run_dir, name))}
+        analysed = os.path.join(run_dir, ANALYSES_DIR)
+        if os.path.isdir(analysed):
+            files.update({n: os.path.join(analysed, n) for n in sorted(os.listdir(analysed))
+                          if n.endswith(".csv")})
+        out = results_dir(self.results, run)
+        _publish(files, out)
+        self._say(f"{run.name} diverged (non-finite from step {record['first_nonfinite_step']}): "
+                  f"its results to step {record['results_to_step']} are in {out} with "
+                  f"{DIVERGED_FILE}, its later stages are skipped, and the campaign goes on (to "
+                  "train it again, remove that folder and its run directory)")
+        self._commit(run, record["results_to_step"])
+        self._refresh_report(run)
         return 0
 
     def _analyse(self, run, run_dir: str, step: int) -> int:

@@ -31,7 +31,7 @@ if not __package__:  # run as a file (python experiments/<folder>/<script>.py): 
 
 import numpy as np
 
-from experiments.campaigns import gym_campaign
+from experiments.campaigns import campaign, gym_campaign
 from experiments.campaigns import mechanism_campaign as mechanism
 from experiments.reports import aggregate_stats, suite_report
 from experiments.studies import mechanism_danger as danger
@@ -258,6 +258,14 @@ def arms_md(results: str, gym_results: str) -> str:
         entries += [(LABELS[arm], arm_rows(results, env, arm), arm) for arm in arms]
         for label, rows, name in entries:
             stats = refs[name] if label in REFERENCE.values() else _stats(rows, label)
+            gone = [] if label in REFERENCE.values() else [
+                f"{run.name} from step {record.get('first_nonfinite_step')}"
+                for run in mechanism.arm_runs(env, name)
+                if (record := campaign.diverged(results, run))]
+            if gone:  # an arm a program of which diverged has no 4 seeds at 200K to compare
+                lines.append(f"| {label} | diverged: {', '.join(gone)} (non-finite values) |"
+                             + " |" * 9)
+                continue
             if stats is None:
                 status = suite_report.progress(rows, set(range(gym_campaign.SEEDS)))
                 lines.append(f"| {label} | {status} |" + " |" * 9)
