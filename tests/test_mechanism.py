@@ -278,7 +278,7 @@ def test_an_arm_with_a_diverged_program_says_so_in_the_arms_table(tmp_path):
     first = mechanism.arm_runs("gym/Walker2d-v5", "rev")[0]
     write_campaign_run(results, first, 0.0, (0, 1), [100_000, 150_000], algo="catsac")
     record = {"message": "non-finite values ...", "first_nonfinite_step": 195000,
-              "results_to_step": 194000}
+              "results_to_step": 194000, "pin": first.code}
     with open(os.path.join(campaign.results_dir(results, first), campaign.DIVERGED_FILE), "w") as fh:
         json.dump(record, fh)
     arms = mechanism_report.arms_md(results, os.path.join(REPO, "experiments", "results", "gym"))

@@ -444,8 +444,9 @@ def test_a_stop_signal_the_trainer_did_not_hear_is_sent_again_once(tmp_path, cap
     assert lines.count("SIGINT: stopping after the current chunk with a checkpoint") == 1
 
 
-# A campaign whose one program is a trainer in miniature that stops as a real one does on any
-# of the three signals (catsac_jax.host.stops): a word at once, its chunk's end, exit 128 + n.
+# A campaign whose one program is a trainer in miniature that stops as a real one does on
+# SIGINT and SIGTERM (catsac_jax.host.stops: a word at once, its chunk's end, exit 128 + n) and,
+# as the code the campaigns' programs are pinned to, dies of SIGHUP.
 HANGUP_TRAINER = """
 import signal, sys, time
 def handle(signum, frame):
@@ -454,7 +455,7 @@ def handle(signum, frame):
     time.sleep(0.5)
     print(f"stopped: {name} at step 1: checkpoint saved", flush=True)
     sys.exit(128 + signum)
-for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+for sig in (signal.SIGINT, signal.SIGTERM):
     signal.signal(sig, handle)
 for step in range(300):
     print(f"step {step}/300", flush=True)
@@ -492,10 +493,11 @@ def _wait_for(log, text, timeout=60.0):
 
 def test_a_closed_terminal_stops_the_campaign_as_sigterm_would(tmp_path):
     """The terminal closes (writes to it fail with EIO, then SIGHUP, twice: from the kernel and
-    from the shell): the trainer, in its own session, hears of it once from the campaign, stops
-    with a checkpoint, and the campaign records that and exits 129. Killed at once, it would
-    leave the trainer writing into a closed pipe and no record of the segment; taking the
-    second SIGHUP for a second Ctrl-C, it would kill the trainer."""
+    from the shell): the trainer, in its own session, hears of it once from the campaign, as a
+    SIGTERM (pinned trainers' code may not know SIGHUP), stops with a checkpoint, and the
+    campaign records that and exits 129. Killed at once, it would leave the trainer writing
+    into a closed pipe and no record of the segment; taking the second SIGHUP for a second
+    Ctrl-C, or passing SIGHUP on, it would kill the trainer."""
     log = tmp_path / "log"
     terminal, tty = os.openpty()
     proc = _miniature_campaign(log, signal.SIG_DFL, tty)
@@ -509,8 +511,8 @@ def test_a_closed_terminal_stops_the_campaign_as_sigterm_would(tmp_path):
     proc.send_signal(signal.SIGHUP)
     assert proc.wait(timeout=60) == 128 + signal.SIGHUP
     said = log.read_text()
-    assert "stopped: SIGHUP at step 1: checkpoint saved" in said
-    assert "trainer exit 129" in said
+    assert "stopped: SIGTERM at step 1: checkpoint saved" in said
+    assert "trainer exit 143" in said
     assert said.rstrip().endswith("stopped by SIGHUP: start the campaign again to continue")
 
 
@@ -552,6 +554,11 @@ def test_a_program_that_diverges_is_published_as_such_and_the_campaign_goes_on(t
     plan = campaign.plan(tasks, results, runs).splitlines()
     assert plan[0].startswith("diverged fast-exploding") and "non-finite from step 101" in plan[0]
     assert plan[1].startswith("diverged fast-exploding") and plan[2].startswith("done")
+    # pinned since to other code, the program trains again (here: refused, its directory
+    # having trained with this checkout)
+    repinned = dataclasses.replace(exploding, code="0" * 40)
+    assert campaign.diverged(results, repinned) is None
+    assert not campaign.stage_done(results, runs, campaign.Task(repinned, 200))
 
 
 def test_a_run_started_with_other_code_than_its_pin_is_not_resumed(tmp_path, monkeypatch, capsys):
@@ -570,6 +577,23 @@ def test_a_run_started_with_other_code_than_its_pin_is_not_resumed(tmp_path, mon
     assert (f"{run_dir} trained with commit {'a' * 40}, and the program is now pinned to "
             f"{'b' * 40}: one run, one code; move the directory away") in said
     assert sorted(os.listdir(run_dir)) == [campaign.CAMPAIGN_FILE]
+
+    class Resumed(Exception):
+        pass
+
+    def started(self, proc, lines=None):
+        raise Resumed(proc.args)
+
+    monkeypatch.setattr(campaign.Campaign, "_child", lambda self, cmd, **kw: type("P", (), {"args": cmd})())
+    monkeypatch.setattr(campaign.Campaign, "_relay", started)
+    segment["commit"] = "b" * 40  # the same code: resumed
+    (run_dir / campaign.CAMPAIGN_FILE).write_text(json.dumps({"segments": [segment]}))
+    with pytest.raises(Resumed) as resumed:
+        runner._ours(campaign.Task(pinned, 400))
+    assert f"resume={run_dir}" in resumed.value.args[0]
+    os.remove(run_dir / campaign.CAMPAIGN_FILE)  # no record yet (stopped in its first segment)
+    with pytest.raises(Resumed):
+        runner._ours(campaign.Task(pinned, 400))
 
 
 def test_a_pinned_run_trains_with_its_commits_code(tmp_path, staged):

@@ -77,8 +77,8 @@ class StopSignals:
             again = "" if signum == signal.SIGHUP else " (send it again to kill at once)"
             print(f"{name}: stopping after the current chunk with a checkpoint{again}",
                   file=sys.stderr, flush=True)
-        except OSError:  # nowhere left to say it: the checkpoint and the exit code still come
-            pass
+        except (OSError, RuntimeError):  # nowhere left to say it (or a print the main thread
+            pass  # is in, re-entered): the checkpoint and the exit code still come
 
     def __exit__(self, *exc_info):
         for sig, handler in self._previous.items():
@@ -96,10 +96,9 @@ def detach_from_closed_terminal() -> None:
             try:
                 fd = stream.fileno()
                 if stat.S_ISCHR(os.fstat(fd).st_mode):
-                    try:
-                        stream.flush()
-                    except OSError:
-                        pass
+                    # No flush: this runs in a signal handler, and a flush there re-entering
+                    # a print the main thread is in raises RuntimeError. What is buffered
+                    # goes to /dev/null with the rest.
                     os.dup2(null, fd)
             except (OSError, ValueError, AttributeError):  # closed, or not a real file
                 continue

@@ -142,8 +142,10 @@ def stage_done(results: str, runs: str, task: Task) -> bool:
 
 
 def diverged(results: str, run) -> dict | None:
-    """The record of a program whose training diverged (its published diverged.json), or None."""
-    return _read_json(os.path.join(results_dir(results, run), DIVERGED_FILE))
+    """The record of a program whose training diverged (its published diverged.json), or None;
+    only for the code it diverged with (a program pinned since to other code trains again)."""
+    record = _read_json(os.path.join(results_dir(results, run), DIVERGED_FILE))
+    return record if record and record.get("pin") == run.code else None
 
 
 def run_step(runs: str, run) -> int:
@@ -218,8 +220,8 @@ def _rates(results: str, tasks: list[Task]) -> list[Rate]:
         other = task.run
         record = _read_json(os.path.join(results_dir(results, other), CAMPAIGN_FILE))
         step = result_step(results, other)
-        if not (record and step and record.get("wall_s")):
-            continue
+        if not (record and step and record.get("wall_s")) or diverged(results, other):
+            continue  # (a diverged one's wall time has a segment its summary does not count)
         segments = record.get("segments", [])
         cpu = _cpu_kind(segments)
         if cpu is None and segments and all("to_step" in s for s in segments):
@@ -646,8 +648,9 @@ class Campaign:
         line = f"[{_now()}] {text}"
         try:
             print(line, flush=True)
-        except OSError:  # the terminal or the pipe read it is gone: the log still has it
-            pass
+        except OSError:  # the terminal or the pipe read it is gone: the log still has it,
+            with contextlib.suppress(OSError, ValueError):  # and exit flushes nothing there
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         if self.log:
             try:
                 self.log.write(line + "\n")
@@ -670,7 +673,12 @@ class Campaign:
             self.stop_asked_at = time.monotonic()
         for child in self.children:
             if child.poll() is None:  # a second signal also reaches the trainers: they die
-                child.send_signal(signum if first else signal.SIGKILL)
+                child.send_signal(self._forwarded() if first else signal.SIGKILL)
+
+    def _forwarded(self) -> int:
+        """The signal the children get for the campaign's stop signal: a hang-up as SIGTERM,
+        which every pinned trainer's code stops on with a checkpoint (older ones die of SIGHUP)."""
+        return signal.SIGTERM if self.stop_signal == signal.SIGHUP else self.stop_signal
 
     def run(self) -> int:
         os.makedirs(os.path.dirname(self.lock), exist_ok=True)
@@ -732,9 +740,11 @@ class Campaign:
                               "see the log above, fix it, and start the campaign again")
                     return 1
         except OSError as err:  # a write of the campaign's own (a record, the results) failed
-            self._stop_children()
-            self._say(f"the campaign stops: {err}; what ran stopped with a checkpoint: fix it "
-                      "(a full disk?) and start the campaign again")
+            codes = self._stop_children()
+            stopped = (f"; the running program was stopped as Ctrl-C stops it "
+                       f"({', '.join(exit_text(c) for c in codes)})" if codes else "")
+            self._say(f"the campaign stops: {err}{stopped}; fix it (a full disk?) and start "
+                      "the campaign again")
             return 1
         finally:
             if self.finish_by is not None:
@@ -759,17 +769,17 @@ class Campaign:
         self._say(f"the campaign is complete: {self.report} draws the figures and tables")
         return 0
 
-    def _stop_children(self) -> None:
-        """Each running child stopped as a SIGINT stops it (a trainer: with a checkpoint), its
-        output read to the end and discarded, and waited for."""
+    def _stop_children(self) -> list[int]:
+        """The running children stopped as a SIGINT stops them (a trainer: with a checkpoint,
+        and a lost signal sent again, as `_relay` does), their output read to the end and
+        discarded; their exit codes."""
+        if not self.stop_signal:
+            self._on_signal(signal.SIGINT, None)
+        codes = []
         for child in list(self.children):
-            if child.poll() is None:
-                child.send_signal(signal.SIGINT)
             with contextlib.suppress(OSError, ValueError):
-                for _ in child.stdout or ():
-                    pass
-            child.wait()
-            self.children.remove(child)
+                codes.append(self._relay(child, []))
+        return codes
 
     def _child(self, cmd: list[str], output=subprocess.PIPE, cwd: str = REPO) -> subprocess.Popen:
         proc = subprocess.Popen(cmd, cwd=cwd, stdout=output, stderr=subprocess.STDOUT,
@@ -789,8 +799,8 @@ class Campaign:
                 if not stop_heard and self._stop_was_lost(line):
                     resent = True
                     self._say(f"the trainer goes on as if it had not heard the "
-                              f"{signal.Signals(self.stop_signal).name}: sent again")
-                    proc.send_signal(self.stop_signal)
+                              f"{signal.Signals(self._forwarded()).name}: sent again")
+                    proc.send_signal(self._forwarded())
             if DIVERGED_SAID in line:
                 self.divergence = line
             if lines is not None:
@@ -882,7 +892,8 @@ class Campaign:
         first = message.split("from env step ", 1)[-1].split(":", 1)[0]
         rows = rundir_metrics(run_dir)
         record = {"message": message, "first_nonfinite_step": int(first) if first.isdigit() else None,
-                  "results_to_step": max((int(r["step"]) for r in rows), default=0)}
+                  "results_to_step": max((int(r["step"]) for r in rows), default=0),
+                  "pin": run.code}
         with open(os.path.join(run_dir, DIVERGED_FILE + ".tmp"), "w") as fh:
             json.dump(record, fh, indent=2)
         os.replace(os.path.join(run_dir, DIVERGED_FILE + ".tmp"), os.path.join(run_dir, DIVERGED_FILE))
