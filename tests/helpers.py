@@ -191,3 +191,62 @@ def write_campaign_run(results, run, offset, seeds, steps, algo="sac", wall_s=36
     with open(os.path.join(out, "campaign.json"), "w") as fh:
         json.dump({"wall_s": wall_s, "commits": ["abcdef0123"],
                    "segments": [{"machine": {"cpu": cpu}} for cpu in cpus]}, fh)
+
+
+# A trainer in miniature (`python -c STOPPING_TRAINER [FILL] [HEARD]`): it stops as a real one
+# does on SIGINT and SIGTERM (catsac_jax.host.stops: a word at once, its chunk's end, exit
+# 128 + n; the signal's name written to HEARD if given) and, as the code the campaigns'
+# programs are pinned to, dies of SIGHUP. Given FILL, a folder, it first fills that disk.
+STOPPING_TRAINER = """
+import contextlib, signal, sys, time
+fill, heard = (sys.argv[1:] + ["", ""])[:2]
+def handle(signum, frame):
+    name = signal.Signals(signum).name
+    if heard:
+        open(heard, "w").write(name)
+    print(f"{name}: stopping after the current chunk with a checkpoint", flush=True)
+    time.sleep(0.5)
+    print(f"stopped: {name} at step 1: checkpoint saved", flush=True)
+    sys.exit(128 + signum)
+for sig in (signal.SIGINT, signal.SIGTERM):
+    signal.signal(sig, handle)
+if fill:
+    with open(fill + "/filler", "wb", buffering=0) as fh, contextlib.suppress(OSError):
+        while True:
+            fh.write(b"\\0" * 4096)
+for step in range(300):
+    print(f"step {step}/300", flush=True)
+    time.sleep(0.1)
+sys.exit(1)
+"""
+# A campaign in miniature (experiments/campaigns/campaign.py), as its own process: one
+# program, whose `_ours` runs STOPPING_TRAINER with the trainer arguments and relays it; with
+# WRITE, it reads 20 of its lines and then writes 64 KiB to WRITE (as a Brax run's second
+# seed opens its log). Its log is LOG; results and runs beside it.
+MINIATURE_CAMPAIGN = """
+import sys
+sys.path.insert(0, sys.argv[1])
+from experiments.campaigns import campaign as c
+log_path, write, trainer, args = sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5:]
+class Miniature(c.Campaign):
+    def _ours(self, task):
+        proc = self._child([sys.executable, "-c", trainer, *args])
+        if not write:
+            code = self._relay(proc)
+            self._say(f"trainer exit {code}")
+            return code
+        for _ in range(20):
+            self._say(proc.stdout.readline().strip())
+        with open(write, "w") as fh:
+            fh.write("x" * 65536)
+        return 0
+with open(log_path, "a") as log:
+    run = c.Run("miniature", (), 200)
+    sys.exit(Miniature([c.Task(run, 200)], log_path + ".results", log_path + ".runs", log).run())
+"""
+
+
+def miniature_campaign(log, *trainer_args, write="", **popen) -> subprocess.Popen:
+    """MINIATURE_CAMPAIGN started with its log at `log` (see there)."""
+    return subprocess.Popen([sys.executable, "-c", MINIATURE_CAMPAIGN, REPO, str(log), str(write),
+                             STOPPING_TRAINER, *map(str, trainer_args)], **popen)

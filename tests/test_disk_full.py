@@ -14,7 +14,7 @@ import pytest
 
 from catsac_jax import train
 from catsac_jax.rundir import checkpoints
-from tests.helpers import REPO, cli_env, metrics, tiny_args
+from tests.helpers import REPO, cli_env, metrics, miniature_campaign, tiny_args
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
@@ -158,58 +158,21 @@ def test_the_tools_outputs_on_a_full_disk_are_one_line_and_leave_no_part(tmp_pat
             assert os.listdir(full / "out") == []
 
 
-# A campaign (experiments/campaigns/campaign.py) in miniature on the small disk: its program
-# starts a trainer that fills the disk and trains on until a SIGINT (which it notes outside
-# the disk), then writes a file there, as a Brax run's second seed opens its log.
-FILLING_TRAINER = """
-import contextlib, signal, sys, time
-disk, heard = sys.argv[1], sys.argv[2]
-def stop(signum, frame):
-    open(heard, "w").write("SIGINT")
-    print("stopped: SIGINT at step 1: checkpoint saved", flush=True)
-    sys.exit(130)
-signal.signal(signal.SIGINT, stop)
-with open(disk + "/filler", "wb", buffering=0) as fh, contextlib.suppress(OSError):
-    while True:
-        fh.write(b"\\0" * 4096)
-for step in range(600):
-    print(f"step {step}/600", flush=True)
-    time.sleep(0.05)
-sys.exit(1)
-"""
-FILLED_CAMPAIGN = """
-import os, sys
-sys.path.insert(0, sys.argv[1])
-from experiments.campaigns import campaign as c
-disk, heard, trainer = sys.argv[2:5]
-class Miniature(c.Campaign):
-    def _ours(self, task):
-        proc = self._child([sys.executable, "-c", trainer, disk, heard])
-        for _ in range(20):  # its progress lines, the disk full: the log cannot take them
-            self._say(proc.stdout.readline().strip())
-        with open(os.path.join(disk, "worker.log"), "w") as fh:
-            fh.write("x" * 65536)
-        return 0
-with open(os.path.join(disk, "campaign.log"), "a") as log:
-    run = c.Run("filled", (), 200)
-    sys.exit(Miniature([c.Task(run, 200)], disk + "/results", disk + "/runs", log).run())
-"""
-
-
 def test_a_campaign_on_a_disk_that_fills_stops_its_trainer_and_says_so_in_one_line(tmp_path):
     """Its log cannot be written: it goes on, saying so once; a write of its own fails: it
     stops the running trainer as Ctrl-C would (with a checkpoint) and ends in one line, where
     it ended in a traceback with the trainer left running."""
-    heard = tmp_path / "heard"
+    heard = tmp_path / "heard"  # the trainer fills the disk, then the program writes to it
     with tmpfs(tmp_path / "disk", 200) as disk:
-        done = subprocess.run([sys.executable, "-c", FILLED_CAMPAIGN, REPO, str(disk), str(heard),
-                               FILLING_TRAINER], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 1, done.stderr
-    assert done.stderr == ""
-    said = done.stdout.splitlines()
+        proc = miniature_campaign(disk / "campaign.log", disk, heard, write=disk / "worker.log",
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err
+    assert err == ""
+    said = out.splitlines()
     assert sum("cannot be written ([Errno 28] No space left on device)" in line
                for line in said) == 1
-    assert "step 19/600" in said[-2]
+    assert "step 19/300" in said[-2]
     assert said[-1].split("] ", 1)[1].startswith(
         "the campaign stops: [Errno 28] No space left on device")
     assert heard.read_text() == "SIGINT"

@@ -18,7 +18,7 @@ import pytest
 from catsac_jax import loop, policy, rundir, train
 from catsac_jax.host import cli
 from experiments.campaigns import campaign, mujoco_campaign
-from tests.helpers import REPO, TINY_ARGS, comparable, tiny_config
+from tests.helpers import REPO, TINY_ARGS, comparable, miniature_campaign, tiny_config
 
 pytestmark = pytest.mark.slow  # trains or launches processes (make test-fast skips)
 
@@ -444,44 +444,9 @@ def test_a_stop_signal_the_trainer_did_not_hear_is_sent_again_once(tmp_path, cap
     assert lines.count("SIGINT: stopping after the current chunk with a checkpoint") == 1
 
 
-# A campaign whose one program is a trainer in miniature that stops as a real one does on
-# SIGINT and SIGTERM (catsac_jax.host.stops: a word at once, its chunk's end, exit 128 + n) and,
-# as the code the campaigns' programs are pinned to, dies of SIGHUP.
-HANGUP_TRAINER = """
-import signal, sys, time
-def handle(signum, frame):
-    name = signal.Signals(signum).name
-    print(f"{name}: stopping after the current chunk with a checkpoint", flush=True)
-    time.sleep(0.5)
-    print(f"stopped: {name} at step 1: checkpoint saved", flush=True)
-    sys.exit(128 + signum)
-for sig in (signal.SIGINT, signal.SIGTERM):
-    signal.signal(sig, handle)
-for step in range(300):
-    print(f"step {step}/300", flush=True)
-    time.sleep(0.1)
-sys.exit(1)
-"""
-HANGUP_DRIVER = """
-import sys
-sys.path.insert(0, sys.argv[1])
-from experiments.campaigns import campaign as c
-class Miniature(c.Campaign):
-    def _ours(self, task):
-        code = self._relay(self._child([sys.executable, "-c", sys.argv[3]]))
-        self._say(f"trainer exit {code}")
-        return code
-with open(sys.argv[2], "w") as log:
-    run = c.Run("hangup", (), 200)
-    sys.exit(Miniature([c.Task(run, 200)], sys.argv[2] + ".results", sys.argv[2] + ".runs",
-                       log).run())
-"""
-
-
 def _miniature_campaign(log, sighup, stdout):
-    return subprocess.Popen([sys.executable, "-c", HANGUP_DRIVER, REPO, str(log), HANGUP_TRAINER],
-                            stdin=subprocess.DEVNULL, stdout=stdout, stderr=stdout,
-                            preexec_fn=lambda: signal.signal(signal.SIGHUP, sighup))
+    return miniature_campaign(log, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stdout,
+                              preexec_fn=lambda: signal.signal(signal.SIGHUP, sighup))
 
 
 def _wait_for(log, text, timeout=60.0):
