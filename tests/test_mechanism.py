@@ -70,6 +70,34 @@ def test_buffer_streams_follow_each_envs_order_through_a_wrap():
     assert counts == [(2, 1)]
 
 
+
+def test_buffer_streams_of_the_real_buffer_where_the_envs_do_not_divide_its_capacity():
+    """Three envs writing 4 loop steps into 5 slots of `algo.buffer` (it wraps mid-step):
+    each env's stored transitions, in time order, give the steps left before its own fall."""
+    from catsac_jax.algo import buffer as replay
+    from catsac_jax.algo.transition import Transition, example_transition
+
+    num_envs, steps, capacity = 3, 4, 5
+    falls = {(0, 3), (2, 2)}  # (env, loop step) transitions that terminate
+    buf = replay.init(example_transition(1, 1), capacity)
+    zeros = np.zeros(num_envs, np.float32)
+    for t in range(steps):
+        obs = np.array([[10.0 * t + e] for e in range(num_envs)], np.float32)
+        buf = replay.add(buf, Transition(
+            obs=obs, action=zeros[:, None], reward=zeros, next_obs=obs,
+            terminated=np.array([(e, t) in falls for e in range(num_envs)]),
+            truncated=np.zeros(num_envs, bool)))
+    leaves = {"size": np.asarray(buf.size)[None], "ptr": np.asarray(buf.ptr)[None],
+              **{f"data.{f}": np.asarray(getattr(buf.data, f))[None]
+                 for f in ("obs", "terminated", "truncated")}}
+    stream_obs, left, counts = danger.buffer_streams(leaves, num_envs)
+    # the 5 newest of the 12 writes: step 2's envs 1, 2 and step 3's envs 0, 1, 2
+    assert stream_obs[0, :, 0].tolist() == [21.0, 22.0, 30.0, 31.0, 32.0]
+    # env 1 never falls; env 2 falls at step 2 (its step-3 transition does not end);
+    # env 0 falls at step 3
+    np.testing.assert_array_equal(left[0], [INF, 1, 1, INF, INF])
+    assert counts == [(2, 2)]
+
 def test_the_arms_are_gym_table1_programs_with_one_change_each():
     names = [t.run.name for t in mechanism.TASKS]
     programs = {t.run.name: t.run for t in mechanism.TASKS}
@@ -224,20 +252,25 @@ def _danger_file(path, rows):
     danger.write_rows(path, [dict(zip(danger.COLUMNS, r, strict=True)) for r in rows])
 
 
-def _fake_results(tmp_path):
-    """Walker2d-v5 CAT-SAC's two programs with a danger table at 50K each."""
+def _fake_results(tmp_path, second_states=1, second_low=0.0):
+    """Walker2d-v5 CAT-SAC's two programs with a danger table at 50K each: per seed 30 states
+    at level -1 (within 10 steps of a fall: 0, or `second_low` in the second program) and 10
+    at +2 (half of them within 10 in the first program, a quarter in the second), the second
+    program's state counts times `second_states`."""
     results = tmp_path / "results"
     first, second = mechanism.arm_runs("gym/Walker2d-v5", "catsac")
     # step, seed, source, level, states, share, within_10, within_50, entropy, alpha, episodes, terms
-    for run, seeds, w in ((first, (0, 1), 0.5), (second, (2, 3), 0.25)):
+    for run, seeds, w, m, low in ((first, (0, 1), 0.5, 1, 0.0),
+                                  (second, (2, 3), 0.25, second_states, second_low)):
         out = results / "runs" / run.name
         out.mkdir(parents=True)
         rows = []
         for seed in seeds:
             for source in danger.SOURCES:
-                rows += [(50000, seed, source, -1, 30, 0.75, 0.0, 0.1, 2.0, 0.5, 10, 5),
-                         (50000, seed, source, 2, 10, 0.25, w, 1.0, 1.0, 0.25, 10, 5),
-                         (50000, seed, source, "all", 40, 1.0, w / 4, 0.325, 1.75, 0.4375, 10, 5)]
+                rows += [(50000, seed, source, -1, 30 * m, 0.75, low, 0.1, 2.0, 0.5, 10, 5),
+                         (50000, seed, source, 2, 10 * m, 0.25, w, 1.0, 1.0, 0.25, 10, 5),
+                         (50000, seed, source, "all", 40 * m, 1.0, (30 * low + 10 * w) / 40,
+                          0.325, 1.75, 0.4375, 10, 5)]
         _danger_file(str(out / "danger-50000.csv"), rows)
     return str(results)
 
@@ -254,8 +287,28 @@ def test_the_report_pools_the_seeds_by_their_states(tmp_path):
     band = mechanism_report.band_of(pool, "deterministic", lambda k: k >= 2)
     assert band["within_10"] == pytest.approx(0.375)
     summary = "\n".join(mechanism_report.summary_lines(results))
-    assert "| Walker2d-v5 | CAT-SAC (re-run) | 50K | 4 | 0.0% / 37.5% (25.0%)" in summary
+    # k <= 0, k >= +2, all states (base rate), their ratio per seed (4.0 each), share at +2
+    assert "| Walker2d-v5 | CAT-SAC (re-run) | 50K | 4 | det. | 0.0% | 37.5% | 9.4% | 4.0x (4.0-4.0) | 25.0% |" in summary
     assert "| Hopper-v5 | CAT-SAC (re-run) | not run yet |" in summary
+
+
+def test_the_danger_summary_reads_each_seed_against_its_own_base_rate(tmp_path):
+    """Seeds 2-3 fall more often and have 3x the states: the pooled shares follow them, the
+    ratio to the base rate is each seed's, averaged over the seeds."""
+    results = _fake_results(tmp_path, second_states=3, second_low=0.1)
+    rows = mechanism_report.arm_tables(results, "gym/Walker2d-v5", "catsac")[50000]
+    pool = mechanism_report.pooled(rows)
+    high = mechanism_report.band_of(pool, "buffer", lambda k: k >= 2)
+    assert high["within_10"] == pytest.approx((2 * 10 * 0.5 + 2 * 30 * 0.25) / 80)
+    base = pool[("buffer", "all")]["within_10"]
+    assert base == pytest.approx((2 * 40 * 0.125 + 2 * 120 * (3 + 2.5) / 40) / 320)
+    # per seed: 0.5 / 0.125 = 4.0 (seeds 0, 1) and 0.25 / 0.1375 = 1.82 (seeds 2, 3)
+    assert mechanism_report.lift_text(rows, "buffer") == "2.9x (1.8-4.0)"
+    assert high["within_10"] / base == pytest.approx(2.33, abs=0.01)  # what pooling would say
+    # a seed without a termination has no base rate and counts for nothing
+    never = [dict(r, within_10="0") for r in rows if r["seed"] in ("2", "3")]
+    assert mechanism_report.lift_text(never, "buffer") == "—"
+    assert mechanism_report.lift_text(never + [r for r in rows if r["seed"] == "0"], "buffer") == "4.0x"
 
 
 def test_the_report_is_the_same_bytes_twice(tmp_path):
@@ -287,13 +340,53 @@ def test_an_arm_with_a_diverged_program_says_so_in_the_arms_table(tmp_path):
     assert "| CAT-SAC (re-run) | at 50K" in arms or "| CAT-SAC (re-run) | not run yet" in arms
 
 
-def test_seeds_to_confirm_is_the_t_tests():
-    a, b = np.array([1.0, 2.0, 3.0, 4.0]), np.array([2.0, 3.0, 4.0, 5.0])
-    sd = math.sqrt((np.var(a, ddof=1) + np.var(b, ddof=1)) / 2)
-    n = int(mechanism_report.seeds_to_confirm(a, b))
+def test_seeds_to_confirm_is_the_t_tests_with_the_pooled_std():
+    """2 seeds against 4: each side's variance weighted by its degrees of freedom."""
     from experiments.reports import aggregate_stats
 
+    a, b = np.array([1.0, 3.0]), np.array([0.0, 2.0, 4.0, 6.0])  # variances (ddof 1) 2 and 20/3
+    sd = math.sqrt((1 * 2.0 + 3 * 20 / 3) / 4)  # 5.5, not the unweighted (2 + 20/3) / 2
+    n = int(mechanism_report.seeds_to_confirm(a, b))
     assert aggregate_stats.power(n, 1.0, sd) >= 0.8 > aggregate_stats.power(n - 1, 1.0, sd)
+
+
+def test_the_probability_of_improvement_gives_an_interval_only_where_it_means_something():
+    two, four = [1.0, 3.0], [0.0, 2.0, 4.0, 6.0]
+    # 1 beats 0, 3 beats 0 and 2: 3 of 8 pairs; 2 seeds a side: no interval
+    assert mechanism_report.probability_text(two, four) == "0.38 (8 pairs)"
+    high = [10.0, 11.0, 12.0, 13.0]
+    assert mechanism_report.probability_text(high, four) == "1.00 (16 pairs)"  # all pairs one way
+    mixed = mechanism_report.probability_text([1.0, 3.0, 5.0, 7.0], four)  # 10 of 16 pairs
+    point, low, hi = (float(x) for x in mixed.replace("[", "").replace("]", "").replace(",", "").split())
+    assert point == 0.62 and 0.0 <= low < point < hi <= 1.0  # 0.625 to two places
+
+
+def test_an_arm_is_compared_with_the_same_seeds_of_table1_and_the_diagnostic_sac_with_itself(tmp_path):
+    """Two seeds of an arm against 4-seed cells whose seeds 2-3 score higher: the change is
+    against seeds 0-1's; the diagnostic SAC, bitwise SAC, says so instead of a test."""
+    env, results, gym = "gym/Walker2d-v5", str(tmp_path / "mech"), str(tmp_path / "gym")
+    steps = list(range(1000, 200_001, 1000))
+    for algo, offset in (("sac", 1000.0), ("catsac", 500.0)):
+        for run, seeds in zip(mechanism.table1_reference(env)[algo], ((0, 1), (2, 3)), strict=True):
+            write_campaign_run(gym, run, offset + 100.0 * (seeds[0] == 2), seeds, steps, algo=algo)
+    write_campaign_run(results, mechanism.arm_runs(env, "rev")[0], 600.0, (0, 1), steps, algo="catsac")
+    write_campaign_run(results, mechanism.arm_runs(env, "sacdiag")[0], 1000.0, (0, 1), steps)
+    arms = mechanism_report.arms_md(results, gym)
+
+    def row(label):
+        return next(line for line in arms.splitlines() if line.startswith(f"| {label} |")).split(" | ")
+
+    # last-10 means at 200K: offset + 10 seed + 195.5; seeds 0-1 of SAC 1200.5, of CAT-SAC 700.5
+    rev = row("CAT-SAC rev: h = H - k")
+    assert rev[1] == "2" and rev[4] == f"{(800.5 - 1200.5) / 1200.5:+.0%}"
+    assert rev[7] == f"{(800.5 - 700.5) / 700.5:+.0%}"
+    assert rev[6] == "0.00 (4 pairs)" and rev[9] == "1.00 (4 pairs)"
+    assert rev[10].strip(" |") != ""  # a method change: seeds to confirm
+    diag = row("SAC (diagnostic X-RND)")
+    assert diag[4:7] == ["every evaluation equal", "", ""]
+    assert diag[10].strip(" |") == ""  # no method change to confirm
+    # against the 4-seed cells the same arm would read otherwise (seeds 2-3 score 100 more)
+    assert rev[4] != f"{(800.5 - 1250.5) / 1250.5:+.0%}"
 
 
 def test_committed_results_regenerate(tmp_path):

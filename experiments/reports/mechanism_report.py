@@ -11,10 +11,11 @@ experiments/results/gym/runs/, and writes into experiments/results/mechanism/:
   the replay buffer, with the policy's entropy and temperature there; first a summary of the
   low levels (k <= 0) against the high ones (k >= +2);
 - danger.csv: the same pooled rows, for other analyses;
-- arms.md: each arm at 200K beside Table 1's SAC and CAT-SAC cells of its env: the final
-  evaluation and the mean of the last 10 per seed, the change, a Welch p-value and rliable's
-  probability of improvement (95% stratified-bootstrap interval) against each, and the seeds
-  a two-sample t-test would need to confirm the change seen against CAT-SAC;
+- arms.md: each arm at 200K beside Table 1's SAC and CAT-SAC cells of its env, on the same
+  seeds: the final evaluation and the mean of the last 10 per seed, the change, a Welch
+  p-value and rliable's probability of improvement (its 95% stratified-bootstrap interval
+  where it means something) against each, and, post hoc, the seeds a two-sample t-test would
+  need to confirm the change seen against CAT-SAC;
 - curves.png (each arm's learning curve beside Table 1's cells) and danger.png (the share of
   states within 10 steps of a termination per level, each arm at its latest table).
 Arms and steps not run yet are marked, so the report can be drawn at any point.
@@ -104,29 +105,48 @@ def pct(value: float) -> str:
     return f"{100 * value:.1f}%"
 
 
+def lift_text(rows: list[dict], source: str) -> str:
+    """How much more often a state at k >= +HIGH lies within 10 steps of a termination than
+    any state of its seed does (the seed's base rate, 10 x its terminations over its states):
+    the mean of the seeds' ratios and their range; seeds without a termination or without
+    such states count for nothing ("—" if none is left). Per seed, so that neither a seed
+    that falls more often nor one with more states outweighs the others."""
+    ratios = []
+    for seed in sorted({r["seed"] for r in rows}, key=int):
+        pool = pooled([r for r in rows if r["seed"] == seed])
+        base, high = pool.get((source, "all")), band_of(pool, source, lambda k: k >= HIGH)
+        if base and high and base["within_10"] > 0:
+            ratios.append(high["within_10"] / base["within_10"])
+    if not ratios:
+        return "—"
+    spread = f" ({min(ratios):.1f}-{max(ratios):.1f})" if len(ratios) > 1 else ""
+    return f"{np.mean(ratios):.1f}x{spread}"
+
+
 def summary_lines(results: str) -> list[str]:
-    lines = ["| env | arm | step | seeds | " + " | ".join(
-        f"{SOURCE_SHORT[s]}: within 10, k <= {LOW} / k >= +{HIGH} (share of states at k >= +{HIGH})"
-        for s in danger.SOURCES) + " |", "|---|---|---|---|" + "---|" * len(danger.SOURCES)]
+    lines = [f"| env | arm | step | seeds | source | within 10: k <= {LOW} | k >= +{HIGH} | all "
+             f"states | k >= +{HIGH} over all, per seed | share of states at k >= +{HIGH} |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for env, arms in mechanism.ENV_ARMS.items():
         for arm in arms:
             tables = arm_tables(results, env, arm)
             if not tables:
-                lines.append(f"| {gym_campaign.short_name(env)} | {LABELS[arm]} | not run yet | | "
-                             + " | " * (len(danger.SOURCES) - 1) + " |")
+                lines.append(f"| {gym_campaign.short_name(env)} | {LABELS[arm]} | not run yet |"
+                             + " |" * 7)
                 continue
             for step, rows in tables.items():
                 pool = pooled(rows)
-                cells = []
+                seeds = pool[(danger.SOURCES[0], "all")]["seeds"]
                 for source in danger.SOURCES:
                     low = band_of(pool, source, lambda k: k <= LOW)
                     high = band_of(pool, source, lambda k: k >= HIGH)
-                    cells.append(f"{pct(low['within_10']) if low else '—'} / "
-                                 f"{pct(high['within_10']) if high else '—'} "
-                                 f"({pct(high['share']) if high else '0.0%'})")
-                seeds = pool[(danger.SOURCES[0], "all")]["seeds"]
-                lines.append(f"| {gym_campaign.short_name(env)} | {LABELS[arm]} | {step // 1000}K | "
-                             f"{seeds} | " + " | ".join(cells) + " |")
+                    cells = [gym_campaign.short_name(env), LABELS[arm], f"{step // 1000}K",
+                             str(seeds), SOURCE_SHORT[source],
+                             pct(low["within_10"]) if low else "—",
+                             pct(high["within_10"]) if high else "—",
+                             pct(pool[(source, "all")]["within_10"]), lift_text(rows, source),
+                             pct(high["share"]) if high else "0.0%"]
+                    lines.append("| " + " | ".join(cells) + " |")
     return lines
 
 
@@ -161,7 +181,13 @@ def danger_md(results: str) -> str:
              "replay buffer's transitions (all of training so far, random phase included). "
              "Pooled over the seeds, each weighted by its states "
              "(experiments/studies/mechanism_danger.py; per seed in runs/*/danger-<step>.csv). "
-             "HalfCheetah-v5 never terminates: its columns are 0% by construction.", "",
+             "A share within 10 steps scales with how often the policy falls: over all of a "
+             "seed's states it is 10 x its terminations / its states (the base rate, column "
+             "'all states'), so a level's share is read against it; the summary's ratio of the "
+             f"k >= +{HIGH} share to the base rate is taken per seed and averaged over the seeds "
+             "(range in brackets), so that neither the seed that falls most nor the one with the "
+             "most states sets it. HalfCheetah-v5 never terminates: its columns are 0% by "
+             "construction.", "",
              "## Summary", "", *summary_lines(results), "", "## Per level", ""]
     for env, arms in mechanism.ENV_ARMS.items():
         lines += [f"### {gym_campaign.short_name(env)}", ""]
@@ -208,30 +234,64 @@ def reference_rows(gym_results: str, env: str, algo: str) -> list[dict]:
     return rows
 
 
-def _stats(rows: list[dict], label: str):
-    seeds = sorted({r["seed"] for r in rows if r["step"] >= STEP})
-    return suite_report.final_stats(rows, STEP, set(seeds), label) if seeds else None
+def _stats(rows: list[dict], label: str, seeds=None):
+    """(final, last-10) per seed of the seeds (default: all) that reached 200K; None if none."""
+    have = sorted({r["seed"] for r in rows if r["step"] >= STEP})
+    have = [s for s in have if seeds is None or s in seeds]
+    return suite_report.final_stats(rows, STEP, set(have), label) if have else None
+
+
+def _seeds_at(rows: list[dict]) -> set[int]:
+    return {r["seed"] for r in rows if r["step"] >= STEP}
+
+
+MIN_INTERVAL_SEEDS = 3  # fewer a side: a bootstrap over the seeds says little; no interval
+
+
+def probability_text(values, ref) -> str:
+    """P(a seed of X beats one of ref) with its 95% interval, or with the number of seed
+    pairs it counts where an interval would mislead: a side with fewer than
+    MIN_INTERVAL_SEEDS seeds, or every pair falling one way (the percentile bootstrap cannot
+    leave 0 or 1 then, and "[1.00, 1.00]" would read as certainty)."""
+    values, ref = np.asarray(values, float), np.asarray(ref, float)
+    point, low, high = aggregate_stats.improvement(values[:, None], ref[:, None])
+    if min(len(values), len(ref)) < MIN_INTERVAL_SEEDS or point in (0.0, 1.0):
+        return f"{point:.2f} ({len(values) * len(ref)} pairs)"
+    return f"{point:.2f} [{low:.2f}, {high:.2f}]"
 
 
 def _versus(values, ref) -> list[str]:
-    """Δ, Welch p and P(X > ref) [95% interval] of per-seed values against a reference's."""
+    """Δ, Welch p and P(X > ref) of per-seed values against a reference's."""
     if ref is None:
         return ["", "", ""]
-    prob = aggregate_stats.improvement(np.asarray(values)[:, None], np.asarray(ref)[:, None])
     return [suite_report.relative(np.mean(values), np.mean(ref)),
-            suite_report.p_text(suite_report.welch_p(values, ref)),
-            "{:.2f} [{:.2f}, {:.2f}]".format(*prob)]
+            suite_report.p_text(suite_report.welch_p(values, ref)), probability_text(values, ref)]
 
 
 def seeds_to_confirm(values, ref) -> str:
     """Seeds a side a two-sample t-test (alpha 0.05, power 0.8) needs to confirm a difference
-    of the size seen, with the two sides' pooled std (ddof 1)."""
+    of the size seen, with the two sides' pooled std (each variance weighted by its degrees
+    of freedom); post hoc: the difference and the spread are those of the seeds run."""
     values, ref = np.asarray(values, float), np.asarray(ref, float)
     if len(values) < 2 or len(ref) < 2:
         return ""
-    sd = math.sqrt((np.var(values, ddof=1) + np.var(ref, ddof=1)) / 2)
-    needed = aggregate_stats.seeds_needed(float(np.mean(values) - np.mean(ref)), sd)
+    pooled_var = (((len(values) - 1) * np.var(values, ddof=1) + (len(ref) - 1) * np.var(ref, ddof=1))
+                  / (len(values) + len(ref) - 2))
+    needed = aggregate_stats.seeds_needed(float(np.mean(values) - np.mean(ref)), math.sqrt(pooled_var))
     return "> 1000" if needed is None else str(needed)
+
+
+def identical_evaluations(rows: list[dict], ref_rows: list[dict]) -> bool:
+    """Whether every evaluation of `rows` is bitwise the reference's at the same seed and
+    step (the diagnostic SAC's: its model acts on nothing)."""
+    def evaluations(rs):
+        return {(r["seed"], r["step"]): r["eval_return"] for r in rs if r.get("eval_return", "") != ""}
+
+    mine, ref = evaluations(rows), evaluations(ref_rows)
+    return bool(mine) and all(ref.get(k) == v for k, v in mine.items())
+
+
+NO_METHOD_CHANGE = ("catsac", "sacdiag")  # the re-run and the diagnostic SAC: no effect to confirm
 
 
 def arms_md(results: str, gym_results: str) -> str:
@@ -239,46 +299,70 @@ def arms_md(results: str, gym_results: str) -> str:
              "Per arm: the seeds at 200K, the final evaluation (10 deterministic episodes) and each "
              f"seed's mean of its last {suite_report.LAST} evaluations (mean ± std over the "
              "seeds); against Table 1's SAC and CAT-SAC cells of the same env (Gymnasium, "
-             "experiments/results/gym/): the change of the last-10 mean, a two-sided Welch "
-             "p-value and rliable's probability that a seed of the arm beats one of the cell "
-             "(95% stratified-bootstrap interval); and the seeds a side a two-sample t-test "
-             "would need to confirm the change seen against CAT-SAC (power 0.8, alpha 0.05; "
-             "SAC's row: against SAC). The arms ran on a later commit than Table 1 (the same "
-             "method by default, but float32 rounds differently across code and CPU kinds), so "
-             "the re-run CAT-SAC row shows how far a re-run of the same experiment lands. "
+             "experiments/results/gym/), on the same seeds (seed i of an arm and of a cell start "
+             "from the same networks and random-phase data, so an arm with 2 seeds so far is "
+             "compared with the cell's same 2): the change of the last-10 mean, a two-sided "
+             "Welch p-value and rliable's probability that a seed of the arm beats one of the "
+             "cell, with its 95% stratified-bootstrap interval where both sides have "
+             f"{MIN_INTERVAL_SEEDS} or more seeds and the seed pairs do not all fall one way "
+             "(else the number of pairs it counts: the percentile bootstrap cannot leave 0 or 1, "
+             "and 2 seeds give it almost nothing to resample); and, post hoc, the seeds a side a "
+             "two-sample t-test would need to confirm the change seen against CAT-SAC (power "
+             "0.8, alpha 0.05, the two sides' pooled std; the effect and spread are themselves "
+             "those of the few seeds run). The diagnostic SAC trains bitwise as SAC (its model "
+             "acts on nothing): its row says whether every evaluation equals Table 1 SAC's. The "
+             "arms ran on a later commit than Table 1 (the same method by default, but float32 "
+             "rounds differently across code and CPU kinds), so the re-run CAT-SAC row shows how "
+             "far a re-run of the same experiment lands; neither row has a change to confirm. "
              + suite_report.STD_NOTE, ""]
     for env, arms in mechanism.ENV_ARMS.items():
-        refs = {algo: _stats(reference_rows(gym_results, env, algo), REFERENCE[algo])
-                for algo in REFERENCE}
+        ref_rows = {algo: reference_rows(gym_results, env, algo) for algo in REFERENCE}
+        refs = {algo: _stats(ref_rows[algo], REFERENCE[algo]) for algo in REFERENCE}
         lines += [f"## {gym_campaign.short_name(env)}", "",
                   f"| arm | seeds | return @200K | last {suite_report.LAST} | Δ vs SAC | p | "
-                  "P(> SAC) | Δ vs CAT-SAC | p | P(> CAT-SAC) | seeds to confirm |",
+                  "P(> SAC) | Δ vs CAT-SAC | p | P(> CAT-SAC) | seeds to confirm (post hoc) |",
                   "|---|---|---|---|---|---|---|---|---|---|---|"]
-        entries = [(REFERENCE[a], reference_rows(gym_results, env, a), a) for a in REFERENCE]
-        entries += [(LABELS[arm], arm_rows(results, env, arm), arm) for arm in arms]
-        for label, rows, name in entries:
-            stats = refs[name] if label in REFERENCE.values() else _stats(rows, label)
-            gone = [] if label in REFERENCE.values() else [
-                f"{run.name} from step {record.get('first_nonfinite_step')}"
-                for run in mechanism.arm_runs(env, name)
-                if (record := campaign.diverged(results, run))]
+        for algo in REFERENCE:  # the two cells, 4 seeds each, against each other
+            if refs[algo] is None:
+                status = suite_report.progress(ref_rows[algo], set(range(gym_campaign.SEEDS)))
+                lines.append(f"| {REFERENCE[algo]} | {status} |" + " |" * 9)
+                continue
+            final, last = refs[algo]
+            cells = [REFERENCE[algo], str(len(final)), suite_report.mean_std(final),
+                     suite_report.mean_std(last)]
+            for other in REFERENCE:
+                cells += (["", "", ""] if other == algo or refs[other] is None
+                          else _versus(last, refs[other][1]))
+            lines.append("| " + " | ".join(cells + [""]) + " |")
+        for arm in arms:
+            rows, label = arm_rows(results, env, arm), LABELS[arm]
+            gone = [f"{run.name} from step {record.get('first_nonfinite_step')}"
+                    for run in mechanism.arm_runs(env, arm)
+                    if (record := campaign.diverged(results, run))]
             if gone:  # an arm a program of which diverged has no 4 seeds at 200K to compare
                 lines.append(f"| {label} | diverged: {', '.join(gone)} (non-finite values) |"
                              + " |" * 9)
                 continue
+            stats = _stats(rows, label)
             if stats is None:
                 status = suite_report.progress(rows, set(range(gym_campaign.SEEDS)))
                 lines.append(f"| {label} | {status} |" + " |" * 9)
                 continue
             final, last = stats
+            seeds = _seeds_at(rows)
+            same = {algo: _stats(ref_rows[algo], REFERENCE[algo], seeds) for algo in REFERENCE}
             cells = [label, str(len(final)), suite_report.mean_std(final), suite_report.mean_std(last)]
-            for algo in ("sac", "catsac"):
-                own = label == REFERENCE[algo]
-                cells += ["", "", ""] if own or refs[algo] is None else _versus(last, refs[algo][1])
-            against = refs["sac"] if name == "sacdiag" else refs["catsac"]
-            reference_row = label in REFERENCE.values()
-            cells.append("" if reference_row or against is None else seeds_to_confirm(last, against[1]))
-            lines.append("| " + " | ".join(cells) + " |")
+            for algo in REFERENCE:
+                if same[algo] is not None and len(same[algo][1]) != len(last):
+                    same[algo] = None  # the cell lacks some of the arm's seeds
+                if arm == "sacdiag" and algo == "sac":
+                    equal = identical_evaluations(rows, ref_rows["sac"])
+                    cells += ["every evaluation equal" if equal else "evaluations differ", "", ""]
+                else:
+                    cells += _versus(last, None if same[algo] is None else same[algo][1])
+            confirm = "" if arm in NO_METHOD_CHANGE or same["catsac"] is None else \
+                seeds_to_confirm(last, same["catsac"][1])
+            lines.append("| " + " | ".join(cells + [confirm]) + " |")
         lines.append("")
     return "\n".join(lines).rstrip() + "\n"
 

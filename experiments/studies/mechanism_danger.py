@@ -187,8 +187,9 @@ def rollouts(env, state, episodes: int, episode_length: int, key, deterministic:
 
 def buffer_streams(buffer: dict, num_envs: int):
     """obs [R, n, d], steps to a termination [R, n] and (episodes, terminations) per run of the
-    stored transitions, oldest first: position p of the order is env p % num_envs's (each
-    loop step writes one slot per env)."""
+    stored transitions, oldest first. Each loop step writes one slot per env, so the order's
+    positions p of one residue p % num_envs are one env's transitions in time order, whether
+    or not num_envs divides the capacity (which env a residue is changes no row)."""
     size, ptr = np.asarray(buffer["size"]), np.asarray(buffer["ptr"])
     data_obs, term, trunc = (np.asarray(buffer[f"data.{f}"]) for f in ("obs", "terminated", "truncated"))
     if len(set(size.tolist())) != 1:
