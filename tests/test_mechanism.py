@@ -288,7 +288,8 @@ def test_the_report_pools_the_seeds_by_their_states(tmp_path):
     assert band["within_10"] == pytest.approx(0.375)
     summary = "\n".join(mechanism_report.summary_lines(results))
     # k <= 0, k >= +2, all states (base rate), their ratio per seed (4.0 each), share at +2
-    assert "| Walker2d-v5 | CAT-SAC (re-run) | 50K | 4 | det. | 0.0% | 37.5% | 9.4% | 4.0x (4.0-4.0) | 25.0% |" in summary
+    assert ("| Walker2d-v5 | CAT-SAC (re-run) | 50K | 4 | det. | 0.0% | 37.5% | 9.4% | "
+            "4.0x (4.0-4.0) | 25.0% |") in summary
     assert "| Hopper-v5 | CAT-SAC (re-run) | not run yet |" in summary
 
 
