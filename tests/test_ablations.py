@@ -170,6 +170,9 @@ def test_ablation_rows_match_a_hand_computation(made):
     for label, wins in (("CAT-SAC real (interpolated levels)", 14), ("CAT-SAC beta=0", 4.5),
                         ("CAT-SAC beta=0.5", 15.5), ("SAC", 0)):
         cell = _row(text, label)[8].rstrip(" |")
+        if wins == 0:  # every pair one way: no interval (it could not leave 0), the pair count
+            assert cell == "0.00 (16 pairs)"
+            continue
         point, low, high = (float(v) for v in cell.replace("[", "").replace("]", "").replace(",", "").split())
         assert f"{point:.2f}" == f"{wins / 16:.2f}" and low <= point <= high
     assert _row(text, "CAT-SAC (full)")[8].strip(" |") == ""

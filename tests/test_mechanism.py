@@ -352,12 +352,14 @@ def test_seeds_to_confirm_is_the_t_tests_with_the_pooled_std():
 
 
 def test_the_probability_of_improvement_gives_an_interval_only_where_it_means_something():
+    from experiments.reports import aggregate_stats
+
     two, four = [1.0, 3.0], [0.0, 2.0, 4.0, 6.0]
     # 1 beats 0, 3 beats 0 and 2: 3 of 8 pairs; 2 seeds a side: no interval
-    assert mechanism_report.probability_text(two, four) == "0.38 (8 pairs)"
+    assert aggregate_stats.improvement_text(two, four) == "0.38 (8 pairs)"
     high = [10.0, 11.0, 12.0, 13.0]
-    assert mechanism_report.probability_text(high, four) == "1.00 (16 pairs)"  # all pairs one way
-    mixed = mechanism_report.probability_text([1.0, 3.0, 5.0, 7.0], four)  # 10 of 16 pairs
+    assert aggregate_stats.improvement_text(high, four) == "1.00 (16 pairs)"  # all pairs one way
+    mixed = aggregate_stats.improvement_text([1.0, 3.0, 5.0, 7.0], four)  # 10 of 16 pairs
     point, low, hi = (float(x) for x in mixed.replace("[", "").replace("]", "").replace(",", "").split())
     assert point == 0.62 and 0.0 <= low < point < hi <= 1.0  # 0.625 to two places
 

@@ -106,8 +106,7 @@ def table(arms: list[tuple[str, list[dict]]], step: int, improvement: bool = Fal
                           suite_report.p_text(suite_report.welch_p(values, ref[i]))]
         if improvement:
             cells.append("" if ref is None or label == arms[0][0] else
-                         "{:.2f} [{:.2f}, {:.2f}]".format(
-                             *aggregate_stats.improvement(last[:, None], ref[1][:, None])))
+                         aggregate_stats.improvement_text(last, ref[1]))
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 

@@ -77,6 +77,21 @@ def improvement(x: np.ndarray, y: np.ndarray, reps: int | None = None) -> tuple[
     return float(point["x"][0]), float(ci["x"][0, 0]), float(ci["x"][1, 0])
 
 
+MIN_INTERVAL_RUNS = 3  # fewer a side: a bootstrap over the runs has almost nothing to resample
+
+
+def improvement_text(x, y) -> str:
+    """P(a run of X beats one of Y) on one task, for a table: with its 95% interval, or with
+    the number of run pairs it counts where an interval would mislead: a side with fewer than
+    MIN_INTERVAL_RUNS runs, or every pair falling one way (the percentile bootstrap cannot
+    leave 0 or 1 then, and "[1.00, 1.00]" would read as certainty)."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    point, low, high = improvement(x[:, None], y[:, None])
+    if min(len(x), len(y)) < MIN_INTERVAL_RUNS or point in (0.0, 1.0):
+        return f"{point:.2f} ({len(x) * len(y)} pairs)"
+    return f"{point:.2f} [{low:.2f}, {high:.2f}]"
+
+
 def profile(scores: np.ndarray, taus: np.ndarray, reps: int | None = None) -> np.ndarray:
     """[3, len(taus)]: the performance profile of [runs, tasks] scores (the fraction of all
     runs whose score exceeds each tau) and its 95% stratified-bootstrap band: rliable's

@@ -245,27 +245,13 @@ def _seeds_at(rows: list[dict]) -> set[int]:
     return {r["seed"] for r in rows if r["step"] >= STEP}
 
 
-MIN_INTERVAL_SEEDS = 3  # fewer a side: a bootstrap over the seeds says little; no interval
-
-
-def probability_text(values, ref) -> str:
-    """P(a seed of X beats one of ref) with its 95% interval, or with the number of seed
-    pairs it counts where an interval would mislead: a side with fewer than
-    MIN_INTERVAL_SEEDS seeds, or every pair falling one way (the percentile bootstrap cannot
-    leave 0 or 1 then, and "[1.00, 1.00]" would read as certainty)."""
-    values, ref = np.asarray(values, float), np.asarray(ref, float)
-    point, low, high = aggregate_stats.improvement(values[:, None], ref[:, None])
-    if min(len(values), len(ref)) < MIN_INTERVAL_SEEDS or point in (0.0, 1.0):
-        return f"{point:.2f} ({len(values) * len(ref)} pairs)"
-    return f"{point:.2f} [{low:.2f}, {high:.2f}]"
-
-
 def _versus(values, ref) -> list[str]:
     """Δ, Welch p and P(X > ref) of per-seed values against a reference's."""
     if ref is None:
         return ["", "", ""]
     return [suite_report.relative(np.mean(values), np.mean(ref)),
-            suite_report.p_text(suite_report.welch_p(values, ref)), probability_text(values, ref)]
+            suite_report.p_text(suite_report.welch_p(values, ref)),
+            aggregate_stats.improvement_text(values, ref)]
 
 
 def seeds_to_confirm(values, ref) -> str:
@@ -304,8 +290,9 @@ def arms_md(results: str, gym_results: str) -> str:
              "compared with the cell's same 2): the change of the last-10 mean, a two-sided "
              "Welch p-value and rliable's probability that a seed of the arm beats one of the "
              "cell, with its 95% stratified-bootstrap interval where both sides have "
-             f"{MIN_INTERVAL_SEEDS} or more seeds and the seed pairs do not all fall one way "
-             "(else the number of pairs it counts: the percentile bootstrap cannot leave 0 or 1, "
+             f"{aggregate_stats.MIN_INTERVAL_RUNS} or more seeds and the seed pairs do not all "
+             "fall one way (else the number of pairs it counts: the percentile bootstrap cannot "
+             "leave 0 or 1, "
              "and 2 seeds give it almost nothing to resample); and, post hoc, the seeds a side a "
              "two-sample t-test would need to confirm the change seen against CAT-SAC (power "
              "0.8, alpha 0.05, the two sides' pooled std; the effect and spread are themselves "

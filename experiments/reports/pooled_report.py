@@ -108,7 +108,7 @@ def task_table(tasks: list[dict]) -> list[str]:
              "P(CAT-SAC > SAC), final |", "|---|---|---|---|---|---|"]
     for task in tasks:
         sac, cat = task["cells"]["sac"], task["cells"]["catsac"]
-        p = [_ci(*stats.improvement(cat[m][:, None], sac[m][:, None])) for m in (1, 0)]
+        p = [stats.improvement_text(cat[m], sac[m]) for m in (1, 0)]
         lines.append(f"| {task['label']} | {suite_report.mean_std(sac[1])} | "
                      f"{suite_report.mean_std(cat[1])} | "
                      f"{suite_report.relative(cat[1].mean(), sac[1].mean())} | {p[0]} | {p[1]} |")
@@ -179,7 +179,10 @@ def report_md(tasks: list[dict], missing: list[str]) -> str:
         "(ties half), averaged over tasks; 0.5 is no difference. Computed with rliable "
         "(Agarwal et al., NeurIPS 2021).", "",
         "## Aggregates", "", *aggregate_table(tasks), "",
-        "## Per task", "", *task_table(tasks), "",
+        "## Per task", "",
+        "P(CAT-SAC > SAC) of the task's seeds with its 95% stratified-bootstrap interval; where "
+        "every pair of seeds falls one way the interval cannot leave 0 or 1, so the cell gives "
+        "the number of pairs instead.", "", *task_table(tasks), "",
         "## The two suites and the paper, robot by robot", "",
         f"The final evaluation at {STEP // 1000}K (mean ± std over the 4 seeds, the paper's over "
         "its 6 runs on Gym's v2-era tasks): SAC's return on each suite beside the paper's "
