@@ -16,8 +16,9 @@ experiments/results/gym/runs/, and writes into experiments/results/mechanism/:
   p-value and rliable's probability of improvement (its 95% stratified-bootstrap interval
   where it means something) against each, and, post hoc, the seeds a two-sample t-test would
   need to confirm the change seen against CAT-SAC;
-- curves.png (each arm's learning curve beside Table 1's cells) and danger.png (the share of
-  states within 10 steps of a termination per level, each arm at its latest table).
+- curves.png (each arm's learning curve beside Table 1's cells) and danger.png (per level,
+  the share of states within 10 steps of a termination over the base rate, each arm at its
+  latest table).
 Arms and steps not run yet are marked, so the report can be drawn at any point.
 """
 
@@ -384,25 +385,36 @@ def figures(results: str, gym_results: str) -> list[str]:
 
     fig, axes = plt.subplots(1, len(envs), figsize=(4.6 * len(envs), 3.6))
     for ax, env in zip(axes, envs, strict=True):
+        tabled = False
         for arm in mechanism.ENV_ARMS[env]:
             tables = arm_tables(results, env, arm)
             if not tables:
                 continue
+            tabled = True
             step, rows = max(tables.items())
             pool = pooled(rows)
             for source, ls in (("deterministic", "-"), ("sampling", "--")):
+                base = pool[(source, "all")]["within_10"]
+                if not base:  # no termination: no base rate to read a level against
+                    continue
                 levels = sorted(int(lvl) for (src, lvl) in pool if src == source and lvl != "all")
-                ax.plot(levels, [100 * pool[(source, str(k))]["within_10"] for k in levels],
+                ax.plot(levels, [pool[(source, str(k))]["within_10"] / base for k in levels],
                         ls=ls, marker="o", ms=3, color=colors[arm],
                         label=f"{LABELS[arm]}, {step // 1000}K" if source == "deterministic" else None)
-        if not ax.lines:
+        if not tabled:
             suite_report.not_run_yet(ax)
-        ax.set_title(f"{gym_campaign.short_name(env)}: states within 10 steps of a termination")
+        elif not ax.lines:
+            ax.text(0.5, 0.5, "no terminations", transform=ax.transAxes, ha="center",
+                    va="center", color="0.5", fontsize=11)
+            ax.set_yticks([])
+        else:
+            ax.axhline(1.0, color="0.5", lw=0.8)
+        ax.set_title(f"{gym_campaign.short_name(env)}: within 10 steps of a termination")
         ax.set_xlabel("curiosity level k (solid: deterministic, dashed: sampling)")
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
-    axes[0].set_ylabel("% of the level's states")
+    axes[0].set_ylabel("share of the level's states / base rate")
     fig.tight_layout()
     written.append(suite_report.save_png(fig, results, "danger.png"))
     plt.close(fig)
