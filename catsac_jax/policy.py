@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import subprocess
 import sys
 from collections.abc import Callable, Mapping
 
@@ -35,6 +34,7 @@ from flax import serialization
 
 from catsac_jax.algo import distributions
 from catsac_jax.algo.networks import Actor
+from catsac_jax.provenance import commit
 
 FORMAT = "catsac_jax.policy/1"  # written into every exported file, checked on reading
 
@@ -106,26 +106,6 @@ def load(run_dir: str, seed: int | None = None, point: Mapping[str, float] | Non
     params, info = _from_run(os.path.expanduser(run_dir), seed, point, step)
     hidden, _, act_dim = actor_sizes(params)
     return _act_function(params, hidden, act_dim, info["precision"], deterministic)
-
-
-def commit(package_dir: str | None = None) -> str:
-    """The git commit of the checkout that holds this package (`package_dir`: its folder), or
-    "unknown": outside a git checkout, and where the package is an untracked copy inside some
-    other repository (an install in a project's virtual environment), whose commit would say
-    nothing of this code."""
-    package_dir = package_dir or os.path.dirname(os.path.abspath(__file__))
-
-    def git(*args):
-        return subprocess.run(["git", *args], capture_output=True, text=True, cwd=package_dir,
-                              timeout=10)
-
-    try:
-        if git("ls-files", "--error-unmatch", "__init__.py").returncode != 0:
-            return "unknown"
-        out = git("rev-parse", "HEAD")
-    except (OSError, subprocess.TimeoutExpired):
-        return "unknown"
-    return out.stdout.strip() if out.returncode == 0 else "unknown"
 
 
 FORMATS = ("policy", "onnx")  # export's file formats, also each file's suffix from the shell

@@ -21,6 +21,7 @@ FOLDERS = {
 }
 TOP = {"errors": 0,  # ConfigError, below the two that raise it
        "config": 0, "gym_tasks": 0,  # the typed config and its rules (a gym/ time limit among them)
+       "provenance": 0,  # which code runs: git commit and uncommitted changes (no catsac_jax)
        "train": 3,  # the host loop, `python -m catsac_jax.train`
        # the user's tools on finished or running runs, and on the machine
        "plot": 4, "render": 4, "policy": 4, "evaluate": 4, "devices": 4}

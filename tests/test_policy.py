@@ -91,7 +91,7 @@ def test_an_exported_policy_loads_with_jax_and_flax_alone(run, tmp_path):
     imported = set(proc.stdout.split())
     ours = {m for m in imported if m.startswith("catsac_jax")}
     assert ours <= {"catsac_jax", "catsac_jax.config", "catsac_jax.errors", "catsac_jax.policy",
-                    "catsac_jax.algo",
+                    "catsac_jax.provenance", "catsac_jax.algo",
                     "catsac_jax.algo.networks",
                     "catsac_jax.algo.distributions", "catsac_jax.algo.precision"}, sorted(ours)
     others = {m.split(".")[0] for m in imported} - {"catsac_jax"}

@@ -1,8 +1,10 @@
 """The trainer end to end: command line, outputs, resume, compile-once."""
 
+import contextlib
 import csv
 import dataclasses
 import glob
+import io
 import json
 import os
 import re
@@ -11,7 +13,7 @@ import sys
 
 import pytest
 
-from catsac_jax import loop, rundir, train
+from catsac_jax import loop, provenance, rundir, train
 from catsac_jax.config import Config
 from catsac_jax.rundir import lifecycle
 from tests.helpers import REPO, TINY, TINY_ARGS, cli, cli_env, comparable, tiny_config
@@ -165,12 +167,18 @@ def resumed_pair(tmp_path_factory):
     # A kill after the last checkpoint leaves rows past it; resume must replace them.
     with open(base / "part" / "metrics.csv", "a") as fh:
         fh.write("350,0,999,0,0\n")
-    resumed = train.run(Config(resume=str(base / "part"), total_steps=500), progress=False)
-    return full, part, resumed, traces
+    # As if the first segment had trained with another commit: the resume says so.
+    record = base / "part" / provenance.FILE
+    started = json.loads(record.read_text())
+    record.write_text(json.dumps(dict(started, commit="f" * 40)) + "\n")
+    stderr = io.StringIO()
+    with contextlib.redirect_stderr(stderr):
+        resumed = train.run(Config(resume=str(base / "part"), total_steps=500), progress=False)
+    return full, part, resumed, traces, (started, stderr.getvalue())
 
 
 def test_stop_and_resume_equals_uninterrupted(resumed_pair):
-    full, part, resumed, _ = resumed_pair
+    full, part, resumed, *_ = resumed_pair
     assert part.step == 300 and resumed.step == 500
     on_disk = lambda r: comparable(list(csv.DictReader(open(os.path.join(r.run_dir, "metrics.csv")))))  # noqa: E731
     assert on_disk(resumed) == on_disk(full)  # bitwise: the CSV holds float reprs
@@ -195,6 +203,22 @@ def test_resume_that_extends_rewrites_config_and_drops_the_old_summary(tmp_path)
     assert not (tmp_path / "config.yaml.tmp").exists()
 
 
+def test_a_resume_that_cannot_be_recorded_stops_in_one_line_before_training(tmp_path):
+    from catsac_jax.host.stops import RunStopped
+
+    cfg = Config(env="fast", total_steps=300, run_dir=str(tmp_path))
+    (tmp_path / "config.yaml").write_text(rundir.config_yaml(cfg))
+    (tmp_path / provenance.FILE).mkdir()  # its append fails (as a full disk's would)
+    with pytest.raises(RunStopped) as stopped:
+        lifecycle.record_resume(str(tmp_path), dataclasses.replace(cfg, total_steps=500,
+                                                                    resume=str(tmp_path)), 300)
+    message = str(stopped.value)
+    assert stopped.value.exit_code == 1 and "\n" not in message
+    assert "nothing was trained and the checkpoint at step 300 is intact" in message
+    assert message.endswith(f"resume={tmp_path}")
+    assert rundir.load_config(tmp_path / "config.yaml") == cfg  # untouched
+
+
 def test_resume_of_a_finished_run_keeps_its_summary(tmp_path):
     cfg = Config(env="fast", total_steps=300, run_dir=str(tmp_path))
     (tmp_path / "config.yaml").write_text(rundir.config_yaml(cfg))
@@ -205,7 +229,26 @@ def test_resume_of_a_finished_run_keeps_its_summary(tmp_path):
     assert (tmp_path / "config.yaml").stat().st_mtime_ns == before  # nothing to record
 
 
+def test_each_start_and_resume_records_its_code_and_other_code_is_said(resumed_pair):
+    full, _, resumed, _, (started, stderr) = resumed_pair
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True,
+                          text=True).stdout.strip()
+    assert started["event"] == "start" and started["step"] == 0
+    assert (started["commit"], started["changes"]) == (head, provenance.changes())
+    assert started["devices"] >= 1 and started["backend"] == "cpu"
+    assert [(line["event"], line["step"]) for line in provenance.read(full.run_dir)] == [("start", 0)]
+    lines = provenance.read(resumed.run_dir)
+    assert [(line["event"], line["step"], line["commit"]) for line in lines] == [
+        ("start", 0, "f" * 40), ("resume", 300, head)]
+    warnings = [line for line in stderr.splitlines() if line.startswith("warning: ")]
+    assert warnings == [f"warning: this run's last segment (from step 0) trained with commit "
+                        f"{provenance.code_text(lines[0])} and it resumes with "
+                        f"{provenance.code_text(lines[1])}: its "
+                        f"results from here on come from other code ({provenance.FILE} in the "
+                        "run directory lists each segment's)"]
+
+
 def test_chunk_and_evaluation_compile_once(resumed_pair):
-    full, _, _, traces = resumed_pair
+    full, _, _, traces, _ = resumed_pair
     assert full.step == 500  # five chunks, five evaluations
     assert traces == {"chunk": 1, "evaluate": 1}

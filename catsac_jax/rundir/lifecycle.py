@@ -1,8 +1,8 @@
 """A run directory's life: the checked config and the steps a run may start from (`prepare`),
 claimed by one process at a time, born atomically (config.yaml and a step-0 checkpoint, or
 nothing), resumed under the resume rules (which keys may change) from its newest intact
-checkpoint, and a resume that changes the run's extent recorded in it. The files themselves:
-`rundir`."""
+checkpoint, and each start's and resume's code (`provenance`) and a resume that changes the
+run's extent recorded in it. The files themselves: `rundir`."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ import sys
 
 import jax
 
-from catsac_jax import envs, rundir
+from catsac_jax import envs, provenance, rundir
 from catsac_jax.config import OPERATIONAL, Config, ConfigError, check_loop_sizes, default_of, resolve, runs
 from catsac_jax.host import distributed, metrics_log, programs
 from catsac_jax.host.stops import RunStopped, first_line, resume_arg
@@ -100,6 +100,7 @@ def create(run_dir: str, cfg: Config, state, lock: RunLock) -> Checkpoints:
             lock.claim(staging, what)
             with open(os.path.join(staging, CONFIG_FILE), "w") as fh:
                 fh.write(config_yaml(cfg))
+            provenance.append(staging, provenance.entry("start", 0))
         except OSError as err:
             shutil.rmtree(staging, ignore_errors=True)
             raise cannot_create(what, err) from None
@@ -288,21 +289,30 @@ def set_aside(run_dir: str, skipped: list, step: int) -> None:
 
 
 def record_resume(run_dir: str, cfg: Config, step: int) -> None:
-    """A resume that changes the run's length, checkpoint cadence or W&B project rewrites config.yaml
-    (atomically), so that the file describes the run as it now is; a summary.json left by the
-    shorter run is removed, because the run is not finished until it reaches the new length."""
+    """The resume's code appended to provenance.jsonl. A resume that changes the run's length,
+    checkpoint cadence or W&B project rewrites config.yaml (atomically), so that the file
+    describes the run as it now is; a summary.json left by the shorter run is removed,
+    because the run is not finished until it reaches the new length. A write that fails stops
+    the run in one line before it trains (RunStopped, exit 1); its checkpoints are as they were."""
     path = os.path.join(run_dir, CONFIG_FILE)
-    saved = load_config(path)
-    now = dataclasses.replace(saved, total_steps=cfg.total_steps,
-                              checkpoint_every=cfg.checkpoint_every,
-                              wandb_project=cfg.wandb_project)
-    if now != saved:
-        with open(path + ".tmp", "w") as fh:
-            fh.write(config_yaml(now))
-        os.replace(path + ".tmp", path)
-    summary = os.path.join(run_dir, SUMMARY_FILE)
-    if step < cfg.total_steps and os.path.exists(summary):
-        os.remove(summary)
+    try:
+        provenance.append(run_dir, provenance.entry("resume", step))
+        saved = load_config(path)
+        now = dataclasses.replace(saved, total_steps=cfg.total_steps,
+                                  checkpoint_every=cfg.checkpoint_every,
+                                  wandb_project=cfg.wandb_project)
+        if now != saved:
+            with open(path + ".tmp", "w") as fh:
+                fh.write(config_yaml(now))
+            os.replace(path + ".tmp", path)
+        summary = os.path.join(run_dir, SUMMARY_FILE)
+        if step < cfg.total_steps and os.path.exists(summary):
+            os.remove(summary)
+    except OSError as err:
+        raise RunStopped(f"the resume could not be recorded in {run_dir} "
+                         f"({rundir.write_failure(getattr(err, 'filename', None) or run_dir, err)}); "
+                         f"nothing was trained and the checkpoint at step {step} is intact: "
+                         f"free space, then {resume_arg(run_dir)}", 1) from err
 
 
 # ---------------------------------------------------------------- before a run writes anything
@@ -351,7 +361,16 @@ def prepare(cfg: Config, given: set[str] | None,
                               f"latest checkpoint ({usable[0]}): a resume can only go on")
         if lock is not None:  # before anything is written; reading it was harmless
             distributed.on_every_process(lock.claim, run_dir, resume_arg(run_dir), lead_only=True)
+        distributed.on_every_process(warn_of_other_code, run_dir, lead_only=True)
     return dataclasses.replace(cfg, run_dir=run_dir), usable, skipped
+
+
+def warn_of_other_code(run_dir: str) -> None:
+    """One warning line where a resume runs other code than the run's last segment (before
+    compiling, so that the user can stop it); the resume goes on."""
+    warning = provenance.other_code(provenance.read(run_dir), provenance.entry("resume", 0))
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr, flush=True)
 
 
 def default_run_dir(cfg: Config) -> str:
