@@ -746,3 +746,16 @@ def test_each_campaigns_report_commands_parse(name, tmp_path, monkeypatch):
         monkeypatch.setattr(sys, "argv", argv[1:])
         with pytest.raises(Parsed):
             runpy.run_path(argv[1], run_name="__main__")
+
+
+def test_a_publish_whose_copy_fails_leaves_the_old_results_and_no_staging_folder(tmp_path):
+    out, sources = tmp_path / "results" / "prog", tmp_path / "run"
+    sources.mkdir()
+    (sources / "metrics.csv").write_text("new\n")
+    campaign._publish({"metrics.csv": str(sources / "metrics.csv")}, str(out))
+    (sources / "metrics.csv").write_text("newer\n")
+    with pytest.raises(OSError):  # a source gone mid-publish, as a failed copy
+        campaign._publish({"metrics.csv": str(sources / "metrics.csv"),
+                           "summary.json": str(sources / "summary.json")}, str(out))
+    assert sorted(os.listdir(tmp_path / "results")) == ["prog"]  # no prog.incomplete
+    assert (out / "metrics.csv").read_text() == "new\n"

@@ -573,12 +573,17 @@ def _add_segment(path: str, segment: dict) -> dict:
 
 def _publish(files: dict[str, str], out: str) -> None:
     """Put `files` ({name: source path}) into `out` at once: a reader sees the old set or the
-    new one, never a mix."""
+    new one, never a mix; a copy that fails (a full disk) leaves the old set and no staging
+    folder beside it, and raises."""
     staging, old = out + ".incomplete", out + ".old"
     shutil.rmtree(staging, ignore_errors=True)
-    os.makedirs(staging)
-    for name, source in files.items():
-        shutil.copy2(source, os.path.join(staging, name))
+    try:
+        os.makedirs(staging)
+        for name, source in files.items():
+            shutil.copy2(source, os.path.join(staging, name))
+    except OSError:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
     shutil.rmtree(old, ignore_errors=True)
     if os.path.exists(out):
         os.rename(out, old)
