@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from catsac_jax import enable_compilation_cache, envs, loop
+from catsac_jax import enable_compilation_cache, envs, loop, provenance
 from catsac_jax.config import Config, ConfigError, run_names
 from catsac_jax.host import distributed, launch, metrics_log, precision_probe, programs, resources, stops
 from catsac_jax.host.cli import parse_args, usage, wants_help
@@ -77,6 +77,7 @@ class _Prepared:
     rows: list[dict]  # a resume's metrics rows up to its checkpoint
     skipped: list  # (step, why) of the checkpoints a resume could not use
     compile_s: float
+    running: dict | None  # the code that runs (provenance.code), on the lead process
 
 
 def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSignals,
@@ -93,11 +94,11 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
                                      lead_only=True)
         checkpoints = Checkpoints(os.path.join(cfg.run_dir, CHECKPOINT_DIR))
     else:
-        checkpoints = lifecycle.create(cfg.run_dir, cfg, p.progs.real_runs(state), lock)
+        checkpoints = lifecycle.create(cfg.run_dir, cfg, p.progs.real_runs(state), lock, p.running)
     t = jax.device_put(jnp.asarray(step, jnp.int32), p.progs.shared)
     bar, last_saved, log = metrics_log.Progress(cfg.total_steps, step, progress), step, None
     try:
-        log = _open_log(cfg, step, p.cols, rows)
+        log = _open_log(cfg, step, p.cols, rows, p.running)
         while step < cfg.total_steps:
             signum = distributed.max_over_processes(stop.received or 0)  # all stop at one chunk
             if signum:
@@ -134,7 +135,8 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
                  lock: lifecycle.RunLock) -> _Prepared:
     """Config, memory check, programs, compilation and the initial state (restored from the
     newest intact checkpoint for a resume): everything before the run writes anything."""
-    cfg, usable, skipped = lifecycle.prepare(cfg, given, lock)
+    running = provenance.code() if distributed.is_lead() else None  # before a user's edit
+    cfg, usable, skipped = lifecycle.prepare(cfg, given, lock, running)
     env = envs.from_config(cfg)
     ratio = None  # bfloat16's speed as a share of float32's, probed on a CPU where it matters
     if cfg.precision in ("bfloat16", "auto") and jax.default_backend() == "cpu" and (
@@ -180,7 +182,8 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
         state, step = jax.jit(progs.init, out_shardings=progs.per_seed)(*inputs), 0
         jax.block_until_ready(state)
         resources.release_freed_memory()
-    return _Prepared(cfg, step, progs, chunk, evaluate, cols, state, rows, skipped, compile_s)
+    return _Prepared(cfg, step, progs, chunk, evaluate, cols, state, rows, skipped, compile_s,
+                     running)
 
 
 def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints: Checkpoints,
@@ -207,13 +210,13 @@ def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints:
     return state, t, rows, sps
 
 
-def _open_log(cfg: Config, step: int, cols: list[str], kept: list[dict]):
+def _open_log(cfg: Config, step: int, cols: list[str], kept: list[dict], running: dict | None):
     """The lead process's MetricsLog (None on the others), after recording a resume."""
     opened = []
 
     def open_log():
         if cfg.resume:
-            lifecycle.record_resume(cfg.run_dir, cfg, step)
+            lifecycle.record_resume(cfg.run_dir, cfg, step, running)
         opened.append(metrics_log.MetricsLog(cfg.run_dir, cfg, cols, kept, step, bool(cfg.resume)))
 
     distributed.on_every_process(open_log, lead_only=True)

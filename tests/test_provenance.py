@@ -2,6 +2,7 @@
 and the warning for a resume with other code (its lines in a real run: test_train.py)."""
 
 import json
+import os
 import subprocess
 
 import pytest
@@ -50,21 +51,48 @@ def test_the_changes_digest_names_the_code_not_the_commit_alone(checkout, tmp_pa
     assert provenance.commit(str(outside)) == provenance.changes(str(outside)) == "unknown"
 
 
+def test_the_digest_follows_the_files_not_the_git_settings_or_other_files(checkout):
+    (checkout / "learner.py").write_text("LR = 1e-3\n")
+    edited = provenance.changes(str(checkout))
+    for key, value in (("diff.noprefix", "true"), ("color.ui", "always"),
+                       ("diff.external", "/bin/false"), ("core.quotePath", "true")):
+        subprocess.run(["git", "config", key, value], cwd=checkout, check=True)
+    assert provenance.changes(str(checkout)) == edited
+    (checkout / "learner.py.swp").write_bytes(b"\0")  # an editor's file: not code
+    (checkout / "runs" / "a").mkdir(parents=True)  # a run directory inside the package
+    (checkout / "runs" / "a" / "metrics.csv").write_text("step\n")
+    assert provenance.changes(str(checkout)) == edited
+    (checkout / "\u00e9t\u00e9.py").write_text("X = 1\n")  # a name git would quote
+    quoted = provenance.changes(str(checkout))
+    assert quoted not in (edited, "none", "unknown")
+    with open(os.fsencode(checkout) + b"/\xff.py", "w") as fh:  # a name that is not UTF-8
+        fh.write("Y = 1\n")
+    assert provenance.changes(str(checkout)) not in (quoted, "none", "unknown")
+    (checkout / "learner.py").unlink()  # deleted, not committed
+    assert provenance.changes(str(checkout)) not in (edited, "none", "unknown")
+
+
 def _line(commit="a" * 40, changes="none", step=0):
     return {"event": "resume", "step": step, "commit": commit, "changes": changes}
 
 
-def test_a_resume_with_other_code_is_named_and_unknown_code_is_not_guessed():
-    before = [_line(step=0), _line(step=300)]
-    assert provenance.other_code(before, _line()) is None  # the same code
-    assert provenance.other_code([], _line()) is None  # a run directory from before the record
-    other = provenance.other_code(before, _line(commit="b" * 40))
-    assert other.startswith("this run's last segment (from step 300) trained with commit "
-                            "aaaaaaaaaaaa and it resumes with bbbbbbbbbbbb:")
-    edited = provenance.other_code(before, _line(changes="0123456789ab"))
-    assert "resumes with aaaaaaaaaaaa with uncommitted changes 0123456789ab" in edited
-    assert provenance.other_code(before, _line(commit="unknown")) is None
-    assert provenance.other_code([_line(changes="unknown")], _line(changes="0123456789ab")) is None
+def test_a_resume_is_compared_with_the_code_that_trained_its_checkpoint():
+    record = [_line(step=0), _line(commit="b" * 40, step=300)]
+    assert provenance.other_code(record, 300, _line()) is None  # steps 0-300 were code a's
+    other = provenance.other_code(record, 600, _line())
+    assert other == ("the checkpoint at step 600 was trained with commit bbbbbbbbbbbb and this "
+                     "resume runs aaaaaaaaaaaa: its results from here on come from other code "
+                     f"({provenance.FILE} in the run directory lists each segment's)")
+    # a segment that started at the step it is resumed from again trained none of it
+    assert provenance.trained(record + [_line(commit="c" * 40, step=600)], 600)["commit"] == "b" * 40
+    assert provenance.trained(record, 0)["step"] == 0  # the step-0 checkpoint: the start's
+    assert provenance.other_code([], 300, _line()) is None  # a run directory from before the record
+    edited = provenance.other_code(record, 300, _line(changes="0123456789ab"))
+    assert "this resume runs aaaaaaaaaaaa with uncommitted changes 0123456789ab" in edited
+    assert provenance.other_code(record, 300, _line(commit="unknown")) is None
+    # unknown changes on one side: the commits are still compared, the changes are not
+    assert provenance.other_code([_line(changes="unknown")], 300, _line(changes="0123456789ab")) is None
+    assert provenance.other_code([_line(changes="unknown")], 300, _line(commit="b" * 40)) is not None
 
 
 def test_the_record_is_read_back_without_a_line_cut_short(tmp_path):
@@ -75,5 +103,8 @@ def test_the_record_is_read_back_without_a_line_cut_short(tmp_path):
     assert [line["step"] for line in provenance.read(str(tmp_path))] == [0, 200]
     provenance.append(str(tmp_path), _line(step=400))  # on a line of its own after the cut one
     assert [line["step"] for line in provenance.read(str(tmp_path))] == [0, 200, 400]
+    (tmp_path / "dir").mkdir()
+    (tmp_path / "dir" / provenance.FILE).mkdir()  # unreadable: no record (its append says why)
+    assert provenance.read(str(tmp_path / "dir")) == []
     assert provenance.read(str(tmp_path / "elsewhere")) == []
     assert json.loads((tmp_path / provenance.FILE).read_text().splitlines()[0]) == _line(step=0)

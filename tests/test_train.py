@@ -8,6 +8,7 @@ import io
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 
@@ -241,11 +242,23 @@ def test_each_start_and_resume_records_its_code_and_other_code_is_said(resumed_p
     assert [(line["event"], line["step"], line["commit"]) for line in lines] == [
         ("start", 0, "f" * 40), ("resume", 300, head)]
     warnings = [line for line in stderr.splitlines() if line.startswith("warning: ")]
-    assert warnings == [f"warning: this run's last segment (from step 0) trained with commit "
-                        f"{provenance.code_text(lines[0])} and it resumes with "
-                        f"{provenance.code_text(lines[1])}: its "
-                        f"results from here on come from other code ({provenance.FILE} in the "
-                        "run directory lists each segment's)"]
+    assert warnings == [f"warning: the checkpoint at step 300 was trained with commit "
+                        f"{provenance.code_text(lines[0])} and this resume runs "
+                        f"{provenance.code_text(lines[1])}: its results from here on come from "
+                        f"other code ({provenance.FILE} in the run directory lists each segment's)"]
+
+
+def test_a_resume_whose_record_cannot_be_written_stops_in_one_line(resumed_pair, tmp_path, capsys):
+    _, _, resumed, *_ = resumed_pair
+    copy = tmp_path / "run"
+    shutil.copytree(resumed.run_dir, copy)
+    (copy / provenance.FILE).unlink()
+    (copy / provenance.FILE).mkdir()  # neither readable nor appendable
+    assert train.main([f"resume={copy}"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: the resume could not be recorded in {copy}")
+    assert err[0].endswith(f"then resume={copy}")
+    assert (copy / "summary.json").exists()  # the finished run as it was
 
 
 def test_chunk_and_evaluation_compile_once(resumed_pair):

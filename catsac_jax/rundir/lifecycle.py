@@ -80,9 +80,11 @@ class RunLock:
         self._fds.append(fd)
 
 
-def create(run_dir: str, cfg: Config, state, lock: RunLock) -> Checkpoints:
+def create(run_dir: str, cfg: Config, state, lock: RunLock,
+           running: dict | None = None) -> Checkpoints:
     """The run directory appears resumable or not at all: config.yaml and the step-0
-    checkpoint are written into `<run_dir>.incomplete`, which is then renamed. A staging
+    checkpoint (and provenance.jsonl's first line, of the `running` code) are written into
+    `<run_dir>.incomplete`, which is then renamed. A staging
     directory left by a start that was killed holds nothing else and is replaced (one that
     another start of the same run_dir still holds is not). A write that fails (permissions, a
     read-only filesystem, a full disk) is one line (ConfigError) and leaves no staging
@@ -100,7 +102,7 @@ def create(run_dir: str, cfg: Config, state, lock: RunLock) -> Checkpoints:
             lock.claim(staging, what)
             with open(os.path.join(staging, CONFIG_FILE), "w") as fh:
                 fh.write(config_yaml(cfg))
-            provenance.append(staging, provenance.entry("start", 0))
+            provenance.append(staging, provenance.line("start", 0, running or provenance.code()))
         except OSError as err:
             shutil.rmtree(staging, ignore_errors=True)
             raise cannot_create(what, err) from None
@@ -288,15 +290,16 @@ def set_aside(run_dir: str, skipped: list, step: int) -> None:
               f"resuming from step {step}", file=sys.stderr, flush=True)
 
 
-def record_resume(run_dir: str, cfg: Config, step: int) -> None:
-    """The resume's code appended to provenance.jsonl. A resume that changes the run's length,
-    checkpoint cadence or W&B project rewrites config.yaml (atomically), so that the file
-    describes the run as it now is; a summary.json left by the shorter run is removed,
-    because the run is not finished until it reaches the new length. A write that fails stops
-    the run in one line before it trains (RunStopped, exit 1); its checkpoints are as they were."""
+def record_resume(run_dir: str, cfg: Config, step: int, running: dict | None = None) -> None:
+    """The resume's (`running`) code appended to provenance.jsonl. A resume that changes the
+    run's length, checkpoint cadence or W&B project rewrites config.yaml (atomically), so that
+    the file describes the run as it now is; a summary.json left by the shorter run is
+    removed, because the run is not finished until it reaches the new length. A write that
+    fails stops the run in one line before it trains (RunStopped, exit 1); the checkpoint it
+    resumes from is intact."""
     path = os.path.join(run_dir, CONFIG_FILE)
     try:
-        provenance.append(run_dir, provenance.entry("resume", step))
+        provenance.append(run_dir, provenance.line("resume", step, running or provenance.code()))
         saved = load_config(path)
         now = dataclasses.replace(saved, total_steps=cfg.total_steps,
                                   checkpoint_every=cfg.checkpoint_every,
@@ -309,10 +312,11 @@ def record_resume(run_dir: str, cfg: Config, step: int) -> None:
         if step < cfg.total_steps and os.path.exists(summary):
             os.remove(summary)
     except OSError as err:
+        fix = "free space" if rundir.disk_is_full(err) else "fix that"
         raise RunStopped(f"the resume could not be recorded in {run_dir} "
                          f"({rundir.write_failure(getattr(err, 'filename', None) or run_dir, err)}); "
                          f"nothing was trained and the checkpoint at step {step} is intact: "
-                         f"free space, then {resume_arg(run_dir)}", 1) from err
+                         f"{fix}, then {resume_arg(run_dir)}", 1) from err
 
 
 # ---------------------------------------------------------------- before a run writes anything
@@ -327,11 +331,12 @@ def check_config(cfg: Config) -> Config:
     return cfg
 
 
-def prepare(cfg: Config, given: set[str] | None,
-            lock: RunLock | None = None) -> tuple[Config, list[int], list]:
+def prepare(cfg: Config, given: set[str] | None, lock: RunLock | None = None,
+            running: dict | None = None) -> tuple[Config, list[int], list]:
     """The run's checked config (its run_dir filled in; a resume's from its config.yaml), the
     steps it may start from, newest first ([0] for a new run), and (step, why) of the
-    checkpoints a resume cannot use. A resume then claims its directory (`lock`).
+    checkpoints a resume cannot use. A resume then claims its directory (`lock`) and, given
+    the `running` code, warns if it is not the code that trained its newest checkpoint.
     ConfigError before anything is allocated or written."""
     if given is None:
         given = {f.name for f in dataclasses.fields(Config) if getattr(cfg, f.name) != default_of(f)}
@@ -361,16 +366,11 @@ def prepare(cfg: Config, given: set[str] | None,
                               f"latest checkpoint ({usable[0]}): a resume can only go on")
         if lock is not None:  # before anything is written; reading it was harmless
             distributed.on_every_process(lock.claim, run_dir, resume_arg(run_dir), lead_only=True)
-        distributed.on_every_process(warn_of_other_code, run_dir, lead_only=True)
+        if running is not None:  # before compiling, so that the user can stop it
+            warning = provenance.other_code(provenance.read(run_dir), usable[0], running)
+            if warning:
+                print(f"warning: {warning}", file=sys.stderr, flush=True)
     return dataclasses.replace(cfg, run_dir=run_dir), usable, skipped
-
-
-def warn_of_other_code(run_dir: str) -> None:
-    """One warning line where a resume runs other code than the run's last segment (before
-    compiling, so that the user can stop it); the resume goes on."""
-    warning = provenance.other_code(provenance.read(run_dir), provenance.entry("resume", 0))
-    if warning:
-        print(f"warning: {warning}", file=sys.stderr, flush=True)
 
 
 def default_run_dir(cfg: Config) -> str:
