@@ -362,9 +362,22 @@ def test_the_probability_of_improvement_gives_an_interval_only_where_it_means_so
     mixed = aggregate_stats.improvement_text([1.0, 3.0, 5.0, 7.0], four)  # 10 of 16 pairs
     point, low, hi = (float(x) for x in mixed.replace("[", "").replace("]", "").replace(",", "").split())
     assert point == 0.62 and 0.0 <= low < point < hi <= 1.0  # 0.625 to two places
+    zeros = [0.0] * 4  # a sparse task where every seed scores 0: every pair a tie
+    assert aggregate_stats.improvement_text(zeros, zeros) == "0.50 (16 pairs)"
 
 
-def test_an_arm_is_compared_with_the_same_seeds_of_table1_and_the_diagnostic_sac_with_itself(tmp_path):
+def test_the_diagnostic_sacs_evaluations_are_compared_only_where_table1_has_them():
+    nan = float("nan")
+    ref = [{"seed": 0, "step": s, "eval_return": v} for s, v in ((1000, 1.5), (2000, nan))]
+    same = [dict(r) for r in ref]
+    assert mechanism_report.identical_evaluations(same, ref) is True  # NaN is NaN's
+    other = [dict(ref[0], eval_return=1.5000001), ref[1]]
+    assert mechanism_report.identical_evaluations(other, ref) is False
+    further = same + [{"seed": 0, "step": 3000, "eval_return": 2.0}]
+    assert mechanism_report.identical_evaluations(further, ref) is None  # not there yet
+
+
+def test_an_arm_is_compared_with_the_same_seeds_of_table1_and_the_diagnostic_sac_bitwise(tmp_path):
     """Two seeds of an arm against 4-seed cells whose seeds 2-3 score higher: the change is
     against seeds 0-1's; the diagnostic SAC, bitwise SAC, says so instead of a test."""
     env, results, gym = "gym/Walker2d-v5", str(tmp_path / "mech"), str(tmp_path / "gym")

@@ -80,7 +80,8 @@ def reached(rows: list[dict], step: int) -> list[int]:
 def table(arms: list[tuple[str, list[dict]]], step: int, improvement: bool = False) -> list[str]:
     """Markdown rows comparing every arm with the first (the reference); with `improvement`,
     also rliable's probability that a seed of the arm beats a seed of the reference on the
-    last-10 mean, with its 95% stratified-bootstrap interval."""
+    last-10 mean, with its 95% stratified-bootstrap interval where it means something
+    (`aggregate_stats.improvement_text`)."""
     extra = (" P(arm > full), last 10 |", "---|") if improvement else ("", "")
     lines = [f"| arm | seeds at {step // 1000}K | return @{step // 1000}K | Δ | p | "
              f"mean of last {suite_report.LAST} evals | Δ | p |{extra[0]}",
@@ -131,7 +132,9 @@ def ablations_md(results: str, mujoco_results: str) -> str:
              "P(arm > full): the probability that a seed of the arm beats a seed of the full "
              "method on its last-10 mean (the Mann-Whitney U over 4 x 4 pairs, ties half; 0.5: "
              "no difference), with its 95% stratified-bootstrap interval "
-             f"({aggregate_stats.REPS} replications; rliable, experiments/reports/aggregate_stats.py).", ""]
+             f"({aggregate_stats.REPS} replications; rliable, experiments/reports/aggregate_stats.py) "
+             "unless every pair falls one way or the interval is a point (then the number of pairs "
+             "it counts).", ""]
     for figure in ablations.FIGURES:
         lines += [f"## {intro[figure]}", "",
                   *table(hopper_arms(results, mujoco_results, figure), step, improvement=True), ""]

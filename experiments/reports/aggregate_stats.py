@@ -83,11 +83,12 @@ MIN_INTERVAL_RUNS = 3  # fewer a side: a bootstrap over the runs has almost noth
 def improvement_text(x, y) -> str:
     """P(a run of X beats one of Y) on one task, for a table: with its 95% interval, or with
     the number of run pairs it counts where an interval would mislead: a side with fewer than
-    MIN_INTERVAL_RUNS runs, or every pair falling one way (the percentile bootstrap cannot
-    leave 0 or 1 then, and "[1.00, 1.00]" would read as certainty)."""
+    MIN_INTERVAL_RUNS runs, every pair falling one way (the percentile bootstrap cannot leave 0
+    or 1 then, and "[1.00, 1.00]" would read as certainty), or an interval that is a point
+    (every run tied: "0.50 [0.50, 0.50]")."""
     x, y = np.asarray(x, float), np.asarray(y, float)
     point, low, high = improvement(x[:, None], y[:, None])
-    if min(len(x), len(y)) < MIN_INTERVAL_RUNS or point in (0.0, 1.0):
+    if min(len(x), len(y)) < MIN_INTERVAL_RUNS or point in (0.0, 1.0) or low == high:
         return f"{point:.2f} ({len(x) * len(y)} pairs)"
     return f"{point:.2f} [{low:.2f}, {high:.2f}]"
 

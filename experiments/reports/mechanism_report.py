@@ -17,8 +17,8 @@ experiments/results/gym/runs/, and writes into experiments/results/mechanism/:
   where it means something) against each, and, post hoc, the seeds a two-sample t-test would
   need to confirm the change seen against CAT-SAC;
 - curves.png (each arm's learning curve beside Table 1's cells) and danger.png (per level,
-  the share of states within 10 steps of a termination over the base rate, each arm at its
-  latest table).
+  the share of states within 10 steps of a termination over the seed's base rate, averaged
+  over the seeds, each arm at its latest table).
 Arms and steps not run yet are marked, so the report can be drawn at any point.
 """
 
@@ -106,18 +106,24 @@ def pct(value: float) -> str:
     return f"{100 * value:.1f}%"
 
 
-def lift_text(rows: list[dict], source: str) -> str:
-    """How much more often a state at k >= +HIGH lies within 10 steps of a termination than
-    any state of its seed does (the seed's base rate, 10 x its terminations over its states):
-    the mean of the seeds' ratios and their range; seeds without a termination or without
-    such states count for nothing ("—" if none is left). Per seed, so that neither a seed
-    that falls more often nor one with more states outweighs the others."""
+def lifts(rows: list[dict], source: str, keep) -> list[float]:
+    """Per seed: how much more often a state at the levels `keep(k)` selects lies within 10
+    steps of a termination than any state of that seed does (its base rate, at most 10 x its
+    terminations over its states). Seeds without a termination or without such states give
+    none. Per seed, so that neither a seed that falls more often nor one with more states
+    outweighs the others when they are averaged."""
     ratios = []
     for seed in sorted({r["seed"] for r in rows}, key=int):
         pool = pooled([r for r in rows if r["seed"] == seed])
-        base, high = pool.get((source, "all")), band_of(pool, source, lambda k: k >= HIGH)
-        if base and high and base["within_10"] > 0:
-            ratios.append(high["within_10"] / base["within_10"])
+        base, band = pool.get((source, "all")), band_of(pool, source, keep)
+        if base and band and base["within_10"] > 0:
+            ratios.append(band["within_10"] / base["within_10"])
+    return ratios
+
+
+def lift_text(rows: list[dict], source: str) -> str:
+    """The mean over the seeds of their k >= +HIGH lifts and their range ("—" if none)."""
+    ratios = lifts(rows, source, lambda k: k >= HIGH)
     if not ratios:
         return "—"
     spread = f" ({min(ratios):.1f}-{max(ratios):.1f})" if len(ratios) > 1 else ""
@@ -183,8 +189,9 @@ def danger_md(results: str) -> str:
              "Pooled over the seeds, each weighted by its states "
              "(experiments/studies/mechanism_danger.py; per seed in runs/*/danger-<step>.csv). "
              "A share within 10 steps scales with how often the policy falls: over all of a "
-             "seed's states it is 10 x its terminations / its states (the base rate, column "
-             "'all states'), so a level's share is read against it; the summary's ratio of the "
+             "seed's states it is 10 x its terminations / its states (less where episodes end "
+             "within 10 steps of their start; the base rate, column 'all states'), so a level's "
+             "share is read against it; the summary's ratio of the "
              f"k >= +{HIGH} share to the base rate is taken per seed and averaged over the seeds "
              "(range in brackets), so that neither the seed that falls most nor the one with the "
              "most states sets it. HalfCheetah-v5 never terminates: its columns are 0% by "
@@ -268,14 +275,20 @@ def seeds_to_confirm(values, ref) -> str:
     return "> 1000" if needed is None else str(needed)
 
 
-def identical_evaluations(rows: list[dict], ref_rows: list[dict]) -> bool:
+def identical_evaluations(rows: list[dict], ref_rows: list[dict]) -> bool | None:
     """Whether every evaluation of `rows` is bitwise the reference's at the same seed and
-    step (the diagnostic SAC's: its model acts on nothing)."""
+    step (the diagnostic SAC's: its model acts on nothing); None where the reference lacks
+    some of them (nothing to compare yet)."""
     def evaluations(rs):
         return {(r["seed"], r["step"]): r["eval_return"] for r in rs if r.get("eval_return", "") != ""}
 
+    def same(a, b):
+        return a == b or (math.isnan(a) and math.isnan(b))
+
     mine, ref = evaluations(rows), evaluations(ref_rows)
-    return bool(mine) and all(ref.get(k) == v for k, v in mine.items())
+    if not mine or not set(mine) <= set(ref):
+        return None
+    return all(same(v, ref[k]) for k, v in mine.items())
 
 
 NO_METHOD_CHANGE = ("catsac", "sacdiag")  # the re-run and the diagnostic SAC: no effect to confirm
@@ -345,7 +358,8 @@ def arms_md(results: str, gym_results: str) -> str:
                     same[algo] = None  # the cell lacks some of the arm's seeds
                 if arm == "sacdiag" and algo == "sac":
                     equal = identical_evaluations(rows, ref_rows["sac"])
-                    cells += ["every evaluation equal" if equal else "evaluations differ", "", ""]
+                    cells += [{True: "every evaluation equal", False: "evaluations differ",
+                               None: "no Table 1 SAC evaluations to compare"}[equal], "", ""]
                 else:
                     cells += _versus(last, None if same[algo] is None else same[algo][1])
             confirm = "" if arm in NO_METHOD_CHANGE or same["catsac"] is None else \
@@ -392,15 +406,16 @@ def figures(results: str, gym_results: str) -> list[str]:
                 continue
             tabled = True
             step, rows = max(tables.items())
-            pool = pooled(rows)
+            pool, label = pooled(rows), f"{LABELS[arm]}, {step // 1000}K"
             for source, ls in (("deterministic", "-"), ("sampling", "--")):
-                base = pool[(source, "all")]["within_10"]
-                if not base:  # no termination: no base rate to read a level against
-                    continue
                 levels = sorted(int(lvl) for (src, lvl) in pool if src == source and lvl != "all")
-                ax.plot(levels, [pool[(source, str(k))]["within_10"] / base for k in levels],
-                        ls=ls, marker="o", ms=3, color=colors[arm],
-                        label=f"{LABELS[arm]}, {step // 1000}K" if source == "deterministic" else None)
+                points = [(k, np.mean(r)) for k in levels
+                          if (r := lifts(rows, source, lambda j, k=k: j == k))]
+                if not points:  # no termination: no base rate to read a level against
+                    continue
+                ax.plot(*zip(*points, strict=True), ls=ls, marker="o", ms=3, color=colors[arm],
+                        label=label)
+                label = None  # one legend entry per arm
         if not tabled:
             suite_report.not_run_yet(ax)
         elif not ax.lines:
@@ -414,7 +429,7 @@ def figures(results: str, gym_results: str) -> list[str]:
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
-    axes[0].set_ylabel("share of the level's states / base rate")
+    axes[0].set_ylabel("share of the level's states / base rate\n(mean over seeds)")
     fig.tight_layout()
     written.append(suite_report.save_png(fig, results, "danger.png"))
     plt.close(fig)
