@@ -882,7 +882,8 @@ def test_a_summary_that_cannot_be_written_leaves_the_run_unfinished_and_resumabl
         f"disk holding {run_dir / 'summary.json'}, "), err
     assert err[0].endswith(f"the final checkpoint (step 200) is intact: free space, then "
                            f"resume={run_dir} (it only writes the summary)")
-    assert sorted(os.listdir(run_dir)) == ["checkpoints", "config.yaml", "metrics.csv", "tensorboard"]
+    assert sorted(os.listdir(run_dir)) == ["checkpoints", "config.yaml", "metrics.csv",
+                                           "provenance.jsonl", "tensorboard"]
     rows = metrics(run_dir)
     monkeypatch.undo()
     assert train.main(shlex.split(err[0].split("then ", 1)[1].split(" (it only")[0])) == 0
