@@ -58,12 +58,14 @@ def _split(listing: bytes) -> list[bytes]:
     return [name for name in listing.split(b"\0") if name]
 
 
-def changes(package_dir: str | None = None) -> str:
+def changes(package_dir: str | None = None, skip: tuple[str, ...] = ()) -> str:
     """"none" where the package's files are its commit's, else a digest (12 hex digits) of
     them (each tracked file's path and contents, and each untracked, not ignored `.py` file's:
     one the package could import); the same files give the same digest whatever the git
-    settings and file times. "unknown" where there is no commit to compare with."""
+    settings and file times. "unknown" where there is no commit to compare with. `skip`: the
+    folders under `package_dir` that hold no code (a results folder), left out on both sides."""
     package_dir = package_dir or PACKAGE_DIR
+    skipped = tuple(os.fsencode(folder.rstrip("/")) + b"/" for folder in skip)
     if commit(package_dir) == UNKNOWN:
         return UNKNOWN
     committed = _git(package_dir, "ls-tree", "-r", "-z", "--full-name", "HEAD", "--", ".")
@@ -80,6 +82,10 @@ def changes(package_dir: str | None = None) -> str:
             at_commit[path[len(prefix):]] = meta.split()[2].decode()
     names = _split(listed) + [n for n in _split(others) if n.endswith(b".py")]
     now = {}
+    if skipped:
+        at_commit = {name: blob for name, blob in at_commit.items()
+                     if not name.startswith(skipped)}
+        names = [name for name in names if not name.startswith(skipped)]
     for name in sorted(set(names)):
         try:
             with open(os.path.join(os.fsencode(package_dir), name), "rb") as fh:

@@ -8,6 +8,7 @@ import subprocess
 import pytest
 
 from catsac_jax import provenance
+from experiments import revision
 
 GIT = ["git", "-c", "user.name=t", "-c", "user.email=t@t"]
 
@@ -108,3 +109,34 @@ def test_the_record_is_read_back_without_a_line_cut_short(tmp_path):
     assert provenance.read(str(tmp_path / "dir")) == []
     assert provenance.read(str(tmp_path / "elsewhere")) == []
     assert json.loads((tmp_path / provenance.FILE).read_text().splitlines()[0]) == _line(step=0)
+
+
+def test_a_figures_stamp_names_the_code_that_made_it_not_the_results_it_wrote(tmp_path):
+    """experiments.revision.stamp, which benchmarks and studies print under their tables: the
+    short commit while catsac_jax/ and experiments/ hold its code, whatever they wrote into
+    experiments/results/; a digest as soon as either's code differs."""
+    repo = tmp_path / "repo"
+    for folder, module in (("catsac_jax", "learner.py"), ("experiments", "bench.py")):
+        (repo / folder).mkdir(parents=True)
+        (repo / folder / "__init__.py").write_text("")
+        (repo / folder / module).write_text("N = 1\n")
+    (repo / "experiments" / "results").mkdir()
+    (repo / "experiments" / "results" / "bench.md").write_text("| old |\n")
+    subprocess.run([*GIT, "init", "-q"], cwd=repo, check=True)
+    subprocess.run([*GIT, "add", "."], cwd=repo, check=True)
+    subprocess.run([*GIT, "commit", "-qm", "first"], cwd=repo, check=True)
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True,
+                          text=True).stdout.strip()
+    assert revision.stamp(str(repo)) == head[:7]
+    (repo / "experiments" / "results" / "bench.md").write_text("| new |\n")  # a figure written
+    (repo / "experiments" / "results" / "extra.py").write_text("")  # even one named .py
+    assert revision.stamp(str(repo)) == head[:7]
+    stamps = set()
+    for path in ("experiments/bench.py", "catsac_jax/learner.py"):
+        (repo / path).write_text("N = 2\n")
+        stamp = revision.stamp(str(repo))
+        assert stamp.startswith(f"{head[:7]} with uncommitted changes ")
+        assert len(stamp.split()[-1]) == 12
+        stamps.add(stamp)
+    assert len(stamps) == 2  # the second edit changed the stamp again
+    assert revision.stamp(str(tmp_path)) == "unknown"  # no checkout

@@ -43,7 +43,7 @@ if not __package__:  # run as a file (python experiments/<folder>/<script>.py): 
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
 from catsac_jax.config import PRECISIONS  # no JAX import: the workers start JAX themselves
-from experiments import machine
+from experiments import machine, revision
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 OUT = os.path.join(REPO, "experiments", "results", "bench.md")
@@ -388,8 +388,7 @@ def main() -> None:
         print("RESULT " + json.dumps(WORKERS[args.worker](args)), flush=True)
         return
 
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True, cwd=REPO).stdout.strip()
+    commit = revision.stamp()
     command = " ".join(["python experiments/benchmarks/bench.py", *sys.argv[1:]])
     stamp = (f"_Section made by `{command}`, commit "
              f"{commit}, {datetime.date.today()}, {machine.cpu_kind()} (amx_bf16 "

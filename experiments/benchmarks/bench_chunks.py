@@ -24,7 +24,6 @@ import argparse
 import datetime
 import os
 import statistics
-import subprocess
 import sys
 import time
 
@@ -38,7 +37,7 @@ from catsac_jax import enable_compilation_cache, envs
 from catsac_jax.config import Config, check_loop_sizes, resolve
 from catsac_jax.host import cli, programs
 from catsac_jax.loop import sharding
-from experiments import machine
+from experiments import machine, revision
 
 
 def _program(cfg: Config):
@@ -110,8 +109,7 @@ def main() -> None:
             seconds[name].append(value)
 
     first = args.variants[0]
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()
+    commit = revision.stamp()
     command = " ".join(["python", "experiments/benchmarks/bench_chunks.py"]
                        + [f'"{a}"' if " " in a else a for a in sys.argv[1:]])
     lines = [f"_Made by `{command}`, commit {commit}, {datetime.date.today()}, "

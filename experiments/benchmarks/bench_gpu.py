@@ -31,6 +31,11 @@ import sys
 import tempfile
 import time
 
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+
+from experiments import revision  # noqa: E402
+
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 OUT = os.path.join(REPO, "experiments", "results", "gpu.md")
 PAPER_SEEDS = (1, 8, 128)
@@ -231,11 +236,6 @@ def _describe() -> dict:
     return out
 
 
-def _commit() -> str:
-    proc = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO)
-    return proc.stdout.strip() or "unknown"
-
-
 def table(results: list[tuple[Setting, dict]]) -> list[str]:
     lines = ["| setting | trainer | algo | precision | seeds | envs | batch | updates / loop step "
              "| env-steps/s per seed | env-steps/s, all seeds | compile s | peak memory MiB |",
@@ -297,7 +297,8 @@ def main(argv: list[str] | None = None) -> int:
     card = device.get("nvidia_smi") or device["kind"]
     lines = [f"# GPU benchmark{' (smoke check: tiny sizes, not a measurement)' if args.smoke else ''}",
              "", f"Device: {card} ({device['platform']}, {device['count']} device(s) seen, jax "
-             f"{device['jax']}); commit {_commit()}; {stamp}; `python experiments/benchmarks/bench_gpu.py"
+             f"{device['jax']}); commit {revision.stamp()}; {stamp}; "
+             "`python experiments/benchmarks/bench_gpu.py"
              f"{' --smoke' if args.smoke else ''}`, budget {args.budget_s:.0f} s, "
              f"{time.time() - start:.0f} s in all.", "",
              f"env `{sizes.env}`, {sizes.hidden}x{sizes.hidden} MLPs, each setting in its own "

@@ -18,16 +18,20 @@ import functools
 import os
 import platform
 import statistics
-import subprocess
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
 
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+
 from catsac_jax import loop
 from catsac_jax.algo import buffer, learner
 from catsac_jax.algo.transition import Transition
 from catsac_jax.config import PRECISIONS, Config
+from experiments import revision
 
 OBS_DIM, ACT_DIM = 27, 8
 STEPS = ["sac update", "catsac update", "catsac update (cached curiosity)",
@@ -128,8 +132,7 @@ def main() -> None:
                 + (med[p, "catsac curiosity_update"] + med[p, f"cache refresh, {fill} stored"])
                 / cfg.curiosity_update_every)
 
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()
+    commit = revision.stamp()
     rows = STEPS + [f"cache refresh, {fill} stored" for fill in args.fills]
     lines = [
         "# Learner micro-benchmark (`make bench-update`)",

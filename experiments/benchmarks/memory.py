@@ -4,7 +4,7 @@ and XLA's own accounting of the compiled chunk.
     python experiments/benchmarks/memory.py --algo sac            # ant/mjx, 1 seed, buffer 1e6
     make bench-memory                                  # the same, written to results/memory.md
 
-The issue-4 target is peak RSS <= raw replay-buffer bytes + 1.5 GiB.
+The target is peak RSS <= raw replay-buffer bytes + 1.5 GiB.
 """
 
 from __future__ import annotations
@@ -13,9 +13,13 @@ import argparse
 import datetime
 import os
 import resource
-import subprocess
 import sys
 import time
+
+if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+
+from experiments import revision
 
 MIB = 1024.0 * 1024.0
 
@@ -99,9 +103,7 @@ def main() -> None:
                  f"(target: buffer + 1.5 GiB = {buffer_mib + 1536:.0f} MiB)")
     print("\n".join(lines))
     if args.out:
-        repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, cwd=repo).stdout.strip()
+        commit = revision.stamp()
         head = ["# Host memory of a run, by phase (`make bench-memory`)", "",
                 f"_Made by `python experiments/benchmarks/memory.py {' '.join(sys.argv[1:])}`, "
                                 f"commit {commit}, "

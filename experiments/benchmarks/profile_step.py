@@ -31,7 +31,7 @@ import time
 if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from experiments import machine
+from experiments import machine, revision
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -441,8 +441,7 @@ def main() -> None:
         for trainer in args.trainers:
             results[trainer] = _spawn(trainer, args, work)
             print(f"{trainer}: {results[trainer]['ms_per_step']:.2f} ms per env step", flush=True)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True, cwd=REPO).stdout.strip()
+    commit = revision.stamp()
     stamp = (f"_Made by `python experiments/benchmarks/profile_step.py {' '.join(sys.argv[1:])}`, commit "
              f"{commit}, {time.strftime('%Y-%m-%d')}, {machine.cpu_kind()}, {os.cpu_count()} "
              "CPUs; ant/mjx, 1 seed, 1 env, float32, learning from step 5000; ms per env step "

@@ -31,7 +31,7 @@ import time
 if not __package__:  # run as a file (python experiments/<folder>/<script>.py): experiments.*
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from experiments import machine
+from experiments import machine, revision
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 OUT = os.path.join(REPO, "experiments", "results", "gym")
@@ -47,11 +47,6 @@ EVAL_EVERY, EVAL_EPISODES, LEARNING_STARTS = 1000, 10, 5000
 SBX_PACKAGES = ["sbx-rl==0.28.0", "stable-baselines3==2.9.2", "torch==2.13.0+cpu",
                 "tfp-nightly", "gymnasium[mujoco]"]
 KEPT = ("config.yaml", "metrics.csv", "summary.json", "segments.json")
-
-
-def _commit() -> str:
-    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                          cwd=REPO).stdout.strip()
 
 
 def setup() -> None:
@@ -83,7 +78,7 @@ def _train_ours(seeds: tuple[int, ...], name: str) -> None:
         args.append(f"run_dir={work}")
     segments_path = work + ".segments.json"
     segments = json.load(open(segments_path)) if os.path.exists(segments_path) else []
-    start, commit = time.time(), _commit()  # the code it trains with: the commit it starts at
+    start, commit = time.time(), revision.stamp()  # the code it trains with: the commit it starts at
     code = subprocess.run([sys.executable, "-m", "catsac_jax.train", *args], cwd=REPO).returncode
     # Each start or resume, until it stopped (a stop checkpoints first: nothing is redone);
     # not a start stopped before it wrote anything.
@@ -131,7 +126,7 @@ def sbx_worker(seed: int, path: str) -> None:
     env = gymnasium.make(GYM_ID)
     eval_env = Monitor(gymnasium.make(GYM_ID))
     eval_env.reset(seed=10_000 + seed)
-    rows, start, commit = [], time.time(), _commit()
+    rows, start, commit = [], time.time(), revision.stamp()
     if os.path.exists(path + ".partial"):  # an interrupted attempt: this one starts over
         os.remove(path + ".partial")
     eval_seconds = [0.0]

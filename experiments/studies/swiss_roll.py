@@ -25,7 +25,6 @@ import json
 import math
 import os
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -40,7 +39,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from catsac_jax.tools import swiss_roll as sr  # noqa: E402
-from experiments import machine  # noqa: E402
+from experiments import machine, revision  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_OUT = REPO / "experiments" / "results" / "swiss_roll"
@@ -239,18 +238,6 @@ def write_csv(results: dict, file: Path) -> None:
                 writer.writerow(row)
 
 
-def commit() -> str:
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, check=True,
-                              capture_output=True, text=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "catsac_jax", "experiments",
-                                ":!experiments/results"],
-                               cwd=REPO, capture_output=True, text=True).stdout.strip()
-        return head + (" with local changes" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def summary(cfg, results, robustness, command, seconds) -> str:
     cells = results["rnd"]["curiosity"].shape[-1]
     verdicts = {name: paired(results, name) for name in sr.METRICS}
@@ -260,7 +247,7 @@ def summary(cfg, results, robustness, command, seconds) -> str:
         TITLE + " (paper Sec. 5.2, Fig. 2, 7, 8)",
         "",
         f"Command: `{command}`  ",
-        f"Commit {commit()}, {datetime.date.today()}, {machine.cpu_kind()} "
+        f"Commit {revision.stamp()}, {datetime.date.today()}, {machine.cpu_kind()} "
         f"with {os.cpu_count()} CPU cores; whole run {seconds:.0f} s (compilation included).",
         "",
         f"Setup: {cfg.size}x{cfg.size} grid, one spiral corridor of {cells} cells from the outer "
