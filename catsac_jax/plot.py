@@ -37,7 +37,7 @@ class Curve:
     config: dict
     point: dict  # the swept keys' values of this grid point ({} without a sweep)
     rows: list[dict]
-    finished: bool
+    status: str  # the summary table's: finished, diverged, in progress (or stopped)
     label: str = ""
     seeds: list[int] = field(default_factory=list)
 
@@ -63,6 +63,18 @@ class Curve:
 _DEFAULTS = {f.name: default_of(f) for f in dataclasses.fields(Config) if default_of(f) != AUTO}
 
 
+def run_status(run_dir: str) -> str:
+    """How the run stands, for the summary table."""
+    finished = os.path.exists(os.path.join(run_dir, rundir.SUMMARY_FILE))
+    diverged = rundir.divergence(run_dir)
+    if diverged is None:
+        return "finished" if finished else "in progress (or stopped)"
+    first = diverged["first_nonfinite_step"]
+    if finished:
+        return f"finished at step {diverged['checkpoint_step']}, before non-finite values from step {first}"
+    return f"diverged: non-finite values from step {first} ({rundir.DIVERGED_FILE})"
+
+
 def load(run_dirs: list[str]) -> list[Curve]:
     """The curves of the given run directories; RunDirError for one with no evaluation yet."""
     curves = []
@@ -72,14 +84,14 @@ def load(run_dirs: list[str]) -> list[Curve]:
         rows = rundir.read_metrics(run_dir)
         if not rows:
             raise rundir.RunDirError(f"{run_dir} has no evaluations yet (metrics.csv is empty)")
-        finished = os.path.exists(os.path.join(run_dir, rundir.SUMMARY_FILE))
+        status = run_status(run_dir)
         swept = list((config.get("sweep") or {}).keys())
         points: dict[tuple, list[dict]] = {}
         for row in rows:
             points.setdefault(tuple(row[k] for k in swept), []).append(row)
         for values, point_rows in points.items():
             curves.append(Curve(run_dir, config, dict(zip(swept, values, strict=True)), point_rows,
-                                finished, seeds=sorted({r["seed"] for r in point_rows})))
+                                status, seeds=sorted({r["seed"] for r in point_rows})))
     _label(curves)
     return curves
 
@@ -246,10 +258,9 @@ def summary_table(curves: list[Curve]) -> str:
         steps, values = curve.series("eval_return")
         mean = np.nanmean(values, axis=0)
         best = int(np.nanargmax(mean)) if np.isfinite(mean).any() else 0
-        status = "finished" if curve.finished else "in progress (or stopped)"
         lines.append(f"| {curve.label} | `{curve.run_dir}` | {steps[-1]} | {len(curve.seeds)} | "
                      f"{np.mean(values[:, -1]):.2f} ± {np.std(values[:, -1]):.2f} | "
-                     f"{mean[best]:.2f} ({steps[best]}) | {status} |")
+                     f"{mean[best]:.2f} ({steps[best]}) | {curve.status} |")
     return "\n".join(lines) + "\n"
 
 

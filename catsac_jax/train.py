@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from catsac_jax import enable_compilation_cache, envs, loop, provenance
-from catsac_jax.config import Config, ConfigError, run_names
+from catsac_jax import enable_compilation_cache, envs, loop, provenance, rundir
+from catsac_jax.config import Config, ConfigError, can_end_at, run_names
 from catsac_jax.host import distributed, launch, metrics_log, precision_probe, programs, resources, stops
 from catsac_jax.host.cli import parse_args, usage, wants_help
 from catsac_jax.host.stops import RunStopped
@@ -201,13 +201,25 @@ def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints:
         stats = (state.learner.curiosity.stats.mu, state.learner.curiosity.stats.sigma)
     summary, returns, table, stats = jax.tree.map(lambda x: x[:real_runs], distributed.fetch(
         (summary, returns, state.learner.temperature.params, stats)))
-    diverged = stops.divergence(summary.pop(loop.NONFINITE), run_names(cfg), int(t),
-                                checkpoints.latest(), cfg.run_dir)
+    last = checkpoints.latest()
+    diverged = stops.divergence(summary.pop(loop.NONFINITE), run_names(cfg), int(t), last,
+                                cfg.run_dir, can_end_at(cfg, last))
     if diverged:
-        raise RunStopped(diverged, 1)
+        distributed.on_every_process(_record_divergence, cfg.run_dir, diverged, lead_only=True)
+        raise RunStopped(diverged["message"], 1)
     rows = metrics_log.rows(cfg, cols, state.learner.spec.num_levels, int(t), summary, returns,
                             table, stats, sps)
     return state, t, rows, sps
+
+
+def _record_divergence(run_dir: str, record: dict) -> None:
+    """diverged.json, for `plot` and a later resume; a failed write of it is named in the
+    stop's line (the results are intact either way)."""
+    try:
+        rundir.write_divergence(run_dir, record)
+    except OSError as err:
+        record["message"] += (f" ({rundir.DIVERGED_FILE} could not be written: "
+                              f"{rundir.write_failure(getattr(err, 'filename', None) or run_dir, err)})")
 
 
 def _open_log(cfg: Config, step: int, cols: list[str], kept: list[dict], running: dict | None):

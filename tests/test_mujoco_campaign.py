@@ -510,6 +510,7 @@ def test_a_program_that_diverges_is_published_as_such_and_the_campaign_goes_on(t
     record = json.load(open(os.path.join(out, campaign.DIVERGED_FILE)))
     assert (record["first_nonfinite_step"], record["results_to_step"]) == (101, 100)
     assert record["message"].startswith("non-finite values in seed(s) 0 from env step 101")
+    assert (record["runs"], record["checkpoint_step"]) == (["0"], 0)  # the trainer's, kept
     assert {"config.yaml", "metrics.csv", campaign.CAMPAIGN_FILE} <= set(os.listdir(out))
     segments = json.load(open(os.path.join(out, campaign.CAMPAIGN_FILE)))["segments"]
     assert [s["exit_code"] for s in segments] == [1]  # trained once: the 400K stage was skipped

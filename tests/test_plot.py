@@ -105,7 +105,7 @@ def _one_seed_curve(levels=1):
                                         for k in range(-levels, levels + 1)},
              **{f"alpha_level_{k}": 1.0 for k in range(-levels, levels + 1)}}
             for s in (100, 200)]
-    return plot.Curve("runs/x", {}, {}, rows, True, label="fast/catsac", seeds=[0])
+    return plot.Curve("runs/x", {}, {}, rows, "finished", label="fast/catsac", seeds=[0])
 
 
 def test_a_one_seed_plot_says_one_seed_and_no_std():

@@ -315,14 +315,24 @@ def test_a_run_directory_it_cannot_write_in_is_refused_before_compiling(intact_r
 def test_divergence_message_names_step_seeds_and_quantities():
     nonfinite = {"transition": np.array([-1, 151]), "critic_loss": np.array([-1, 152]),
                  "actor_loss": np.array([-1, -1]), "parameters": np.array([-1, 200])}
-    message = stops.divergence(nonfinite, ["3", "4"], 200, 100, "runs/x")
+    record = stops.divergence(nonfinite, ["3", "4"], 200, 100, "runs/x", True)
+    message = record["message"]
     assert message.startswith("non-finite values in seed(s) 4 from env step 151: transition "
                               "(step 151), critic_loss (step 152), parameters (step 200);")
-    assert "checkpoint at step 100 are intact (resume=runs/x" in message
-    assert stops.divergence({"critic_loss": np.array([-1, -1])}, ["0", "1"], 200, 100, "x") is None
+    # Not "resume to continue": the same code would meet the same values.
+    assert message.endswith("checkpoint at step 100 are intact, and a resume of the same code on "
+                            "a CPU repeats this: resume=runs/x total_steps=100 ends the run "
+                            "there, or start a new one with other settings")
+    assert {k: record[k] for k in ("first_nonfinite_step", "runs", "chunk_end_step",
+                                   "checkpoint_step")} == {"first_nonfinite_step": 151, "runs": ["4"],
+                                                           "chunk_end_step": 200, "checkpoint_step": 100}
+    assert record["quantities"] == {"transition": 151, "critic_loss": 152, "parameters": 200}
+    assert stops.divergence({"critic_loss": np.array([-1, -1])}, ["0", "1"], 200, 100, "x", True) is None
     swept = stops.divergence({"critic_loss": np.array([-1, 120])}, ["beta=0.1, seed 0", "beta=0.5, seed 0"],
-                              200, 100, "x")
+                              200, 100, "x", True)["message"]
     assert swept.startswith("non-finite values in run(s) beta=0.5, seed 0 from env step 120")
+    early = stops.divergence({"critic_loss": np.array([150])}, ["0"], 200, 100, "x", False)["message"]
+    assert early.endswith("repeats this: start a new run with other settings")  # too short to end
 
 
 def test_first_nonfinite_step_per_seed():
@@ -349,9 +359,11 @@ def _poison_observation_of_seed_1_at(step):
 
 
 def test_a_nan_stops_the_run_and_keeps_everything_before_it(tmp_path, monkeypatch, capsys):
+    from catsac_jax import plot
+
     run_dir = tmp_path / "run"
     args = tiny_args(algo="catsac", seeds=2, devices=1, checkpoint_every=100, total_steps=400,
-                     run_dir=run_dir)
+                     learning_starts=50, run_dir=run_dir)
     monkeypatch.setattr(loop, "_loop_step", _poison_observation_of_seed_1_at(150))
     assert train.main(args) == 1
     err = capsys.readouterr().err.strip().splitlines()
@@ -361,10 +373,25 @@ def test_a_nan_stops_the_run_and_keeps_everything_before_it(tmp_path, monkeypatc
     assert on_disk_checkpoints(run_dir) == [0, 100]
     assert sorted({r["step"] for r in metrics(run_dir)}) == ["100"]
     assert not (run_dir / "summary.json").exists()
-    monkeypatch.undo()
-    hint = re.search(r"\((resume=.+) continues from there\)$", err[0]).group(1)
-    assert train.main(shlex.split(hint) + ["total_steps=200"]) == 0  # resumable as the hint says
+    record = rundir.divergence(str(run_dir))
+    assert record["message"] == err[0].removeprefix("error: ") and record["runs"] == ["1"]
+    assert plot.run_status(str(run_dir)) == "diverged: non-finite values from step 151 (diverged.json)"
+    # The same code resumed meets the same values, as the line says, and is warned first.
+    assert train.main([f"resume={run_dir}"]) == 1
+    again = capsys.readouterr().err.strip().splitlines()
+    assert again == ["warning: this run stopped on non-finite values from env step 151 "
+                     "(diverged.json); unless its code changed, this resume repeats them on a CPU (a "
+                     "run is deterministic): total_steps=100 ends it at its checkpoint instead",
+                     err[0]], again
+    hint = re.search(r"(resume=\S+ total_steps=\d+) ends the run there", err[0]).group(1)
+    assert train.main(shlex.split(hint)) == 0  # the hint as printed: finished where it was
+    assert capsys.readouterr().err.strip() == ""  # no warning: it trains nothing
+    assert (run_dir / "summary.json").exists() and on_disk_checkpoints(run_dir) == [0, 100]
+    assert plot.run_status(str(run_dir)) == "finished at step 100, before non-finite values from step 151"
+    monkeypatch.undo()  # other code: it trains on, and the record becomes history
+    assert train.main([f"resume={run_dir}", "total_steps=200"]) == 0
     assert sorted({r["step"] for r in metrics(run_dir)}) == ["100", "200"]
+    assert rundir.divergence(str(run_dir)) is None and plot.run_status(str(run_dir)) == "finished"
 
 
 # ---------------------------------------------------------------- failed writes

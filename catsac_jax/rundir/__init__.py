@@ -11,6 +11,7 @@ import csv
 import difflib
 import errno
 import io
+import json
 import math
 import os
 import tempfile
@@ -25,6 +26,7 @@ CONFIG_FILE = "config.yaml"
 SUMMARY_FILE = "summary.json"
 CHECKPOINT_DIR = "checkpoints"
 SKIPPED_DIR = "skipped-checkpoints"  # where a resume sets aside the checkpoints it could not use
+DIVERGED_FILE = "diverged.json"  # how a run that stopped on non-finite values ended
 INT_COLUMNS = ("step", "seed")
 
 
@@ -206,6 +208,28 @@ def latest_checkpoint(run_dir: str) -> int | None:
     """The newest finished checkpoint step."""
     steps = checkpoint_steps(run_dir)
     return steps[0] if steps else None
+
+
+def write_divergence(run_dir: str, record: dict) -> None:
+    """diverged.json (`host.stops.divergence`'s record), written whole or not at all."""
+    path = os.path.join(run_dir, DIVERGED_FILE)
+    with open(path + ".tmp", "w") as fh:
+        json.dump(record, fh, indent=1)
+    os.replace(path + ".tmp", path)
+
+
+def divergence(run_dir: str) -> dict | None:
+    """The run's diverged.json while it tells how the run ends: its newest checkpoint is still
+    the one the record names (a resume that trained past it made the record history). None
+    otherwise, and for a file that cannot be read."""
+    try:
+        with open(os.path.join(run_dir, DIVERGED_FILE)) as fh:
+            record = json.load(fh)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or not isinstance(record.get("first_nonfinite_step"), int):
+        return None
+    return record if record.get("checkpoint_step") == latest_checkpoint(run_dir) else None
 
 
 def chosen_runs(cfg: Config, seed: int | None, point: dict[str, float],

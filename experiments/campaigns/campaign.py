@@ -56,7 +56,7 @@ LOCK = os.environ.get("CATSAC_CAMPAIGN_LOCK",
 RESULT_FILES = ("config.yaml", "metrics.csv", "summary.json")
 # Written by the campaign beside a program's results when its trainer stopped on non-finite
 # values: resuming would diverge again (a run is deterministic), so the program counts as done.
-DIVERGED_FILE = "diverged.json"
+DIVERGED_FILE = "diverged.json"  # the trainer's name for its own record, merged into this one
 DIVERGED_SAID = "non-finite values in "  # in the trainer's one-line message (catsac_jax.host.stops)
 POLICIES_DIR = "campaign-policies"  # a finished run's final policies (seed<k>.policy), published
 ANALYSES_DIR = "campaign-analyses"  # each stage's analyses of its checkpoint (<name>-<step>.csv)
@@ -896,7 +896,10 @@ class Campaign:
         message = said.split("error: ", 1)[-1]
         first = message.split("from env step ", 1)[-1].split(":", 1)[0]
         rows = rundir_metrics(run_dir)
-        record = {"message": message, "first_nonfinite_step": int(first) if first.isdigit() else None,
+        # The trainer's own record where its code writes one (the runs, quantities, checkpoint).
+        trainer = _read_json(os.path.join(run_dir, DIVERGED_FILE)) or {}
+        record = {**trainer, "message": message,
+                  "first_nonfinite_step": int(first) if first.isdigit() else None,
                   "results_to_step": max((int(r["step"]) for r in rows), default=0),
                   "pin": run.code}
         with open(os.path.join(run_dir, DIVERGED_FILE + ".tmp"), "w") as fh:
