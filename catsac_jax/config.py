@@ -307,16 +307,6 @@ def check_loop_sizes(cfg: Config) -> None:
         raise ConfigError(f"num_envs={cfg.num_envs} exceeds buffer_size={cfg.buffer_size}")
 
 
-def can_end_at(cfg: Config, step: int) -> bool:
-    """Whether `total_steps=step` is a length the run could have (what a hint to end a
-    stopped run at its checkpoint must be)."""
-    try:
-        check_loop_sizes(dataclasses.replace(cfg, total_steps=step))
-    except ConfigError:
-        return False
-    return step > 0
-
-
 def _check_sweep(cfg: Config) -> None:
     uses = {"beta": (cfg.curiosity == "xrnd", "only X-RND (curiosity=xrnd) uses it"),
             "margin": (cfg.curiosity == "xrnd", "only X-RND (curiosity=xrnd) uses it"),

@@ -64,15 +64,16 @@ _DEFAULTS = {f.name: default_of(f) for f in dataclasses.fields(Config) if defaul
 
 
 def run_status(run_dir: str) -> str:
-    """How the run stands, for the summary table."""
-    finished = os.path.exists(os.path.join(run_dir, rundir.SUMMARY_FILE))
+    """How the run stands, for the summary table: a stop on non-finite values names the runs
+    that had them (the others of the program stopped with them)."""
+    if os.path.exists(os.path.join(run_dir, rundir.SUMMARY_FILE)):
+        return "finished"
     diverged = rundir.divergence(run_dir)
     if diverged is None:
-        return "finished" if finished else "in progress (or stopped)"
-    first = diverged["first_nonfinite_step"]
-    if finished:
-        return f"finished at step {diverged['checkpoint_step']}, before non-finite values from step {first}"
-    return f"diverged: non-finite values from step {first} ({rundir.DIVERGED_FILE})"
+        return "in progress (or stopped)"
+    where = f" in {diverged['where']}" if isinstance(diverged.get("where"), str) else ""
+    return (f"stopped: non-finite values{where} from step {diverged['first_nonfinite_step']} "
+            f"({rundir.DIVERGED_FILE})")
 
 
 def load(run_dirs: list[str]) -> list[Curve]:

@@ -65,7 +65,7 @@ def changes(package_dir: str | None = None, skip: tuple[str, ...] = ()) -> str:
     settings and file times. "unknown" where there is no commit to compare with. `skip`: the
     folders under `package_dir` that hold no code (a results folder), left out on both sides."""
     package_dir = package_dir or PACKAGE_DIR
-    skipped = tuple(os.fsencode(folder.rstrip("/")) + b"/" for folder in skip)
+    skipped = tuple(os.fsencode(os.path.normpath(folder)) + b"/" for folder in skip)
     if commit(package_dir) == UNKNOWN:
         return UNKNOWN
     committed = _git(package_dir, "ls-tree", "-r", "-z", "--full-name", "HEAD", "--", ".")

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from catsac_jax import enable_compilation_cache, envs, loop, provenance, rundir
-from catsac_jax.config import Config, ConfigError, can_end_at, run_names
+from catsac_jax.config import Config, ConfigError, run_names
 from catsac_jax.host import distributed, launch, metrics_log, precision_probe, programs, resources, stops
 from catsac_jax.host.cli import parse_args, usage, wants_help
 from catsac_jax.host.stops import RunStopped
@@ -201,9 +201,8 @@ def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints:
         stats = (state.learner.curiosity.stats.mu, state.learner.curiosity.stats.sigma)
     summary, returns, table, stats = jax.tree.map(lambda x: x[:real_runs], distributed.fetch(
         (summary, returns, state.learner.temperature.params, stats)))
-    last = checkpoints.latest()
-    diverged = stops.divergence(summary.pop(loop.NONFINITE), run_names(cfg), int(t), last,
-                                cfg.run_dir, can_end_at(cfg, last))
+    diverged = stops.divergence(summary.pop(loop.NONFINITE), run_names(cfg), int(t),
+                                checkpoints.latest(), cfg.run_dir)
     if diverged:
         distributed.on_every_process(_record_divergence, cfg.run_dir, diverged, lead_only=True)
         raise RunStopped(diverged["message"], 1)

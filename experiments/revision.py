@@ -18,7 +18,8 @@ RESULTS = ("results",)
 
 def stamp(repo: str = REPO) -> str:
     """E.g. "872acfa", or "872acfa with uncommitted changes 3f9c2d10ab4e" where catsac_jax/ or
-    experiments/ (its results aside) differ from the commit; "unknown" outside a checkout."""
+    experiments/ (its results aside) differ from the commit, "872acfa (uncommitted changes
+    unknown)" where git could not compare them; "unknown" outside a checkout."""
     head = provenance.commit(os.path.join(repo, "catsac_jax"))
     if head == provenance.UNKNOWN:
         return head
@@ -27,6 +28,6 @@ def stamp(repo: str = REPO) -> str:
     if digests == ("none", "none"):
         return head[:7]
     if provenance.UNKNOWN in digests:
-        return f"{head[:7]} with uncommitted changes"
+        return f"{head[:7]} (uncommitted changes unknown)"
     both = hashlib.sha1(" ".join(digests).encode()).hexdigest()[:12]
     return f"{head[:7]} with uncommitted changes {both}"

@@ -3,7 +3,7 @@ import dataclasses
 import pytest
 
 from catsac_jax.algo import learner
-from catsac_jax.config import Config, ConfigError, can_end_at, check_loop_sizes, field_help, resolve
+from catsac_jax.config import Config, ConfigError, check_loop_sizes, field_help, resolve
 
 
 def test_defaults_are_table_2():
@@ -146,12 +146,3 @@ def test_the_key_reference_is_generated_from_the_config():
         key = "sweep.<key>" if name == "sweep" else name
         assert f"| `{key}` |" in cli.reference()
 
-
-def test_a_run_can_end_only_where_its_length_would_be_accepted():
-    """The step a stopped run's hint offers as its end (total_steps=step) must pass the loop
-    checks, or the hint's own command is refused."""
-    cfg = resolve(Config(eval_every=100, learning_starts=200, batch_size=64, episode_length=100))
-    assert [can_end_at(cfg, step) for step in (0, 100, 200, 300, 350)] == [False, False, False,
-                                                                          True, False]
-    long_episodes = dataclasses.replace(cfg, episode_length=400)
-    assert not can_end_at(long_episodes, 300) and can_end_at(long_episodes, 400)

@@ -111,7 +111,7 @@ def test_the_record_is_read_back_without_a_line_cut_short(tmp_path):
     assert json.loads((tmp_path / provenance.FILE).read_text().splitlines()[0]) == _line(step=0)
 
 
-def test_a_figures_stamp_names_the_code_that_made_it_not_the_results_it_wrote(tmp_path):
+def test_a_figures_stamp_names_the_code_that_made_it_not_the_results_it_wrote(tmp_path, monkeypatch):
     """experiments.revision.stamp, which benchmarks and studies print under their tables: the
     short commit while catsac_jax/ and experiments/ hold its code, whatever they wrote into
     experiments/results/; a digest as soon as either's code differs."""
@@ -120,8 +120,9 @@ def test_a_figures_stamp_names_the_code_that_made_it_not_the_results_it_wrote(tm
         (repo / folder).mkdir(parents=True)
         (repo / folder / "__init__.py").write_text("")
         (repo / folder / module).write_text("N = 1\n")
-    (repo / "experiments" / "results").mkdir()
-    (repo / "experiments" / "results" / "bench.md").write_text("| old |\n")
+    for folder in ("results", "results_old"):  # the second is code's place, not results'
+        (repo / "experiments" / folder).mkdir()
+        (repo / "experiments" / folder / "bench.md").write_text("| old |\n")
     subprocess.run([*GIT, "init", "-q"], cwd=repo, check=True)
     subprocess.run([*GIT, "add", "."], cwd=repo, check=True)
     subprocess.run([*GIT, "commit", "-qm", "first"], cwd=repo, check=True)
@@ -131,6 +132,10 @@ def test_a_figures_stamp_names_the_code_that_made_it_not_the_results_it_wrote(tm
     (repo / "experiments" / "results" / "bench.md").write_text("| new |\n")  # a figure written
     (repo / "experiments" / "results" / "extra.py").write_text("")  # even one named .py
     assert revision.stamp(str(repo)) == head[:7]
+    assert provenance.changes(str(repo / "experiments"), skip=("./results/",)) == "none"
+    (repo / "experiments" / "results_old" / "bench.md").write_text("| new |\n")
+    assert revision.stamp(str(repo)).startswith(f"{head[:7]} with uncommitted changes ")
+    (repo / "experiments" / "results_old" / "bench.md").write_text("| old |\n")
     stamps = set()
     for path in ("experiments/bench.py", "catsac_jax/learner.py"):
         (repo / path).write_text("N = 2\n")
@@ -140,3 +145,5 @@ def test_a_figures_stamp_names_the_code_that_made_it_not_the_results_it_wrote(tm
         stamps.add(stamp)
     assert len(stamps) == 2  # the second edit changed the stamp again
     assert revision.stamp(str(tmp_path)) == "unknown"  # no checkout
+    monkeypatch.setattr(provenance, "changes", lambda *a, **k: provenance.UNKNOWN)  # git failed
+    assert revision.stamp(str(repo)) == f"{head[:7]} (uncommitted changes unknown)"

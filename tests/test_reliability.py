@@ -315,24 +315,59 @@ def test_a_run_directory_it_cannot_write_in_is_refused_before_compiling(intact_r
 def test_divergence_message_names_step_seeds_and_quantities():
     nonfinite = {"transition": np.array([-1, 151]), "critic_loss": np.array([-1, 152]),
                  "actor_loss": np.array([-1, -1]), "parameters": np.array([-1, 200])}
-    record = stops.divergence(nonfinite, ["3", "4"], 200, 100, "runs/x", True)
+    record = stops.divergence(nonfinite, ["3", "4"], 200, 100, "runs/x")
     message = record["message"]
     assert message.startswith("non-finite values in seed(s) 4 from env step 151: transition "
                               "(step 151), critic_loss (step 152), parameters (step 200);")
-    # Not "resume to continue": the same code would meet the same values.
-    assert message.endswith("checkpoint at step 100 are intact, and a resume of the same code on "
-                            "a CPU repeats this: resume=runs/x total_steps=100 ends the run "
-                            "there, or start a new one with other settings")
-    assert {k: record[k] for k in ("first_nonfinite_step", "runs", "chunk_end_step",
-                                   "checkpoint_step")} == {"first_nonfinite_step": 151, "runs": ["4"],
-                                                           "chunk_end_step": 200, "checkpoint_step": 100}
+    # Not "resume to go on": the same code would meet the same values.
+    assert message.endswith("checkpoint at step 100 are intact (python -m catsac_jax.plot runs/x "
+                            "reads them), and on a CPU a resume of the same code repeats this: "
+                            "other settings need a new run")
+    assert {k: record[k] for k in ("first_nonfinite_step", "runs", "where", "chunk_end_step",
+                                   "checkpoint_step")} == {
+        "first_nonfinite_step": 151, "runs": ["4"], "where": "seed(s) 4", "chunk_end_step": 200,
+        "checkpoint_step": 100}
     assert record["quantities"] == {"transition": 151, "critic_loss": 152, "parameters": 200}
-    assert stops.divergence({"critic_loss": np.array([-1, -1])}, ["0", "1"], 200, 100, "x", True) is None
+    assert stops.divergence({"critic_loss": np.array([-1, -1])}, ["0", "1"], 200, 100, "x") is None
     swept = stops.divergence({"critic_loss": np.array([-1, 120])}, ["beta=0.1, seed 0", "beta=0.5, seed 0"],
-                              200, 100, "x", True)["message"]
-    assert swept.startswith("non-finite values in run(s) beta=0.5, seed 0 from env step 120")
-    early = stops.divergence({"critic_loss": np.array([150])}, ["0"], 200, 100, "x", False)["message"]
-    assert early.endswith("repeats this: start a new run with other settings")  # too short to end
+                              200, 100, "x")
+    assert swept["message"].startswith("non-finite values in run(s) beta=0.5, seed 0 from env step 120")
+    assert swept["where"] == "run(s) beta=0.5, seed 0"
+
+
+def test_a_divergence_record_holds_until_the_run_trains_past_it(tmp_path):
+    """diverged.json tells how the run ends while no checkpoint reaches its first non-finite
+    step, whichever checkpoint a resume starts from; a resume warns only where it trains
+    through that step again."""
+    from catsac_jax.rundir import lifecycle
+
+    run_dir = str(tmp_path)
+    record = stops.divergence({"critic_loss": np.array([351])}, ["0"], 400, 200, run_dir)
+    rundir.write_divergence(run_dir, record)
+    assert sorted(os.listdir(run_dir)) == ["diverged.json"]  # no temporary file left
+    assert rundir.divergence(run_dir) == record  # a published results folder: no checkpoints
+    for step in (0, 200):
+        (tmp_path / "checkpoints" / str(step)).mkdir(parents=True)
+    assert rundir.divergence(run_dir) == record
+    warning = lifecycle.diverges_again(run_dir, 200, 400)
+    assert warning == ("this run stopped on non-finite values from env step 351 (diverged.json); "
+                       "unless its code changed, this resume meets them again on a CPU (a run is "
+                       "deterministic)")
+    assert lifecycle.diverges_again(run_dir, 0, 400) == warning  # the newest one skipped
+    assert lifecycle.diverges_again(run_dir, 200, 300) is None  # ends before it
+    (tmp_path / "checkpoints" / "300").mkdir()  # such a resume, finished at 300
+    assert lifecycle.diverges_again(run_dir, 300, 400) == warning
+    (tmp_path / "checkpoints" / "400").mkdir()  # changed code that got past it
+    assert rundir.divergence(run_dir) is None and lifecycle.diverges_again(run_dir, 400, 500) is None
+    (tmp_path / "diverged.json").write_text('{"first_nonfinite_step": ')  # garbled
+    shutil.rmtree(tmp_path / "checkpoints")
+    assert rundir.divergence(run_dir) is None
+    blocked = tmp_path / "blocked"  # the record cannot be written: the stop's line says so
+    (blocked / "diverged.json" / "x").mkdir(parents=True)
+    said = dict(record)
+    train._record_divergence(str(blocked), said)
+    assert said["message"].startswith(record["message"] + " (diverged.json could not be written: ")
+    assert sorted(os.listdir(blocked)) == ["diverged.json"]  # no temporary file left
 
 
 def test_first_nonfinite_step_per_seed():
@@ -362,35 +397,36 @@ def test_a_nan_stops_the_run_and_keeps_everything_before_it(tmp_path, monkeypatc
     from catsac_jax import plot
 
     run_dir = tmp_path / "run"
-    args = tiny_args(algo="catsac", seeds=2, devices=1, checkpoint_every=100, total_steps=400,
-                     learning_starts=50, run_dir=run_dir)
-    monkeypatch.setattr(loop, "_loop_step", _poison_observation_of_seed_1_at(150))
+    args = tiny_args(algo="catsac", seeds=2, devices=1, total_steps=400, run_dir=run_dir)
+    monkeypatch.setattr(loop, "_loop_step", _poison_observation_of_seed_1_at(350))
     assert train.main(args) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: non-finite values in seed(s) 1 from env step 151: "
-                                               "transition (step 151)"), err
-    assert "critic_loss" in err[0] and "checkpoint at step 100 are intact" in err[0]
-    assert on_disk_checkpoints(run_dir) == [0, 100]
-    assert sorted({r["step"] for r in metrics(run_dir)}) == ["100"]
+    assert len(err) == 1 and err[0].startswith("error: non-finite values in seed(s) 1 from env "
+                                               "step 351: "), err
+    assert "transition (step 351)" in err[0] and "critic_loss" in err[0]
+    assert "checkpoint at step 200 are intact" in err[0]
+    assert on_disk_checkpoints(run_dir) == [0, 200]
+    assert sorted({r["step"] for r in metrics(run_dir)}) == ["100", "200", "300"]  # to the stop
     assert not (run_dir / "summary.json").exists()
     record = rundir.divergence(str(run_dir))
     assert record["message"] == err[0].removeprefix("error: ") and record["runs"] == ["1"]
-    assert plot.run_status(str(run_dir)) == "diverged: non-finite values from step 151 (diverged.json)"
+    status = "stopped: non-finite values in seed(s) 1 from step 351 (diverged.json)"
+    assert plot.run_status(str(run_dir)) == status
+    # The command the line names, as printed.
+    command = re.search(r"\((python -m catsac_jax\.plot \S+) reads them\)", err[0]).group(1)
+    assert plot.main(shlex.split(command)[3:]) == 0
+    assert "| 300 | 2 |" in (run_dir / "plots" / "summary.md").read_text()
+    assert status in (run_dir / "plots" / "summary.md").read_text()
+    capsys.readouterr()
     # The same code resumed meets the same values, as the line says, and is warned first.
     assert train.main([f"resume={run_dir}"]) == 1
     again = capsys.readouterr().err.strip().splitlines()
-    assert again == ["warning: this run stopped on non-finite values from env step 151 "
-                     "(diverged.json); unless its code changed, this resume repeats them on a CPU (a "
-                     "run is deterministic): total_steps=100 ends it at its checkpoint instead",
-                     err[0]], again
-    hint = re.search(r"(resume=\S+ total_steps=\d+) ends the run there", err[0]).group(1)
-    assert train.main(shlex.split(hint)) == 0  # the hint as printed: finished where it was
-    assert capsys.readouterr().err.strip() == ""  # no warning: it trains nothing
-    assert (run_dir / "summary.json").exists() and on_disk_checkpoints(run_dir) == [0, 100]
-    assert plot.run_status(str(run_dir)) == "finished at step 100, before non-finite values from step 151"
+    assert again == ["warning: this run stopped on non-finite values from env step 351 "
+                     "(diverged.json); unless its code changed, this resume meets them again on a "
+                     "CPU (a run is deterministic)", err[0]], again
     monkeypatch.undo()  # other code: it trains on, and the record becomes history
-    assert train.main([f"resume={run_dir}", "total_steps=200"]) == 0
-    assert sorted({r["step"] for r in metrics(run_dir)}) == ["100", "200"]
+    assert train.main([f"resume={run_dir}"]) == 0
+    assert sorted({r["step"] for r in metrics(run_dir)}) == ["100", "200", "300", "400"]
     assert rundir.divergence(str(run_dir)) is None and plot.run_status(str(run_dir)) == "finished"
 
 

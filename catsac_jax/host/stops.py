@@ -150,26 +150,25 @@ def first_line(err: BaseException) -> str:
 
 
 def divergence(nonfinite: dict, names: list[str], step: int, last_checkpoint: int,
-               run_dir: str, can_end: bool) -> dict | None:
+               run_dir: str) -> dict | None:
     """The record of the non-finite quantities of a chunk (the run directory's diverged.json,
     its "message" the line the run stops with), or None if all were finite; `nonfinite` maps
     each quantity to the first bad env step per run (-1: none), `names` are the runs' names
-    (`config.run_names`); `can_end`: whether the run may end at its last checkpoint
-    (`config.can_end_at`)."""
+    (`config.run_names`)."""
     first = {name: int(steps[steps >= 0].min()) for name, steps in nonfinite.items() if np.any(steps >= 0)}
     if not first:
         return None
     bad = sorted({int(i) for steps in nonfinite.values() for i in np.flatnonzero(steps >= 0)})
     what = ", ".join(f"{name} (step {s})" for name, s in sorted(first.items(), key=lambda kv: kv[1]))
     kind = "seed(s)" if all(names[i].isdigit() for i in bad) else "run(s)"
-    # A run is deterministic on a CPU: resuming it as it is meets the same values again.
-    then = (f"{resume_arg(run_dir)} total_steps={last_checkpoint} ends the run there, or start "
-            "a new one with other settings" if can_end
-            else "start a new run with other settings")
-    message = (f"non-finite values in {kind} {'; '.join(names[i] for i in bad)} from env step "
-               f"{min(first.values())}: {what}; the chunk ending at step {step} was not saved; "
-               f"metrics.csv and the checkpoint at step {last_checkpoint} are intact, and a "
-               f"resume of the same code on a CPU repeats this: {then}")
+    where = f"{kind} {'; '.join(names[i] for i in bad)}"
+    # Not "resume to go on": a run is deterministic on a CPU, so the same code would meet the
+    # same values again.
+    message = (f"non-finite values in {where} from env step {min(first.values())}: {what}; "
+               f"the chunk ending at step {step} was not saved; "
+               f"metrics.csv and the checkpoint at step {last_checkpoint} are intact "
+               f"(python -m catsac_jax.plot {shlex.quote(run_dir)} reads them), and on a CPU a "
+               "resume of the same code repeats this: other settings need a new run")
     return {"message": message, "first_nonfinite_step": min(first.values()),
-            "runs": [names[i] for i in bad], "quantities": first, "chunk_end_step": step,
-            "checkpoint_step": last_checkpoint}
+            "runs": [names[i] for i in bad], "where": where, "quantities": first,
+            "chunk_end_step": step, "checkpoint_step": last_checkpoint}

@@ -7,6 +7,7 @@ finished once summary.json exists. metrics.csv may be read while the run is writ
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import difflib
 import errno
@@ -211,17 +212,24 @@ def latest_checkpoint(run_dir: str) -> int | None:
 
 
 def write_divergence(run_dir: str, record: dict) -> None:
-    """diverged.json (`host.stops.divergence`'s record), written whole or not at all."""
+    """diverged.json (`host.stops.divergence`'s record), written whole or not at all (OSError;
+    no temporary file is left)."""
     path = os.path.join(run_dir, DIVERGED_FILE)
-    with open(path + ".tmp", "w") as fh:
-        json.dump(record, fh, indent=1)
-    os.replace(path + ".tmp", path)
+    try:
+        with open(path + ".tmp", "w") as fh:
+            json.dump(record, fh, indent=1)
+        os.replace(path + ".tmp", path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.remove(path + ".tmp")
+        raise
 
 
 def divergence(run_dir: str) -> dict | None:
-    """The run's diverged.json while it tells how the run ends: its newest checkpoint is still
-    the one the record names (a resume that trained past it made the record history). None
-    otherwise, and for a file that cannot be read."""
+    """The run's diverged.json while the run has not trained past the step it names: no
+    checkpoint at or after its first non-finite step (a resume of changed code that got
+    beyond it made the record history). None otherwise, and for a file that cannot be read.
+    A run's published results (no checkpoints) keep theirs."""
     try:
         with open(os.path.join(run_dir, DIVERGED_FILE)) as fh:
             record = json.load(fh)
@@ -229,7 +237,8 @@ def divergence(run_dir: str) -> dict | None:
         return None
     if not isinstance(record, dict) or not isinstance(record.get("first_nonfinite_step"), int):
         return None
-    return record if record.get("checkpoint_step") == latest_checkpoint(run_dir) else None
+    latest = latest_checkpoint(run_dir)
+    return record if latest is None or latest < record["first_nonfinite_step"] else None
 
 
 def chosen_runs(cfg: Config, seed: int | None, point: dict[str, float],

@@ -21,7 +21,6 @@ from catsac_jax.config import (
     OPERATIONAL,
     Config,
     ConfigError,
-    can_end_at,
     check_loop_sizes,
     default_of,
     resolve,
@@ -379,24 +378,21 @@ def prepare(cfg: Config, given: set[str] | None, lock: RunLock | None = None,
             warning = provenance.other_code(provenance.read(run_dir), usable[0], running)
             if warning:
                 print(f"warning: {warning}", file=sys.stderr, flush=True)
-            again = diverges_again(dataclasses.replace(cfg, run_dir=run_dir), usable[0])
+            again = diverges_again(run_dir, usable[0], cfg.total_steps)
             if again:
                 print(f"warning: {again}", file=sys.stderr, flush=True)
     return dataclasses.replace(cfg, run_dir=run_dir), usable, skipped
 
 
-def diverges_again(cfg: Config, step: int) -> str | None:
-    """The warning for a resume of `cfg` from the checkpoint at `step` that trains again
-    through the steps where the run met non-finite values (its diverged.json), or None."""
-    record = rundir.divergence(cfg.run_dir)
-    if (record is None or record["checkpoint_step"] != step
-            or cfg.total_steps < record["first_nonfinite_step"]):
+def diverges_again(run_dir: str, step: int, total_steps: int) -> str | None:
+    """The warning for a resume from the checkpoint at `step` to `total_steps` that trains
+    again through the step where the run met non-finite values (its diverged.json), or None."""
+    record = rundir.divergence(run_dir)
+    if record is None or not step < record["first_nonfinite_step"] <= total_steps:
         return None
-    instead = (f"total_steps={step} ends it at its checkpoint instead" if can_end_at(cfg, step)
-               else "a new run with other settings may not")
     return (f"this run stopped on non-finite values from env step {record['first_nonfinite_step']} "
-            f"({rundir.DIVERGED_FILE}); unless its code changed, this resume repeats them on a CPU "
-            f"(a run is deterministic): {instead}")
+            f"({rundir.DIVERGED_FILE}); unless its code changed, this resume meets them again on a "
+            "CPU (a run is deterministic)")
 
 
 def default_run_dir(cfg: Config) -> str:

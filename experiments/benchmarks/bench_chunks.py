@@ -51,6 +51,7 @@ def _program(cfg: Config):
 
 
 def main() -> None:
+    commit = revision.stamp()  # the code that makes the figures: taken before they are made
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     default = ["algo=sac", "algo=catsac", "algo=sac precision=bfloat16"]  # bf16 on every CPU
     parser.add_argument("--variants", nargs="+", default=default)
@@ -109,7 +110,6 @@ def main() -> None:
             seconds[name].append(value)
 
     first = args.variants[0]
-    commit = revision.stamp()
     command = " ".join(["python", "experiments/benchmarks/bench_chunks.py"]
                        + [f'"{a}"' if " " in a else a for a in sys.argv[1:]])
     lines = [f"_Made by `{command}`, commit {commit}, {datetime.date.today()}, "

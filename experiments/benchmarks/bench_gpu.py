@@ -270,6 +270,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["--describe"]:
         print(RESULT + json.dumps(_describe()), flush=True)
         return 0
+    code = revision.stamp()  # the code that makes the figures: taken before they are made
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--smoke", action="store_true",
                         help="tiny sizes on Brax's `fast` env: checks the script runs, on any machine")
@@ -297,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     card = device.get("nvidia_smi") or device["kind"]
     lines = [f"# GPU benchmark{' (smoke check: tiny sizes, not a measurement)' if args.smoke else ''}",
              "", f"Device: {card} ({device['platform']}, {device['count']} device(s) seen, jax "
-             f"{device['jax']}); commit {revision.stamp()}; {stamp}; "
+             f"{device['jax']}); commit {code}; {stamp}; "
              "`python experiments/benchmarks/bench_gpu.py"
              f"{' --smoke' if args.smoke else ''}`, budget {args.budget_s:.0f} s, "
              f"{time.time() - start:.0f} s in all.", "",

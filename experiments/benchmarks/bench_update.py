@@ -72,6 +72,7 @@ def _refresh_inputs(cfg: Config, fill: int):
 
 
 def main() -> None:
+    commit = revision.stamp()  # the code that makes the figures: taken before they are made
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--iters", type=int, default=200)
@@ -131,8 +132,6 @@ def main() -> None:
         return (med[p, "catsac update (cached curiosity)"]
                 + (med[p, "catsac curiosity_update"] + med[p, f"cache refresh, {fill} stored"])
                 / cfg.curiosity_update_every)
-
-    commit = revision.stamp()
     rows = STEPS + [f"cache refresh, {fill} stored" for fill in args.fills]
     lines = [
         "# Learner micro-benchmark (`make bench-update`)",

@@ -37,6 +37,7 @@ def _peak_mib() -> float:
 
 
 def main() -> None:
+    commit = revision.stamp()  # the code that makes the figures: taken before they are made
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="ant")
     parser.add_argument("--algo", default="sac")
@@ -103,7 +104,6 @@ def main() -> None:
                  f"(target: buffer + 1.5 GiB = {buffer_mib + 1536:.0f} MiB)")
     print("\n".join(lines))
     if args.out:
-        commit = revision.stamp()
         head = ["# Host memory of a run, by phase (`make bench-memory`)", "",
                 f"_Made by `python experiments/benchmarks/memory.py {' '.join(sys.argv[1:])}`, "
                                 f"commit {commit}, "

@@ -412,6 +412,7 @@ def table(results: dict[str, dict]) -> list[str]:
 
 
 def main() -> None:
+    commit = revision.stamp()  # the code that makes the figures: taken before they are made
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trainers", nargs="+", default=["sac", "catsac", "brax"],
                         choices=["sac", "catsac", "brax"])
@@ -441,7 +442,6 @@ def main() -> None:
         for trainer in args.trainers:
             results[trainer] = _spawn(trainer, args, work)
             print(f"{trainer}: {results[trainer]['ms_per_step']:.2f} ms per env step", flush=True)
-    commit = revision.stamp()
     stamp = (f"_Made by `python experiments/benchmarks/profile_step.py {' '.join(sys.argv[1:])}`, commit "
              f"{commit}, {time.strftime('%Y-%m-%d')}, {machine.cpu_kind()}, {os.cpu_count()} "
              "CPUs; ant/mjx, 1 seed, 1 env, float32, learning from step 5000; ms per env step "

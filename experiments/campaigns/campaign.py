@@ -899,7 +899,8 @@ class Campaign:
         # The trainer's own record where its code writes one (the runs, quantities, checkpoint).
         trainer = _read_json(os.path.join(run_dir, DIVERGED_FILE)) or {}
         record = {**trainer, "message": message,
-                  "first_nonfinite_step": int(first) if first.isdigit() else None,
+                  "first_nonfinite_step": int(first) if first.isdigit()
+                  else trainer.get("first_nonfinite_step"),
                   "results_to_step": max((int(r["step"]) for r in rows), default=0),
                   "pin": run.code}
         with open(os.path.join(run_dir, DIVERGED_FILE + ".tmp"), "w") as fh:

@@ -238,7 +238,7 @@ def write_csv(results: dict, file: Path) -> None:
                 writer.writerow(row)
 
 
-def summary(cfg, results, robustness, command, seconds) -> str:
+def summary(cfg, results, robustness, command, seconds, code) -> str:
     cells = results["rnd"]["curiosity"].shape[-1]
     verdicts = {name: paired(results, name) for name in sr.METRICS}
     wins = [sr.METRICS[name][0] for name, (_, word) in verdicts.items() if word == "beats"]
@@ -247,7 +247,7 @@ def summary(cfg, results, robustness, command, seconds) -> str:
         TITLE + " (paper Sec. 5.2, Fig. 2, 7, 8)",
         "",
         f"Command: `{command}`  ",
-        f"Commit {revision.stamp()}, {datetime.date.today()}, {machine.cpu_kind()} "
+        f"Commit {code}, {datetime.date.today()}, {machine.cpu_kind()} "
         f"with {os.cpu_count()} CPU cores; whole run {seconds:.0f} s (compilation included).",
         "",
         f"Setup: {cfg.size}x{cfg.size} grid, one spiral corridor of {cells} cells from the outer "
@@ -396,7 +396,7 @@ def main() -> None:
     if out.exists() and not _is_result(out):
         fail(f"{out} exists and is not a Swiss Roll result directory; choose another --out")
 
-    start = time.perf_counter()
+    start, code = time.perf_counter(), revision.stamp()  # the code, before it runs
     results = experiment(cfg)
     robustness = [(change, experiment(c)) for change, c in robustness_cfgs]
     seconds = time.perf_counter() - start
@@ -407,7 +407,7 @@ def main() -> None:
     write_figure_inputs(results, cfg, staging)
     draw_figures(staging)
     command = "python experiments/studies/swiss_roll.py " + " ".join(sys.argv[1:])
-    text = summary(cfg, results, robustness, command.strip(), seconds)
+    text = summary(cfg, results, robustness, command.strip(), seconds, code)
     (staging / "summary.md").write_text(text)
     if out.exists():  # a previous result of this script (checked above): replaced whole
         shutil.rmtree(out)
