@@ -263,8 +263,18 @@ def main(argv: list[str] | None = None) -> int:
         return 0  # the lead process reports
     print("\n".join(metrics_log.done_lines(result.config, result.rows, result.step,
                                            result.compile_s, result.wall_s,
-                                           programs.runs_description(result.config))))
+                                           programs.runs_description(result.config),
+                                           _drawable(result.config))))
     return 0
+
+
+def _drawable(cfg: Config) -> bool:
+    """Whether the run's env has a MuJoCo model that render can draw."""
+    try:
+        envs.mj_model(envs.from_config(cfg))
+    except ConfigError:
+        return False
+    return True
 
 
 if __name__ == "__main__":

@@ -74,8 +74,8 @@ def test_the_done_line_says_what_to_run_next_and_its_commands_run(user_env):
     where, _, trained = user_env
     nxt = next(line for line in trained.stdout.splitlines() if line.startswith("next: "))
     commands = [part.strip().rsplit(" (", 1)[0] for part in nxt[len("next: "):].split("),")]
-    assert [c.split()[2] for c in commands] == ["catsac_jax.plot", "catsac_jax.evaluate",
-                                               "catsac_jax.render"]
+    # no render: a pure-JAX env has nothing to draw (render refuses it, as tested above)
+    assert [c.split()[2] for c in commands] == ["catsac_jax.plot", "catsac_jax.evaluate"]
     proc = _run(shlex.split(commands[0])[2:], where)  # plot, as printed
     assert proc.returncode == 0, proc.stderr
 

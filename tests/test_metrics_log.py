@@ -54,3 +54,34 @@ def test_a_phase_says_what_it_does_then_how_long_it_took(capsys):
     with metrics_log.Phase("compiling", "compiled", enabled=False):
         pass
     assert capsys.readouterr().out == ""
+
+
+def _next_commands(lines):
+    """The `next:` line's commands as printed, each split as a shell would."""
+    import shlex
+
+    text = lines[-1].removeprefix("next: ")
+    return [shlex.split(part.strip().rsplit(" (", 1)[0]) for part in text.split("),")]
+
+
+def test_the_next_line_offers_only_commands_that_are_accepted_as_printed():
+    from catsac_jax import render
+
+    swept = Config(seeds=2, run_dir="runs/my sweep", sweep={"lr": [3e-4, 1e-3], "beta": [0.5]})
+    lines = metrics_log.done_lines(swept, _rows(swept, [1.0, 3.0, 10.0, 20.0]), 1000, 1.0, 2.0,
+                                   "4 runs", drawable=True)
+    plotted, evaluated, rendered = _next_commands(lines)
+    assert plotted[:3] == ["python", "-m", "catsac_jax.plot"] and plotted[3] == "runs/my sweep"
+    assert evaluated[2:4] == ["catsac_jax.evaluate", "runs/my sweep"]
+    # render draws one run: a swept key with several values is given (its first value)
+    run_dir, options, point = render._parse(rendered[3:])
+    assert (run_dir, options, point) == ("runs/my sweep", {"format": "gif"}, {"lr": 3e-4})
+    assert render.run_index(swept, swept.seed, point, render.OPTIONS) == 0
+    assert "(a video of one grid point)" in lines[-1]
+    plain = Config(seeds=2, run_dir="runs/a")
+    undrawable = metrics_log.done_lines(plain, _rows(plain, [1.0, 2.0]), 1000, 1.0, 2.0, "2 seeds",
+                                        drawable=False)
+    assert [c[2] for c in _next_commands(undrawable)] == ["catsac_jax.plot", "catsac_jax.evaluate"]
+    drawn = metrics_log.done_lines(plain, _rows(plain, [1.0, 2.0]), 1000, 1.0, 2.0, "2 seeds",
+                                   drawable=True)
+    assert _next_commands(drawn)[2] == ["python", "-m", "catsac_jax.render", "runs/a", "format=gif"]

@@ -625,8 +625,9 @@ def test_a_signal_while_compiling_stops_at_once_and_writes_nothing(tmp_path, int
     assert len(lines) == 1 and "Traceback" not in err, err
     name = signal.Signals(sig).name
     if resume:
+        # not "resume=<dir>" alone: that would drop the resume's total_steps=100000
         assert lines[0] == (f"stopped: {name} before the run started: the run directory is as "
-                            f"it was; continue with python -m catsac_jax.train resume={run_dir}")
+                            "it was; start it again with the same command")
         assert _tree_checksums(run_dir) == before
     else:
         assert lines[0] == (f"stopped: {name} before the run started: nothing was written; "

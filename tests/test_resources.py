@@ -95,6 +95,10 @@ def test_refusal_names_the_largest_part_and_the_run_count():
                               "state 12.00 GiB, of which replay buffers 8.00 GiB; working set "
                               "4.00 GiB; plus runtime and compilation); available: 6.0 GiB")
     assert "buffer_size sets 50% of each run's 4 GiB, times seeds=4: lower it" in message
+    with pytest.raises(ConfigError) as err:  # a resume cannot change buffer_size
+        resources.check_fits(_estimate(available=6 * 2**30, runs=4), "seeds=4", resuming=True)
+    assert str(err.value).endswith("times seeds=4: a resume keeps the run's sizes: free memory "
+                                   "(other processes), or set memory_check=false to try anyway")
     resources.check_fits(_estimate(available=None, runs=10**6), "seeds=1000000")  # unknown: runs
 
 

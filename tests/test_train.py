@@ -257,7 +257,7 @@ def test_a_resume_whose_record_cannot_be_written_stops_in_one_line(resumed_pair,
     assert train.main([f"resume={copy}"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: the resume could not be recorded in {copy}")
-    assert err[0].endswith(f"then resume={copy}")
+    assert err[0].endswith("then run the same command again")  # with its own overrides
     assert (copy / "summary.json").exists()  # the finished run as it was
 
 

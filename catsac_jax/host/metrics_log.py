@@ -110,9 +110,10 @@ def write_summary(cfg: Config, rows: list[dict], step: int, devices: int, compil
 
 
 def done_lines(cfg: Config, rows: list[dict], step: int, compile_s: float, wall_s: float,
-               runs_text: str) -> list[str]:
-    """What the command prints when a run has finished: its final return, and each grid
-    point's on a line of its own."""
+               runs_text: str, drawable: bool) -> list[str]:
+    """What the command prints when a run has finished: its final return, each grid point's
+    on a line of its own, and the commands to run next, each as it is accepted: render only
+    for an env with something to draw (`drawable`), given a grid point of a sweep."""
     if cfg.sweep:
         outcome = runs_text
     else:
@@ -125,9 +126,12 @@ def done_lines(cfg: Config, rows: list[dict], step: int, compile_s: float, wall_
         lines.append(f"  {values}: eval_return {point['final_eval_return_mean']:.2f} +- "
                      f"{point['final_eval_return_std']:.2f} over {cfg.seeds} seed(s)")
     where = shlex.quote(cfg.run_dir)
+    point = "".join(f" {key}={value_text(values[0])}" for key, values in cfg.sweep.items()
+                    if len(values) > 1)  # render draws one run: the sweep's first point
+    render = (f", python -m catsac_jax.render {where}{point} format=gif "
+              f"(a video{' of one grid point' if point else ''})" if drawable else "")
     lines.append(f"next: python -m catsac_jax.plot {where} (curves), python -m catsac_jax.evaluate "
-                 f"{where} (100 episodes a policy), python -m catsac_jax.render {where} "
-                 "format=gif (a video)")
+                 f"{where} (100 episodes a policy){render}")
     return lines
 
 

@@ -82,10 +82,12 @@ def check_memory(cfg: Config, env) -> resources.Estimate:
         sized = resources.from_sizes(cfg, transition_bytes(env), env.observation_size,
                                      env.action_size)
         distributed.on_every_process(resources.check_fits,
-                                     resources.estimate(sized, peak_runs, devices), runs_phrase(cfg))
+                                     resources.estimate(sized, peak_runs, devices), runs_phrase(cfg),
+                                     bool(cfg.resume))
     memory = resources.estimate(footprint(cfg, env), peak_runs, devices)
     if cfg.memory_check:
-        distributed.on_every_process(resources.check_fits, memory, runs_phrase(cfg))
+        distributed.on_every_process(resources.check_fits, memory, runs_phrase(cfg),
+                                     bool(cfg.resume))
     return memory
 
 

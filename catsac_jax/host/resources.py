@@ -255,9 +255,10 @@ def estimate(per_run: Footprint, runs: int, devices: int) -> Estimate:
     return Estimate(per_run, runs, devices, platform, needed, available, source)
 
 
-def check_fits(est: Estimate, runs_phrase: str) -> None:
+def check_fits(est: Estimate, runs_phrase: str, resuming: bool = False) -> None:
     """ConfigError naming the key that takes most of the memory (and the run count, when there
-    are several runs) when the estimate exceeds what is available."""
+    are several runs) when the estimate exceeds what is available; for a resume, which keeps
+    its sizes, what it can change instead."""
     if est.available_bytes is None or est.needed_bytes <= est.available_bytes:
         return
     largest = est.per_run.largest()
@@ -266,7 +267,9 @@ def check_fits(est: Estimate, runs_phrase: str) -> None:
     if est.runs > 1:
         what += f", times {runs_phrase}"
     more = "" if est.platform == "cpu" else ", or use more devices"
-    raise ConfigError(f"the run does not fit: it {est.line()}; {what}: lower it{more}, or set "
+    fix = ("a resume keeps the run's sizes: free memory (other processes)" if resuming
+           else "lower it")
+    raise ConfigError(f"the run does not fit: it {est.line()}; {what}: {fix}{more}, or set "
                       "memory_check=false to try anyway")
 
 

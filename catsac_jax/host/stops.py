@@ -68,9 +68,9 @@ class StopSignals:
         self.received = signum
         name = signal.Signals(signum).name
         if not self.started:
-            how = (f"the run directory is as it was; continue with {resume_command(self.resume)}"
-                   if self.resume
-                   else "nothing was written; start it again with the same command")
+            # The same command: a resume's own total_steps= etc. are not recorded yet.
+            how = (f"{'the run directory is as it was' if self.resume else 'nothing was written'}; "
+                   "start it again with the same command")
             raise RunStopped(f"{name} before the run started: {how}", 128 + signum,
                              before_start=True)
         try:

@@ -264,8 +264,8 @@ def restore_newest(run_dir: str, fit: list[int], skipped: list, abstract_state):
                 if os.path.exists(os.path.join(checkpoint_dir(run_dir, step), checkpoints.FILES)):
                     # its files are as written: not damage, so nothing is set aside
                     raise ConfigError(f"the checkpoint at step {step} is intact but could not be "
-                                      f"read ({first_line(err)}); {resume_arg(run_dir)} again once "
-                                      "that is fixed") from None
+                                      f"read ({first_line(err)}); run the same command again "
+                                      "once that is fixed") from None
                 skipped.append((step, f"it cannot be read ({first_line(err)})"))
     finally:
         ckpts.close()
@@ -324,7 +324,7 @@ def record_resume(run_dir: str, cfg: Config, step: int, running: dict | None = N
         raise RunStopped(f"the resume could not be recorded in {run_dir} "
                          f"({rundir.write_failure(getattr(err, 'filename', None) or run_dir, err)}); "
                          f"nothing was trained and the checkpoint at step {step} is intact: "
-                         f"{fix}, then {resume_arg(run_dir)}", 1) from err
+                         f"{fix}, then run the same command again", 1) from err
 
 
 # ---------------------------------------------------------------- before a run writes anything
