@@ -89,6 +89,7 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
     p = stops.interruptible(_prepare_run, cfg, given, progress, lock)
     stop.start()
     cfg, step, state, rows = p.cfg, p.step, p.state, p.rows
+    again = lifecycle.resume_words(cfg, given)  # what every hint's command resumes it with
     if cfg.resume:
         distributed.on_every_process(lifecycle.set_aside, cfg.run_dir, p.skipped, step,
                                      lead_only=True)
@@ -98,13 +99,13 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
     t = jax.device_put(jnp.asarray(step, jnp.int32), p.progs.shared)
     bar, last_saved, log = metrics_log.Progress(cfg.total_steps, step, progress), step, None
     try:
-        log = _open_log(cfg, step, p.cols, rows, p.running)
+        log = _open_log(cfg, step, p.cols, rows, p.running, again)
         while step < cfg.total_steps:
             signum = distributed.max_over_processes(stop.received or 0)  # all stop at one chunk
             if signum:
                 if last_saved != step:
-                    checkpoints.save(step, p.progs.real_runs(state), cfg.run_dir)
-                raise stops.interrupted(signum, step, cfg.run_dir)
+                    checkpoints.save(step, p.progs.real_runs(state), again)
+                raise stops.interrupted(signum, step, again)
             state, t, new_rows, sps = _chunk(cfg, p.chunk, p.evaluate, state, t, p.cols,
                                              checkpoints, p.progs.runs)
             step = int(t)
@@ -113,7 +114,7 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
             rows.extend(new_rows)
             bar.update(step, cfg.eval_every, sps, metrics_log.eval_text(cfg, new_rows))
             if step % cfg.checkpoint_every == 0 or step >= cfg.total_steps:
-                checkpoints.save(step, p.progs.real_runs(state), cfg.run_dir)
+                checkpoints.save(step, p.progs.real_runs(state), again)
                 last_saved = step
     except BaseException:
         if log is not None:
@@ -126,7 +127,7 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
         checkpoints.close()
     wall_s = time.time() - wall_start
     if distributed.is_lead():
-        metrics_log.write_summary(cfg, rows, step, p.progs.devices, p.compile_s, wall_s)
+        metrics_log.write_summary(cfg, rows, step, p.progs.devices, p.compile_s, wall_s, again)
     return RunResult(p.progs.real_runs(state), step, rows, cfg.run_dir, p.progs.devices,
                      p.compile_s, wall_s, cfg)
 
@@ -221,14 +222,16 @@ def _record_divergence(run_dir: str, record: dict) -> None:
                               f"{rundir.write_failure(getattr(err, 'filename', None) or run_dir, err)})")
 
 
-def _open_log(cfg: Config, step: int, cols: list[str], kept: list[dict], running: dict | None):
+def _open_log(cfg: Config, step: int, cols: list[str], kept: list[dict], running: dict | None,
+              again: str):
     """The lead process's MetricsLog (None on the others), after recording a resume."""
     opened = []
 
     def open_log():
         if cfg.resume:
             lifecycle.record_resume(cfg.run_dir, cfg, step, running)
-        opened.append(metrics_log.MetricsLog(cfg.run_dir, cfg, cols, kept, step, bool(cfg.resume)))
+        opened.append(metrics_log.MetricsLog(cfg.run_dir, cfg, cols, kept, step, bool(cfg.resume),
+                                             again))
 
     distributed.on_every_process(open_log, lead_only=True)
     return opened[0] if opened else None

@@ -153,6 +153,34 @@ def test_plot_into_a_place_it_cannot_write_is_one_line(stopped_run, capsys):
         assert len(err) == 1 and err[0].startswith(f"error: --out {out} ") and why in err[0], err
 
 
+def _hinted(again: str) -> list[str]:
+    """The arguments of the SIGINT hint's command, as a shell splits them."""
+    line = str(stops.interrupted(signal.SIGINT, 200, again))
+    return shlex.split(line.split("continue with python -m catsac_jax.train ", 1)[1])
+
+
 def test_resume_hints_survive_a_shell():
     for path in ("runs/plain", "runs/my run", "it's/$HOME/`x`"):
-        assert shlex.split(stops.resume_command(path))[-1] == f"resume={path}"
+        assert _hinted(stops.resume_arg(path)) == [f"resume={path}"]
+
+
+def test_a_resume_s_hints_repeat_what_its_config_yaml_does_not_record():
+    """devices= and memory_check= given to a resume are not written to config.yaml (where a
+    run runs is not part of it): its hints repeat them, so that they run as it did."""
+    import dataclasses
+
+    from catsac_jax.config import Config
+    from catsac_jax.host.cli import parse_args
+    from catsac_jax.rundir import lifecycle
+
+    new = Config(run_dir="runs/my run", devices=1, memory_check=False)
+    # a new run's values are in its config.yaml: the bare resume= keeps them
+    assert lifecycle.resume_words(new, {"run_dir", "devices", "memory_check"}) == "resume='runs/my run'"
+    resumed = dataclasses.replace(new, resume="runs/my run")
+    given = {"resume", "devices", "memory_check", "total_steps"}
+    args = _hinted(lifecycle.resume_words(resumed, given))
+    assert args == ["resume=runs/my run", "devices=1", "memory_check=false"]
+    cfg, keys = parse_args(args)  # as the trainer reads them
+    assert (cfg.resume, cfg.devices, cfg.memory_check, keys) == ("runs/my run", 1, False,
+                                                                 {"resume", "devices", "memory_check"})
+    assert lifecycle.resume_words(resumed, {"resume"}) == "resume='runs/my run'"

@@ -21,7 +21,7 @@ import numpy as np
 
 from catsac_jax import rundir
 from catsac_jax.config import Config, ConfigError, grid, members, value_text
-from catsac_jax.host.stops import RunStopped, first_line, resume_arg
+from catsac_jax.host.stops import RunStopped, first_line
 from catsac_jax.rundir import METRICS_FILE, SUMMARY_FILE
 
 # Columns every metrics.csv starts with, in this order (the public part of the format).
@@ -85,8 +85,9 @@ def final_by_point(cfg: Config, rows: list[dict], step: int) -> list[dict]:
 
 
 def write_summary(cfg: Config, rows: list[dict], step: int, devices: int, compile_s: float,
-                  wall_s: float) -> None:
-    """summary.json, whose presence marks a finished run."""
+                  wall_s: float, again: str) -> None:
+    """summary.json, whose presence marks a finished run (`again`: the arguments that resume
+    the run, for the hint of a failed write)."""
     summary = {"step": step, "seeds": cfg.seeds, "devices": devices}
     if cfg.sweep:  # per grid point: a mean over different hyperparameters would mean nothing
         summary["points"] = final_by_point(cfg, rows, step)
@@ -105,7 +106,7 @@ def write_summary(cfg: Config, rows: list[dict], step: int, devices: int, compil
             os.remove(path + ".tmp")
         raise RunStopped(f"the run is trained but {SUMMARY_FILE} could not be written "
                          f"({rundir.write_failure(path, err)}); the final checkpoint (step "
-                         f"{step}) is intact: free space, then {resume_arg(cfg.run_dir)} (it "
+                         f"{step}) is intact: free space, then {again} (it "
                          "only writes the summary)", 1) from err
 
 
@@ -209,13 +210,14 @@ class MetricsLog:
     and then block), so a full disk stops the run like a failed metrics.csv write."""
 
     def __init__(self, run_dir: str, cfg: Config, cols: list[str], kept: list[dict], step: int,
-                 resumed: bool):
+                 resumed: bool, again: str):
         from tensorboardX import summary
         from tensorboardX.event_file_writer import EventsWriter
         from tensorboardX.proto.event_pb2 import Event, SessionLog
 
         self._event, self._scalar, self._summary = Event, summary.scalar, summary.Summary
         self.run_dir, self.cols, self.tags = run_dir, cols, tags(cfg)
+        self.again = again  # the arguments that resume the run, for the hints
         self.first_value = 2 + len(cfg.sweep)  # columns before it: step, seed, swept keys
         self.file = self.tb = self.wandb = None
         self.failed = False  # set when the run stops by an error or a signal
@@ -244,7 +246,7 @@ class MetricsLog:
                 self.close()
                 raise RunStopped(f"Weights & Biases could not start ({first_line(err)}); the "
                                  f"run directory is intact: fix that (or set WANDB_MODE=offline), "
-                                 f"then {resume_arg(run_dir)}", 1) from None
+                                 f"then {again}", 1) from None
         self.writer = csv.DictWriter(self.file, fieldnames=cols)
 
     def _failed(self, err: OSError, latest) -> RunStopped:
@@ -252,7 +254,7 @@ class MetricsLog:
                if rundir.disk_is_full(err) else first_line(err))
         return RunStopped(f"the metrics could not be written ({why}); the checkpoint at step "
                           f"{latest} and the rows up to it are intact: free space, then "
-                          f"{resume_arg(self.run_dir)}", 1)
+                          f"{self.again}", 1)
 
     def append(self, new_rows: list[dict], step: int, checkpoints) -> None:
         """A chunk's rows in metrics.csv and TensorBoard, on disk (fsynced) before anything

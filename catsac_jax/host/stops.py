@@ -128,10 +128,11 @@ def interruptible(fn, *args):
     return outcome["value"]
 
 
-def interrupted(signum: int, step: int, run_dir: str) -> RunStopped:
+def interrupted(signum: int, step: int, again: str) -> RunStopped:
+    """`again`: the arguments that resume the run (`lifecycle.resume_words`)."""
     name = signal.Signals(signum).name
     return RunStopped(f"{name} at step {step}: checkpoint saved; continue with "
-                      f"{resume_command(run_dir)}", 128 + signum)
+                      f"python -m catsac_jax.train {again}", 128 + signum)
 
 
 def resume_arg(run_dir: str) -> str:
@@ -139,9 +140,6 @@ def resume_arg(run_dir: str) -> str:
     path with spaces or quotes."""
     return f"resume={shlex.quote(run_dir)}"
 
-
-def resume_command(run_dir: str) -> str:
-    return f"python -m catsac_jax.train {resume_arg(run_dir)}"
 
 
 def first_line(err: BaseException) -> str:

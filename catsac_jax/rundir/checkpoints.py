@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from catsac_jax import rundir
-from catsac_jax.host.stops import RunStopped, first_line, resume_arg
+from catsac_jax.host.stops import RunStopped, first_line
 
 KEPT = 3  # the newest checkpoints kept on disk
 ACTOR_PREFIX = "learner.actor.params."
@@ -209,7 +209,7 @@ class Checkpoints:
         """Read from disk, so it stays right after a failed write."""
         return rundir.latest_checkpoint(os.path.dirname(self.directory))
 
-    def save(self, step: int, state, run_dir: str) -> None:
+    def save(self, step: int, state, again: str) -> None:
         """Write the state at `step`; RunStopped (exit 1) if there is no room for it on the
         disk (nothing is written then) or the write fails (orbax's temporary directory is
         removed). Either way the newest intact checkpoint is left as it was."""
@@ -224,8 +224,7 @@ class Checkpoints:
                 raise RunStopped(
                     f"no space for the checkpoint at step {step}: the disk holding "
                     f"{self.directory} has {rundir.size_text(free)} free and it needs about "
-                    f"{rundir.size_text(needed)}; {kept}: free space, then "
-                    f"{resume_arg(run_dir)}", 1)
+                    f"{rundir.size_text(needed)}; {kept}: free space, then {again}", 1)
         try:
             with _quiet_writers():
                 self.manager.save(step, args=self._ocp.args.StandardSave(_named_leaves(state)),
@@ -242,7 +241,7 @@ class Checkpoints:
                 why = first_line(err)
             raise RunStopped(
                 f"the checkpoint at step {step} could not be written ({why}); {kept}: free "
-                f"space or fix permissions, then {resume_arg(run_dir)}", 1) from err
+                f"space or fix permissions, then {again}", 1) from err
 
     def restore(self, step: int, abstract_state):
         """The checkpoint at `step`, each leaf placed as its abstract leaf's sharding says (the

@@ -48,6 +48,19 @@ from catsac_jax.rundir.checkpoints import Checkpoints
 RESUME_OVERRIDABLE = ("total_steps", "checkpoint_every", "devices", "memory_check",
                       "wandb_project", "resume")
 assert set(RESUME_OVERRIDABLE) == set(OPERATIONAL) - {"run_dir"}
+# Of those, the ones a resume's config.yaml does not record: where it runs, not what the run is.
+NOT_RECORDED = ("devices", "memory_check")
+
+
+def resume_words(cfg: Config, given: set[str] | None) -> str:
+    """`resume=<run_dir>` as the run's hints print it: for a resume, with the keys of
+    NOT_RECORDED it was given (`given`: the keys set explicitly), so that a hint's command
+    runs as this one did."""
+    words = [resume_arg(cfg.run_dir)]
+    if cfg.resume:
+        words += [f"{key}={str(getattr(cfg, key)).lower()}" for key in NOT_RECORDED
+                  if key in (given or ())]
+    return " ".join(words)
 
 
 class RunLock:
@@ -118,7 +131,7 @@ def create(run_dir: str, cfg: Config, state, lock: RunLock,
     def write_step0():
         ckpts = Checkpoints(os.path.join(staging, CHECKPOINT_DIR))
         try:
-            ckpts.save(0, state, staging)  # every process writes its shards
+            ckpts.save(0, state, resume_arg(staging))  # every process writes its shards
         except RunStopped as err:
             if distributed.is_lead():
                 shutil.rmtree(staging, ignore_errors=True)
