@@ -43,6 +43,7 @@ class RunResult:
     compile_s: float  # compilation time of the chunk and evaluation programs
     wall_s: float
     config: Config  # as resolved and recorded in config.yaml
+    drawable: bool = False  # whether render can draw its env (the done line offers it then)
 
 
 def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> RunResult:
@@ -78,11 +79,13 @@ class _Prepared:
     skipped: list  # (step, why) of the checkpoints a resume could not use
     compile_s: float
     running: dict | None  # the code that runs (provenance.code), on the lead process
+    drawable: bool  # whether render can draw the env
 
 
 def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSignals,
          lock: lifecycle.RunLock) -> RunResult:
     wall_start = time.time()
+    given = lifecycle.given_keys(cfg, given)  # one set for the checks and the hints
     progress = progress and distributed.is_lead()  # only the lead process reports
     # Nothing is written before stop.start(), so until then a signal stops the run at once
     # (the work runs in a worker thread, leaving the main thread free to take the signal).
@@ -129,7 +132,7 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
     if distributed.is_lead():
         metrics_log.write_summary(cfg, rows, step, p.progs.devices, p.compile_s, wall_s, again)
     return RunResult(p.progs.real_runs(state), step, rows, cfg.run_dir, p.progs.devices,
-                     p.compile_s, wall_s, cfg)
+                     p.compile_s, wall_s, cfg, p.drawable)
 
 
 def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
@@ -184,7 +187,7 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
         jax.block_until_ready(state)
         resources.release_freed_memory()
     return _Prepared(cfg, step, progs, chunk, evaluate, cols, state, rows, skipped, compile_s,
-                     running)
+                     running, envs.drawable(env))
 
 
 def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints: Checkpoints,
@@ -267,17 +270,8 @@ def main(argv: list[str] | None = None) -> int:
     print("\n".join(metrics_log.done_lines(result.config, result.rows, result.step,
                                            result.compile_s, result.wall_s,
                                            programs.runs_description(result.config),
-                                           _drawable(result.config))))
+                                           result.drawable)))
     return 0
-
-
-def _drawable(cfg: Config) -> bool:
-    """Whether the run's env has a MuJoCo model that render can draw."""
-    try:
-        envs.mj_model(envs.from_config(cfg))
-    except ConfigError:
-        return False
-    return True
 
 
 if __name__ == "__main__":

@@ -89,6 +89,9 @@ def test_termination_from_inverted_pendulum():
     """A Brax env's own `done` is a termination (the loop stores what `envs.step` returns: the
     test above): one jitted program of env steps, not a whole training chunk (~2.7x the CPU)."""
     env, num_envs, steps = envs.make("inverted_pendulum", "mjx"), 3, 60
+    # (and it has a MuJoCo model: the done line offers render for it, not for a pure-JAX env)
+    assert envs.drawable(env) and not envs.drawable(envs.make("fast", "mjx"))
+    assert not envs.drawable(FallingPoint())
 
     @jax.jit
     def transitions(key):

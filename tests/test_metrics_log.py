@@ -77,7 +77,12 @@ def test_the_next_line_offers_only_commands_that_are_accepted_as_printed():
     run_dir, options, point = render._parse(rendered[3:])
     assert (run_dir, options, point) == ("runs/my sweep", {"format": "gif"}, {"lr": 3e-4})
     assert render.run_index(swept, swept.seed, point, render.OPTIONS) == 0
-    assert "(a video of one grid point)" in lines[-1]
+    assert "(a video of the first grid point)" in lines[-1]
+    two = Config(run_dir="runs/b", sweep={"lr": [3e-4, 1e-3], "beta": [0.1, 0.5]})
+    rendered = _next_commands(metrics_log.done_lines(two, _rows(two, [1.0, 2.0, 3.0, 4.0]), 1000,
+                                                     1.0, 2.0, "4 runs", drawable=True))[2]
+    _, _, point = render._parse(rendered[3:])
+    assert point == {"lr": 3e-4, "beta": 0.1} and render.run_index(two, two.seed, point) == 0
     plain = Config(seeds=2, run_dir="runs/a")
     undrawable = metrics_log.done_lines(plain, _rows(plain, [1.0, 2.0]), 1000, 1.0, 2.0, "2 seeds",
                                         drawable=False)

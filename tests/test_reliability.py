@@ -455,6 +455,17 @@ def test_a_failed_checkpoint_write_keeps_the_previous_one(tmp_path, monkeypatch,
     monkeypatch.undo()
     assert train.main(shlex.split(err[0].rsplit("then ", 1)[1])) == 0  # the hint, as printed
     assert sorted({r["step"] for r in metrics(run_dir)}) == ["100", "200", "300"]
+    # A resume's hint repeats what it was given that config.yaml does not keep.
+    def save_until_400(self, step, *args, **kwargs):
+        if step == 400:
+            raise OSError(28, "No space left on device")
+        return real_save(self, step, *args, **kwargs)
+
+    monkeypatch.setattr(ocp.CheckpointManager, "save", save_until_400)
+    assert train.main([f"resume={run_dir}", "total_steps=400", "devices=1",
+                       "memory_check=false"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].endswith(f"then resume={run_dir} devices=1 memory_check=false"), err
 
 
 @pytest.mark.parametrize("fails", ["staging directory", "step-0 checkpoint"])

@@ -216,7 +216,8 @@ def test_a_resume_that_cannot_be_recorded_stops_in_one_line_before_training(tmp_
     message = str(stopped.value)
     assert stopped.value.exit_code == 1 and "\n" not in message
     assert "nothing was trained and the checkpoint at step 300 is intact" in message
-    assert message.endswith(f"resume={tmp_path}")
+    # not a bare resume=: its total_steps=500 is not recorded
+    assert message.endswith("then run the same command again")
     assert rundir.load_config(tmp_path / "config.yaml") == cfg  # untouched
 
 

@@ -243,6 +243,15 @@ def mj_model(env):
     return model
 
 
+def drawable(env) -> bool:
+    """Whether render can draw the env (it has a MuJoCo model)."""
+    try:
+        mj_model(env)
+    except Exception:  # ConfigError, or a user env's own error: either way nothing to draw
+        return False
+    return True
+
+
 @struct.dataclass
 class EnvState:
     """N environments of one seed."""

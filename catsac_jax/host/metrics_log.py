@@ -130,7 +130,7 @@ def done_lines(cfg: Config, rows: list[dict], step: int, compile_s: float, wall_
     point = "".join(f" {key}={value_text(values[0])}" for key, values in cfg.sweep.items()
                     if len(values) > 1)  # render draws one run: the sweep's first point
     render = (f", python -m catsac_jax.render {where}{point} format=gif "
-              f"(a video{' of one grid point' if point else ''})" if drawable else "")
+              f"(a video{' of the first grid point' if point else ''})" if drawable else "")
     lines.append(f"next: python -m catsac_jax.plot {where} (curves), python -m catsac_jax.evaluate "
                  f"{where} (100 episodes a policy){render}")
     return lines

@@ -141,7 +141,6 @@ def resume_arg(run_dir: str) -> str:
     return f"resume={shlex.quote(run_dir)}"
 
 
-
 def first_line(err: BaseException) -> str:
     text = str(err).strip().splitlines()
     return f"{type(err).__name__}: {text[0] if text else ''}"

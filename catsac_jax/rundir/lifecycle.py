@@ -48,8 +48,18 @@ from catsac_jax.rundir.checkpoints import Checkpoints
 RESUME_OVERRIDABLE = ("total_steps", "checkpoint_every", "devices", "memory_check",
                       "wandb_project", "resume")
 assert set(RESUME_OVERRIDABLE) == set(OPERATIONAL) - {"run_dir"}
-# Of those, the ones a resume's config.yaml does not record: where it runs, not what the run is.
+# Of those, the ones a resume's config.yaml does not record: where it runs, not what the run is
+# (a new run's config.yaml holds the values it started with); a resume records the others.
 NOT_RECORDED = ("devices", "memory_check")
+RECORDED = tuple(k for k in RESUME_OVERRIDABLE if k not in NOT_RECORDED + ("resume",))
+
+
+def given_keys(cfg: Config, given: set[str] | None) -> set[str]:
+    """The keys set explicitly: `given`, or where it is not known (a Config from Python), the
+    ones whose value is not the default."""
+    if given is not None:
+        return given
+    return {f.name for f in dataclasses.fields(Config) if getattr(cfg, f.name) != default_of(f)}
 
 
 def resume_words(cfg: Config, given: set[str] | None) -> str:
@@ -57,9 +67,9 @@ def resume_words(cfg: Config, given: set[str] | None) -> str:
     NOT_RECORDED it was given (`given`: the keys set explicitly), so that a hint's command
     runs as this one did."""
     words = [resume_arg(cfg.run_dir)]
-    if cfg.resume:
+    if cfg.resume:  # devices an int, memory_check a bool: as the command line writes them
         words += [f"{key}={str(getattr(cfg, key)).lower()}" for key in NOT_RECORDED
-                  if key in (given or ())]
+                  if key in given_keys(cfg, given)]
     return " ".join(words)
 
 
@@ -313,7 +323,7 @@ def set_aside(run_dir: str, skipped: list, step: int) -> None:
 
 def record_resume(run_dir: str, cfg: Config, step: int, running: dict | None = None) -> None:
     """The resume's (`running`) code appended to provenance.jsonl. A resume that changes the
-    run's length, checkpoint cadence or W&B project rewrites config.yaml (atomically), so that
+    run's length, checkpoint cadence or W&B project (RECORDED) rewrites config.yaml (atomically), so that
     the file describes the run as it now is; a summary.json left by the shorter run is
     removed, because the run is not finished until it reaches the new length. A write that
     fails stops the run in one line before it trains (RunStopped, exit 1); the checkpoint it
@@ -322,9 +332,7 @@ def record_resume(run_dir: str, cfg: Config, step: int, running: dict | None = N
     try:
         provenance.append(run_dir, provenance.line("resume", step, running or provenance.code()))
         saved = load_config(path)
-        now = dataclasses.replace(saved, total_steps=cfg.total_steps,
-                                  checkpoint_every=cfg.checkpoint_every,
-                                  wandb_project=cfg.wandb_project)
+        now = dataclasses.replace(saved, **{key: getattr(cfg, key) for key in RECORDED})
         if now != saved:
             with open(path + ".tmp", "w") as fh:
                 fh.write(config_yaml(now))
@@ -359,8 +367,7 @@ def prepare(cfg: Config, given: set[str] | None, lock: RunLock | None = None,
     checkpoints a resume cannot use. A resume then claims its directory (`lock`) and, given
     the `running` code, warns if it is not the code that trained its newest checkpoint.
     ConfigError before anything is allocated or written."""
-    if given is None:
-        given = {f.name for f in dataclasses.fields(Config) if getattr(cfg, f.name) != default_of(f)}
+    given = given_keys(cfg, given)
     cfg = dataclasses.replace(cfg, resume=rundir.user_path(cfg.resume),
                               run_dir=rundir.user_path(cfg.run_dir))
     if cfg.resume:
