@@ -323,11 +323,11 @@ def set_aside(run_dir: str, skipped: list, step: int) -> None:
 
 def record_resume(run_dir: str, cfg: Config, step: int, running: dict | None = None) -> None:
     """The resume's (`running`) code appended to provenance.jsonl. A resume that changes the
-    run's length, checkpoint cadence or W&B project (RECORDED) rewrites config.yaml (atomically), so that
-    the file describes the run as it now is; a summary.json left by the shorter run is
-    removed, because the run is not finished until it reaches the new length. A write that
-    fails stops the run in one line before it trains (RunStopped, exit 1); the checkpoint it
-    resumes from is intact."""
+    run's length, checkpoint cadence or W&B project (RECORDED) rewrites config.yaml
+    (atomically), so that the file describes the run as it now is; a summary.json left by the
+    shorter run is removed, because the run is not finished until it reaches the new length.
+    A write that fails stops the run in one line before it trains (RunStopped, exit 1); the
+    checkpoint it resumes from is intact."""
     path = os.path.join(run_dir, CONFIG_FILE)
     try:
         provenance.append(run_dir, provenance.line("resume", step, running or provenance.code()))
