@@ -220,6 +220,11 @@ def resolve(cfg: Config) -> Config:
 
     Returns a new config; raises ConfigError naming the offending key(s).
     """
+    for f in dataclasses.fields(cfg):  # config.yaml (OmegaConf) would read `${` as a reference
+        value = getattr(cfg, f.name)
+        if isinstance(value, str) and "${" in value:
+            raise ConfigError(f"{f.name}={value}: '${{' cannot be part of a value (config.yaml "
+                              "would read it as a reference to another key)")
     _choice("algo", cfg.algo, ALGOS)
     _choice("temperature", cfg.temperature, TEMPERATURES + (AUTO,))
     _choice("curiosity", cfg.curiosity, CURIOSITIES + (AUTO,))

@@ -3,6 +3,7 @@ run directory with a space in it, `./`, `~/`, a trailing slash, a symlink, anoth
 directory; each printed command pasted into a shell where it was printed."""
 
 import contextlib
+import io
 import os
 import re
 import shlex
@@ -159,9 +160,26 @@ def _hinted(again: str) -> list[str]:
     return shlex.split(line.split("continue with python -m catsac_jax.train ", 1)[1])
 
 
-def test_resume_hints_survive_a_shell():
-    for path in ("runs/plain", "runs/my run", "it's/$HOME/`x`"):
-        assert _hinted(stops.resume_arg(path)) == [f"resume={path}"]
+def test_resume_hints_survive_a_shell_and_the_parser():
+    """A path is taken as typed: YAML would cut `runs/exp #2` to `runs/exp` (a resume of
+    another run), reject `a: b`, and turn `true` into True."""
+    from catsac_jax import rundir
+    from catsac_jax.config import Config, ConfigError, resolve
+    from catsac_jax.host.cli import parse_args
+
+    for path in ("runs/plain", "runs/my run", "it's/$HOME/`x`", "runs/exp #2", "runs/a: b",
+                 "true", "null", "[x]", "~/runs/a"):
+        args = _hinted(stops.resume_arg(path))
+        assert args == [f"resume={path}"]
+        assert parse_args(args)[0].resume == path
+        assert parse_args([f"run_dir={path}"])[0].run_dir == path
+        saved = rundir.config_yaml(Config(run_dir=path))  # and back from its config.yaml
+        assert rundir.load_config(io.StringIO(saved)).run_dir == path
+    assert parse_args(["run_dir="])[0].run_dir is None  # empty: the default name
+    with pytest.raises(ConfigError, match="env= needs a value"):
+        parse_args(["env="])
+    with pytest.raises(ConfigError, match=r"run_dir=runs/\$\{x\}: '\$\{' cannot be part of a value"):
+        resolve(parse_args(["run_dir=runs/${x}"])[0])  # config.yaml could not hold it
 
 
 def test_a_resume_s_hints_repeat_what_its_config_yaml_does_not_record():

@@ -78,7 +78,9 @@ def reference() -> str:
              "Generated from `catsac_jax/config.py` by `make docs`; do not edit by hand.",
              "Give each as `key=value` to `python -m catsac_jax.train` (or as a field of "
              "`catsac_jax.config.Config` from Python). Integer keys also take `1e6` or "
-             "`200_000`. The defaults are the paper's Table 2 unless noted.", "",
+             "`200_000`; a string key's value is taken as typed (a path with spaces, `#` or "
+             "`: ` included; `${` is refused). The defaults are the paper's Table 2 unless "
+             "noted.", "",
              "Sweepable: a grid over the key (`sweep.<key>=v1,v2,...`) trains as one program. "
              "On resume: the key may be given with `resume=` (every other key is the run's own).",
              "", "| key | default | doc | sweepable | on resume |", "|---|---|---|---|---|"]
@@ -93,11 +95,16 @@ def reference() -> str:
 
 
 def parse_args(argv: list[str]) -> tuple[Config, set[str]]:
-    """`key=value` arguments -> (config, keys given). Raises ConfigError with one line."""
+    """`key=value` arguments -> (config, keys given). Raises ConfigError with one line. A
+    string key's value is taken as typed (a path with ` #`, `: `, `${` or a name like `true`
+    stays itself; YAML would cut, reject or convert it); an empty one is None where the key
+    may be."""
     names = [f.name for f in dataclasses.fields(Config)]
     int_fields = {f.name for f in dataclasses.fields(Config) if f.type in ("int", int, "int | None")}
+    str_fields = {f.name: f.type == "str | None" for f in dataclasses.fields(Config)
+                  if f.type in ("str", str, "str | None")}
     merged = OmegaConf.structured(Config)
-    given = set()
+    given, literal = set(), {}
     sweep: dict[str, list[float]] = {}
     for arg in argv:
         key, sep, value = arg.partition("=")
@@ -121,6 +128,11 @@ def parse_args(argv: list[str]) -> tuple[Config, set[str]]:
             except ValueError:
                 pass
         given.add(key)
+        if key in str_fields:
+            if not value and not str_fields[key]:
+                raise ConfigError(f"{key}= needs a value (see --help)")
+            literal[key] = value or None
+            continue
         try:
             merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([f"{key}={value}"]))
         except OmegaConfBaseException:
@@ -132,7 +144,7 @@ def parse_args(argv: list[str]) -> tuple[Config, set[str]]:
     both = sorted(set(sweep) & given)
     if both:
         raise ConfigError(f"{both[0]} is both set and swept: give {both[0]}=... or sweep.{both[0]}=...")
-    cfg = OmegaConf.to_object(merged)
+    cfg = dataclasses.replace(OmegaConf.to_object(merged), **literal)
     return (dataclasses.replace(cfg, sweep=sweep) if sweep else cfg), given
 
 
