@@ -21,6 +21,7 @@ CURIOSITIES = ("none", "rnd", "xrnd", "icm")
 BONUSES = ("none", "rnd", "icm")
 CURIOSITY_CACHES = ("batch", "buffer")
 REWARDS = ("dense", "anchors")  # the env's own reward, or the sparse anchor task (anchors.py)
+DIVERGENCE_ACTIONS = ("stop", "continue")  # what a run does when one of its runs meets NaN/Inf
 PRECISIONS = ("float32", "bfloat16")  # of the networks' matmuls (catsac_jax/precision.py)
 # `curiosity_cache=auto` picks `buffer` while the filled part of the buffer stays below this
 # many transitions: refreshing every stored state at each curiosity update then costs less,
@@ -130,6 +131,10 @@ class Config:
                               operational=True)
     memory_check: bool = _doc(True, "refuse to start a run whose estimated memory exceeds what is "
                               "available", operational=True)
+    on_divergence: str = _doc("stop", "when a seed or grid point meets a non-finite value: stop "
+                              "(all stop; the last checkpoint and metrics.csv intact) or continue "
+                              "(diverged.json names it, its metrics are NaN from then on, the "
+                              "others train on; all stop once none is left)", operational=True)
     wandb_project: str | None = _doc(None, "also send the metrics and the config to this Weights "
                                      "& Biases project (the wandb extra; WANDB_MODE=offline works)",
                                      operational=True)
@@ -186,6 +191,13 @@ def run_names(cfg: Config) -> list[str]:
             if point else str(seed) for point, seed in members(cfg)]
 
 
+def runs_text(names: list[str]) -> str:
+    """Runs (`run_names`' names) as messages name them: `seed(s) 1; 3`, or where grid points
+    are named, `run(s) beta=0.5, seed 0; ...`."""
+    kind = "seed(s)" if all(name.isdigit() for name in names) else "run(s)"
+    return f"{kind} {'; '.join(names)}"
+
+
 def at_point(cfg: Config, point: dict[str, float]) -> Config:
     """The config of one grid point: the swept keys set to its values, no sweep."""
     return dataclasses.replace(cfg, **point, sweep={})
@@ -232,6 +244,7 @@ def resolve(cfg: Config) -> Config:
     _choice("curiosity_cache", cfg.curiosity_cache, CURIOSITY_CACHES + (AUTO,))
     _choice("precision", cfg.precision, PRECISIONS + (AUTO,))  # auto: train._prepare_run picks
     _choice("reward", cfg.reward, REWARDS)
+    _choice("on_divergence", cfg.on_divergence, DIVERGENCE_ACTIONS)
     if cfg.algo == "sac":
         if cfg.temperature not in (AUTO, "global"):
             raise ConfigError(

@@ -29,7 +29,7 @@ import sys
 import numpy as np
 
 from catsac_jax import enable_compilation_cache, rundir
-from catsac_jax.config import Config, ConfigError, default_episode_length, members, value_text
+from catsac_jax.config import Config, ConfigError, default_episode_length, members, run_names, value_text
 
 BOOTSTRAP_RESAMPLES = 10_000
 BOOTSTRAP_SEED = 0  # the interval is a pure function of the returns
@@ -102,6 +102,13 @@ def from_run_dir(run_dir: str, seed: int | None, point: dict, step: int | None) 
     leaves, step = checkpoints.load_leaves(run_dir, (checkpoints.ACTOR_PREFIX, "eval_key"), step)
     if "eval_key" not in leaves:
         raise rundir.RunDirError(f"the checkpoint at step {step} of {run_dir} has no eval_key")
+    source = {"run_dir": run_dir}
+    finite = checkpoints.finite_actors(leaves, np.asarray(index))
+    if not finite.all():  # runs trained on past their divergence: a NaN policy scores nothing
+        diverged = [run_names(cfg)[i] for i, ok in zip(index, finite, strict=True) if not ok]
+        if not finite.any():
+            raise checkpoints.nonfinite_policy(run_dir, diverged, step)
+        index, source["left_out"] = [i for i, ok in zip(index, finite, strict=True) if ok], diverged
     # All of a run's runs are evaluated in the trainer's program shape (its device count),
     # where this machine has as many devices.
     try:
@@ -111,7 +118,7 @@ def from_run_dir(run_dir: str, seed: int | None, point: dict, step: int | None) 
     names = [{"seed": s, **p} for p, s in (members(cfg)[i] for i in index)]
     return Policies(checkpoints.actor_params(leaves, np.asarray(index)), names,
                     leaves["eval_key"][np.asarray(index)], cfg.env, cfg.backend, cfg.precision, step,
-                    cfg.episode_length or default_episode_length(cfg.env), devices, {"run_dir": run_dir})
+                    cfg.episode_length or default_episode_length(cfg.env), devices, source)
 
 
 def from_file(path: str) -> Policies:
@@ -274,6 +281,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['min']:.2f}, max {r['max']:.2f}); length {n['mean']:.1f} +- {n['std']:.1f} "
               f"({n['ci95'][0]:.1f} to {n['ci95'][1]:.1f}; median {n['median']:.0f}, min "
               f"{n['min']:.0f}, max {n['max']:.0f})")
+    if report.get("left_out"):
+        print(f"left out (a non-finite policy: the run trained on past its divergence, "
+              f"{rundir.DIVERGED_FILE}): {'; '.join(report['left_out'])}")
     print(f"wrote {out}")
     return 0
 

@@ -21,7 +21,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from catsac_jax import rundir
-from catsac_jax.config import AUTO, OPERATIONAL, Config, ConfigError, default_of, resolve, value_text
+from catsac_jax.config import (
+    AUTO,
+    OPERATIONAL,
+    Config,
+    ConfigError,
+    default_of,
+    resolve,
+    runs_text,
+    value_text,
+)
 
 # Keys that say where or how a run ran, not what it trained, are never part of a label; a
 # sweep's values are, through each curve's grid point.
@@ -65,15 +74,20 @@ _DEFAULTS = {f.name: default_of(f) for f in dataclasses.fields(Config) if defaul
 
 def run_status(run_dir: str) -> str:
     """How the run stands, for the summary table: a stop on non-finite values names the runs
-    that had them (the others of the program stopped with them)."""
+    that had them (the others of the program stopped with them), and so does a run that
+    trained on past them (on_divergence=continue)."""
+    carried = rundir.carried_on(run_dir)
+    past = ("; " + "; ".join(f"{runs_text([name])} diverged at step {info['first_nonfinite_step']}"
+                             for name, info in carried.items())
+            + f", NaN from then on ({rundir.DIVERGED_FILE})") if carried else ""
     if os.path.exists(os.path.join(run_dir, rundir.SUMMARY_FILE)):
-        return "finished"
+        return "finished" + past
     diverged = rundir.divergence(run_dir)
     if diverged is None:
-        return "in progress (or stopped)"
+        return "in progress (or stopped)" + past
     where = f" in {diverged['where']}" if isinstance(diverged.get("where"), str) else ""
     return (f"stopped: non-finite values{where} from step {diverged['first_nonfinite_step']} "
-            f"({rundir.DIVERGED_FILE})")
+            f"({rundir.DIVERGED_FILE})" + past)
 
 
 def load(run_dirs: list[str]) -> list[Curve]:
@@ -257,10 +271,13 @@ def summary_table(curves: list[Curve]) -> str:
              "|---|---|---|---|---|---|---|"]
     for curve in curves:
         steps, values = curve.series("eval_return")
-        mean = np.nanmean(values, axis=0)
+        with gaps_are_not_news():  # a step where every seed has diverged
+            mean = np.nanmean(values, axis=0)
         best = int(np.nanargmax(mean)) if np.isfinite(mean).any() else 0
-        lines.append(f"| {curve.label} | `{curve.run_dir}` | {steps[-1]} | {len(curve.seeds)} | "
-                     f"{np.mean(values[:, -1]):.2f} ± {np.std(values[:, -1]):.2f} | "
+        final = values[:, -1][np.isfinite(values[:, -1])]  # a diverged seed's is NaN
+        seeds = f"{len(curve.seeds)}" + (f" ({len(final)} finite)" if len(final) < len(curve.seeds) else "")
+        final_text = f"{np.mean(final):.2f} ± {np.std(final):.2f}" if len(final) else "nan"
+        lines.append(f"| {curve.label} | `{curve.run_dir}` | {steps[-1]} | {seeds} | {final_text} | "
                      f"{mean[best]:.2f} ({steps[best]}) | {curve.status} |")
     return "\n".join(lines) + "\n"
 

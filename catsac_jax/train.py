@@ -44,6 +44,7 @@ class RunResult:
     wall_s: float
     config: Config  # as resolved and recorded in config.yaml
     drawable: bool = False  # whether render can draw its env (the done line offers it then)
+    diverged: dict = dataclasses.field(default_factory=dict)  # runs trained on past NaN/Inf, by name
 
 
 def run(cfg: Config, given: set[str] | None = None, progress: bool = True) -> RunResult:
@@ -101,6 +102,10 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
         checkpoints = lifecycle.create(cfg.run_dir, cfg, p.progs.real_runs(state), lock, p.running)
     t = jax.device_put(jnp.asarray(step, jnp.int32), p.progs.shared)
     bar, last_saved, log = metrics_log.Progress(cfg.total_steps, step, progress), step, None
+    # The runs on_divergence=continue trained on past non-finite values that the checkpoint
+    # resumed from already holds (a resume from an older one meets the others again).
+    carried = {name: info for name, info in rundir.carried_on(cfg.run_dir).items()
+               if info["chunk_end_step"] <= step} if cfg.resume else {}
     try:
         log = _open_log(cfg, step, p.cols, rows, p.running, again)
         while step < cfg.total_steps:
@@ -110,7 +115,7 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
                     checkpoints.save(step, p.progs.real_runs(state), again)
                 raise stops.interrupted(signum, step, again)
             state, t, new_rows, sps = _chunk(cfg, p.chunk, p.evaluate, state, t, p.cols,
-                                             checkpoints, p.progs.runs)
+                                             checkpoints, p.progs.runs, carried, again, bar)
             step = int(t)
             distributed.on_every_process(  # only the lead process has a log
                 lambda rows=new_rows, at=step: log.append(rows, at, checkpoints), lead_only=True)
@@ -130,9 +135,10 @@ def _run(cfg: Config, given: set[str] | None, progress: bool, stop: stops.StopSi
         checkpoints.close()
     wall_s = time.time() - wall_start
     if distributed.is_lead():
-        metrics_log.write_summary(cfg, rows, step, p.progs.devices, p.compile_s, wall_s, again)
+        metrics_log.write_summary(cfg, rows, step, p.progs.devices, p.compile_s, wall_s, again,
+                                  carried)
     return RunResult(p.progs.real_runs(state), step, rows, cfg.run_dir, p.progs.devices,
-                     p.compile_s, wall_s, cfg, p.drawable)
+                     p.compile_s, wall_s, cfg, p.drawable, carried)
 
 
 def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
@@ -191,10 +197,12 @@ def _prepare_run(cfg: Config, given: set[str] | None, progress: bool,
 
 
 def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints: Checkpoints,
-           real_runs: int):
+           real_runs: int, carried: dict, again: str, bar: metrics_log.Progress):
     """One compiled chunk and its evaluation; (state, t, metrics rows, env-steps/s) of the
-    first `real_runs` runs (the rest are padding). Stops the run (nothing of the chunk saved)
-    if any value was not finite."""
+    first `real_runs` runs (the rest are padding). A non-finite value stops the run (nothing
+    of the chunk saved), or with on_divergence=continue, while other runs are left, adds its
+    runs to `carried` (by name; updated in place, recorded in diverged.json): their rows are
+    NaN from this chunk on."""
     chunk_start = time.time()
     state, t, summary = chunk(state, t)
     jax.block_until_ready(t)
@@ -205,13 +213,24 @@ def _chunk(cfg: Config, chunk, evaluate, state, t, cols: list[str], checkpoints:
         stats = (state.learner.curiosity.stats.mu, state.learner.curiosity.stats.sigma)
     summary, returns, table, stats = jax.tree.map(lambda x: x[:real_runs], distributed.fetch(
         (summary, returns, state.learner.temperature.params, stats)))
-    diverged = stops.divergence(summary.pop(loop.NONFINITE), run_names(cfg), int(t),
-                                checkpoints.latest(), cfg.run_dir)
+    names = run_names(cfg)
+    index = {name: i for i, name in enumerate(names)}
+    diverged = stops.divergence(summary.pop(loop.NONFINITE), names, int(t), checkpoints.latest(),
+                                cfg.run_dir, [index[n] for n in carried if n in index],
+                                again if cfg.on_divergence == "stop" else None)
     if diverged:
-        distributed.on_every_process(_record_divergence, cfg.run_dir, diverged, lead_only=True)
-        raise RunStopped(diverged["message"], 1)
+        if cfg.on_divergence == "stop" or len(carried) + len(diverged["runs"]) >= real_runs:
+            record = {**diverged, "carried_on": dict(carried)} if carried else diverged
+            distributed.on_every_process(_record_divergence, cfg.run_dir, record, lead_only=True)
+            raise RunStopped(record["message"], 1)
+        carried.update(diverged["by_run"])
+        warning = stops.carried_on_warning(diverged, int(t))
+        record = {"carried_on": dict(carried), "message": warning}
+        distributed.on_every_process(_record_divergence, cfg.run_dir, record, lead_only=True)
+        if distributed.is_lead():
+            bar.warn(record["message"])
     rows = metrics_log.rows(cfg, cols, state.learner.spec.num_levels, int(t), summary, returns,
-                            table, stats, sps)
+                            table, stats, sps, {index[n] for n in carried if n in index})
     return state, t, rows, sps
 
 
@@ -270,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
     print("\n".join(metrics_log.done_lines(result.config, result.rows, result.step,
                                            result.compile_s, result.wall_s,
                                            programs.runs_description(result.config),
-                                           result.drawable)))
+                                           result.drawable, result.diverged)))
     return 0
 
 

@@ -2,6 +2,8 @@
 is given per grid point, and a phase with nothing else to show says what it does and how long
 it took."""
 
+import numpy as np
+
 from catsac_jax.config import Config
 from catsac_jax.host import metrics_log
 
@@ -90,3 +92,54 @@ def test_the_next_line_offers_only_commands_that_are_accepted_as_printed():
     drawn = metrics_log.done_lines(plain, _rows(plain, [1.0, 2.0]), 1000, 1.0, 2.0, "2 seeds",
                                    drawable=True)
     assert _next_commands(drawn)[2] == ["python", "-m", "catsac_jax.render", "runs/a", "format=gif"]
+
+
+def test_a_diverged_run_s_rows_are_nan_and_left_out_of_the_finals_and_the_next_commands():
+    """on_divergence=continue: a diverged run's row keeps its step, seed, grid point and speed,
+    every other column NaN; the final returns, the progress and the done lines count the
+    others; render is offered for a run that did not diverge, as render accepts it."""
+    import math
+    import shlex
+
+    from catsac_jax import render
+
+    swept = Config(seeds=2, run_dir="runs/s", sweep={"beta": [0.1, 0.5]})
+    cols = ["step", "seed", "beta", "eval_return", "env_steps_per_s", "critic_loss", "alpha_level_0"]
+    summary = {"critic_loss": [1.0, 2.0, 3.0, 4.0]}
+    returns, table = np.array([[10.0], [20.0], [30.0], [40.0]]), np.zeros((4, 1))
+    rows = metrics_log.rows(swept, cols, 2, 1000, summary, returns, table, None, 5.0, {0, 1})
+    assert [r["seed"] for r in rows] == [0, 1, 0, 1] and [r["beta"] for r in rows] == [0.1, 0.1, 0.5, 0.5]
+    for row in rows[:2]:  # the whole first grid point diverged
+        assert row["step"] == 1000 and row["env_steps_per_s"] == 5.0
+        assert all(math.isnan(row[c]) for c in ("eval_return", "critic_loss", "alpha_level_0"))
+    assert rows[2] == {"step": 1000, "seed": 0, "beta": 0.5, "eval_return": 30.0,
+                       "env_steps_per_s": 5.0, "critic_loss": 3.0, "alpha_level_0": 1.0}
+    points = metrics_log.final_by_point(swept, rows, 1000)
+    assert points == [{"beta": 0.1, "final_eval_return_mean": None, "final_eval_return_std": None,
+                       "final_seeds": 0},
+                      {"beta": 0.5, "final_eval_return_mean": 35.0, "final_eval_return_std": 5.0,
+                       "final_seeds": 2}]
+    assert metrics_log.eval_text(swept, rows) == "beta=0.5: 35.00"
+    diverged = {"beta=0.1, seed 0": {"first_nonfinite_step": 351},
+                "beta=0.1, seed 1": {"first_nonfinite_step": 420}}
+    lines = metrics_log.done_lines(swept, rows, 1000, 1.0, 2.0, "4 runs", True, diverged)
+    assert lines[1:3] == ["  beta=0.1: eval_return nan (every seed diverged)",
+                          "  beta=0.5: eval_return 35.00 +- 5.00 over 2 seed(s)"]
+    assert lines[3] == ("  diverged (NaN from then on, left out above): beta=0.1, seed 0 from env "
+                        "step 351; beta=0.1, seed 1 from env step 420 (diverged.json)")
+    rendered = _next_commands(lines)[2]
+    _, options, point = render._parse(rendered[3:])
+    assert point == {"beta": 0.5} and render.run_index(swept, options.get("seed", swept.seed), point) == 2
+    assert "(a video of beta=0.5, seed 0)" in lines[-1]
+    plain = Config(seeds=2, seed=3, run_dir="runs/p")
+    rows = metrics_log.rows(plain, cols[:2] + cols[3:], 2, 1000, {"critic_loss": [1.0, 2.0]},
+                            np.array([[10.0], [20.0]]), np.zeros((2, 1)), None, 5.0, {0})
+    lines = metrics_log.done_lines(plain, rows, 1000, 1.0, 2.0, "2 seeds", True,
+                                   {"3": {"first_nonfinite_step": 9}})
+    assert lines[0].startswith("done: step 1000, eval_return 20.00 +- 0.00 over 1 seed(s),")
+    rendered = _next_commands(lines)[2]
+    assert shlex.join(rendered) == "python -m catsac_jax.render runs/p seed=4 format=gif"
+    assert render._parse(rendered[3:])[1] == {"seed": 4, "format": "gif"}
+    assert "(a video of seed 4)" in lines[-1]
+    assert metrics_log.eval_text(plain, rows) == "20.00"
+    assert metrics_log.final_return([math.nan, math.nan]) == (None, None, 0)

@@ -4,6 +4,7 @@ import concurrent.futures
 import contextlib
 import csv
 import io
+import json
 import os
 import random
 import re
@@ -370,6 +371,59 @@ def test_a_divergence_record_holds_until_the_run_trains_past_it(tmp_path):
     assert sorted(os.listdir(blocked)) == ["diverged.json"]  # no temporary file left
 
 
+def test_a_divergence_leaves_out_runs_carried_on_and_offers_to_carry_the_others_on(tmp_path):
+    """A run that on_divergence=continue trains on past its divergence is not found again;
+    the stop's line offers `on_divergence=continue` (as a command) only where runs are left;
+    a resume keeps the carried-on runs whose divergence its checkpoint already holds."""
+    from catsac_jax.rundir import lifecycle
+
+    nonfinite = {"critic_loss": np.array([151, -1, 330]), "parameters": np.array([200, -1, 400])}
+    names = ["0", "1", "2"]
+    record = stops.divergence(nonfinite, names, 400, 300, "runs/x", carried_on=[0],
+                              again="resume=runs/x")
+    assert record["runs"] == ["2"] and record["first_nonfinite_step"] == 330
+    assert record["by_run"] == {"2": {"first_nonfinite_step": 330, "chunk_end_step": 400,
+                                      "quantities": {"critic_loss": 330, "parameters": 400}}}
+    assert record["message"].endswith("other settings need a new run, or python -m "
+                                      "catsac_jax.train resume=runs/x on_divergence=continue "
+                                      "trains the other on")
+    assert stops.divergence(nonfinite, names, 400, 300, "x", carried_on=[0, 2]) is None
+    both = stops.divergence(nonfinite, names, 400, 300, "x", again="resume=x")
+    assert both["where"] == "seed(s) 0; 2" and both["message"].endswith("trains the other on")
+    alone = stops.divergence(nonfinite, names, 400, 300, "x", carried_on=[0, 1], again="resume=x")
+    assert alone["message"].endswith("other settings need a new run")  # nothing left to carry on
+    assert stops.carried_on_warning(record, 400) == (
+        "non-finite values in seed(s) 2 from env step 330: critic_loss (step 330), parameters "
+        "(step 400); its metrics are NaN from step 400 on (diverged.json) and the other runs "
+        "train on (on_divergence=continue)")
+    assert "seed(s) 0; 2 from env step 151: " in stops.carried_on_warning(both, 400)
+    assert "; their metrics are NaN from step 400 on" in stops.carried_on_warning(both, 400)
+
+    run_dir = str(tmp_path)
+    carried = {"0": {**record["by_run"]["2"], "chunk_end_step": 200}, "2": record["by_run"]["2"]}
+    rundir.write_divergence(run_dir, {"carried_on": carried, "message": "..."})
+    (tmp_path / "checkpoints" / "600").mkdir(parents=True)  # no bearing on carried-on runs
+    assert rundir.carried_on(run_dir) == carried and rundir.divergence(run_dir) is None
+    assert lifecycle.diverges_again(run_dir, 0, 600) is None  # not a stop
+    assert rundir.keep_carried_on(run_dir, 400) == carried
+    assert rundir.keep_carried_on(run_dir, 300) == {"0": carried["0"]}  # 2 is met again
+    assert rundir.carried_on(run_dir) == {"0": carried["0"]}
+    assert rundir.keep_carried_on(run_dir, 100) == {} and os.listdir(run_dir) == ["checkpoints"]
+    stopped = {**both, "carried_on": {"1": carried["0"]}}  # a stop after a carried-on run
+    rundir.write_divergence(run_dir, stopped)
+    assert rundir.divergence(run_dir) is None  # the checkpoint at 600 is past it
+    shutil.rmtree(tmp_path / "checkpoints")
+    assert rundir.divergence(run_dir) == stopped and rundir.carried_on(run_dir) == stopped["carried_on"]
+    assert rundir.keep_carried_on(run_dir, 100) == {}
+    assert rundir.divergence(run_dir) == both  # the stop is kept, the carried-on run is not
+    assert lifecycle.diverges_again(run_dir, 0, 600, "continue") == (
+        "this run stopped on non-finite values from env step 151 (diverged.json); unless its "
+        "code changed, this resume meets them again on a CPU (a run is deterministic), and then "
+        "trains the other runs on past seed(s) 0; 2 (on_divergence=continue)")
+    (tmp_path / "diverged.json").write_text('{"carried_on": {"0": {"first_nonfinite_step": "x"}}}')
+    assert rundir.carried_on(run_dir) == {}
+
+
 def test_first_nonfinite_step_per_seed():
     values = np.zeros((4, 3, 2), np.float32)  # [K steps, S seeds, 2]
     values[1, 0, 1] = np.nan  # seed 0 at step index 1: but not active there
@@ -381,12 +435,13 @@ def test_first_nonfinite_step_per_seed():
     assert first.tolist() == [30, loop.NO_STEP, 40]
 
 
-def _poison_observation_of_seed_1_at(step):
-    real = loop._loop_step
+def _poison_observation_at(step, seed=1, inner=None):
+    """loop._loop_step (or `inner`) with seed `seed`'s observation NaN at env step `step`."""
+    real = inner or loop._loop_step
 
     def poisoned(spec, env, ts, t):
         obs = ts.env.brax.obs
-        hit = (t == step) & (jnp.arange(obs.shape[0]) == 1)
+        hit = (t == step) & (jnp.arange(obs.shape[0]) == seed)
         bad = obs * jnp.where(hit, jnp.nan, 1.0).astype(obs.dtype)[:, None, None]
         return real(spec, env, ts.replace(env=ts.env.replace(brax=ts.env.brax.replace(obs=bad))), t)
 
@@ -398,7 +453,7 @@ def test_a_nan_stops_the_run_and_keeps_everything_before_it(tmp_path, monkeypatc
 
     run_dir = tmp_path / "run"
     args = tiny_args(algo="catsac", seeds=2, devices=1, total_steps=400, run_dir=run_dir)
-    monkeypatch.setattr(loop, "_loop_step", _poison_observation_of_seed_1_at(350))
+    monkeypatch.setattr(loop, "_loop_step", _poison_observation_at(350))
     assert train.main(args) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: non-finite values in seed(s) 1 from env "
@@ -428,6 +483,88 @@ def test_a_nan_stops_the_run_and_keeps_everything_before_it(tmp_path, monkeypatc
     assert train.main([f"resume={run_dir}"]) == 0
     assert sorted({r["step"] for r in metrics(run_dir)}) == ["100", "200", "300", "400"]
     assert rundir.divergence(str(run_dir)) is None and plot.run_status(str(run_dir)) == "finished"
+
+
+def test_the_stop_line_s_continue_command_trains_the_other_seed_on_as_if_alone(
+        tmp_path, monkeypatch, capsys):
+    """A stop on seed 1's NaN offers `on_divergence=continue`; that command, as printed, trains
+    seed 0 to the end exactly as the run without the NaN did, seed 1's rows NaN from the chunk
+    that found it; the summary, the plot's status, evaluate, policy and a later resume all
+    know seed 1 diverged."""
+    from catsac_jax import evaluate, plot, policy
+    from catsac_jax.rundir import checkpoints
+
+    run_dir = tmp_path / "run"  # one device: the poison picks seed 1 on the whole run axis
+    real_step = loop._loop_step
+    monkeypatch.setattr(loop, "_loop_step", _poison_observation_at(350))
+    assert train.main([*KILL_ARGS, "devices=1", f"run_dir={run_dir}"]) == 1
+    stopped = capsys.readouterr().err.strip()
+    command = re.search(r", or (python -m catsac_jax\.train .+) trains the other on$", stopped).group(1)
+    assert command == f"python -m catsac_jax.train resume={run_dir} on_divergence=continue"
+    assert train.main(shlex.split(command)[3:]) == 0
+    out, err = capsys.readouterr()
+    warned, carried = err.strip().splitlines()
+    assert warned == (
+        "warning: this run stopped on non-finite values from env step 351 (diverged.json); unless "
+        "its code changed, this resume meets them again on a CPU (a run is deterministic), and "
+        "then trains the other runs on past seed(s) 1 (on_divergence=continue)")
+    assert carried.startswith("warning: non-finite values in seed(s) 1 from env step 351: ")
+    assert "transition (step 351)" in carried and carried.endswith(
+        "; its metrics are NaN from step 400 on (diverged.json) and the other runs train on "
+        "(on_divergence=continue)")
+    done = next(line for line in out.splitlines() if line.startswith("done: "))
+    assert "over 1 seed(s)" in done
+    assert "  diverged (NaN from then on, left out above): 1 from env step 351 (diverged.json)" in out
+    # The same program, its poison never met: seed 0 must not notice seed 1's NaN.
+    monkeypatch.setattr(loop, "_loop_step", _poison_observation_at(10**9, inner=real_step))
+    assert main_in_process(train.main, [*KILL_ARGS, "devices=1", f"run_dir={tmp_path / 'clean'}"])[0] == 0
+    rows, reference = metrics(run_dir), metrics(tmp_path / "clean")
+    assert [r for r in rows if r["seed"] == "0"] == [r for r in reference if r["seed"] == "0"]
+    seed_1 = [r for r in rows if r["seed"] == "1"]
+    assert seed_1[:3] == [r for r in reference if r["seed"] == "1"][:3]  # steps 100-300
+    assert [r["step"] for r in seed_1[3:]] == ["400", "500", "600"]
+    assert all(v == "nan" for r in seed_1[3:] for k, v in r.items() if k not in ("step", "seed"))
+    summary = json.loads((run_dir / "summary.json").read_text())
+    final_0 = float(next(r["eval_return"] for r in reference if r["seed"] == "0" and r["step"] == "600"))
+    assert (summary["final_eval_return_mean"], summary["final_seeds"]) == (final_0, 1)
+    assert summary["diverged"] == {"1": 351}
+    assert "on_divergence: continue" in (run_dir / "config.yaml").read_text()
+    status = "finished; seed(s) 1 diverged at step 351, NaN from then on (diverged.json)"
+    assert plot.run_status(str(run_dir)) == status
+    code, said, _ = main_in_process(evaluate.main, [str(run_dir), "episodes=1"])
+    assert code == 0 and ("left out (a non-finite policy: the run trained on past its "
+                          "divergence, diverged.json): 1") in said
+    report = json.loads(open(said.strip().splitlines()[-1].removeprefix("wrote ")).read())
+    assert [r["seed"] for r in report["runs"]] == [0] and report["left_out"] == ["1"]
+    with pytest.raises(checkpoints.NonFinitePolicy, match=r"^1 of .*: the policy at step 600 is "
+                       r"not finite \(the run trained on past its divergence: diverged.json\)"):
+        policy.load(str(run_dir), seed=1)
+    code, _, refused = main_in_process(evaluate.main, [str(run_dir), "seed=1"])
+    assert code == 2 and refused.startswith("error: 1 of ") and len(refused.splitlines()) == 1
+    # Resumed further: seed 1 is known, so neither stop nor warning; still NaN.
+    assert train.main([f"resume={run_dir}", "total_steps=700"]) == 0
+    assert capsys.readouterr().err == ""
+    assert [r["eval_return"] == "nan" for r in metrics(run_dir) if r["step"] == "700"] == [False, True]
+    assert json.loads((run_dir / "summary.json").read_text())["diverged"] == {"1": 351}
+
+
+def test_when_every_run_has_diverged_on_divergence_continue_stops(tmp_path, monkeypatch, capsys):
+    from catsac_jax import plot
+
+    run_dir = tmp_path / "run"  # seed 1 at step 150, then seed 0 at step 350
+    monkeypatch.setattr(loop, "_loop_step", _poison_observation_at(
+        350, seed=0, inner=_poison_observation_at(150)))
+    args = tiny_args(algo="sac", seeds=2, devices=1, total_steps=600, run_dir=run_dir,
+                     on_divergence="continue")
+    assert train.main(args) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and err[0].startswith("warning: non-finite values in seed(s) 1 from env step 151")
+    assert err[1].startswith("error: non-finite values in seed(s) 0 from env step 351")
+    assert err[1].endswith("other settings need a new run")  # nothing left to carry on
+    assert not (run_dir / "summary.json").exists()
+    assert plot.run_status(str(run_dir)) == (
+        "stopped: non-finite values in seed(s) 0 from step 351 (diverged.json); seed(s) 1 "
+        "diverged at step 151, NaN from then on (diverged.json)")
 
 
 # ---------------------------------------------------------------- failed writes

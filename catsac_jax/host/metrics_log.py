@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from catsac_jax import rundir
-from catsac_jax.config import Config, ConfigError, grid, members, value_text
+from catsac_jax.config import Config, ConfigError, grid, members, run_names, value_text
 from catsac_jax.host.stops import RunStopped, first_line
 from catsac_jax.rundir import METRICS_FILE, SUMMARY_FILE
 
@@ -45,11 +45,17 @@ def columns(summary_names, table_size: int, num_levels: int, swept=()) -> list[s
 
 
 def rows(cfg: Config, cols: list[str], num_levels: int, step: int, summary: dict, returns,
-         table, stats, sps: float) -> list[dict]:
+         table, stats, sps: float, diverged=()) -> list[dict]:
     """One chunk's rows, one per run in run-axis order, from the host copies of its summary,
-    evaluation returns [runs, episodes], log-alpha table [runs, T] and curiosity (mu, sigma)."""
+    evaluation returns [runs, episodes], log-alpha table [runs, T] and curiosity (mu, sigma).
+    The runs in `diverged` (indices: on_divergence=continue trains on past their non-finite
+    values) have NaN in every column but the step, seed, grid point and speed."""
     out = []
     for i, (point, seed) in enumerate(members(cfg)):
+        if i in diverged:
+            kept = {"step": step, "seed": seed, **point, "env_steps_per_s": sps}
+            out.append({c: kept.get(c, math.nan) for c in cols})
+            continue
         row = {"step": step, "seed": seed, **point, "eval_return": float(np.mean(returns[i])),
                "eval_return_std": float(np.std(returns[i])), "env_steps_per_s": sps}
         for name, value in summary.items():
@@ -73,28 +79,40 @@ def tags(cfg: Config) -> list[str]:
             for point, seed in members(cfg)]
 
 
+def final_return(values) -> tuple[float | None, float | None, int]:
+    """Mean, std and count of the finite returns among `values` (a diverged run's are NaN);
+    (None, None, 0) where none is."""
+    finite = [float(v) for v in values if math.isfinite(float(v))]
+    return (float(np.mean(finite)), float(np.std(finite)), len(finite)) if finite else (None, None, 0)
+
+
 def final_by_point(cfg: Config, rows: list[dict], step: int) -> list[dict]:
-    """Each grid point's values with the mean and std over its seeds of the return at `step`."""
+    """Each grid point's values with the mean and std over its seeds (those that did not
+    diverge) of the return at `step`, and how many seeds that is."""
     out = []
     for point in grid(cfg):
-        final = [r["eval_return"] for r in rows
-                 if r["step"] == step and all(r[k] == v for k, v in point.items())]
-        out.append({**point, "final_eval_return_mean": float(np.mean(final)),
-                    "final_eval_return_std": float(np.std(final))})
+        mean, std, count = final_return(r["eval_return"] for r in rows if r["step"] == step
+                                        and all(r[k] == v for k, v in point.items()))
+        out.append({**point, "final_eval_return_mean": mean, "final_eval_return_std": std,
+                    "final_seeds": count})
     return out
 
 
 def write_summary(cfg: Config, rows: list[dict], step: int, devices: int, compile_s: float,
-                  wall_s: float, again: str) -> None:
+                  wall_s: float, again: str, diverged: dict | None = None) -> None:
     """summary.json, whose presence marks a finished run (`again`: the arguments that resume
-    the run, for the hint of a failed write)."""
+    the run, for the hint of a failed write; `diverged`: the runs trained on past non-finite
+    values, by name, left out of the final returns)."""
     summary = {"step": step, "seeds": cfg.seeds, "devices": devices}
     if cfg.sweep:  # per grid point: a mean over different hyperparameters would mean nothing
         summary["points"] = final_by_point(cfg, rows, step)
     else:
-        final = [float(r["eval_return"]) for r in rows if int(r["step"]) == step]
-        summary.update(final_eval_return_mean=float(np.mean(final)),
-                       final_eval_return_std=float(np.std(final)))
+        mean, std, count = final_return(r["eval_return"] for r in rows if int(r["step"]) == step)
+        summary.update(final_eval_return_mean=mean, final_eval_return_std=std)
+        if diverged:
+            summary["final_seeds"] = count
+    if diverged:
+        summary["diverged"] = {name: info["first_nonfinite_step"] for name, info in diverged.items()}
     summary.update(compile_s=compile_s, wall_s=wall_s)
     path = os.path.join(cfg.run_dir, SUMMARY_FILE)
     try:  # whole or not at all: its presence marks the run finished
@@ -110,27 +128,46 @@ def write_summary(cfg: Config, rows: list[dict], step: int, devices: int, compil
                          "only writes the summary)", 1) from err
 
 
+def _return_text(mean: float | None, std: float | None, count: int) -> str:
+    if not count:
+        return "eval_return nan (every seed diverged)"
+    return f"eval_return {mean:.2f} +- {std:.2f} over {count} seed(s)"
+
+
 def done_lines(cfg: Config, rows: list[dict], step: int, compile_s: float, wall_s: float,
-               runs_text: str, drawable: bool) -> list[str]:
+               runs_text: str, drawable: bool, diverged: dict | None = None) -> list[str]:
     """What the command prints when a run has finished: its final return, each grid point's
-    on a line of its own, and the commands to run next, each as it is accepted: render only
-    for an env with something to draw (`drawable`), given a grid point of a sweep."""
+    on a line of its own, the runs trained on past non-finite values (`diverged`, by name),
+    and the commands to run next, each as it is accepted: render only for an env with
+    something to draw (`drawable`), given a grid point of a sweep."""
     if cfg.sweep:
         outcome = runs_text
     else:
-        final = [float(r["eval_return"]) for r in rows if int(r["step"]) == step]
-        outcome = f"eval_return {np.mean(final):.2f} +- {np.std(final):.2f} over {len(final)} seed(s)"
+        outcome = _return_text(*final_return(r["eval_return"] for r in rows if int(r["step"]) == step))
     lines = [f"done: step {step}, {outcome}, compile {compile_s:.1f} s, wall {wall_s:.1f} s, "
              f"run_dir {cfg.run_dir}"]
     for point in final_by_point(cfg, rows, step) if cfg.sweep else []:
         values = ", ".join(f"{k}={value_text(point[k])}" for k in cfg.sweep)
-        lines.append(f"  {values}: eval_return {point['final_eval_return_mean']:.2f} +- "
-                     f"{point['final_eval_return_std']:.2f} over {cfg.seeds} seed(s)")
+        lines.append(f"  {values}: " + _return_text(point["final_eval_return_mean"],
+                                                     point["final_eval_return_std"],
+                                                     point["final_seeds"]))
+    if diverged:
+        lines.append("  diverged (NaN from then on, left out above): " + "; ".join(
+            f"{name} from env step {info['first_nonfinite_step']}" for name, info in diverged.items())
+            + f" ({rundir.DIVERGED_FILE})")
     where = shlex.quote(cfg.run_dir)
-    point = "".join(f" {key}={value_text(values[0])}" for key, values in cfg.sweep.items()
-                    if len(values) > 1)  # render draws one run: the sweep's first point
-    render = (f", python -m catsac_jax.render {where}{point} format=gif "
-              f"(a video{' of the first grid point' if point else ''})" if drawable else "")
+    # render draws one run: the first that did not diverge (the sweep's first point, seed)
+    live = [(i, m) for i, m in enumerate(members(cfg)) if run_names(cfg)[i] not in (diverged or {})]
+    render = ""
+    if drawable and live:
+        index, (chosen, seed) = live[0]
+        point = "".join(f" {key}={value_text(chosen[key])}" for key, values in cfg.sweep.items()
+                        if len(values) > 1)
+        point += f" seed={seed}" if seed != cfg.seed else ""
+        which = ("the first grid point" if index == 0 else run_names(cfg)[index] if cfg.sweep
+                 else f"seed {seed}")
+        render = (f", python -m catsac_jax.render {where}{point} format=gif "
+                  f"(a video{f' of {which}' if point else ''})")
     lines.append(f"next: python -m catsac_jax.plot {where} (curves), python -m catsac_jax.evaluate "
                  f"{where} (100 episodes a policy){render}")
     return lines
@@ -143,10 +180,11 @@ def eval_text(cfg: Config, rows: list[dict]) -> str:
     """One evaluation's mean return for a progress line: over the seeds, and for a sweep per
     grid point (a mean over different hyperparameters would mean nothing)."""
     if not cfg.sweep:
-        return f"{np.mean([r['eval_return'] for r in rows]):.2f}"
+        mean = final_return(r["eval_return"] for r in rows)[0]
+        return "nan" if mean is None else f"{mean:.2f}"
     points = final_by_point(cfg, rows, rows[0]["step"])
     named = [(", ".join(f"{k}={value_text(p[k])}" for k in cfg.sweep), p["final_eval_return_mean"])
-             for p in points]
+             for p in points if p["final_seeds"]]  # a point whose every seed diverged: none
     if len(named) > SHOWN_POINTS:
         ranked = sorted(named, key=lambda n: n[1])
         return (f"best {ranked[-1][0]}: {ranked[-1][1]:.2f}, worst {ranked[0][0]}: "
@@ -322,6 +360,17 @@ class Progress:
                       f"{sps:.0f}  ETA {eta}", flush=True)
         except OSError:  # the terminal is gone (EIO after a hang-up) or the log's disk is full:
             self.mute()  # the progress is not worth the run; metrics.csv still has every row
+
+    def warn(self, text: str) -> None:
+        """A `warning:` line on stderr that leaves the bar whole; shown also where progress is
+        not (a warning is not progress)."""
+        try:
+            if self.bar is not None:
+                self.bar.write(f"warning: {text}", file=sys.stderr)
+            else:
+                print(f"warning: {text}", file=sys.stderr, flush=True)
+        except OSError:  # as in update: the terminal or the log's disk is gone
+            self.mute()
 
     def mute(self) -> None:
         self.bar, self.enabled = None, False

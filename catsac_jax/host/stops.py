@@ -13,6 +13,8 @@ import threading
 
 import numpy as np
 
+from catsac_jax.config import runs_text
+
 
 class RunStopped(Exception):
     """The run stopped before `total_steps` with everything up to its last checkpoint kept.
@@ -147,25 +149,47 @@ def first_line(err: BaseException) -> str:
 
 
 def divergence(nonfinite: dict, names: list[str], step: int, last_checkpoint: int,
-               run_dir: str) -> dict | None:
+               run_dir: str, carried_on=(), again: str | None = None) -> dict | None:
     """The record of the non-finite quantities of a chunk (the run directory's diverged.json,
     its "message" the line the run stops with), or None if all were finite; `nonfinite` maps
     each quantity to the first bad env step per run (-1: none), `names` are the runs' names
-    (`config.run_names`)."""
-    first = {name: int(steps[steps >= 0].min()) for name, steps in nonfinite.items() if np.any(steps >= 0)}
-    if not first:
+    (`config.run_names`). Runs in `carried_on` (indices of runs that diverged before and that
+    on_divergence=continue trains on past it) are left out. Given `again` (the arguments
+    that resume the run), the message offers on_divergence=continue where runs are left."""
+    bad = sorted({int(i) for steps in nonfinite.values() for i in np.flatnonzero(steps >= 0)}
+                 - {int(i) for i in carried_on})
+    if not bad:
         return None
-    bad = sorted({int(i) for steps in nonfinite.values() for i in np.flatnonzero(steps >= 0)})
+    by_run = {names[i]: {"first_nonfinite_step": min(int(s[i]) for s in nonfinite.values() if s[i] >= 0),
+                         "quantities": {q: int(s[i]) for q, s in nonfinite.items() if s[i] >= 0},
+                         "chunk_end_step": step} for i in bad}
+    first = {}
+    for run in by_run.values():
+        for q, s in run["quantities"].items():
+            first[q] = min(first.get(q, s), s)
     what = ", ".join(f"{name} (step {s})" for name, s in sorted(first.items(), key=lambda kv: kv[1]))
-    kind = "seed(s)" if all(names[i].isdigit() for i in bad) else "run(s)"
-    where = f"{kind} {'; '.join(names[i] for i in bad)}"
+    where = runs_text([names[i] for i in bad])
+    left = len(names) - len(bad) - len(set(carried_on))
     # Not "resume to go on": a run is deterministic on a CPU, so the same code would meet the
     # same values again.
+    carry = (f", or python -m catsac_jax.train {again} on_divergence=continue trains the "
+             f"{'other' if left == 1 else f'{left} others'} on" if again and left else "")
     message = (f"non-finite values in {where} from env step {min(first.values())}: {what}; "
                f"the chunk ending at step {step} was not saved; "
                f"metrics.csv and the checkpoint at step {last_checkpoint} are intact "
                f"(python -m catsac_jax.plot {shlex.quote(run_dir)} reads them), and on a CPU a "
-               "resume of the same code repeats this: other settings need a new run")
+               f"resume of the same code repeats this: other settings need a new run{carry}")
     return {"message": message, "first_nonfinite_step": min(first.values()),
             "runs": [names[i] for i in bad], "where": where, "quantities": first,
-            "chunk_end_step": step, "checkpoint_step": last_checkpoint}
+            "chunk_end_step": step, "checkpoint_step": last_checkpoint, "by_run": by_run}
+
+
+def carried_on_warning(record: dict, step: int) -> str:
+    """The warning of on_divergence=continue for a chunk's `divergence` record: the runs it
+    names are NaN from the chunk ending at `step` on, the others go on."""
+    what = ", ".join(f"{name} (step {s})" for name, s in
+                     sorted(record["quantities"].items(), key=lambda kv: kv[1]))
+    whose = "its" if len(record["runs"]) == 1 else "their"
+    return (f"non-finite values in {record['where']} from env step "
+            f"{record['first_nonfinite_step']}: {what}; {whose} metrics are NaN from step {step} "
+            "on (diverged.json) and the other runs train on (on_divergence=continue)")

@@ -241,6 +241,44 @@ def divergence(run_dir: str) -> dict | None:
     return record if latest is None or latest < record["first_nonfinite_step"] else None
 
 
+def _read_divergence(run_dir: str) -> dict:
+    try:
+        with open(os.path.join(run_dir, DIVERGED_FILE)) as fh:
+            record = json.load(fh)
+    except (OSError, ValueError):
+        return {}
+    return record if isinstance(record, dict) else {}
+
+
+def carried_on(run_dir: str) -> dict[str, dict]:
+    """The runs (by `config.run_names` name) that met non-finite values and that the run trained
+    on past them (on_divergence=continue), each with its first non-finite step, the quantities
+    and the step of the chunk that found them; {} for none or a file that cannot be read."""
+    runs = _read_divergence(run_dir).get("carried_on")
+    if not isinstance(runs, dict):
+        return {}
+    return {name: info for name, info in runs.items() if isinstance(info, dict)
+            and isinstance(info.get("first_nonfinite_step"), int)
+            and isinstance(info.get("chunk_end_step"), int)}
+
+
+def keep_carried_on(run_dir: str, step: int) -> dict[str, dict]:
+    """For a resume from the checkpoint at `step`: the carried-on runs whose divergence that
+    checkpoint already holds; the others (found after it: the resume trains through them
+    again) leave diverged.json, and the file goes once nothing is left in it (OSError)."""
+    record = _read_divergence(run_dir)
+    runs = carried_on(run_dir)
+    kept = {name: info for name, info in runs.items() if info["chunk_end_step"] <= step}
+    if kept == runs:
+        return kept
+    if kept or "first_nonfinite_step" in record:
+        write_divergence(run_dir, {**record, "carried_on": kept} if kept else
+                         {k: v for k, v in record.items() if k != "carried_on"})
+    else:
+        os.remove(os.path.join(run_dir, DIVERGED_FILE))
+    return kept
+
+
 def chosen_runs(cfg: Config, seed: int | None, point: dict[str, float],
                 options: tuple[str, ...] = ()) -> list[int]:
     """Indices on the run axis of the runs with seed `seed` (None: any) at the grid points

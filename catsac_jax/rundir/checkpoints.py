@@ -300,11 +300,37 @@ def load_leaves(run_dir: str, prefixes: tuple[str, ...], step: int | None = None
     return restored, step
 
 
-def load_actor(run_dir: str, index: int, step: int | None = None):
+def load_actor(run_dir: str, index: int, step: int | None = None, name: str | None = None):
     """(actor params of run `index` on the run axis, checkpoint step) from the checkpoint at
-    `step` (default: the latest), reading only the actor's leaves."""
+    `step` (default: the latest), reading only the actor's leaves. A policy that is not
+    finite (a run trained on past its divergence) is refused (RunDirError, naming the run as
+    `name`)."""
     restored, step = load_leaves(run_dir, (ACTOR_PREFIX,), step)
+    if not finite_actors(restored, np.asarray([index]))[0]:
+        raise nonfinite_policy(run_dir, [name or f"run {index}"], step)
     return actor_params(restored, index), step
+
+
+def finite_actors(leaves: dict, index: np.ndarray) -> np.ndarray:
+    """Of the runs `index` (on the run axis), whether each one's actor parameters in
+    `load_leaves`' leaves are all finite [len(index)] bool."""
+    finite = np.ones(len(index), bool)
+    for name, value in leaves.items():
+        if name.startswith(ACTOR_PREFIX):
+            values = np.asarray(value[index], np.float32)
+            finite &= np.isfinite(values.reshape(len(index), -1)).all(axis=1)
+    return finite
+
+
+class NonFinitePolicy(rundir.RunDirError):
+    """A policy that holds NaN/Inf: its run was trained on past its divergence."""
+
+
+def nonfinite_policy(run_dir: str, names: list[str], step: int) -> NonFinitePolicy:
+    """The refusal of a policy that holds NaN/Inf (`names`: the runs'), as one line."""
+    return NonFinitePolicy(
+        f"{'; '.join(names)} of {run_dir}: the policy at step {step} is not finite (the run "
+        f"trained on past its divergence: {rundir.DIVERGED_FILE}); choose another seed or grid point")
 
 
 def actor_params(leaves: dict, index: int | slice | np.ndarray) -> dict:

@@ -46,7 +46,7 @@ from catsac_jax.rundir.checkpoints import Checkpoints
 # Keys a resume may change: the operational ones but the run directory itself (in the order
 # the refusal message names them).
 RESUME_OVERRIDABLE = ("total_steps", "checkpoint_every", "devices", "memory_check",
-                      "wandb_project", "resume")
+                      "on_divergence", "wandb_project", "resume")
 assert set(RESUME_OVERRIDABLE) == set(OPERATIONAL) - {"run_dir"}
 # Of those, the ones a resume's config.yaml does not record: where it runs, not what the run is
 # (a new run's config.yaml holds the values it started with); a resume records the others.
@@ -323,14 +323,16 @@ def set_aside(run_dir: str, skipped: list, step: int) -> None:
 
 def record_resume(run_dir: str, cfg: Config, step: int, running: dict | None = None) -> None:
     """The resume's (`running`) code appended to provenance.jsonl. A resume that changes the
-    run's length, checkpoint cadence or W&B project (RECORDED) rewrites config.yaml
-    (atomically), so that the file describes the run as it now is; a summary.json left by the
-    shorter run is removed, because the run is not finished until it reaches the new length.
-    A write that fails stops the run in one line before it trains (RunStopped, exit 1); the
-    checkpoint it resumes from is intact."""
+    run's length, checkpoint cadence, divergence handling or W&B project (RECORDED) rewrites
+    config.yaml (atomically), so that the file describes the run as it now is; a summary.json
+    left by the shorter run is removed, because the run is not finished until it reaches the
+    new length; diverged.json forgets the runs carried on past a divergence after `step`
+    (`rundir.keep_carried_on`). A write that fails stops the run in one line before it trains
+    (RunStopped, exit 1); the checkpoint it resumes from is intact."""
     path = os.path.join(run_dir, CONFIG_FILE)
     try:
         provenance.append(run_dir, provenance.line("resume", step, running or provenance.code()))
+        rundir.keep_carried_on(run_dir, step)
         saved = load_config(path)
         now = dataclasses.replace(saved, **{key: getattr(cfg, key) for key in RECORDED})
         if now != saved:
@@ -398,21 +400,24 @@ def prepare(cfg: Config, given: set[str] | None, lock: RunLock | None = None,
             warning = provenance.other_code(provenance.read(run_dir), usable[0], running)
             if warning:
                 print(f"warning: {warning}", file=sys.stderr, flush=True)
-            again = diverges_again(run_dir, usable[0], cfg.total_steps)
+            again = diverges_again(run_dir, usable[0], cfg.total_steps, cfg.on_divergence)
             if again:
                 print(f"warning: {again}", file=sys.stderr, flush=True)
     return dataclasses.replace(cfg, run_dir=run_dir), usable, skipped
 
 
-def diverges_again(run_dir: str, step: int, total_steps: int) -> str | None:
+def diverges_again(run_dir: str, step: int, total_steps: int,
+                   on_divergence: str = "stop") -> str | None:
     """The warning for a resume from the checkpoint at `step` to `total_steps` that trains
     again through the step where the run met non-finite values (its diverged.json), or None."""
     record = rundir.divergence(run_dir)
     if record is None or not step < record["first_nonfinite_step"] <= total_steps:
         return None
+    then = (f", and then trains the other runs on past {record.get('where', 'them')} "
+            "(on_divergence=continue)" if on_divergence == "continue" else "")
     return (f"this run stopped on non-finite values from env step {record['first_nonfinite_step']} "
             f"({rundir.DIVERGED_FILE}); unless its code changed, this resume meets them again on a "
-            "CPU (a run is deterministic)")
+            f"CPU (a run is deterministic){then}")
 
 
 def default_run_dir(cfg: Config) -> str:
