@@ -91,7 +91,7 @@ def test_a_run_on_a_disk_that_fills_stops_in_one_line_and_resumes_elsewhere(tmp_
                                f"holding {run_dir / 'checkpoints'} has "), line
         assert " KiB free and it needs about " in line
         assert line.endswith(f"the checkpoint at step 200 is intact: free space, then "
-                             f"resume={run_dir}")
+                             f"python -m catsac_jax.train resume={run_dir}")
         assert sorted(os.listdir(run_dir / "checkpoints")) == ["0", "200"]
         assert not _leftovers(run_dir) and checkpoints.damage(str(run_dir / "checkpoints" / "200")) is None
         moved = tmp_path / "run"
@@ -115,7 +115,7 @@ def test_a_disk_that_fills_inside_orbax_is_one_line_and_leaves_no_temporary(tmp_
         assert line.startswith("error: the checkpoint at step 400 could not be written (no "
                                f"space left on the disk holding {run_dir / 'checkpoints'}, "), line
         assert line.endswith(f"the checkpoint at step 200 is intact: free space or fix "
-                             f"permissions, then resume={run_dir}")
+                             f"permissions, then python -m catsac_jax.train resume={run_dir}")
         assert sorted(os.listdir(run_dir / "checkpoints")) == ["0", "200"] and not _leftovers(run_dir)
         moved = tmp_path / "run"
         shutil.copytree(run_dir, moved)

@@ -590,7 +590,8 @@ def test_a_failed_checkpoint_write_keeps_the_previous_one(tmp_path, monkeypatch,
     assert " free); the checkpoint at step 100 is intact: free space" in err[0]
     assert on_disk_checkpoints(run_dir) == [0, 100]
     monkeypatch.undo()
-    assert train.main(shlex.split(err[0].rsplit("then ", 1)[1])) == 0  # the hint, as printed
+    command = shlex.split(err[0].rsplit("then ", 1)[1])  # the hint, as printed
+    assert command[:3] == ["python", "-m", "catsac_jax.train"] and train.main(command[3:]) == 0
     assert sorted({r["step"] for r in metrics(run_dir)}) == ["100", "200", "300"]
     # A resume's hint repeats what it was given that config.yaml does not keep.
     def save_until_400(self, step, *args, **kwargs):
@@ -602,7 +603,8 @@ def test_a_failed_checkpoint_write_keeps_the_previous_one(tmp_path, monkeypatch,
     assert train.main([f"resume={run_dir}", "total_steps=400", "devices=1",
                        "memory_check=false"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].endswith(f"then resume={run_dir} devices=1 memory_check=false"), err
+    assert err[-1].endswith(f"then python -m catsac_jax.train resume={run_dir} devices=1 "
+                            "memory_check=false"), err
 
 
 @pytest.mark.parametrize("fails", ["staging directory", "step-0 checkpoint"])
@@ -636,6 +638,34 @@ def test_a_run_directory_that_cannot_be_made_is_one_line_and_leaves_nothing(tmp_
     assert "Traceback" not in err[0]
     left = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*"))
     assert left in ([], ["runs"])  # neither the run nor its staging directory
+
+
+def test_a_run_directory_another_start_made_first_is_refused_and_the_hint_resumes_it(
+        tmp_path, monkeypatch, capsys, intact_run):
+    """Two starts of one run_dir: the one that finishes its step-0 checkpoint second leaves
+    the first's directory as it is, removes its own staging directory and names the command
+    that resumes the other's run; that command runs as printed."""
+    from catsac_jax.rundir import lifecycle
+
+    real_barrier = lifecycle.distributed.barrier
+
+    def the_other_start_wins(name):  # just before the staging directory is moved in
+        shutil.copytree(intact_run, tmp_path / "runs" / "x")
+        real_barrier(name)
+
+    monkeypatch.setattr(lifecycle.distributed, "barrier", the_other_start_wins)
+    monkeypatch.chdir(tmp_path)
+    assert train.main([*DAMAGE_ARGS, "run_dir=runs/x"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: run_dir=runs/x was created by another process while this run "
+                   "started: pick a new one, or resume=runs/x"], err
+    assert sorted(os.listdir(tmp_path / "runs")) == ["x"]  # no staging directory left
+    assert metrics(tmp_path / "runs" / "x") == metrics(intact_run)  # the other's, untouched
+    monkeypatch.undo()
+    monkeypatch.chdir(tmp_path)
+    command = err[0].rsplit(", or ", 1)[1]
+    assert train.main(shlex.split(command) + ["total_steps=500"]) == 0
+    assert [r["step"] for r in metrics(tmp_path / "runs" / "x")][-1] == "500"
 
 
 # ---------------------------------------------------------------- signals and kill -9
@@ -1063,7 +1093,7 @@ def test_a_full_disk_for_the_metrics_stops_then_resumes_without_a_lost_or_repeat
         f"error: the metrics could not be written (no space left on the disk holding {run_dir}, "
         ), err
     assert err[0].endswith(" free); the checkpoint at step 200 and the rows up to it are "
-                           f"intact: free space, then resume={run_dir}"), err
+                           f"intact: free space, then python -m catsac_jax.train resume={run_dir}"), err
     assert on_disk_checkpoints(run_dir)[-1] == 200
     monkeypatch.undo()
     assert train.main([f"resume={run_dir}"]) == 0
@@ -1093,10 +1123,11 @@ def test_a_summary_that_cannot_be_written_leaves_the_run_unfinished_and_resumabl
         "error: the run is trained but summary.json could not be written (no space left on the "
         f"disk holding {run_dir / 'summary.json'}, "), err
     assert err[0].endswith(f"the final checkpoint (step 200) is intact: free space, then "
-                           f"resume={run_dir} (it only writes the summary)")
+                           f"python -m catsac_jax.train resume={run_dir} (it only writes the summary)")
     assert sorted(os.listdir(run_dir)) == ["checkpoints", "config.yaml", "metrics.csv",
                                            "provenance.jsonl", "tensorboard"]
     rows = metrics(run_dir)
     monkeypatch.undo()
-    assert train.main(shlex.split(err[0].split("then ", 1)[1].split(" (it only")[0])) == 0
+    command = shlex.split(err[0].split("then ", 1)[1].split(" (it only")[0])  # as printed
+    assert command[:3] == ["python", "-m", "catsac_jax.train"] and train.main(command[3:]) == 0
     assert (run_dir / "summary.json").exists() and metrics(run_dir) == rows

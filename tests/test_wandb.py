@@ -84,3 +84,42 @@ def test_wandb_asked_for_but_not_installed_is_one_line(monkeypatch):
     with pytest.raises(ConfigError, match=r"wandb_project=p needs wandb: pip install "
                                           r"'catsac_jax\[wandb\]'"):
         metrics_log.check_wandb(Config(wandb_project="p"))
+
+
+def test_a_wandb_that_cannot_start_stops_in_one_line_whose_command_goes_on(tmp_path, monkeypatch,
+                                                                             capsys):
+    """W&B refusing to start (not logged in, no network) stops a new run and a resume before
+    they train, in one line; the command it names, as printed (a relative run_dir), continues
+    once W&B starts, and a resume's own total_steps is kept."""
+    import shlex
+
+    from tests.helpers import metrics, tiny_args
+
+    class Run:
+        def log(self, values, step):
+            pass
+
+        def finish(self, exit_code):
+            pass
+
+    refusals = []
+
+    def init(**kwargs):
+        if refusals:
+            raise RuntimeError(refusals.pop())
+        return Run()
+
+    monkeypatch.setitem(sys.modules, "wandb", types.SimpleNamespace(init=init))
+    monkeypatch.chdir(tmp_path)
+    for args in (tiny_args(algo="sac", total_steps=200, wandb_project="p", run_dir="runs/w"),
+                 ["resume=runs/w", "total_steps=300"]):
+        refusals.append("api_key not configured (no-tty)")
+        assert train.main(args) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(
+            "error: Weights & Biases could not start (RuntimeError: api_key not configured "
+            "(no-tty)); the run directory is intact: fix that (or set WANDB_MODE=offline), then "), err
+        command = err[0].rsplit("), then ", 1)[1]
+        assert command == "python -m catsac_jax.train resume=runs/w"
+        assert train.main(shlex.split(command)[3:]) == 0
+    assert [r["step"] for r in metrics(tmp_path / "runs" / "w")] == ["100", "200", "300"]

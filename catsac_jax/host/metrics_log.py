@@ -124,8 +124,8 @@ def write_summary(cfg: Config, rows: list[dict], step: int, devices: int, compil
             os.remove(path + ".tmp")
         raise RunStopped(f"the run is trained but {SUMMARY_FILE} could not be written "
                          f"({rundir.write_failure(path, err)}); the final checkpoint (step "
-                         f"{step}) is intact: free space, then {again} (it "
-                         "only writes the summary)", 1) from err
+                         f"{step}) is intact: free space, then python -m catsac_jax.train "
+                         f"{again} (it only writes the summary)", 1) from err
 
 
 def _return_text(mean: float | None, std: float | None, count: int) -> str:
@@ -284,7 +284,7 @@ class MetricsLog:
                 self.close()
                 raise RunStopped(f"Weights & Biases could not start ({first_line(err)}); the "
                                  f"run directory is intact: fix that (or set WANDB_MODE=offline), "
-                                 f"then {again}", 1) from None
+                                 f"then python -m catsac_jax.train {again}", 1) from None
         self.writer = csv.DictWriter(self.file, fieldnames=cols)
 
     def _failed(self, err: OSError, latest) -> RunStopped:
@@ -292,7 +292,7 @@ class MetricsLog:
                if rundir.disk_is_full(err) else first_line(err))
         return RunStopped(f"the metrics could not be written ({why}); the checkpoint at step "
                           f"{latest} and the rows up to it are intact: free space, then "
-                          f"{self.again}", 1)
+                          f"python -m catsac_jax.train {self.again}", 1)
 
     def append(self, new_rows: list[dict], step: int, checkpoints) -> None:
         """A chunk's rows in metrics.csv and TensorBoard, on disk (fsynced) before anything

@@ -224,7 +224,8 @@ class Checkpoints:
                 raise RunStopped(
                     f"no space for the checkpoint at step {step}: the disk holding "
                     f"{self.directory} has {rundir.size_text(free)} free and it needs about "
-                    f"{rundir.size_text(needed)}; {kept}: free space, then {again}", 1)
+                    f"{rundir.size_text(needed)}; {kept}: free space, then python -m catsac_jax.train "
+                    f"{again}", 1)
         try:
             with _quiet_writers():
                 self.manager.save(step, args=self._ocp.args.StandardSave(_named_leaves(state)),
@@ -241,7 +242,7 @@ class Checkpoints:
                 why = first_line(err)
             raise RunStopped(
                 f"the checkpoint at step {step} could not be written ({why}); {kept}: free "
-                f"space or fix permissions, then {again}", 1) from err
+                f"space or fix permissions, then python -m catsac_jax.train {again}", 1) from err
 
     def restore(self, step: int, abstract_state):
         """The checkpoint at `step`, each leaf placed as its abstract leaf's sharding says (the
