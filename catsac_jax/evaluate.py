@@ -29,7 +29,15 @@ import sys
 import numpy as np
 
 from catsac_jax import enable_compilation_cache, rundir
-from catsac_jax.config import Config, ConfigError, default_episode_length, members, run_names, value_text
+from catsac_jax.config import (
+    Config,
+    ConfigError,
+    default_episode_length,
+    members,
+    run_names,
+    runs_text,
+    value_text,
+)
 
 BOOTSTRAP_RESAMPLES = 10_000
 BOOTSTRAP_SEED = 0  # the interval is a pure function of the returns
@@ -52,6 +60,7 @@ class Policies:
     episode_length: int
     devices: int  # the trainer's device count for these runs (its program's shape)
     source: dict  # run_dir or policy file
+    left_out: tuple[int, ...] = ()  # positions of runs evaluated but left out of the report
 
 
 def _parse(argv: list[str]) -> tuple[str, dict, dict]:
@@ -103,12 +112,13 @@ def from_run_dir(run_dir: str, seed: int | None, point: dict, step: int | None) 
     if "eval_key" not in leaves:
         raise rundir.RunDirError(f"the checkpoint at step {step} of {run_dir} has no eval_key")
     source = {"run_dir": run_dir}
-    finite = checkpoints.finite_actors(leaves, np.asarray(index))
-    if not finite.all():  # runs trained on past their divergence: a NaN policy scores nothing
-        diverged = [run_names(cfg)[i] for i, ok in zip(index, finite, strict=True) if not ok]
-        if not finite.any():
-            raise checkpoints.nonfinite_policy(run_dir, diverged, step)
-        index, source["left_out"] = [i for i, ok in zip(index, finite, strict=True) if ok], diverged
+    # Runs trained on past their divergence: evaluated with the others (the trainer's program
+    # shape, so that the others' returns stay its own), left out of the report.
+    left_out = checkpoints.unusable(run_dir, cfg, leaves, index, step)
+    if len(left_out) == len(index):
+        raise checkpoints.nonfinite_policy(run_dir, [run_names(cfg)[i] for i in index], step)
+    if left_out:
+        source["left_out"] = [run_names(cfg)[index[j]] for j in left_out]
     # All of a run's runs are evaluated in the trainer's program shape (its device count),
     # where this machine has as many devices.
     try:
@@ -118,7 +128,8 @@ def from_run_dir(run_dir: str, seed: int | None, point: dict, step: int | None) 
     names = [{"seed": s, **p} for p, s in (members(cfg)[i] for i in index)]
     return Policies(checkpoints.actor_params(leaves, np.asarray(index)), names,
                     leaves["eval_key"][np.asarray(index)], cfg.env, cfg.backend, cfg.precision, step,
-                    cfg.episode_length or default_episode_length(cfg.env), devices, source)
+                    cfg.episode_length or default_episode_length(cfg.env), devices, source,
+                    tuple(left_out))
 
 
 def from_file(path: str) -> Policies:
@@ -282,8 +293,8 @@ def main(argv: list[str] | None = None) -> int:
               f"({n['ci95'][0]:.1f} to {n['ci95'][1]:.1f}; median {n['median']:.0f}, min "
               f"{n['min']:.0f}, max {n['max']:.0f})")
     if report.get("left_out"):
-        print(f"left out (a non-finite policy: the run trained on past its divergence, "
-              f"{rundir.DIVERGED_FILE}): {'; '.join(report['left_out'])}")
+        print(f"left out: {runs_text(report['left_out'])} (trained on past its divergence, "
+              f"{rundir.DIVERGED_FILE}: not a policy to use)")
     print(f"wrote {out}")
     return 0
 
@@ -331,7 +342,8 @@ def evaluate(policies: Policies, options: dict) -> dict:
     return {**policies.source, "env": env_name, "trained_on": policies.env, "step": policies.step,
             "episodes": episodes, "episode_length": episode_length, "deterministic": deterministic,
             "keys": described, "commit": policy.commit(),
-            "runs": run_results(policies.names, returns[:runs], lengths[:runs])}
+            "runs": [r for j, r in enumerate(run_results(policies.names, returns[:runs], lengths[:runs]))
+                     if j not in policies.left_out]}
 
 
 def write_json(path: str, report: dict) -> None:

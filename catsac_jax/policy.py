@@ -82,7 +82,7 @@ def _from_run(run_dir: str, seed: int | None, point: Mapping[str, float] | None,
               step: int | None) -> tuple[dict, dict]:
     """(the actor's parameters, what the export records of them) of one run of `run_dir`."""
     from catsac_jax import render, rundir
-    from catsac_jax.config import default_episode_length, run_names
+    from catsac_jax.config import default_episode_length
     from catsac_jax.rundir import checkpoints
 
     if os.path.isfile(run_dir):
@@ -91,7 +91,7 @@ def _from_run(run_dir: str, seed: int | None, point: Mapping[str, float] | None,
     cfg = rundir.run_config(run_dir)
     seed = cfg.seed if seed is None else seed
     index = render.run_index(cfg, seed, dict(point or {}))
-    params, step = checkpoints.load_actor(run_dir, index, step, run_names(cfg)[index])
+    params, step = checkpoints.load_actor(run_dir, index, step, cfg)
     episode_length = cfg.episode_length or default_episode_length(cfg.env)
     return params, dict(env=cfg.env, backend=cfg.backend, episode_length=episode_length,
                         algo=cfg.algo, precision=cfg.precision, seed=seed, point=dict(point or {}),
@@ -167,7 +167,7 @@ def load_exported(path: str, deterministic: bool = True) -> Act:
 
 def main(argv: list[str] | None = None) -> int:
     from catsac_jax import rundir
-    from catsac_jax.config import ConfigError, members, run_names, value_text
+    from catsac_jax.config import ConfigError, members, run_names, runs_text, value_text
     from catsac_jax.rundir import checkpoints
 
     argv = sys.argv[1:] if argv is None else argv
@@ -225,8 +225,8 @@ def main(argv: list[str] | None = None) -> int:
         if left_out and not written:
             raise checkpoints.nonfinite_policy(run_dir, left_out, step)
         if left_out:
-            written.append(f"left out (a non-finite policy: the run trained on past its "
-                           f"divergence, {rundir.DIVERGED_FILE}): {'; '.join(left_out)}")
+            written.append(f"left out: {runs_text(left_out)} (trained on past its divergence, "
+                           f"{rundir.DIVERGED_FILE}: not a policy to use)")
     except ConfigError as err:  # RunDirError is a ConfigError
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from catsac_jax import enable_compilation_cache, rundir
-from catsac_jax.config import Config, ConfigError, members, run_names, value_text
+from catsac_jax.config import Config, ConfigError, members, value_text
 from catsac_jax.tools.viewer import AssetsMissing
 
 FORMATS = ("html", "gif")
@@ -338,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
             raise _error(f"out={out} is a directory: name the file to write")
         # before the rollout
         rundir.check_writable(os.path.dirname(os.path.abspath(out)), f"out={out}", probe=True)
-        params, step = load_actor(run_dir, index, step, run_names(cfg)[index])
+        params, step = load_actor(run_dir, index, step, cfg)
         with Phase("compiling and rolling out the policy", "rolled out"):
             result = rollout(cfg, params, options.get("steps", cfg.episode_length), seed)
         title = f"{cfg.env} {cfg.algo}, seed {seed}{chosen.replace('_', ' ')}, step {step}"

@@ -171,3 +171,24 @@ def test_evaluation_of_several_policies_equals_each_full_length_rollout():
     assert len(np.unique(np.asarray(returns).round())) > 2  # the episodes ended at different steps
     # One loop for all: it ends with the last episode of either policy, and no later.
     assert int(steps) == int(np.asarray(reference).max()) < 300
+
+
+def test_a_non_finite_action_steps_the_env_as_a_zero_action():
+    """A run trained on past its divergence acts NaN: its envs step as with action 0 (they
+    stay finite, so a terminating env does not end every episode at every step), and every
+    finite action is stepped exactly as given, in training and in evaluation."""
+    env, n = FallingPoint(), 4
+    state = envs.reset(env, jax.random.PRNGKey(0), n)
+    keys = jax.random.split(jax.random.PRNGKey(1), n)
+    given = jnp.array([[jnp.nan], [0.3], [jnp.inf], [-jnp.inf]])
+    stepped = jax.jit(lambda a: envs.step(env, state, a, keys, 50))
+    chex.assert_trees_all_equal(stepped(given), stepped(jnp.array([[0.0], [0.3], [0.0], [0.0]])))
+    assert np.isfinite(np.asarray(stepped(given)[1].next_obs)).all()
+    assert float(envs.finite_action(jnp.float32(-0.7))) == np.float32(-0.7)
+
+    def evaluated(value):
+        returns, _ = envs.evaluate(env, lambda obs: jnp.full(obs.shape[:-1] + (1,), value),
+                                   jax.random.split(jax.random.PRNGKey(2), 2), 3, 40)
+        return np.asarray(returns)
+
+    np.testing.assert_array_equal(evaluated(jnp.nan), evaluated(0.0))

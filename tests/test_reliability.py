@@ -416,7 +416,8 @@ def test_a_divergence_leaves_out_runs_carried_on_and_offers_to_carry_the_others_
     assert rundir.divergence(run_dir) == stopped and rundir.carried_on(run_dir) == stopped["carried_on"]
     assert rundir.keep_carried_on(run_dir, 100) == {}
     assert rundir.divergence(run_dir) == both  # the stop is kept, the carried-on run is not
-    assert lifecycle.diverges_again(run_dir, 0, 600, "continue") == (
+    assert lifecycle.diverges_again(run_dir, 0, 600, 2).endswith("(a run is deterministic)")
+    assert lifecycle.diverges_again(run_dir, 0, 600, 3) == (
         "this run stopped on non-finite values from env step 151 (diverged.json); unless its "
         "code changed, this resume meets them again on a CPU (a run is deterministic), and then "
         "trains the other runs on past seed(s) 0; 2 (on_divergence=continue)")
@@ -531,18 +532,25 @@ def test_the_stop_line_s_continue_command_trains_the_other_seed_on_as_if_alone(
     assert "on_divergence: continue" in (run_dir / "config.yaml").read_text()
     status = "finished; seed(s) 1 diverged at step 351, NaN from then on (diverged.json)"
     assert plot.run_status(str(run_dir)) == status
-    code, said, _ = main_in_process(evaluate.main, [str(run_dir), "episodes=1"])
-    assert code == 0 and ("left out (a non-finite policy: the run trained on past its "
-                          "divergence, diverged.json): 1") in said
+    episodes = f"episodes={rundir.run_config(str(run_dir)).eval_episodes}"  # the trainer's
+    code, said, _ = main_in_process(evaluate.main, [str(run_dir), episodes])
+    assert code == 0 and ("left out: seed(s) 1 (trained on past its divergence, diverged.json: "
+                          "not a policy to use)") in said, said
     report = json.loads(open(said.strip().splitlines()[-1].removeprefix("wrote ")).read())
     assert [r["seed"] for r in report["runs"]] == [0] and report["left_out"] == ["1"]
-    with pytest.raises(checkpoints.NonFinitePolicy, match=r"^1 of .*: the policy at step 600 is "
-                       r"not finite \(the run trained on past its divergence: diverged.json\)"):
+    assert report["runs"][0]["return"]["mean"] == final_0  # evaluated as the trainer did
+    refusal = (r"^seed\(s\) 1 of .* diverged and trained on past it \(diverged.json\): its "
+               r"policy at step 600 is not one to use; choose another seed or grid point$")
+    with pytest.raises(checkpoints.NonFinitePolicy, match=refusal):
         policy.load(str(run_dir), seed=1)
     code, _, refused = main_in_process(evaluate.main, [str(run_dir), "seed=1"])
-    assert code == 2 and refused.startswith("error: 1 of ") and len(refused.splitlines()) == 1
-    # Resumed further: seed 1 is known, so neither stop nor warning; still NaN.
-    assert train.main([f"resume={run_dir}", "total_steps=700"]) == 0
+    assert code == 2 and refused.startswith("error: seed(s) 1 of ") and len(refused.splitlines()) == 1
+    code, said, _ = main_in_process(policy.main, [str(run_dir), f"out={tmp_path / 'exported'}"])
+    assert code == 0 and os.listdir(tmp_path / "exported") == ["seed0.policy"]
+    assert said.strip().splitlines()[-1] == ("left out: seed(s) 1 (trained on past its divergence, "
+                                             "diverged.json: not a policy to use)")
+    # Resumed further, even under `stop`: seed 1 is known, so neither stop nor warning.
+    assert train.main([f"resume={run_dir}", "total_steps=700", "on_divergence=stop"]) == 0
     assert capsys.readouterr().err == ""
     assert [r["eval_return"] == "nan" for r in metrics(run_dir) if r["step"] == "700"] == [False, True]
     assert json.loads((run_dir / "summary.json").read_text())["diverged"] == {"1": 351}

@@ -290,6 +290,15 @@ def _select(mask: jnp.ndarray, on_true, on_false):
     return jax.tree.map(pick, on_true, on_false)
 
 
+def finite_action(action: jnp.ndarray) -> jnp.ndarray:
+    """`action` with its NaN/Inf entries as 0 (the others exactly as they are): an env never
+    steps with a non-finite action. A run that on_divergence=continue trains on past its
+    divergence (NaN parameters, NaN actions) keeps finite envs: a terminating one would
+    otherwise end every episode at every step, and the reset branch would then run on every
+    step for every run; MuJoCo (gym/) would reset and warn at each step."""
+    return jnp.where(jnp.isfinite(action), action, jnp.zeros_like(action))
+
+
 def step(env: brax_envs.Env, state: EnvState, action: jnp.ndarray, reset_keys: jax.Array,
          episode_length: int) -> tuple[EnvState, Transition, jnp.ndarray, jnp.ndarray]:
     """Step N envs with action [N, act_dim].
@@ -302,7 +311,7 @@ def step(env: brax_envs.Env, state: EnvState, action: jnp.ndarray, reset_keys: j
     host-stepped env (gym/) resets them inside its step's host call instead.
     """
     steps = state.steps + 1
-    action = action.astype(jnp.float32)
+    action = finite_action(action.astype(jnp.float32))
     host_stepped = hasattr(env, "step_and_reset")  # gym/: resets in the step's own host call
     if host_stepped:
         next_obs, reward, done_flag, brax_next = env.step_and_reset(
@@ -398,7 +407,7 @@ def _episodes(env, policy, keys, episodes: int, episode_length: int, count_lengt
 
     def one_step(carry):
         steps, brax_state, total, alive, lengths = carry
-        nxt = _strong(step_all(brax_state, policy(_obs(brax_state), steps), alive))
+        nxt = _strong(step_all(brax_state, finite_action(policy(_obs(brax_state), steps)), alive))
         total = total + jnp.where(alive, nxt.reward, 0.0)
         if count_lengths:  # without it the trainer's evaluation program is unchanged
             lengths = lengths + alive.astype(jnp.int32)

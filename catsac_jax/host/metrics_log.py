@@ -108,9 +108,7 @@ def write_summary(cfg: Config, rows: list[dict], step: int, devices: int, compil
         summary["points"] = final_by_point(cfg, rows, step)
     else:
         mean, std, count = final_return(r["eval_return"] for r in rows if int(r["step"]) == step)
-        summary.update(final_eval_return_mean=mean, final_eval_return_std=std)
-        if diverged:
-            summary["final_seeds"] = count
+        summary.update(final_eval_return_mean=mean, final_eval_return_std=std, final_seeds=count)
     if diverged:
         summary["diverged"] = {name: info["first_nonfinite_step"] for name, info in diverged.items()}
     summary.update(compile_s=compile_s, wall_s=wall_s)
@@ -157,15 +155,15 @@ def done_lines(cfg: Config, rows: list[dict], step: int, compile_s: float, wall_
             + f" ({rundir.DIVERGED_FILE})")
     where = shlex.quote(cfg.run_dir)
     # render draws one run: the first that did not diverge (the sweep's first point, seed)
-    live = [(i, m) for i, m in enumerate(members(cfg)) if run_names(cfg)[i] not in (diverged or {})]
+    names = run_names(cfg)
+    live = [(i, m) for i, m in enumerate(members(cfg)) if names[i] not in (diverged or {})]
     render = ""
     if drawable and live:
         index, (chosen, seed) = live[0]
         point = "".join(f" {key}={value_text(chosen[key])}" for key, values in cfg.sweep.items()
                         if len(values) > 1)
         point += f" seed={seed}" if seed != cfg.seed else ""
-        which = ("the first grid point" if index == 0 else run_names(cfg)[index] if cfg.sweep
-                 else f"seed {seed}")
+        which = "the first grid point" if index == 0 else names[index] if cfg.sweep else f"seed {seed}"
         render = (f", python -m catsac_jax.render {where}{point} format=gif "
                   f"(a video{f' of {which}' if point else ''})")
     lines.append(f"next: python -m catsac_jax.plot {where} (curves), python -m catsac_jax.evaluate "

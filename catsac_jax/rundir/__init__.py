@@ -271,9 +271,10 @@ def keep_carried_on(run_dir: str, step: int) -> dict[str, dict]:
     kept = {name: info for name, info in runs.items() if info["chunk_end_step"] <= step}
     if kept == runs:
         return kept
-    if kept or "first_nonfinite_step" in record:
-        write_divergence(run_dir, {**record, "carried_on": kept} if kept else
-                         {k: v for k, v in record.items() if k != "carried_on"})
+    stop = "first_nonfinite_step" in record  # its message is the stop's; a carry-on's goes
+    if kept or stop:
+        rest = {k: v for k, v in record.items() if k != "carried_on" and (stop or k != "message")}
+        write_divergence(run_dir, {**rest, "carried_on": kept} if kept else rest)
     else:
         os.remove(os.path.join(run_dir, DIVERGED_FILE))
     return kept

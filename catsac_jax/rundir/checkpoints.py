@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from catsac_jax import rundir
+from catsac_jax.config import run_names, runs_text
 from catsac_jax.host.stops import RunStopped, first_line
 
 KEPT = 3  # the newest checkpoints kept on disk
@@ -301,37 +302,41 @@ def load_leaves(run_dir: str, prefixes: tuple[str, ...], step: int | None = None
     return restored, step
 
 
-def load_actor(run_dir: str, index: int, step: int | None = None, name: str | None = None):
+def load_actor(run_dir: str, index: int, step: int | None = None, cfg=None):
     """(actor params of run `index` on the run axis, checkpoint step) from the checkpoint at
-    `step` (default: the latest), reading only the actor's leaves. A policy that is not
-    finite (a run trained on past its divergence) is refused (RunDirError, naming the run as
-    `name`)."""
+    `step` (default: the latest), reading only the actor's leaves. Given the run's config,
+    a policy not to use (`unusable`) is refused (NonFinitePolicy)."""
     restored, step = load_leaves(run_dir, (ACTOR_PREFIX,), step)
-    if not finite_actors(restored, np.asarray([index]))[0]:
-        raise nonfinite_policy(run_dir, [name or f"run {index}"], step)
+    if cfg is not None and unusable(run_dir, cfg, restored, [index], step):
+        raise nonfinite_policy(run_dir, [run_names(cfg)[index]], step)
     return actor_params(restored, index), step
 
 
-def finite_actors(leaves: dict, index: np.ndarray) -> np.ndarray:
-    """Of the runs `index` (on the run axis), whether each one's actor parameters in
-    `load_leaves`' leaves are all finite [len(index)] bool."""
+def unusable(run_dir: str, cfg, leaves: dict, index: list[int], step: int) -> list[int]:
+    """Of the runs `index` (on the run axis), the positions of those whose policy at the
+    checkpoint `step` is not one to use: its actor holds NaN/Inf, or diverged.json names the
+    run as trained on past its divergence by then (its actor may still be finite where the
+    NaN was elsewhere, e.g. in a critic)."""
+    names = run_names(cfg)
+    carried = {name for name, info in rundir.carried_on(run_dir).items()
+               if info["chunk_end_step"] <= step}
     finite = np.ones(len(index), bool)
     for name, value in leaves.items():
         if name.startswith(ACTOR_PREFIX):
-            values = np.asarray(value[index], np.float32)
+            values = np.asarray(value[np.asarray(index)], np.float32)
             finite &= np.isfinite(values.reshape(len(index), -1)).all(axis=1)
-    return finite
+    return [j for j, i in enumerate(index) if not finite[j] or names[i] in carried]
 
 
 class NonFinitePolicy(rundir.RunDirError):
-    """A policy that holds NaN/Inf: its run was trained on past its divergence."""
+    """A policy not to use: its run was trained on past its divergence."""
 
 
 def nonfinite_policy(run_dir: str, names: list[str], step: int) -> NonFinitePolicy:
-    """The refusal of a policy that holds NaN/Inf (`names`: the runs'), as one line."""
+    """The refusal of such policies (`names`: the runs'), as one line."""
     return NonFinitePolicy(
-        f"{'; '.join(names)} of {run_dir}: the policy at step {step} is not finite (the run "
-        f"trained on past its divergence: {rundir.DIVERGED_FILE}); choose another seed or grid point")
+        f"{runs_text(names)} of {run_dir} diverged and trained on past it ({rundir.DIVERGED_FILE}): "
+        f"its policy at step {step} is not one to use; choose another seed or grid point")
 
 
 def actor_params(leaves: dict, index: int | slice | np.ndarray) -> dict:

@@ -400,21 +400,25 @@ def prepare(cfg: Config, given: set[str] | None, lock: RunLock | None = None,
             warning = provenance.other_code(provenance.read(run_dir), usable[0], running)
             if warning:
                 print(f"warning: {warning}", file=sys.stderr, flush=True)
-            again = diverges_again(run_dir, usable[0], cfg.total_steps, cfg.on_divergence)
+            again = diverges_again(run_dir, usable[0], cfg.total_steps,
+                                   runs(cfg) if cfg.on_divergence == "continue" else 0)
             if again:
                 print(f"warning: {again}", file=sys.stderr, flush=True)
     return dataclasses.replace(cfg, run_dir=run_dir), usable, skipped
 
 
-def diverges_again(run_dir: str, step: int, total_steps: int,
-                   on_divergence: str = "stop") -> str | None:
+def diverges_again(run_dir: str, step: int, total_steps: int, carry_on: int = 0) -> str | None:
     """The warning for a resume from the checkpoint at `step` to `total_steps` that trains
-    again through the step where the run met non-finite values (its diverged.json), or None."""
+    again through the step where the run met non-finite values (its diverged.json), or None.
+    `carry_on`: with on_divergence=continue, the run count (the warning says the others go
+    on where any is left)."""
     record = rundir.divergence(run_dir)
     if record is None or not step < record["first_nonfinite_step"] <= total_steps:
         return None
+    stopped = set(record.get("runs", []))
+    carried = {n for n, info in rundir.carried_on(run_dir).items() if info["chunk_end_step"] <= step}
     then = (f", and then trains the other runs on past {record.get('where', 'them')} "
-            "(on_divergence=continue)" if on_divergence == "continue" else "")
+            "(on_divergence=continue)" if carry_on - len(stopped | carried) > 0 else "")
     return (f"this run stopped on non-finite values from env step {record['first_nonfinite_step']} "
             f"({rundir.DIVERGED_FILE}); unless its code changed, this resume meets them again on a "
             f"CPU (a run is deterministic){then}")
