@@ -19,7 +19,6 @@ JSON (default RUN_DIR/eval/step<step>_<env>_<episodes>ep.json).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import json
 import os
@@ -354,12 +353,8 @@ def write_json(path: str, report: dict) -> None:
         text = json.dumps(report, indent=1)
         # each list of numbers on one line (the episodes' returns and lengths)
         text = re.sub(r"\[\s+([-+.,\deE\s]+?)\s+\]", lambda m: f"[{' '.join(m.group(1).split())}]", text)
-        with open(path + ".incomplete", "w") as fh:
-            fh.write(text + "\n")
-        os.replace(path + ".incomplete", path)
+        rundir.write_atomically(path, text + "\n", ".incomplete")
     except OSError as err:
-        with contextlib.suppress(OSError):
-            os.remove(path + ".incomplete")
         raise rundir.cannot_create(f"out={path}", err, path) from None
 
 

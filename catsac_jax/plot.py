@@ -309,9 +309,7 @@ def plot(run_dirs: list[str], out: str, formats=FORMATS) -> list[str]:
         written += _save(fig, out, name, formats)
         plt.close(fig)
     table = os.path.join(out, "summary.md")
-    with open(table + ".tmp", "w") as fh:
-        fh.write("# Final returns\n\n" + summary_table(curves))
-    os.replace(table + ".tmp", table)
+    rundir.write_atomically(table, "# Final returns\n\n" + summary_table(curves))
     return written + [table]
 
 

@@ -22,7 +22,6 @@ checkpoint) to DIR/seed<k>[_<key><value>].policy (or .onnx; default DIR: RUN_DIR
 
 from __future__ import annotations
 
-import contextlib
 import os
 import sys
 from collections.abc import Callable, Mapping
@@ -131,15 +130,9 @@ def export(run_dir: str, path: str, seed: int | None = None,
     else:
         info = dict(format=FORMAT, **info)
         data = serialization.msgpack_serialize({"info": info, "params": params})
-    path = os.path.expanduser(path)
-    try:
-        with open(path + ".incomplete", "wb") as fh:  # no half-written file under the name
-            fh.write(data)
-        os.replace(path + ".incomplete", path)
-    except OSError:
-        with contextlib.suppress(OSError):
-            os.remove(path + ".incomplete")
-        raise
+    from catsac_jax import rundir
+
+    rundir.write_atomically(os.path.expanduser(path), data, ".incomplete")
     return info
 
 

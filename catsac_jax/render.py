@@ -13,7 +13,6 @@ buffers are never loaded.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import sys
@@ -261,16 +260,9 @@ def write_gif(cfg: Config, states, path: str) -> None:
 
 
 def _write(path: str, content: bytes) -> None:
-    """Into a temporary name, then renamed: never half a file under the final name."""
+    """Never half a file under the final name (`rundir.write_atomically`)."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    try:
-        with open(path + ".tmp", "wb") as fh:
-            fh.write(content)
-        os.replace(path + ".tmp", path)
-    except OSError:  # a full disk: no half file left under either name
-        with contextlib.suppress(OSError):
-            os.remove(path + ".tmp")
-        raise
+    rundir.write_atomically(path, content)
 
 
 def _parse(argv: list[str]):

@@ -4,7 +4,6 @@ events with the same scalars, and the progress shown on the terminal or in a log
 from __future__ import annotations
 
 import collections
-import contextlib
 import csv
 import dataclasses
 import datetime
@@ -114,12 +113,8 @@ def write_summary(cfg: Config, rows: list[dict], step: int, devices: int, compil
     summary.update(compile_s=compile_s, wall_s=wall_s)
     path = os.path.join(cfg.run_dir, SUMMARY_FILE)
     try:  # whole or not at all: its presence marks the run finished
-        with open(path + ".tmp", "w") as fh:
-            json.dump(summary, fh, indent=2)
-        os.replace(path + ".tmp", path)
+        rundir.write_atomically(path, json.dumps(summary, indent=2))
     except OSError as err:
-        with contextlib.suppress(OSError):
-            os.remove(path + ".tmp")
         raise RunStopped(f"the run is trained but {SUMMARY_FILE} could not be written "
                          f"({rundir.write_failure(path, err)}); the final checkpoint (step "
                          f"{step}) is intact: free space, then python -m catsac_jax.train "

@@ -22,6 +22,8 @@ import statistics
 import time
 from dataclasses import dataclass
 
+from catsac_jax import rundir
+
 # bfloat16 counts as slower only below this share of float32's speed: the probe's noise.
 SLOWER_BELOW = 0.95
 # ...and as clearly faster, for precision=auto, from this share on.
@@ -142,9 +144,7 @@ def bf16_speed(shapes: Shapes, cpu_kind: str, timer=_timed) -> float:
     data[key] = round(ratio, 3)
     try:
         os.makedirs(os.path.dirname(path), exist_ok=True)
-        with open(path + ".tmp", "w") as fh:
-            json.dump(data, fh, indent=1, sort_keys=True)
-        os.replace(path + ".tmp", path)
+        rundir.write_atomically(path, json.dumps(data, indent=1, sort_keys=True))
     except OSError:
         pass
     return ratio

@@ -211,18 +211,24 @@ def latest_checkpoint(run_dir: str) -> int | None:
     return steps[0] if steps else None
 
 
+def write_atomically(path: str, content: str | bytes, temporary: str = ".tmp") -> None:
+    """`content` into `path` whole or not at all: written under `path + temporary`, then
+    renamed, so a reader never sees half a file under the name (nor a previous file changed).
+    A write that fails (a full disk) leaves no temporary file and raises its OSError."""
+    try:
+        with open(path + temporary, "wb" if isinstance(content, bytes) else "w") as fh:
+            fh.write(content)
+        os.replace(path + temporary, path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.remove(path + temporary)
+        raise
+
+
 def write_divergence(run_dir: str, record: dict) -> None:
     """diverged.json (`host.stops.divergence`'s record), written whole or not at all (OSError;
     no temporary file is left)."""
-    path = os.path.join(run_dir, DIVERGED_FILE)
-    try:
-        with open(path + ".tmp", "w") as fh:
-            json.dump(record, fh, indent=1)
-        os.replace(path + ".tmp", path)
-    except OSError:
-        with contextlib.suppress(OSError):
-            os.remove(path + ".tmp")
-        raise
+    write_atomically(os.path.join(run_dir, DIVERGED_FILE), json.dumps(record, indent=1))
 
 
 def divergence(run_dir: str) -> dict | None:

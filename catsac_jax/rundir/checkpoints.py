@@ -60,10 +60,7 @@ def _crc32(path: str) -> int:
 def write_file_list(step_dir: str) -> None:
     listing = {f: [os.path.getsize(os.path.join(step_dir, f)), _crc32(os.path.join(step_dir, f))]
                for f in _files(step_dir)}
-    path = os.path.join(step_dir, FILES)
-    with open(path + ".tmp", "w") as fh:
-        json.dump(listing, fh)
-    os.replace(path + ".tmp", path)
+    rundir.write_atomically(os.path.join(step_dir, FILES), json.dumps(listing))
 
 
 def damage(step_dir: str) -> str | None:

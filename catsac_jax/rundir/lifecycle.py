@@ -336,9 +336,7 @@ def record_resume(run_dir: str, cfg: Config, step: int, running: dict | None = N
         saved = load_config(path)
         now = dataclasses.replace(saved, **{key: getattr(cfg, key) for key in RECORDED})
         if now != saved:
-            with open(path + ".tmp", "w") as fh:
-                fh.write(config_yaml(now))
-            os.replace(path + ".tmp", path)
+            rundir.write_atomically(path, config_yaml(now))
         summary = os.path.join(run_dir, SUMMARY_FILE)
         if step < cfg.total_steps and os.path.exists(summary):
             os.remove(summary)
