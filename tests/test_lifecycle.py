@@ -1,8 +1,11 @@
 """A run directory's pieces on their own: the lock, a checkpoint's file list, the metrics
-coverage a resume needs (the CLI cases are in test_reliability.py)."""
+coverage a resume needs, files written whole (the CLI cases are in test_reliability.py)."""
+
+import os
 
 import pytest
 
+from catsac_jax import rundir
 from catsac_jax.config import ConfigError
 from catsac_jax.rundir import checkpoints, lifecycle
 
@@ -41,3 +44,24 @@ def test_metrics_coverage_is_the_last_step_every_run_has_a_row_for():
     assert lifecycle.metrics_coverage(rows[:-1], runs=2, eval_every=100) == 200  # a row cut
     assert lifecycle.metrics_coverage(rows[2:], runs=2, eval_every=100) == 0  # step 100 lost
     assert lifecycle.metrics_coverage([], runs=2, eval_every=100) == 0
+
+
+def test_a_file_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
+    """rundir.write_atomically, behind every file a run, plot, render, evaluate or export
+    writes whole: text or bytes under the name, the previous content until then, and after a
+    failed write (a full disk) the previous file as it was and no temporary file."""
+    path = str(tmp_path / "f.json")
+    rundir.write_atomically(path, '{"a": 1}')
+    rundir.write_atomically(path + ".bin", b"\x00\x01", ".incomplete")
+    assert open(path).read() == '{"a": 1}' and open(path + ".bin", "rb").read() == b"\x00\x01"
+    real_replace = os.replace
+
+    def full(src, dst):
+        assert open(src).read() == '{"a": 2}' and open(dst).read() == '{"a": 1}'
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(rundir.os, "replace", full)
+    with pytest.raises(OSError, match="No space left"):
+        rundir.write_atomically(path, '{"a": 2}')
+    monkeypatch.setattr(rundir.os, "replace", real_replace)
+    assert open(path).read() == '{"a": 1}' and sorted(os.listdir(tmp_path)) == ["f.json", "f.json.bin"]

@@ -143,3 +143,24 @@ def test_a_diverged_run_s_rows_are_nan_and_left_out_of_the_finals_and_the_next_c
     assert "(a video of seed 4)" in lines[-1]
     assert metrics_log.eval_text(plain, rows) == "20.00"
     assert metrics_log.final_return([math.nan, math.nan]) == (None, None, 0)
+
+
+def test_a_metrics_file_that_cannot_be_rewritten_on_resume_leaves_no_half_copy(tmp_path, monkeypatch):
+    """A resume rewrites metrics.csv up to its checkpoint into a temporary file: a full disk
+    there stops the run in one line, metrics.csv as it was and no temporary file beside it."""
+    import pytest
+
+    from catsac_jax.host.stops import RunStopped
+
+    (tmp_path / "metrics.csv").write_text("step,seed\n100,0\n")
+
+    def full(fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(metrics_log.os, "fsync", full)
+    with pytest.raises(RunStopped, match=r"^the metrics could not be written .*then python -m "
+                                         r"catsac_jax\.train resume=r$"):
+        metrics_log.MetricsLog(str(tmp_path), Config(), ["step", "seed"], [{"step": 100, "seed": 0}],
+                               100, True, "resume=r")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.csv"]
+    assert (tmp_path / "metrics.csv").read_text() == "step,seed\n100,0\n"

@@ -93,7 +93,7 @@ BAD_INPUTS = [
     (["run_dir={tmp}/file/run"], "file/run cannot be written: "),  # a file where a folder must be
     (["run_dir=/proc/catsac_jax/run"], "run_dir=/proc/catsac_jax/run cannot be written: making a "
                                        "directory in /proc fails"),
-    (["run_dir={run}"], "already exists: pick a new one, or resume="),
+    (["run_dir={run}"], "already exists: pick a new one, or python -m catsac_jax.train resume="),
     (["resume={tmp}/nowhere"], "/nowhere does not exist"),
     (["resume={tmp}"], "has no config.yaml: not a catsac_jax run directory"),
     (["resume={bare}"], "has no complete checkpoint to continue from"),
@@ -666,13 +666,14 @@ def test_a_run_directory_another_start_made_first_is_refused_and_the_hint_resume
     assert train.main([*DAMAGE_ARGS, "run_dir=runs/x"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["error: run_dir=runs/x was created by another process while this run "
-                   "started: pick a new one, or resume=runs/x"], err
+                   "started: pick a new one, or python -m catsac_jax.train resume=runs/x"], err
     assert sorted(os.listdir(tmp_path / "runs")) == ["x"]  # no staging directory left
     assert metrics(tmp_path / "runs" / "x") == metrics(intact_run)  # the other's, untouched
     monkeypatch.undo()
     monkeypatch.chdir(tmp_path)
-    command = err[0].rsplit(", or ", 1)[1]
-    assert train.main(shlex.split(command) + ["total_steps=500"]) == 0
+    command = shlex.split(err[0].rsplit(", or ", 1)[1])  # as printed: the other's run, finished
+    assert command[:3] == ["python", "-m", "catsac_jax.train"] and train.main(command[3:]) == 0
+    assert train.main([*command[3:], "total_steps=500"]) == 0  # and it goes on
     assert [r["step"] for r in metrics(tmp_path / "runs" / "x")][-1] == "500"
 
 

@@ -221,27 +221,6 @@ def test_a_resume_that_cannot_be_recorded_stops_in_one_line_before_training(tmp_
     assert rundir.load_config(tmp_path / "config.yaml") == cfg  # untouched
 
 
-def test_a_file_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
-    """rundir.write_atomically, behind every file a run, plot, render, evaluate or export
-    writes whole: text or bytes under the name, the previous content until then, and after a
-    failed write (a full disk) the previous file as it was and no temporary file."""
-    path = str(tmp_path / "f.json")
-    rundir.write_atomically(path, '{"a": 1}')
-    rundir.write_atomically(path + ".bin", b"\x00\x01", ".incomplete")
-    assert open(path).read() == '{"a": 1}' and open(path + ".bin", "rb").read() == b"\x00\x01"
-    real_replace = os.replace
-
-    def full(src, dst):
-        assert open(src).read() == '{"a": 2}' and open(dst).read() == '{"a": 1}'
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(rundir.os, "replace", full)
-    with pytest.raises(OSError, match="No space left"):
-        rundir.write_atomically(path, '{"a": 2}')
-    monkeypatch.setattr(rundir.os, "replace", real_replace)
-    assert open(path).read() == '{"a": 1}' and sorted(os.listdir(tmp_path)) == ["f.json", "f.json.bin"]
-
-
 def test_resume_of_a_finished_run_keeps_its_summary(tmp_path):
     cfg = Config(env="fast", total_steps=300, run_dir=str(tmp_path))
     (tmp_path / "config.yaml").write_text(rundir.config_yaml(cfg))

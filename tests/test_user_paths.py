@@ -75,8 +75,9 @@ def stopped_run(tmp_path_factory):
     resumed = _until_trained(_printed_command(first.stderr), cwd)
     again = subprocess.run(["bash", "-c", shlex.join(TRAIN)], cwd=cwd, env=_shell_env(),
                            capture_output=True, text=True, timeout=300)
-    hint = re.search(r"pick a new one, or (resume=.*)$", again.stderr.strip()).group(1)
-    from_hint = _until_trained(f"python -m catsac_jax.train {hint}", cwd)
+    hint = re.search(r"pick a new one, or (python -m catsac_jax\.train resume=.*)$",
+                     again.stderr.strip()).group(1)
+    from_hint = _until_trained(hint, cwd)  # as printed
     return cwd, [first, resumed, again, from_hint]
 
 
@@ -99,7 +100,7 @@ def test_the_hint_of_an_existing_run_dir_resumes_it(stopped_run):
     lines = again.stderr.strip().splitlines()
     assert again.returncode == 2 and len(lines) == 1, again.stderr
     assert lines[0] == (f"error: run_dir={RUN} already exists: pick a new one, or "
-                        f"resume='{RUN}'")
+                        f"python -m catsac_jax.train resume='{RUN}'")
     assert from_hint.returncode == 130, from_hint.stderr
     later = re.search(r"SIGINT at step (\d+)", resumed.stderr).group(1)
     assert from_hint.stdout.startswith(f"resuming {RUN} at step {later}:")

@@ -4,6 +4,7 @@ events with the same scalars, and the progress shown on the terminal or in a log
 from __future__ import annotations
 
 import collections
+import contextlib
 import csv
 import dataclasses
 import datetime
@@ -213,8 +214,7 @@ def _wandb_run(run_dir: str, cfg: Config):
             run_id = fh.read().strip()
     else:
         run_id = uuid.uuid4().hex[:12]
-        with open(path, "w") as fh:
-            fh.write(run_id + "\n")
+        rundir.write_atomically(path, run_id + "\n")  # a cut id would start another W&B run
     config = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
     return wandb.init(project=cfg.wandb_project, id=run_id, resume="allow", dir=run_dir,
                       name=os.path.basename(os.path.abspath(run_dir)), config=config)
@@ -269,6 +269,8 @@ class MetricsLog:
             self.file = open(path, "a", newline="")
         except OSError as err:
             self.close()
+            with contextlib.suppress(OSError):  # a full disk: no half copy left beside it
+                os.remove(path + ".tmp")
             raise self._failed(err, step) from err
         if cfg.wandb_project:
             try:

@@ -161,7 +161,7 @@ def create(run_dir: str, cfg: Config, state, lock: RunLock,
         if os.path.exists(run_dir):
             shutil.rmtree(staging)
             raise ConfigError(f"{what} was created by another process while this run started: "
-                              f"pick a new one, or {resume_arg(run_dir)}")
+                              f"pick a new one, or python -m catsac_jax.train {resume_arg(run_dir)}")
         os.rename(staging, run_dir)
 
     distributed.on_every_process(make_staging, lead_only=True)  # also the barrier before the shards
@@ -382,7 +382,7 @@ def prepare(cfg: Config, given: set[str] | None, lock: RunLock | None = None,
             raise ConfigError(f"run_dir={run_dir} already exists and is not a run directory "
                               "(no config.yaml): pick a new one")
         raise ConfigError(f"run_dir={run_dir} already exists: pick a new one, or "
-                          f"{resume_arg(run_dir)}")
+                          f"python -m catsac_jax.train {resume_arg(run_dir)}")
     # Before minutes of compiling: a place the run could not write in is refused now.
     distributed.on_every_process(rundir.check_writable, run_dir,
                                  f"{'resume' if cfg.resume else 'run_dir'}={run_dir}", lead_only=True)
