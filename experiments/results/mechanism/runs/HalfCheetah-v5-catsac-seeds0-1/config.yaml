@@ -12,7 +12,7 @@ bonus: none
 seed: 0
 seeds: 2
 devices: 0
-total_steps: 50000
+total_steps: 100000
 num_envs: 1
 updates_per_step: 1
 episode_length: 1000
