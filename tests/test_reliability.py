@@ -1116,15 +1116,14 @@ def test_a_summary_that_cannot_be_written_leaves_the_run_unfinished_and_resumabl
                                                                                   monkeypatch, capsys):
     """The last write of a run: its failure is one line, no summary.json (which marks a run
     finished) under its name, and the printed resume writes it without training again."""
-    import json
-    import types
+    real_replace = os.replace
 
-    from catsac_jax.host import metrics_log
+    def full(src, dst):  # the disk is full when summary.json's temporary file is renamed
+        if str(dst).endswith("summary.json"):
+            raise OSError(28, "No space left on device")
+        return real_replace(src, dst)
 
-    def full(*args, **kwargs):
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(metrics_log, "json", types.SimpleNamespace(dump=full, dumps=json.dumps))
+    monkeypatch.setattr(rundir.os, "replace", full)
     run_dir = tmp_path / "run"
     assert train.main(tiny_args(algo="sac", total_steps=200, run_dir=run_dir)) == 1
     err = capsys.readouterr().err.strip().splitlines()
